@@ -1,0 +1,55 @@
+# pdcouple: `make demo` and `make test` install what is missing, then run.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+APT_PACKAGES := python3-dolfinx python3-gmsh python3-scipy python3-pytest python3-venv openmpi-bin
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+export OMPI_ALLOW_RUN_AS_ROOT := 1
+export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
+export OMPI_MCA_rmaps_base_oversubscribe := 1
+MPIRUN := mpirun
+OUT ?= results
+PYTEST := $(PY) -m pytest -q -p no:cacheprovider
+
+.PHONY: setup demo test test-serial test-mpi lint bench clean
+
+setup: $(VENV)/.installed
+
+.apt.stamp:
+	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
+		echo "installing Debian packages: $(APT_PACKAGES)"; \
+		$(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $(APT_PACKAGES) >/dev/null; \
+	fi
+	@touch $@
+
+$(VENV)/.installed: .apt.stamp pyproject.toml
+	@test -x $(PY) || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	@/usr/bin/python3 -c "import numpy; print('numpy==' + numpy.__version__)" > $(VENV)/constraints.txt
+	@$(PY) -m pip install -q --disable-pip-version-check -c $(VENV)/constraints.txt -e ".[dev]"
+	@$(PY) -c "import dolfinx, petsc4py.PETSc, pyvista, matplotlib, pdcouple" \
+		|| (echo "set-up check failed" && exit 1)
+	@touch $@
+
+demo: setup
+	$(MPIRUN) -n 2 $(PY) demos/patch_tests.py --out $(OUT)/patch_tests
+
+test: setup test-serial test-mpi
+
+test-serial: setup
+	$(PYTEST) tests
+
+# A test that fails on one rank must not leave the other waiting forever.
+test-mpi: setup
+	timeout 1800 $(MPIRUN) -n 2 $(PYTEST) tests
+	timeout 1800 $(MPIRUN) -n 3 $(PYTEST) -m mpi tests
+
+lint: setup
+	$(PY) -m ruff check pdcouple demos tests bench meshes
+	$(PY) -m ruff format --check pdcouple demos tests bench meshes
+
+bench: setup
+	$(PY) bench/run.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,47 @@
+"""Rectangle [0, length] x [0, height] on a grid of spacing dx with a rectangular PD zone.
+
+Used by the patch tests, the force-controlled plate and the bending case. With
+``band=None`` the whole rectangle is one regular grid; with a band width, only
+the PD box grown by the band is structured and the rest is unstructured
+(triangles, or recombined quads for ``cell="quad"``).
+
+Boundary curves: ``left``, ``right``, ``bottom``, ``top``. Surfaces: ``PD``,
+``band``, ``outer``.
+
+Standalone: ``python meshes/rectangle.py --length 0.06 --height 0.06 --dx 1e-3
+--pd 0.03 0.01 0.05 0.03 -o square.msh``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def build(gmsh, length, height, dx, pd_box=None, band=None, cell="quad", diagonal="right",
+          coarse=None, seed=0):
+    from pdcouple.gmshtools import grid_body, rectangle_curves
+
+    outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height)]
+    grid_body(
+        gmsh, outline, dx, [tuple(pd_box)] if pd_box is not None else [], band, cell, diagonal,
+        coarse, rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx), seed=seed,
+    )
+
+
+if __name__ == "__main__":
+    import gmsh
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--length", type=float, required=True)
+    p.add_argument("--height", type=float, required=True)
+    p.add_argument("--dx", type=float, required=True)
+    p.add_argument("--pd", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"))
+    p.add_argument("--band", type=float)
+    p.add_argument("--cell", choices=["quad", "tri"], default="quad")
+    p.add_argument("--diagonal", choices=["right", "left", "alternate", "random"], default="right")
+    p.add_argument("-o", "--output", default="rectangle.msh")
+    a = p.parse_args()
+    gmsh.initialize()
+    build(gmsh, a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal)
+    gmsh.write(a.output)
+    gmsh.finalize()

@@ -1,0 +1,44 @@
+"""pdcouple: peridynamics where cracks grow, finite elements elsewhere, in one PETSc system.
+
+The coupling of Zaccariotto et al. (2018) on dolfinx meshes authored in gmsh:
+PD nodes are the vertices of a physical group, bonds are trusses injected into
+the same PETSc matrix that dolfinx assembles the continuum into.
+"""
+
+from .bcs import BodyForce, Dirichlet, NodalForce, Traction
+from .domain import Domain, mesh_from_script, read_mesh
+from .errors import (
+    BoundaryConditionError,
+    ConvergenceError,
+    FamilyError,
+    MaterialError,
+    MeshError,
+    PdcoupleError,
+)
+from .linear import LinearProblem
+from .material import Material, critical_stretch, micromodulus, pd_poisson_ratio
+from .model import ALL, CoupledModel
+
+__all__ = [
+    "ALL",
+    "BodyForce",
+    "BoundaryConditionError",
+    "ConvergenceError",
+    "CoupledModel",
+    "Dirichlet",
+    "Domain",
+    "FamilyError",
+    "LinearProblem",
+    "Material",
+    "MaterialError",
+    "MeshError",
+    "NodalForce",
+    "PdcoupleError",
+    "Traction",
+    "critical_stretch",
+    "mesh_from_script",
+    "micromodulus",
+    "pd_poisson_ratio",
+    "read_mesh",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,175 @@
+"""Every call whose spelling depends on the installed dolfinx version.
+
+pdcouple is written against dolfinx 0.5.2 (Debian 12). Nothing else in the
+package touches a dolfinx name that changed between 0.5 and 0.9+, so moving to
+a newer dolfinx means editing this module only. Each function notes the newer
+spelling where it differs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import ufl
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.cpp
+import dolfinx.fem
+import dolfinx.fem.petsc
+import dolfinx.io
+import dolfinx.mesh
+from dolfinx.io import gmshio
+
+VERSION = dolfinx.__version__
+
+Mesh = dolfinx.mesh.Mesh
+Function = dolfinx.fem.Function
+FunctionSpace = dolfinx.fem.FunctionSpace
+Constant = dolfinx.fem.Constant
+
+
+# --- meshes -------------------------------------------------------------------------
+def model_to_mesh(model, comm, rank: int = 0):
+    """Distribute the gmsh model living on `rank`: (mesh, cell_tags, facet_tags)."""
+    return gmshio.model_to_mesh(model, comm, rank, gdim=2)
+
+
+def create_mesh(comm, cells: np.ndarray, x: np.ndarray, cell: str) -> Mesh:
+    """Mesh from cell-vertex arrays given on every rank (empty where not owned)."""
+    element = ufl.VectorElement("Lagrange", cell, 1)  # 0.9+: basix.ufl.element
+    return dolfinx.mesh.create_mesh(comm, cells, x, ufl.Mesh(element))
+
+
+def cell_name(mesh: Mesh) -> str:
+    return mesh.topology.cell_type.name  # "triangle" | "quadrilateral"
+
+
+def num_owned(mesh: Mesh, dim: int) -> int:
+    mesh.topology.create_entities(dim)
+    return mesh.topology.index_map(dim).size_local
+
+
+def num_local(mesh: Mesh, dim: int) -> int:
+    mesh.topology.create_entities(dim)
+    imap = mesh.topology.index_map(dim)
+    return imap.size_local + imap.num_ghosts
+
+
+def connectivity(mesh: Mesh, d0: int, d1: int) -> np.ndarray:
+    """Entity-to-entity connectivity of fixed width as a 2D array."""
+    mesh.topology.create_connectivity(d0, d1)
+    adj = mesh.topology.connectivity(d0, d1)
+    n = num_local(mesh, d0)
+    width = len(adj.links(0)) if n else 0
+    return adj.array.reshape(n, width)
+
+
+def boundary_facets(mesh: Mesh) -> np.ndarray:
+    """Local indices of the facets on the boundary of the whole (distributed) mesh."""
+    return dolfinx.mesh.locate_entities_boundary(mesh, 1, lambda x: np.full(x.shape[1], True))
+
+
+def meshtags(mesh: Mesh, dim: int, entities: np.ndarray, values: np.ndarray):
+    order = np.argsort(entities)
+    return dolfinx.mesh.meshtags(
+        mesh, dim, entities[order].astype(np.int32), values[order].astype(np.int32)
+    )
+
+
+def tag_arrays(tags) -> tuple[np.ndarray, np.ndarray]:
+    """(entity indices, values) of a MeshTags object."""
+    return np.asarray(tags.indices), np.asarray(tags.values)
+
+
+# --- spaces and dofs ----------------------------------------------------------------
+def vector_space(mesh: Mesh) -> FunctionSpace:
+    return dolfinx.fem.VectorFunctionSpace(mesh, ("CG", 1))  # 0.9+: functionspace(mesh, ("Lagrange", 1, (2,)))
+
+
+def scalar_space(mesh: Mesh) -> FunctionSpace:
+    return dolfinx.fem.FunctionSpace(mesh, ("CG", 1))
+
+
+def cell_space(mesh: Mesh) -> FunctionSpace:
+    return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
+
+
+def cell_dofs(V: FunctionSpace) -> np.ndarray:
+    """(num_local_cells, dofs_per_cell) block dofs; for P1/Q1 column k is vertex k."""
+    arr = V.dofmap.list.array  # 0.9+: V.dofmap.list is already a 2D array
+    n = num_local(V.mesh, V.mesh.topology.dim)
+    return arr.reshape(n, -1)
+
+
+def dof_coordinates(V: FunctionSpace) -> np.ndarray:
+    return V.tabulate_dof_coordinates()[:, :2].copy()
+
+
+def index_map(V: FunctionSpace):
+    return V.dofmap.index_map
+
+
+def function_vector(u: Function) -> PETSc.Vec:
+    return u.vector  # 0.9+: u.x.petsc_vec
+
+
+def function_array(u: Function) -> np.ndarray:
+    return u.x.array
+
+
+def scatter_forward(u: Function) -> None:
+    u.x.scatter_forward()
+
+
+def new_index_map(comm, local_size: int, ghosts: np.ndarray, owners: np.ndarray):
+    """Index map with explicit ghosts (e.g. bond-family nodes owned elsewhere)."""
+    return dolfinx.cpp.common.IndexMap(
+        comm, local_size, np.asarray(ghosts, dtype=np.int64), np.asarray(owners, dtype=np.int32)
+    )
+
+
+def ghosted_vector(imap, bs: int) -> PETSc.Vec:
+    return dolfinx.cpp.la.petsc.create_vector(imap, bs)
+
+
+# --- forms, patterns, matrices ------------------------------------------------------
+def form(expr):
+    return dolfinx.fem.form(expr)
+
+
+def measure(kind: str, mesh: Mesh, tags=None):
+    return ufl.Measure(kind, domain=mesh, subdomain_data=tags)
+
+
+def empty_pattern(comm, imap, bs: int):
+    return dolfinx.cpp.la.SparsityPattern(comm, [imap, imap], [bs, bs])
+
+
+def finalize_pattern(pattern) -> None:
+    pattern.assemble()  # 0.9+: pattern.finalize()
+
+
+def matrix_from_pattern(comm, pattern) -> PETSc.Mat:
+    return dolfinx.cpp.la.petsc.create_matrix(comm, pattern)
+
+
+def matrix_for_form(a) -> PETSc.Mat:
+    return dolfinx.fem.petsc.create_matrix(a)
+
+
+def assemble_matrix(A: PETSc.Mat, a) -> None:
+    """Add the form's element matrices into A (no final assembly, no BCs)."""
+    dolfinx.fem.petsc.assemble_matrix(A, a)
+
+
+def assemble_vector(b: PETSc.Vec, L) -> None:
+    dolfinx.fem.petsc.assemble_vector(b, L)
+
+
+def vector_for_form(L) -> PETSc.Vec:
+    return dolfinx.fem.petsc.create_vector(L)
+
+
+# --- files --------------------------------------------------------------------------
+def xdmf_file(comm, path: str, mode: str = "w"):
+    return dolfinx.io.XDMFFile(comm, str(path), mode)

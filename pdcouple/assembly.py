@@ -1,0 +1,199 @@
+"""One PETSc matrix for the coupled system: dolfinx elements plus bond trusses.
+
+The sparsity pattern holds the element couplings and every bond coupling
+(PD row i, family column j, possibly owned by another rank: the extended index
+map ghosts it) before the matrix is created. dolfinx assembles the continuum
+into it; the rows of PD nodes are then cleared, and the bond stiffness is
+written into them through precomputed positions in PETSc's CSR arrays. Rows of
+constrained dofs are identity rows (the matrix is not symmetric anyway), so the
+reactions come from the unconstrained operator.
+
+Bond kinematics are linearised (small displacements): stretch
+``s = e . (u_j - u_i) / L`` along the reference direction e. A bond law returns
+per bond a force factor ``phi(s)`` and tangent ``dphi/ds`` (``phi = s`` when
+elastic); the internal force of PD node i is ``-sum_j k L phi e`` and its
+stiffness ``k dphi/ds e e^T`` (k = c beta V_i V_j / L).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .petsc_csr import CSRView, Slots
+
+_BLOCK_R = np.array([0, 0, 1, 1])
+_BLOCK_C = np.array([0, 1, 0, 1])
+
+
+class CoupledOperator:
+    """Stiffness, internal forces and reactions of a :class:`CoupledModel`.
+
+    Args:
+        model: the coupled model.
+        constrained: owned local scalar dofs with a Dirichlet condition.
+    """
+
+    def __init__(self, model, constrained: np.ndarray):
+        self.model = model
+        self.comm = model.comm
+        nodes, fam = model.nodes, model.family
+        self.n_owned = nodes.n_owned
+        self.constrained = np.unique(np.asarray(constrained, dtype=np.int64))
+        self.imap = fam.imap if fam is not None else nodes.imap
+        pattern, graph = self._pattern()
+        self.A = dfx.matrix_from_pattern(self.comm, pattern)
+        # PETSc stores only entries that were set: set the whole pattern once, so
+        # that every bond entry has a fixed place in the CSR arrays.
+        ptr, cols = graph
+        self.A.setValuesBlockedLocalCSR(ptr, cols, np.zeros(4 * len(cols)))
+        self.A.assemble()
+        self.K = dfx.matrix_for_form(model.a)
+        self._A, self._K = CSRView(self.A), None
+        self._assemble_continuum()
+        self._setup_bonds()
+        self._u_ext = dfx.ghosted_vector(self.imap, 2) if self.comm.size > 1 else None
+
+    # --- structure ------------------------------------------------------------------
+    def _pattern(self):
+        model, nodes, fam = self.model, self.model.nodes, self.model.family
+        n_ext = fam.n_ext if fam is not None else nodes.n_local
+        cells = nodes.cells[model.fem_cells]
+        nc, k = cells.shape
+        C = sp.csr_matrix((np.ones(nc * k), cells.ravel(), np.arange(0, nc * k + 1, k)), shape=(nc, n_ext))
+        adj = (C.T @ C).tocsr()
+        if fam is not None and fam.n_bonds:
+            B = sp.csr_matrix((np.ones(fam.n_bonds), (fam.i, fam.j)), shape=(n_ext, n_ext))
+            adj = (adj + B).tocsr()
+        adj = (adj[: nodes.n_local] + sp.eye(nodes.n_local, n_ext, format="csr")).tocsr()
+        adj.sort_indices()
+        pattern = dfx.empty_pattern(self.comm, self.imap, 2)
+        ptr, cols = adj.indptr.astype(PETSc.IntType), adj.indices.astype(np.int32)
+        for r in range(nodes.n_local):
+            pattern.insert(np.array([r], dtype=np.int32), cols[ptr[r] : ptr[r + 1]])
+        dfx.finalize_pattern(pattern)
+        return pattern, (ptr, cols.astype(PETSc.IntType))
+
+    def _assemble_continuum(self) -> None:
+        pd_rows = _dofs(self.model.nodes.pd_owned)
+        for M in (self.A, self.K):
+            M.zeroEntries()
+            dfx.assemble_matrix(M, self.model.a)
+            M.assemble()
+        self._K = CSRView(self.K)
+        self._K.zero_rows(pd_rows)
+        self._K.changed()
+        self._A.zero_rows(np.concatenate([pd_rows, self.constrained]))
+        if len(self.constrained):
+            rows = self.constrained
+            one = self._A.locate(rows, rows + self._A.rstart)
+            self._A.write(one, np.ones(len(rows)))
+
+    def _setup_bonds(self) -> None:
+        model, fam = self.model, self.model.family
+        # `has_bonds` is the same on every rank (a PD zone exists); a rank may own no bond.
+        self.has_bonds = fam is not None
+        self.n_bonds = fam.n_bonds if fam is not None else 0
+        if not self.has_bonds:
+            return
+        self.k = model.bond_stiffness()
+        e = fam.direction
+        self.kL = self.k * fam.length
+        self.e = e
+        self._ee = np.column_stack([e[:, 0] ** 2, e[:, 0] * e[:, 1], e[:, 0] * e[:, 1], e[:, 1] ** 2])
+        self._kee = self.k[:, None] * self._ee
+        gj = fam.global_index[fam.j]
+        rows = (2 * fam.i[:, None] + _BLOCK_R).ravel()
+        cols = (2 * gj[:, None] + _BLOCK_C).ravel()
+        self._off = self._slots(rows, cols)
+        self.pd_nodes = model.nodes.pd_owned
+        self._owner = np.searchsorted(self.pd_nodes, fam.i)
+        gp = fam.global_index[self.pd_nodes]
+        drows = (2 * self.pd_nodes[:, None] + _BLOCK_R).ravel()
+        dcols = (2 * gp[:, None] + _BLOCK_C).ravel()
+        self._diag = self._slots(drows, dcols)
+        # Full intact stiffness of each PD node: the scale of the singularity guard
+        # (a node without any bond gets the mean, so its block stays invertible).
+        k_ref = np.bincount(self._owner, self.k, minlength=len(self.pd_nodes))
+        k_mean = self.comm.allreduce(float(self.k.sum())) / max(self.comm.allreduce(len(self.k)), 1)
+        k_ref[k_ref == 0] = k_mean * len(model.family.template.beta)
+        self._k_ref = k_ref
+
+    def _slots(self, rows: np.ndarray, cols: np.ndarray) -> Slots:
+        keep = np.flatnonzero(~np.isin(rows, self.constrained))
+        slots = self._A.locate(rows[keep], cols[keep])
+        return Slots([keep[s] for s in slots.sel], slots.pos)
+
+    # --- kinematics -----------------------------------------------------------------
+    def gather(self, u: PETSc.Vec) -> np.ndarray:
+        """Displacements (n_ext, 2) of all local nodes incl. bond-family ghosts."""
+        if self._u_ext is None:
+            return u.getArray(readonly=True).reshape(-1, 2)
+        self._u_ext.getArray()[:] = u.getArray(readonly=True)
+        self._u_ext.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        with self._u_ext.localForm() as loc:
+            return loc.getArray(readonly=True).reshape(-1, 2).copy()
+
+    def stretch(self, U: np.ndarray) -> np.ndarray:
+        """Linearised stretch of every local bond for nodal displacements U (n_ext, 2)."""
+        if not self.has_bonds:
+            return np.zeros(0)
+        fam = self.model.family
+        du = U[fam.j] - U[fam.i]
+        return np.einsum("ij,ij->i", du, self.e) / fam.length
+
+    # --- operators ------------------------------------------------------------------
+    def jacobian(self, tangent: np.ndarray | None = None) -> PETSc.Mat:
+        """Refresh the PD rows of A with bond tangents ``k dphi/ds`` (1 = elastic)."""
+        if self.has_bonds:
+            kt = self._kee if tangent is None else self._kee * tangent[:, None]
+            n = len(self.pd_nodes)
+            diag = np.column_stack([np.bincount(self._owner, kt[:, c], minlength=n) for c in range(4)])
+            self._guard(diag)
+            self._A.write(self._off, -kt.ravel())
+            self._A.write(self._diag, diag.ravel())
+        self._A.changed()
+        return self.A
+
+    def _guard(self, diag: np.ndarray) -> None:
+        """Keep the diagonal block of a PD node invertible when its bonds are broken.
+
+        Only the Jacobian changes (the residual of a detached node is its load,
+        zero in practice), so Newton converges to the same solution.
+        """
+        a, b, d = diag[:, 0], diag[:, 1], diag[:, 3]
+        lam_min = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
+        weak = lam_min < 1e-8 * self._k_ref
+        if np.any(weak):
+            reg = 1e-6 * self._k_ref[weak]
+            diag[weak, 0] += reg
+            diag[weak, 3] += reg
+
+    def internal_force(self, u: PETSc.Vec, f: PETSc.Vec, phi: np.ndarray | None = None, U=None) -> None:
+        """f = element forces (FEM rows) + bond forces (PD rows) of displacement u.
+
+        Args:
+            phi: force factor per bond (``None``: elastic, phi = s).
+            U: gathered displacements, if already at hand.
+        """
+        self.K.mult(u, f)
+        if not self.has_bonds:
+            return
+        if phi is None:
+            phi = self.stretch(self.gather(u) if U is None else U)
+        force = (self.kL * phi)[:, None] * self.e
+        fam = self.model.family
+        F = f.getArray().reshape(-1, 2)
+        F[:, 0] -= np.bincount(fam.i, force[:, 0], minlength=self.n_owned)
+        F[:, 1] -= np.bincount(fam.i, force[:, 1], minlength=self.n_owned)
+
+    def destroy(self) -> None:
+        for obj in (self.A, self.K, self._u_ext):
+            if obj is not None:
+                obj.destroy()
+
+
+def _dofs(nodes: np.ndarray) -> np.ndarray:
+    return (2 * np.asarray(nodes, dtype=np.int64)[:, None] + np.arange(2)).ravel()

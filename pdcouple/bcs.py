@@ -1,0 +1,212 @@
+"""Dirichlet conditions, tractions, body and nodal forces, reactions.
+
+Dirichlet data select nodes of any kind (PD or FEM) by a physical curve group
+or by a coordinate predicate, and fix one or both displacement components to a
+constant or to a function of position. Conditions are imposed row-wise: the
+constrained rows become identity rows, the reactions are the internal forces
+minus the external ones at those dofs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .errors import BoundaryConditionError, raise_on_all
+
+Where = str | int | Callable[[np.ndarray], np.ndarray]
+Value = float | Callable[[np.ndarray], np.ndarray] | None
+
+
+@dataclass
+class Dirichlet:
+    """Prescribed displacement on a curve group or on nodes picked by a predicate.
+
+    Args:
+        where: physical curve group name (or tag), or ``f(x) -> bool`` on
+            node coordinates ``x`` of shape (2, n).
+        ux, uy: value of each component (number or ``f(x)`` of shape (n,)),
+            ``None`` to leave it free.
+        value: ``f(x) -> (2, n)`` giving both components at once.
+        name: label for reactions (default: the group name).
+    """
+
+    where: Where
+    ux: Value = None
+    uy: Value = None
+    value: Callable[[np.ndarray], np.ndarray] | None = None
+    name: str | None = None
+
+    def label(self) -> str:
+        if self.name:
+            return self.name
+        return self.where if isinstance(self.where, str) else f"dirichlet_{id(self) % 10000}"
+
+
+@dataclass
+class Traction:
+    """Surface traction (Pa) on a physical curve group: ``(tx, ty)``."""
+
+    where: str | int
+    value: tuple[float, float]
+
+
+@dataclass
+class BodyForce:
+    """Body force per unit volume (N/m^3) over the whole body."""
+
+    value: tuple[float, float]
+
+
+@dataclass
+class NodalForce:
+    """A total force (N) shared equally by the nodes picked by `where`."""
+
+    where: Where
+    value: tuple[float, float]
+
+
+def select_nodes(model, where: Where) -> np.ndarray:
+    """Local nodes (owned and ghost) picked by a curve group or a predicate."""
+    nodes = model.nodes
+    if callable(where):
+        mask = np.asarray(where(nodes.x.T), dtype=bool)
+        if mask.shape != (nodes.n_local,):
+            raise BoundaryConditionError("a node predicate must return one bool per node")
+        return np.flatnonzero(mask)
+    from .model import vertex_to_node
+
+    mesh = model.domain.mesh
+    facets = model.domain.facets_of(where)
+    f2v = dfx.connectivity(mesh, 1, 0)
+    return np.unique(vertex_to_node(mesh, nodes.cells)[f2v[facets]])
+
+
+def _values(spec: Value, x: np.ndarray) -> np.ndarray:
+    if callable(spec):
+        return np.broadcast_to(np.asarray(spec(x.T), dtype=float), (len(x),)).copy()
+    return np.full(len(x), float(spec))
+
+
+@dataclass
+class Constraints:
+    """Owned constrained dofs, their values at unit load, and the condition of each."""
+
+    dofs: np.ndarray
+    values: np.ndarray
+    owner: np.ndarray
+    labels: list[str]
+
+
+def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
+    """Dofs and values of the Dirichlet conditions; checks they fix the model.
+
+    Raises on every rank if a condition selects no node, if none is given, or
+    if together they leave a rigid-body motion free.
+    """
+    comm, nodes = model.comm, model.nodes
+    dofs, vals, owner, labels, message = [], [], [], [], None
+    if not bcs:
+        message = "no Dirichlet condition: the stiffness is singular (rigid-body motions are free)"
+    for k, bc in enumerate(bcs):
+        sel = select_nodes(model, bc.where)
+        sel = sel[sel < nodes.n_owned]
+        labels.append(bc.label())
+        if comm.allreduce(len(sel)) == 0 and message is None:
+            message = f"Dirichlet condition {bc.label()!r} selects no node"
+        x = nodes.x[sel]
+        comps = [(0, bc.ux), (1, bc.uy)]
+        if bc.value is not None:
+            both = np.asarray(bc.value(x.T), dtype=float).reshape(2, -1)
+            comps = [(0, both[0]), (1, both[1])]
+        for c, spec in comps:
+            if spec is None:
+                continue
+            v = spec if isinstance(spec, np.ndarray) else _values(spec, x)
+            dofs.append(2 * sel + c)
+            vals.append(v)
+            owner.append(np.full(len(sel), k))
+    raise_on_all(comm, message, BoundaryConditionError)
+    d = np.concatenate(dofs) if dofs else np.zeros(0, np.int64)
+    v = np.concatenate(vals) if vals else np.zeros(0)
+    o = np.concatenate(owner) if owner else np.zeros(0, int)
+    d, first = np.unique(d, return_index=True)  # a later condition does not override an earlier one
+    cons = Constraints(d.astype(np.int64), v[first], o[first], labels)
+    _check_rigid(model, cons)
+    return cons
+
+
+def _check_rigid(model, cons: Constraints) -> None:
+    """Refuse constraints that leave a rigid-body mode free (singular stiffness)."""
+    x = model.nodes.x[cons.dofs // 2]
+    comp = cons.dofs % 2
+    centre = model.comm.allreduce(x.sum(axis=0) if len(x) else np.zeros(2))
+    count = model.comm.allreduce(len(x))
+    centre = centre / max(count, 1)
+    xc = x - centre
+    modes = np.column_stack([comp == 0, comp == 1, np.where(comp == 0, -xc[:, 1], xc[:, 0])]).astype(float)
+    gram = model.comm.allreduce(modes.T @ modes)
+    scale = max(np.max(np.abs(xc)) if len(xc) else 0.0, 1e-300)
+    scale = model.comm.allreduce(scale, op=MPI.MAX)
+    d = np.diag([1.0, 1.0, 1.0 / scale])
+    eig, vec = np.linalg.eigh(d @ gram @ d)
+    if eig[0] <= 1e-10 * max(eig[-1], 1e-300):
+        free = ["x translation", "y translation", "rotation"][int(np.argmax(np.abs(vec[:, 0])))]
+        raise BoundaryConditionError(
+            f"the Dirichlet conditions leave a rigid-body motion free ({free}): the stiffness is "
+            "singular; constrain more dofs"
+        )
+
+
+def external_force(model, loads: list) -> PETSc.Vec:
+    """Assembled external force vector of tractions, body and nodal forces."""
+    V, h = model.V, model.thickness
+    v = ufl.TestFunction(V)
+    mesh = model.domain.mesh
+    terms = []
+    for load in loads:
+        if isinstance(load, Traction):
+            ds = dfx.measure("ds", mesh, model.domain.facet_tags)(model.domain.facet_tag(load.where))
+            terms.append(h * ufl.inner(dfx.Constant(mesh, np.asarray(load.value, float)), v) * ds)
+        elif isinstance(load, BodyForce):
+            dx = dfx.measure("dx", mesh)
+            terms.append(h * ufl.inner(dfx.Constant(mesh, np.asarray(load.value, float)), v) * dx)
+        elif not isinstance(load, NodalForce):
+            raise BoundaryConditionError(f"unknown load {load!r}")
+    f = dfx.ghosted_vector(dfx.index_map(V), 2)
+    f.zeroEntries()
+    if terms:
+        L = dfx.form(sum(terms[1:], terms[0]))
+        b = dfx.vector_for_form(L)
+        b.zeroEntries()
+        dfx.assemble_vector(b, L)
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        f.getArray()[:] = b.getArray(readonly=True)
+        b.destroy()
+    F = f.getArray().reshape(-1, 2)
+    for load in loads:
+        if isinstance(load, NodalForce):
+            sel = select_nodes(model, load.where)
+            sel = sel[sel < model.nodes.n_owned]
+            n = model.comm.allreduce(len(sel))
+            raise_on_all(model.comm, None if n else f"nodal force at {load.where!r} selects no node",
+                         BoundaryConditionError)
+            F[sel] += np.asarray(load.value, float) / n
+    return f
+
+
+def reactions(cons: Constraints, residual: np.ndarray, comm) -> dict[str, list[float]]:
+    """Sum of the reactions (internal minus external force) per Dirichlet condition."""
+    out = {}
+    for k, label in enumerate(cons.labels):
+        sel = cons.owner == k
+        r = np.zeros(2)
+        np.add.at(r, cons.dofs[sel] % 2, residual[cons.dofs[sel]])
+        out[label] = [float(v) for v in comm.allreduce(r)]
+    return out

@@ -1,0 +1,160 @@
+"""Meshes from gmsh with their physical groups, read on rank 0 and distributed."""
+
+from __future__ import annotations
+
+import os
+import runpy
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import _dolfinx as dfx
+from .errors import MeshError, raise_on_all
+
+
+@dataclass
+class Domain:
+    """A distributed 2D mesh and the names of its gmsh physical groups.
+
+    Attributes:
+        mesh: the dolfinx mesh.
+        cell_tags: cell markers (gmsh physical surface tags).
+        facet_tags: facet markers (gmsh physical curve tags).
+        cell_groups: physical surface name -> tag.
+        facet_groups: physical curve name -> tag.
+        source: where the mesh came from (for messages and checkpoints).
+    """
+
+    mesh: dfx.Mesh
+    cell_tags: object
+    facet_tags: object
+    cell_groups: dict[str, int] = field(default_factory=dict)
+    facet_groups: dict[str, int] = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def comm(self):
+        return self.mesh.comm
+
+    @property
+    def cell_type(self) -> str:
+        return dfx.cell_name(self.mesh)
+
+    def cell_tag(self, name: str | int) -> int:
+        return _lookup(name, self.cell_groups, "surface", self.source)
+
+    def facet_tag(self, name: str | int) -> int:
+        return _lookup(name, self.facet_groups, "curve", self.source)
+
+    def cells_of(self, names) -> np.ndarray:
+        """Local cells (owned and ghost) in the physical surface group(s) `names`."""
+        names = [names] if isinstance(names, (str, int)) else list(names)
+        tags = [self.cell_tag(n) for n in names]
+        idx, val = dfx.tag_arrays(self.cell_tags)
+        return idx[np.isin(val, tags)]
+
+    def facets_of(self, name: str | int) -> np.ndarray:
+        idx, val = dfx.tag_arrays(self.facet_tags)
+        return idx[val == self.facet_tag(name)]
+
+
+def _lookup(name, groups: dict[str, int], kind: str, source: str) -> int:
+    if isinstance(name, (int, np.integer)) and int(name) in groups.values():
+        return int(name)
+    if name in groups:
+        return groups[name]
+    have = ", ".join(f"'{k}' ({v})" for k, v in sorted(groups.items())) or "none"
+    raise MeshError(f"physical {kind} group {name!r} not found in {source or 'the mesh'}; groups: {have}")
+
+
+def _physical_names(gmsh, dim: int) -> dict[str, int]:
+    names = {}
+    for d, tag in gmsh.model.getPhysicalGroups(dim):
+        names[gmsh.model.getPhysicalName(d, tag) or str(tag)] = tag
+    return names
+
+
+def from_gmsh_model(gmsh, comm, rank: int = 0, source: str = "gmsh model") -> Domain:
+    """Distribute the current gmsh model of `rank` (gmsh initialised there only)."""
+    groups = None
+    if comm.rank == rank:
+        groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
+    cell_groups, facet_groups = comm.bcast(groups, root=rank)
+    mesh, ct, ft = dfx.model_to_mesh(gmsh.model, comm, rank)
+    return Domain(mesh, ct, ft, cell_groups, facet_groups, source)
+
+
+def _on_root(comm, rank: int, work: Callable[[], None], what: str) -> None:
+    """Run gmsh work on `rank` and raise its failure on every rank."""
+    message = None
+    if comm.rank == rank:
+        try:
+            import gmsh
+
+            gmsh.initialize()
+            gmsh.option.setNumber("General.Terminal", 0)
+            work()
+        except Exception as err:  # noqa: BLE001 - reported to every rank below
+            message = f"{what}: {err}"
+    message = comm.bcast(message, root=rank)
+    if message is not None:
+        raise MeshError(message)
+
+
+def _finalize(comm, rank: int) -> None:
+    import gmsh
+
+    if comm.rank == rank:
+        try:
+            gmsh.finalize()
+        except Exception:  # noqa: BLE001 - gmsh was never initialised
+            pass
+
+
+def read_mesh(path: str | os.PathLike, comm, rank: int = 0) -> Domain:
+    """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh and distribute it."""
+    path = Path(path)
+    exists = path.is_file()
+    raise_on_all(comm, None if exists else f"mesh file {str(path)!r} does not exist", MeshError)
+    import gmsh
+
+    def load():
+        gmsh.model.add(path.stem)
+        gmsh.merge(str(path))
+        if path.suffix == ".geo":
+            gmsh.model.mesh.generate(2)
+        if not gmsh.model.getPhysicalGroups(2):
+            raise MeshError("it defines no physical surface group (PD zone / materials)")
+        types = {t for t in gmsh.model.mesh.getElementTypes(2)}
+        if not types:
+            raise MeshError("it holds no 2D elements")
+        if len(types) > 1:
+            raise MeshError("it mixes triangles and quadrilaterals; use one cell type")
+
+    try:
+        _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh")
+        return from_gmsh_model(gmsh, comm, rank, source=str(path))
+    finally:
+        _finalize(comm, rank)
+
+
+def mesh_from_script(script: str | os.PathLike, comm, rank: int = 0, **params) -> Domain:
+    """Build a mesh with the ``build(gmsh, **params)`` function of a gmsh script.
+
+    The scripts under ``meshes/`` author each geometry with the gmsh Python API;
+    run standalone they write a ``.msh`` file instead.
+    """
+    script = Path(script)
+    raise_on_all(comm, None if script.is_file() else f"mesh script {str(script)!r} not found", MeshError)
+    import gmsh
+
+    def build():
+        runpy.run_path(str(script))["build"](gmsh, **params)
+
+    try:
+        _on_root(comm, rank, build, f"gmsh script {script.name} failed")
+        return from_gmsh_model(gmsh, comm, rank, source=f"{script.name} {params}")
+    finally:
+        _finalize(comm, rank)

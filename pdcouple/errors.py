@@ -1,0 +1,76 @@
+"""Errors that name the problem, raised on every rank at once.
+
+Under MPI a check that fails on one rank only must not leave the others
+waiting in the next collective call. Checks therefore collect a local message
+(or ``None``) and call :func:`raise_on_all`, which every rank reaches: if any
+rank found a problem, all of them raise the same error.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+
+class PdcoupleError(ValueError):
+    """Bad input or an unusable model: the message says what and where."""
+
+
+class MeshError(PdcoupleError):
+    """The mesh, its physical groups or its grid are not what pdcouple needs."""
+
+
+class FamilyError(MeshError):
+    """A PD family is incomplete or holds nodes that are not on the PD grid."""
+
+
+class MaterialError(PdcoupleError):
+    """Material or model parameters are missing or out of range."""
+
+
+class BoundaryConditionError(PdcoupleError):
+    """Dirichlet or load data select nothing or leave the problem singular."""
+
+
+class ConvergenceError(RuntimeError):
+    """The nonlinear solver did not converge after the allowed step cuts."""
+
+
+def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
+    """Raise `kind` on every rank if any rank passes a message.
+
+    The first message (lowest rank) is raised; with several failing ranks the
+    error also says how many.
+    """
+    if comm.size == 1:
+        if message is not None:
+            raise kind(message)
+        return
+    messages = comm.allgather(message)
+    bad = [m for m in messages if m is not None]
+    if bad:
+        extra = f" (and {len(bad) - 1} more rank(s) failed)" if len(bad) > 1 else ""
+        raise kind(bad[0] + extra)
+
+
+def check_positive(name: str, value: float, *, strict: bool = True) -> None:
+    """Raise if `value` is not a finite number > 0 (or >= 0)."""
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    ok = ok and (value > 0 if strict else value >= 0)
+    if not ok:
+        bound = "> 0" if strict else ">= 0"
+        raise MaterialError(f"parameter {name} = {value!r} must be a finite number {bound}")
+
+
+def check_range(name: str, value: float, low: float, high: float) -> None:
+    """Raise if `value` is not finite and strictly inside (low, high)."""
+    ok = isinstance(value, (int, float)) and math.isfinite(value) and low < value < high
+    if not ok:
+        raise MaterialError(f"parameter {name} = {value!r} must lie in ({low}, {high})")
+
+
+def choose(name: str, value: str, allowed: Iterable[str]) -> str:
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise PdcoupleError(f"{name} = {value!r} is not one of {', '.join(map(repr, allowed))}")
+    return value

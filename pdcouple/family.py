@@ -1,0 +1,269 @@
+"""PD families: which nodes each PD node is bonded to, and with what partial volume.
+
+On the regular grid every family is the same set of grid offsets (the
+*template*), so the partial volume ``beta`` of a bond depends only on its
+offset. A family is complete when every template position that lies inside the
+body and is visible through it holds a mesh node; anything else (a band
+narrower than the horizon, a coarse or unstructured mesh inside the horizon)
+is refused with the node and the position named.
+
+Bonds are *directed*: the bond i -> j belongs to PD node i and writes row i
+only. A PD-PD pair therefore appears twice (once in each family), a PD-FEM pair
+once. Each rank holds the bonds of the PD nodes it owns; family nodes owned by
+other ranks become extra ghosts of an extended index map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import _dolfinx as dfx
+from .errors import FamilyError, choose, raise_on_all
+from .geometry import Boundary, cross2
+from .nodes import Grid, Nodes, _fmt
+
+RULES = ("exact", "linear", "none")
+_KEY = np.int64(1) << np.int64(31)
+_SHIFT = np.int64(1) << np.int64(30)
+
+
+# --- partial volumes ----------------------------------------------------------------
+def _sector(u: np.ndarray, v: np.ndarray, r: float) -> np.ndarray:
+    return 0.5 * r * r * np.arctan2(cross2(u, v), np.einsum("...i,...i->...", u, v))
+
+
+def _disc_triangle(a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
+    """Signed area of disc(0, r) intersected with the triangle (0, a, b)."""
+    d = b - a
+    qa = np.einsum("...i,...i->...", d, d)
+    qb = np.einsum("...i,...i->...", a, d)
+    qc = np.einsum("...i,...i->...", a, a) - r * r
+    disc = qb * qb - qa * qc
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    t1 = np.where(disc > 0, (-qb - sq) / qa, 1.0)
+    t2 = np.where(disc > 0, (-qb + sq) / qa, 1.0)
+    p1 = a + np.clip(t1, 0.0, 1.0)[..., None] * d
+    p2 = a + np.clip(t2, 0.0, 1.0)[..., None] * d
+    return _sector(a, p1, r) + 0.5 * cross2(p1, p2) + _sector(p2, b, r)
+
+
+def disc_square_area(centres: np.ndarray, r: float) -> np.ndarray:
+    """Exact area of disc(0, r) intersected with unit squares centred at `centres`."""
+    c = np.asarray(centres, dtype=float).reshape(-1, 2)
+    corners = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+    v = c[:, None, :] + corners[None]
+    return sum(_disc_triangle(v[:, k], v[:, (k + 1) % 4], r) for k in range(4))
+
+
+def partial_volume(offsets: np.ndarray, horizon_factor: float, rule: str = "exact") -> np.ndarray:
+    """Fraction beta of the grid cell at `offsets` (units of dx) inside the horizon.
+
+    Rules: ``exact`` (area of the circle/cell intersection), ``linear``
+    (1 up to delta - dx/2, linear to 0 at delta + dx/2), ``none`` (1 within delta).
+    """
+    choose("partial_volume", rule, RULES)
+    m = float(horizon_factor)
+    L = np.linalg.norm(np.asarray(offsets, dtype=float).reshape(-1, 2), axis=1)
+    if rule == "exact":
+        return np.clip(disc_square_area(offsets, m), 0.0, 1.0)
+    if rule == "linear":
+        return np.clip(m + 0.5 - L, 0.0, 1.0)
+    return (L <= m + 1e-12).astype(float)
+
+
+@dataclass(frozen=True)
+class Template:
+    """Grid offsets of a complete family and their bond geometry (units of dx)."""
+
+    offsets: np.ndarray  # (T, 2) int
+    beta: np.ndarray  # (T,)
+    length: np.ndarray  # (T,) |offset|
+    direction: np.ndarray  # (T, 2) unit vectors
+
+    @classmethod
+    def make(cls, horizon_factor: float, rule: str) -> Template:
+        n = int(np.ceil(horizon_factor + 1.0))
+        a, b = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
+        off = np.column_stack([a.ravel(), b.ravel()])
+        off = off[np.any(off != 0, axis=1)]
+        beta = partial_volume(off, horizon_factor, rule)
+        keep = beta > 1e-12
+        off, beta = off[keep], beta[keep]
+        length = np.linalg.norm(off, axis=1)
+        return cls(off.astype(np.int64), beta, length, off / length[:, None])
+
+    @property
+    def reach(self) -> float:
+        return float(self.length.max())
+
+
+# --- families -------------------------------------------------------------------------
+@dataclass
+class Family:
+    """Directed bonds of the PD nodes owned by this rank, sorted by ``i``.
+
+    Attributes:
+        i: local owned PD node of each bond.
+        j: local node of the other end, in the extended numbering.
+        kind: template index of each bond (gives beta, length, direction).
+        template: the family template.
+        grid: the PD grid.
+        horizon: delta = m * dx.
+        imap: extended index map (the space's nodes plus bond-family ghosts).
+        x, is_pd, global_index: per extended local node.
+        n_cut_invisible: bonds dropped because they leave the body (this rank).
+    """
+
+    i: np.ndarray
+    j: np.ndarray
+    kind: np.ndarray
+    template: Template
+    grid: Grid
+    horizon: float
+    imap: object
+    x: np.ndarray
+    is_pd: np.ndarray
+    global_index: np.ndarray
+    n_cut_invisible: int = 0
+
+    @property
+    def n_bonds(self) -> int:
+        return len(self.i)
+
+    @property
+    def beta(self) -> np.ndarray:
+        return self.template.beta[self.kind]
+
+    @property
+    def length(self) -> np.ndarray:
+        return self.template.length[self.kind] * self.grid.dx
+
+    @property
+    def direction(self) -> np.ndarray:
+        return self.template.direction[self.kind]
+
+    @property
+    def n_ext(self) -> int:
+        return len(self.x)
+
+
+def _keys(index: np.ndarray) -> np.ndarray:
+    return (index[..., 0] + _SHIFT) * _KEY + (index[..., 1] + _SHIFT)
+
+
+def _gather(comm, *arrays):
+    if comm.size == 1:
+        return arrays
+    parts = comm.allgather(arrays)
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
+
+
+def build_family(
+    nodes: Nodes, grid: Grid, horizon_factor: float, boundary: Boundary, rule: str, comm
+) -> Family:
+    """Find the families of the owned PD nodes, checking they are complete."""
+    tmpl = Template.make(horizon_factor, rule)
+    dx, n_own = grid.dx, nodes.n_owned
+    reach = tmpl.reach * dx * (1 + 1e-9)
+    pd_own = nodes.pd_owned
+    (x_pd_all,) = _gather(comm, nodes.x[pd_own])
+
+    # Family candidates: owned nodes within reach of some PD node.
+    dist, near = cKDTree(x_pd_all).query(nodes.x[:n_own], distance_upper_bound=reach)
+    cand = np.flatnonzero(np.isfinite(dist))
+    off = cand[grid.off_grid(nodes.x[cand])]
+    message = None
+    if len(off):
+        k = off[0]
+        message = (
+            f"node {nodes.global_index[k]} at {_fmt(nodes.x[k])} lies within the horizon of PD node at "
+            f"{_fmt(x_pd_all[near[k]])} but is not on the PD grid (dx = {dx:.6g}, origin "
+            f"{_fmt(grid.origin)}): the mesh must be a regular grid over the PD zone and a band "
+            f"of at least one horizon ({horizon_factor:g} dx) around it"
+        )
+    raise_on_all(comm, message, FamilyError)
+
+    g_c, x_c, pd_c = _gather(comm, nodes.global_index[cand], nodes.x[cand], nodes.is_pd[cand])
+    keys = _keys(grid.index(x_c))
+    order = np.argsort(keys, kind="stable")
+    keys, g_c, x_c, pd_c = keys[order], g_c[order], x_c[order], pd_c[order]
+    dup = np.flatnonzero(keys[1:] == keys[:-1])
+    message = None
+    if len(dup):
+        message = f"two mesh nodes ({g_c[dup[0]]}, {g_c[dup[0] + 1]}) at the same grid position {_fmt(x_c[dup[0]])}"
+    raise_on_all(comm, message, FamilyError)
+
+    ix = grid.index(nodes.x[pd_own])
+    q = _keys(ix[:, None, :] + tmpl.offsets[None, :, :])
+    pos = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
+    found = keys[pos] == q if len(keys) else np.zeros(q.shape, bool)
+    raise_on_all(comm, _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found), FamilyError)
+
+    bi, bt = np.nonzero(found)
+    src = pos[bi, bt]
+    i_loc = pd_own[bi]
+    visible = _visible(boundary, nodes.x[i_loc], x_c[src], reach)
+    i_loc, src, bt = i_loc[visible], src[visible], bt[visible]
+    n_invisible = int(np.count_nonzero(~visible))
+    return _extend(nodes, grid, tmpl, horizon_factor * dx, i_loc, src, bt, g_c, x_c, pd_c, n_invisible, comm)
+
+
+def _visible(boundary: Boundary, xa: np.ndarray, xb: np.ndarray, reach: float) -> np.ndarray:
+    ok = np.ones(len(xa), dtype=bool)
+    if len(xa) == 0:
+        return ok
+    ip, _ = boundary.near_pairs(xa, reach + boundary.tol)
+    test = np.unique(ip)
+    if len(test):
+        ok[test] = boundary.visible(xa[test], xb[test])
+    return ok
+
+
+def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | None:
+    mi, mt = np.nonzero(~found)
+    if len(mi) == 0:
+        return None
+    pts = grid.point(ix[mi] + tmpl.offsets[mt])
+    inside = boundary.contains(pts)
+    bad = np.flatnonzero(inside)
+    if len(bad):
+        bad = bad[boundary.visible(nodes.x[pd_own[mi[bad]]], pts[bad])]
+    if len(bad) == 0:
+        return None
+    k = bad[0]
+    node = pd_own[mi[k]]
+    return (
+        f"incomplete family: PD node {nodes.global_index[node]} at {_fmt(nodes.x[node])} has no mesh "
+        f"node at grid position {_fmt(pts[k])} (offset {tuple(int(v) for v in tmpl.offsets[mt[k]])} dx), "
+        f"which lies inside the body within the horizon; the mesh must be a regular grid of spacing "
+        f"{grid.dx:.6g} over at least one horizon around the PD zone (band too narrow or mesh coarsened "
+        f"too early)"
+    )
+
+
+def _extend(nodes, grid, tmpl, horizon, i_loc, src, kind, g_c, x_c, pd_c, n_invisible, comm) -> Family:
+    j_glob = g_c[src]
+    j_loc = nodes.to_local(j_glob)
+    extra = np.unique(j_glob[j_loc < 0])
+    n_local = nodes.n_local
+    if len(extra):
+        j_loc[j_loc < 0] = n_local + np.searchsorted(extra, j_glob[j_loc < 0])
+    imap = nodes.imap
+    if comm.size > 1:
+        ghosts = np.concatenate([nodes.global_index[nodes.n_owned :], extra])
+        owners = np.concatenate([nodes.owner[nodes.n_owned :], nodes.owner_of(extra)])
+        imap = dfx.new_index_map(comm, nodes.n_owned, ghosts, owners)
+    pos_extra = np.zeros(0, dtype=np.int64)
+    if len(extra):  # g_c is sorted by grid key, not by global number
+        by_g = np.argsort(g_c)
+        pos_extra = by_g[np.searchsorted(g_c[by_g], extra)]
+    x = np.concatenate([nodes.x, x_c[pos_extra]])
+    is_pd = np.concatenate([nodes.is_pd, pd_c[pos_extra]])
+    gidx = np.concatenate([nodes.global_index, extra])
+    return Family(
+        i_loc.astype(np.int32), j_loc.astype(np.int32), kind.astype(np.int32), tmpl, grid, horizon,
+        imap, x, is_pd, gidx, n_invisible,
+    )

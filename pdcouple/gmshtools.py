@@ -1,0 +1,249 @@
+"""Authoring pdcouple meshes with the gmsh Python API.
+
+A pdcouple mesh is a regular grid of spacing ``dx`` over the PD zone and a band
+at least one horizon wide around it; elsewhere it may be unstructured and
+coarser. :func:`grid_body` builds such a mesh for a body whose outline is an
+axis-aligned polygon:
+
+* the structured region (the PD boxes grown by ``band``, or the whole body) is
+  cut into rectangles at every box edge and every outline vertex, each meshed
+  transfinite on the grid;
+* the rest of the body is meshed unstructured, from ``dx`` at the band out to
+  ``coarse``;
+* physical groups: surfaces ``PD`` (PD zone), ``band`` (structured, not PD),
+  ``outer`` (unstructured); boundary curves named by the caller's predicates.
+
+Scripts under ``meshes/`` use it; any other gmsh model with the same physical
+group conventions works as well.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+Box = tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
+
+
+def _inside_polygon(p, poly) -> bool:
+    x, y = p
+    inside = False
+    n = len(poly)
+    for k in range(n):
+        (x0, y0), (x1, y1) = poly[k], poly[(k + 1) % n]
+        if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside
+
+
+def _on_grid(v: float, origin: float, dx: float) -> float:
+    k = round((v - origin) / dx)
+    if abs(origin + k * dx - v) > 1e-6 * dx:
+        raise ValueError(f"coordinate {v} is not on the grid of spacing {dx} from {origin}")
+    return origin + k * dx
+
+
+def _breaks(values, lo, hi, origin, dx):
+    vals = {_on_grid(v, origin, dx) for v in values if lo - 1e-9 * dx <= v <= hi + 1e-9 * dx}
+    return sorted(vals | {lo, hi})
+
+
+def grid_body(
+    gmsh,
+    outline: Sequence[tuple[float, float]],
+    dx: float,
+    pd_boxes: Sequence[Box] = (),
+    band: float | None = None,
+    cell: str = "quad",
+    diagonal: str = "right",
+    coarse: float | None = None,
+    curves: dict[str, Callable[[float, float], bool]] | None = None,
+    origin: tuple[float, float] = (0.0, 0.0),
+    seed: int = 0,
+) -> None:
+    """Create the gmsh model of a body with a structured PD zone and band.
+
+    Args:
+        gmsh: the initialised gmsh module.
+        outline: polygon vertices (axis-aligned edges, on the grid), counter-clockwise.
+        dx: grid spacing of the PD zone and band.
+        pd_boxes: rectangles of the PD zone; ``()`` for a pure FEM mesh.
+        band: width of the structured band around the PD boxes; ``None``
+            meshes the whole body as one grid.
+        cell: ``"quad"`` (Q4) or ``"tri"`` (TRI).
+        diagonal: for ``tri`` on the grid: ``"right"``, ``"left"``,
+            ``"alternate"`` or ``"random"``.
+        coarse: element size far from the band (default ``10 * dx``).
+        curves: boundary curve group name -> predicate on the curve midpoint.
+        origin: a grid point.
+        seed: random seed for ``diagonal="random"``.
+    """
+    occ = gmsh.model.occ
+    xs, ys = [p[0] for p in outline], [p[1] for p in outline]
+    body_box = (min(xs), min(ys), max(xs), max(ys))
+    if band is None:
+        region = body_box
+    else:
+        grown = [(b[0] - band, b[1] - band, b[2] + band, b[3] + band) for b in pd_boxes]
+        region = (
+            max(body_box[0], min(b[0] for b in grown)),
+            max(body_box[1], min(b[1] for b in grown)),
+            min(body_box[2], max(b[2] for b in grown)),
+            min(body_box[3], max(b[3] for b in grown)),
+        )
+        region = tuple(_on_grid(v, origin[k % 2], dx) for k, v in enumerate(region))
+    xb = _breaks(xs + [v for b in pd_boxes for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
+    yb = _breaks(ys + [v for b in pd_boxes for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+
+    blocks, is_pd = [], []
+    for x0, x1 in zip(xb[:-1], xb[1:]):
+        for y0, y1 in zip(yb[:-1], yb[1:]):
+            c = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+            if not _inside_polygon(c, outline):
+                continue
+            blocks.append((occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0), (x0, y0, x1, y1)))
+            is_pd.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in pd_boxes))
+
+    covered = band is None or all(
+        abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)
+    ) and _is_rectangle(outline)
+    outer = []
+    if not covered:
+        pts = [occ.addPoint(x, y, 0.0) for x, y in outline]
+        lines = [occ.addLine(pts[k], pts[(k + 1) % len(pts)]) for k in range(len(pts))]
+        body = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+        _, out_map = occ.fragment([(2, body)], [(2, t) for t, _ in blocks])
+        block_tags = {t for m in out_map[1:] for _, t in m}
+        outer = [t for _, t in out_map[0] if t not in block_tags]
+        blocks = [(out_map[1 + k][0][1], box) for k, (_, box) in enumerate(blocks)]
+    elif len(blocks) > 1:
+        _, out_map = occ.fragment([(2, blocks[0][0])], [(2, t) for t, _ in blocks[1:]])
+        blocks = [(out_map[k][0][1], box) for k, (_, box) in enumerate(blocks)]
+    occ.synchronize()
+
+    _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
+    if outer:
+        _size_field(gmsh, blocks, dx, coarse or 10 * dx)
+        if cell == "quad":
+            for t in outer:
+                gmsh.model.mesh.setRecombine(2, t)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)  # 8 (quads) crashes in gmsh 4.8
+    gmsh.option.setNumber("Mesh.RecombinationAlgorithm", 1)
+    gmsh.model.mesh.generate(2)
+    types = set(gmsh.model.mesh.getElementTypes(2))
+    if cell == "quad" and types != {3}:
+        raise RuntimeError("recombination left triangles in a quad mesh; change coarse or the outline")
+
+    pd_tags = [t for (t, _), p in zip(blocks, is_pd) if p]
+    band_tags = [t for (t, _), p in zip(blocks, is_pd) if not p]
+    for name, tags in (("PD", pd_tags), ("band", band_tags), ("outer", outer)):
+        if tags:
+            gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, tags), name)
+    _name_curves(gmsh, curves or {})
+    if cell == "tri" and diagonal == "random":
+        _randomise_diagonals(gmsh, [t for t, _ in blocks], np.random.default_rng(seed))
+
+
+def _is_rectangle(outline) -> bool:
+    xs, ys = {p[0] for p in outline}, {p[1] for p in outline}
+    return len(outline) == 4 and len(xs) == 2 and len(ys) == 2
+
+
+def _constrain_blocks(gmsh, blocks, dx, cell, diagonal):
+    arrangement = {"right": "Right", "left": "Left", "alternate": "AlternateRight"}.get(diagonal, "Right")
+    for tag, (x0, y0, x1, y1) in blocks:
+        for _, c in gmsh.model.getBoundary([(2, tag)], oriented=False):
+            bb = gmsh.model.getBoundingBox(1, c)
+            length = max(bb[3] - bb[0], bb[4] - bb[1])
+            gmsh.model.mesh.setTransfiniteCurve(c, int(round(length / dx)) + 1)
+        corners = [
+            gmsh.model.getEntitiesInBoundingBox(x - 1e-9, y - 1e-9, -1, x + 1e-9, y + 1e-9, 1, 0)[0][1]
+            for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))
+        ]
+        gmsh.model.mesh.setTransfiniteSurface(tag, arrangement, corners)
+        if cell == "quad" or diagonal == "random":
+            gmsh.model.mesh.setRecombine(2, tag)
+
+
+def _size_field(gmsh, blocks, dx, coarse):
+    curves = sorted({c for t, _ in blocks for _, c in gmsh.model.getBoundary([(2, t)], oriented=False)})
+    f = gmsh.model.mesh.field
+    dist = f.add("Distance")
+    f.setNumbers(dist, "CurvesList", curves)
+    f.setNumber(dist, "NumPointsPerCurve", 50)  # "Sampling" in gmsh >= 4.9
+    thr = f.add("Threshold")
+    f.setNumber(thr, "InField", dist)
+    f.setNumber(thr, "SizeMin", dx)
+    f.setNumber(thr, "SizeMax", coarse)
+    f.setNumber(thr, "DistMin", 0.0)
+    f.setNumber(thr, "DistMax", 4 * coarse)
+    f.setAsBackgroundMesh(thr)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+
+
+def _name_curves(gmsh, curves):
+    upward = {}
+    for _, s in gmsh.model.getEntities(2):
+        for _, c in gmsh.model.getBoundary([(2, s)], oriented=False):
+            upward[c] = upward.get(c, 0) + 1
+    boundary = [c for c, n in upward.items() if n == 1]
+    for name, inside in curves.items():
+        tags = []
+        for c in boundary:
+            bb = gmsh.model.getBoundingBox(1, c)
+            if inside(0.5 * (bb[0] + bb[3]), 0.5 * (bb[1] + bb[4])):
+                tags.append(c)
+        if tags:
+            gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, tags), name)
+
+
+def _randomise_diagonals(gmsh, surfaces, rng):
+    """Split the grid quads of `surfaces` into triangles along random diagonals.
+
+    gmsh 4.8 cannot delete elements, so the mesh is copied into a new model of
+    discrete entities with the same physical groups.
+    """
+    mesh = gmsh.model.mesh
+    node_tags, coords, _ = mesh.getNodes()
+    groups = {
+        (d, t): (gmsh.model.getPhysicalName(d, t), gmsh.model.getEntitiesForPhysicalGroup(d, t))
+        for d, t in gmsh.model.getPhysicalGroups()
+    }
+    entities = {}
+    for dim in (1, 2):
+        for _, tag in gmsh.model.getEntities(dim):
+            types, _, nodes = mesh.getElements(dim, tag)
+            entities[(dim, tag)] = list(zip(types, nodes))
+    name = gmsh.model.getCurrent()
+    gmsh.model.add(name + "_random")
+    gmsh.model.addDiscreteEntity(0, 1)
+    mesh = gmsh.model.mesh
+    mesh.addNodes(0, 1, node_tags, coords)
+    for (dim, tag), blocks in entities.items():
+        gmsh.model.addDiscreteEntity(dim, tag)
+        for etype, nodes in blocks:
+            if dim == 2 and etype == 3 and tag in surfaces:
+                q = np.asarray(nodes).reshape(-1, 4)
+                flip = rng.random(len(q)) < 0.5
+                a = np.where(flip[:, None], q[:, [0, 1, 2]], q[:, [0, 1, 3]])
+                b = np.where(flip[:, None], q[:, [0, 2, 3]], q[:, [1, 2, 3]])
+                mesh.addElementsByType(tag, 2, [], np.concatenate([a, b], axis=1).reshape(-1))
+            else:
+                mesh.addElementsByType(tag, etype, [], nodes)
+    for (d, _), (gname, ents) in groups.items():
+        gmsh.model.setPhysicalName(d, gmsh.model.addPhysicalGroup(d, list(ents)), gname)
+    gmsh.model.setCurrent(name + "_random")
+
+
+def rectangle_curves(box: Box, tol: float) -> dict[str, Callable[[float, float], bool]]:
+    """Predicates naming the four sides of a rectangle left/right/bottom/top."""
+    x0, y0, x1, y1 = box
+    return {
+        "left": lambda x, y: abs(x - x0) < tol,
+        "right": lambda x, y: abs(x - x1) < tol,
+        "bottom": lambda x, y: abs(y - y0) < tol,
+        "top": lambda x, y: abs(y - y1) < tol,
+    }

@@ -1,0 +1,102 @@
+"""Linear coupled solve through PETSc KSP (default: MUMPS LU, fine for non-symmetric A)."""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .assembly import CoupledOperator
+from .bcs import Dirichlet, external_force, reactions, resolve_dirichlet
+
+DEFAULT_PREFIX = "pdcouple_"
+KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+
+
+class Options:
+    """Apply options under a prefix: defaults unless already set (command line wins),
+    user values always; the user values are removed again on :meth:`restore`."""
+
+    def __init__(self, prefix: str, user: dict | None, defaults: dict):
+        if not prefix:
+            raise ValueError("PETSc options need a non-empty prefix")
+        self.prefix, self.db = prefix, PETSc.Options()
+        for key, value in defaults.items():
+            if not self.db.hasName(prefix + key) and key not in (user or {}):
+                self.db.setValue(prefix + key, value)
+        self._user = dict(user or {})
+        for key, value in self._user.items():
+            self.db.setValue(prefix + key, value)
+
+    def restore(self) -> None:
+        for key in self._user:
+            self.db.delValue(self.prefix + key)
+
+
+def make_ksp(comm, A: PETSc.Mat, prefix: str, options: dict | None) -> PETSc.KSP:
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    opts = Options(prefix, options, KSP_DEFAULTS)
+    ksp.setOperators(A)
+    ksp.setFromOptions()
+    opts.restore()
+    return ksp
+
+
+class LinearProblem:
+    """K u = f for a coupled model with Dirichlet conditions and loads.
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        bcs: Dirichlet conditions.
+        loads: tractions, body forces, nodal forces.
+        petsc_options: KSP/PC options (without the prefix).
+        prefix: PETSc options prefix.
+    """
+
+    def __init__(self, model, bcs: list[Dirichlet], loads=(), *, petsc_options=None, prefix=DEFAULT_PREFIX):
+        self.model = model
+        self.constraints = resolve_dirichlet(model, list(bcs))
+        self.operator = CoupledOperator(model, self.constraints.dofs)
+        self.f_ext = external_force(model, list(loads))
+        self.ksp = make_ksp(model.comm, self.operator.A, prefix, petsc_options)
+        self.u = dfx.Function(model.V)
+        self.u.name = "displacement"
+        self._residual = None
+
+    def solve(self) -> dfx.Function:
+        A = self.operator.jacobian()
+        b = self.f_ext.copy()
+        b.getArray()[self.constraints.dofs] = self.constraints.values
+        x = dfx.function_vector(self.u)
+        self.ksp.setOperators(A)
+        self.ksp.solve(b, x)
+        reason = self.ksp.getConvergedReason()
+        b.destroy()
+        if reason < 0:
+            raise RuntimeError(f"linear solve failed: KSP converged reason {reason}")
+        dfx.scatter_forward(self.u)
+        self._residual = None
+        return self.u
+
+    def residual(self) -> np.ndarray:
+        """Internal minus external force at the owned dofs of the current solution."""
+        if self._residual is None:
+            r = self.f_ext.duplicate()
+            self.operator.internal_force(dfx.function_vector(self.u), r)
+            self._residual = r.getArray() - self.f_ext.getArray(readonly=True)
+            r.destroy()
+        return self._residual
+
+    def reactions(self) -> dict[str, list[float]]:
+        """Total reaction (Fx, Fy) of every Dirichlet condition."""
+        return reactions(self.constraints, self.residual(), self.model.comm)
+
+    def applied_load(self) -> np.ndarray:
+        F = self.f_ext.getArray(readonly=True).reshape(-1, 2).sum(axis=0)
+        return np.asarray(self.model.comm.allreduce(F))
+
+    def destroy(self) -> None:
+        self.ksp.destroy()
+        self.operator.destroy()
+        self.f_ext.destroy()

@@ -1,0 +1,178 @@
+"""Mesh vertices as nodes: numbering across ranks, PD/FEM labels, the PD grid.
+
+Every mesh vertex is one node, and for the P1/Q1 vector space one dof block:
+node ``n`` carries dofs ``2n`` (x) and ``2n + 1`` (y) in the local numbering
+of the space's index map (owned nodes first, then ghosts). A node is PD if it
+is a vertex of a PD-zone cell on any rank.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .errors import MeshError, raise_on_all
+
+
+@dataclass
+class Nodes:
+    """Local nodes (owned first, then ghosts) of a vector P1/Q1 space.
+
+    Attributes:
+        x: (n_local, 2) coordinates.
+        n_owned: number of owned nodes.
+        global_index: (n_local,) global node numbers.
+        owner: (n_local,) owning rank.
+        is_pd: (n_local,) PD label (consistent between owner and ghosts).
+        cells: (n_cells_local, k) nodes of every local cell.
+        range_starts: first global node of every rank (length comm.size + 1).
+    """
+
+    x: np.ndarray
+    n_owned: int
+    global_index: np.ndarray
+    owner: np.ndarray
+    is_pd: np.ndarray
+    cells: np.ndarray
+    range_starts: np.ndarray
+    imap: object
+
+    @property
+    def n_local(self) -> int:
+        return len(self.x)
+
+    @property
+    def pd_owned(self) -> np.ndarray:
+        return np.flatnonzero(self.is_pd[: self.n_owned])
+
+    def owner_of(self, global_index: np.ndarray) -> np.ndarray:
+        return (np.searchsorted(self.range_starts, global_index, side="right") - 1).astype(np.int32)
+
+    def to_local(self, global_index: np.ndarray) -> np.ndarray:
+        """Local numbers of global nodes (-1 where not local)."""
+        g = np.asarray(global_index, dtype=np.int64)
+        out = np.full(len(g), -1, dtype=np.int64)
+        start = self.global_index[0] if self.n_owned else self.range_starts[0]
+        own = (g >= start) & (g < start + self.n_owned)
+        out[own] = g[own] - start
+        ghosts = self.global_index[self.n_owned :]
+        if len(ghosts):
+            order = np.argsort(ghosts)
+            pos = np.searchsorted(ghosts[order], g[~own])
+            pos = np.minimum(pos, len(ghosts) - 1)
+            hit = ghosts[order][pos] == g[~own]
+            out[np.flatnonzero(~own)[hit]] = self.n_owned + order[pos[hit]]
+        return out
+
+
+def ghost_reduce(imap, values: np.ndarray, mode: str = "add") -> np.ndarray:
+    """Combine a per-node value over all ranks sharing the node ("max" or "add")."""
+    v = dfx.ghosted_vector(imap, 1)
+    try:
+        with v.localForm() as loc:
+            loc.array[:] = values
+        addv = PETSc.InsertMode.ADD if mode == "add" else PETSc.InsertMode.MAX
+        v.ghostUpdate(addv=addv, mode=PETSc.ScatterMode.REVERSE)
+        v.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        with v.localForm() as loc:
+            return loc.array.copy()
+    finally:
+        v.destroy()
+
+
+def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
+    """Number the nodes of `V` and label the vertices of `pd_cells` PD.
+
+    Args:
+        V: vector P1/Q1 function space.
+        pd_cells: local cells of the PD zone; ``None`` for none.
+    """
+    imap = dfx.index_map(V)
+    comm = V.mesh.comm
+    n_owned, n_local = imap.size_local, imap.size_local + imap.num_ghosts
+    cells = dfx.cell_dofs(V)
+    flag = np.zeros(n_local)
+    if pd_cells is not None and len(pd_cells):
+        flag[np.unique(cells[pd_cells])] = 1.0
+    is_pd = ghost_reduce(imap, flag) > 0.5
+    starts = np.array(comm.allgather(imap.local_range[0]) + [imap.size_global], dtype=np.int64)
+    global_index = imap.local_to_global(np.arange(n_local, dtype=np.int32)).astype(np.int64)
+    owner = np.concatenate([np.full(n_owned, comm.rank, dtype=np.int32), imap.owners.astype(np.int32)])
+    return Nodes(dfx.dof_coordinates(V), n_owned, global_index, owner, is_pd, cells, starts, imap)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The regular grid of the PD zone: node (ix, iy) sits at origin + (ix, iy) * dx."""
+
+    dx: float
+    origin: tuple[float, float]
+
+    def index(self, x: np.ndarray) -> np.ndarray:
+        return np.rint((np.asarray(x) - np.asarray(self.origin)) / self.dx).astype(np.int64)
+
+    def off_grid(self, x: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+        """True for points farther than tol*dx from a grid point."""
+        q = (np.asarray(x) - np.asarray(self.origin)) / self.dx
+        return np.any(np.abs(q - np.rint(q)) > tol, axis=-1)
+
+    def point(self, index: np.ndarray) -> np.ndarray:
+        return np.asarray(self.origin) + np.asarray(index, dtype=float) * self.dx
+
+
+def _cell_edges(cells: np.ndarray, cell_type: str) -> np.ndarray:
+    if cell_type == "quadrilateral":  # dolfinx vertex order: tensor product
+        pairs = [(0, 1), (0, 2), (1, 3), (2, 3)]
+    else:
+        pairs = [(0, 1), (1, 2), (0, 2)]
+    return np.concatenate([cells[:, list(p)] for p in pairs])
+
+
+def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
+    """Detect dx and the origin of the PD grid, checking the PD zone is regular."""
+    edges = _cell_edges(nodes.cells[pd_cells], cell_type)
+    d = np.abs(nodes.x[edges[:, 1]] - nodes.x[edges[:, 0]])
+    lengths = np.linalg.norm(d, axis=1)
+    axis = np.min(d, axis=1) <= 1e-8 * lengths
+    local_min = lengths[axis].min() if np.any(axis) else np.inf
+    dx = comm.allreduce(local_min, op=_min_op())
+    if not np.isfinite(dx):
+        raise MeshError("the PD zone holds no cells: check the PD physical group")
+    message = None
+    ok_len = np.where(axis, np.abs(lengths - dx), np.abs(lengths - np.sqrt(2.0) * dx)) <= 1e-6 * dx
+    diagonal_ok = axis | ((cell_type == "triangle") & (np.abs(d[:, 0] - d[:, 1]) <= 1e-6 * dx))
+    bad = np.flatnonzero(~(ok_len & diagonal_ok))
+    if len(bad):
+        e = edges[bad[0]]
+        message = (
+            f"the PD zone is not a regular grid: edge from {_fmt(nodes.x[e[0]])} to "
+            f"{_fmt(nodes.x[e[1]])} has length {lengths[bad[0]]:.6g}, the grid spacing "
+            f"found elsewhere in the zone is dx = {dx:.6g} (grid spacing differs inside the zone)"
+        )
+    raise_on_all(comm, message, MeshError)
+    pd = nodes.is_pd
+    lo = nodes.x[pd].min(axis=0) if np.any(pd) else np.full(2, np.inf)
+    origin = (comm.allreduce(lo[0], op=_min_op()), comm.allreduce(lo[1], op=_min_op()))
+    grid = Grid(float(dx), (float(origin[0]), float(origin[1])))
+    off = np.flatnonzero(pd[: nodes.n_owned] & grid.off_grid(nodes.x[: nodes.n_owned]))
+    message = None
+    if len(off):
+        message = (
+            f"PD node {nodes.global_index[off[0]]} at {_fmt(nodes.x[off[0]])} is not on the regular grid "
+            f"of spacing dx = {dx:.6g} from {_fmt(origin)}"
+        )
+    raise_on_all(comm, message, MeshError)
+    return grid
+
+
+def _min_op():
+    from mpi4py import MPI
+
+    return MPI.MIN
+
+
+def _fmt(x) -> str:
+    return "(" + ", ".join(f"{float(v):.6g}" for v in x) + ")"
