@@ -44,6 +44,12 @@ def _on_grid(v: float, origin: float, dx: float) -> float:
     return origin + k * dx
 
 
+def _snap_out(v: float, origin: float, dx: float, down: bool) -> float:
+    q = (v - origin) / dx
+    k = np.floor(q + 1e-9) if down else np.ceil(q - 1e-9)
+    return origin + k * dx
+
+
 def _breaks(values, lo, hi, origin, dx):
     vals = {_on_grid(v, origin, dx) for v in values if lo - 1e-9 * dx <= v <= hi + 1e-9 * dx}
     return sorted(vals | {lo, hi})
@@ -92,7 +98,7 @@ def grid_body(
             min(body_box[2], max(b[2] for b in grown)),
             min(body_box[3], max(b[3] for b in grown)),
         )
-        region = tuple(_on_grid(v, origin[k % 2], dx) for k, v in enumerate(region))
+        region = tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
     xb = _breaks(xs + [v for b in pd_boxes for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in pd_boxes for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
 
