@@ -8,17 +8,16 @@ spelling where it differs.
 
 from __future__ import annotations
 
-import numpy as np
-import ufl
-from petsc4py import PETSc
-
 import dolfinx
 import dolfinx.cpp
 import dolfinx.fem
 import dolfinx.fem.petsc
 import dolfinx.io
 import dolfinx.mesh
+import numpy as np
+import ufl
 from dolfinx.io import gmshio
+from petsc4py import PETSc
 
 VERSION = dolfinx.__version__
 

@@ -120,6 +120,18 @@ class CoupledOperator:
         k_mean = self.comm.allreduce(float(self.k.sum())) / max(self.comm.allreduce(len(self.k)), 1)
         k_ref[k_ref == 0] = k_mean * len(model.family.template.beta)
         self._k_ref = k_ref
+        # Sparse kinematics: stretch = S u (n_bonds x 2 n_ext), PD force = G (k L phi).
+        nb, n_ext = self.n_bonds, fam.n_ext
+        b4 = np.repeat(np.arange(nb), 4)
+        cols4 = np.column_stack([2 * fam.j, 2 * fam.j + 1, 2 * fam.i, 2 * fam.i + 1]).ravel()
+        ve = e / fam.length[:, None]
+        vals4 = np.column_stack([ve, -ve]).ravel()
+        self._S = sp.csr_matrix((vals4, (b4, cols4)), shape=(nb, 2 * n_ext))
+        rows2 = np.column_stack([2 * fam.i, 2 * fam.i + 1]).ravel()
+        self._G = sp.csr_matrix(
+            (-e.ravel(), (rows2, np.repeat(np.arange(nb), 2))), shape=(2 * self.n_owned, nb)
+        )
+        self.partner = _partners(fam)
 
     def _slots(self, rows: np.ndarray, cols: np.ndarray) -> Slots:
         keep = np.flatnonzero(~np.isin(rows, self.constrained))
@@ -140,24 +152,23 @@ class CoupledOperator:
         """Linearised stretch of every local bond for nodal displacements U (n_ext, 2)."""
         if not self.has_bonds:
             return np.zeros(0)
-        fam = self.model.family
-        du = U[fam.j] - U[fam.i]
-        return np.einsum("ij,ij->i", du, self.e) / fam.length
+        return self._S @ U.reshape(-1)
 
     # --- operators ------------------------------------------------------------------
     def jacobian(self, tangent: np.ndarray | None = None) -> PETSc.Mat:
         """Refresh the PD rows of A with bond tangents ``k dphi/ds`` (1 = elastic)."""
         if self.has_bonds:
-            kt = self._kee if tangent is None else self._kee * tangent[:, None]
+            self.tangent = np.ones(self.n_bonds) if tangent is None else np.asarray(tangent, dtype=float)
+            kt = self._kee * self.tangent[:, None]
             n = len(self.pd_nodes)
             diag = np.column_stack([np.bincount(self._owner, kt[:, c], minlength=n) for c in range(4)])
-            self._guard(diag)
+            self.guarded = self._guard(diag)
             self._A.write(self._off, -kt.ravel())
             self._A.write(self._diag, diag.ravel())
         self._A.changed()
         return self.A
 
-    def _guard(self, diag: np.ndarray) -> None:
+    def _guard(self, diag: np.ndarray) -> np.ndarray:
         """Keep the diagonal block of a PD node invertible when its bonds are broken.
 
         Only the Jacobian changes (the residual of a detached node is its load,
@@ -170,6 +181,7 @@ class CoupledOperator:
             reg = 1e-6 * self._k_ref[weak]
             diag[weak, 0] += reg
             diag[weak, 3] += reg
+        return weak
 
     def internal_force(self, u: PETSc.Vec, f: PETSc.Vec, phi: np.ndarray | None = None, U=None) -> None:
         """f = element forces (FEM rows) + bond forces (PD rows) of displacement u.
@@ -183,16 +195,26 @@ class CoupledOperator:
             return
         if phi is None:
             phi = self.stretch(self.gather(u) if U is None else U)
-        force = (self.kL * phi)[:, None] * self.e
-        fam = self.model.family
-        F = f.getArray().reshape(-1, 2)
-        F[:, 0] -= np.bincount(fam.i, force[:, 0], minlength=self.n_owned)
-        F[:, 1] -= np.bincount(fam.i, force[:, 1], minlength=self.n_owned)
+        f.getArray()[:] += self._G @ (self.kL * phi)
 
     def destroy(self) -> None:
         for obj in (self.A, self.K, self._u_ext):
             if obj is not None:
                 obj.destroy()
+
+
+def _partners(fam) -> np.ndarray:
+    """Index of the reverse bond j -> i held on this rank, or -1."""
+    if fam.n_bonds == 0:
+        return np.zeros(0, dtype=np.int64)
+    n = np.int64(fam.global_index.max() + 1)
+    gi, gj = fam.global_index[fam.i], fam.global_index[fam.j]
+    key = gi * n + gj
+    order = np.argsort(key)
+    want = gj * n + gi
+    pos = np.minimum(np.searchsorted(key[order], want), len(key) - 1)
+    hit = key[order][pos] == want
+    return np.where(hit, order[pos], -1)
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:

@@ -89,7 +89,9 @@ class Template:
         a, b = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
         off = np.column_stack([a.ravel(), b.ravel()])
         off = off[np.any(off != 0, axis=1)]
-        beta = partial_volume(off, horizon_factor, rule)
+        # beta from the canonical offset (|a| >= |b| >= 0): exactly symmetric in i, j.
+        canon = np.sort(np.abs(off), axis=1)[:, ::-1]
+        beta = partial_volume(canon, horizon_factor, rule)
         keep = beta > 1e-12
         off, beta = off[keep], beta[keep]
         length = np.linalg.norm(off, axis=1)

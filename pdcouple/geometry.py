@@ -177,3 +177,22 @@ class _Strips:
                 xc = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
             res[ip] = (np.count_nonzero(straddle & (px < xc), axis=1) % 2) == 1
         return res
+
+
+def separates(p, q, a, b, tol: float) -> np.ndarray:
+    """True where segment ab separates the end points of pq.
+
+    p and q lie strictly on opposite sides of the line ab (farther than
+    `tol`), and a and b are on opposite sides of line pq or on it. A bond whose
+    end point lies on a crack is therefore not cut; one whose interior the
+    crack touches (at its tip) is.
+    """
+    d, e = q - p, b - a
+    ld = tol * np.linalg.norm(d, axis=-1)
+    le = tol * np.linalg.norm(e, axis=-1)
+    o1, o2 = cross2(d, a - p), cross2(d, b - p)
+    o3, o4 = cross2(e, p - a), cross2(e, q - a)
+    s1 = np.where(np.abs(o1) <= ld, 0, np.sign(o1))
+    s2 = np.where(np.abs(o2) <= ld, 0, np.sign(o2))
+    strict = (np.abs(o3) > le) & (np.abs(o4) > le) & (np.sign(o3) != np.sign(o4))
+    return strict & (s1 * s2 <= 0)

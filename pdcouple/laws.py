@@ -1,0 +1,189 @@
+"""Bond laws with history: PMB (brittle), bilinear softening, and the elastic limit.
+
+A law maps the (linearised) bond stretch s and the bond history to a force
+factor phi(s) and its derivative: the bond force is ``k L phi e`` with
+``k = c beta V_i V_j / L``, so ``phi = s`` is the intact elastic bond.
+
+PMB (prototype microelastic brittle):
+    phi = s while intact; a bond breaks for good when s exceeds s0 (tension
+    only), checked after each converged solve.
+
+Bilinear softening (critical stretch s0, final stretch sc = k_r s0):
+    elastic up to s0, then phi = s0 (sc - s) / (sc - s0) down to zero at sc.
+    History is the largest stretch reached, smax; damage
+    d = (smax - s0) / smax * sc / (sc - s0) in [0, 1]; unloading and reloading
+    follow the secant phi = (1 - d) s; broken (phi = 0) once smax >= sc.
+    Tangent on the softening branch: dphi/ds = -s0 / (sc - s0).
+    Fracture energy: the area under the law is k_r times that of PMB with the
+    same s0, so with s0 from G0 the total fracture energy is G_F = k_r G0, and
+    conversely k_r = G_F / G0(s0) when s0 and G_F are given
+    (G0(s0) = 9 E delta s0^2 / (4 pi) in plane stress, 12 E delta s0^2 / (5 pi) in plane strain).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import MaterialError, check_positive
+
+
+@dataclass
+class BondState:
+    """History of every local bond.
+
+    Attributes:
+        smax: largest stretch reached in a converged state.
+        broken: bond carries no force, for good.
+        no_fail: bond never breaks (near clamps and imposed displacements).
+    """
+
+    smax: np.ndarray
+    broken: np.ndarray
+    no_fail: np.ndarray
+    damage: np.ndarray = field(default=None)
+
+    @classmethod
+    def intact(cls, n: int) -> BondState:
+        return cls(np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n))
+
+    def copy(self) -> BondState:
+        return BondState(self.smax.copy(), self.broken.copy(), self.no_fail.copy(), self.damage.copy())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"smax": self.smax, "broken": self.broken, "no_fail": self.no_fail, "damage": self.damage}
+
+
+class Elastic:
+    """Linear bonds that never break (the linear coupled model)."""
+
+    name = "elastic"
+    smooth = True
+
+    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+        return s, np.ones_like(s)
+
+    def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
+        return np.zeros(len(s), bool)
+
+    def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        return np.zeros(len(s))
+
+    def parameters(self) -> dict:
+        return {"law": self.name}
+
+
+@dataclass
+class PMB:
+    """Prototype microelastic brittle bonds: elastic until s0, then broken for good.
+
+    Args:
+        s0: critical stretch (use :func:`pdcouple.critical_stretch` from G0).
+    """
+
+    s0: float
+    name: str = "pmb"
+    smooth = True
+
+    def __post_init__(self):
+        check_positive("s0 (critical stretch)", self.s0)
+
+    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+        intact = (~state.broken).astype(float)
+        return s * intact, intact
+
+    def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
+        """Break the over-stretched bonds of a converged state; returns the new breaks.
+
+        Args:
+            min_ratio: break only bonds with s / s0 >= min_ratio (the global
+                maximum for the sequentially linear scheme).
+        """
+        ratio = self.excess(s, state)
+        over = (ratio > 0) & (ratio >= min_ratio)
+        state.smax[:] = np.maximum(state.smax, s)
+        state.broken |= over
+        state.damage[:] = state.broken
+        return over
+
+    def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        """s / s0 of the bonds that would break (0 elsewhere), to pick the worst globally."""
+        over = (s > self.s0) & ~state.broken & ~state.no_fail
+        return np.where(over, s / self.s0, 0.0)
+
+    def parameters(self) -> dict:
+        return {"law": self.name, "s0": self.s0}
+
+
+@dataclass
+class Bilinear:
+    """Bilinear softening bonds with irreversible damage and secant unloading.
+
+    Args:
+        s0: critical stretch (end of the elastic branch).
+        k_r: sc / s0 > 1 (final stretch over critical stretch).
+    """
+
+    s0: float
+    k_r: float
+    name: str = "bilinear"
+    smooth = False
+
+    def __post_init__(self):
+        check_positive("s0 (critical stretch)", self.s0)
+        if not (isinstance(self.k_r, (int, float)) and math.isfinite(self.k_r) and self.k_r > 1.0):
+            raise MaterialError(f"parameter k_r = {self.k_r!r} must be a finite number > 1 (sc = k_r s0)")
+
+    @classmethod
+    def from_fracture_energy(cls, s0: float, G_F: float, E: float, horizon: float, plane: str) -> Bilinear:
+        """Bilinear law whose total fracture energy is G_F (sc from the area under the law)."""
+        check_positive("G_F (fracture energy)", G_F)
+        G0 = pmb_fracture_energy(s0, E, horizon, plane)
+        return cls(s0, G_F / G0)
+
+    @property
+    def sc(self) -> float:
+        return self.k_r * self.s0
+
+    def damage(self, smax: np.ndarray) -> np.ndarray:
+        s0, sc = self.s0, self.sc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = (smax - s0) / smax * sc / (sc - s0)
+        return np.where(smax <= s0, 0.0, np.where(smax >= sc, 1.0, d))
+
+    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+        s0, sc = self.s0, self.sc
+        elastic = state.no_fail
+        trial = np.where(elastic, state.smax, np.maximum(state.smax, s))
+        d = self.damage(trial)
+        phi = (1.0 - d) * s
+        dphi = 1.0 - d
+        softening = ~elastic & (s >= state.smax) & (s > s0) & (s < sc)
+        dphi = np.where(softening, -s0 / (sc - s0), dphi)
+        dead = state.broken | (~elastic & (trial >= sc))
+        return np.where(dead, 0.0, phi), np.where(dead, 0.0, dphi)
+
+    def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        return np.zeros(len(s))
+
+    def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
+        """Record the history of a converged state; returns the bonds broken now."""
+        grow = ~state.no_fail
+        state.smax[:] = np.where(grow, np.maximum(state.smax, s), state.smax)
+        new = grow & ~state.broken & (state.smax >= self.sc)
+        state.broken |= new
+        state.damage[:] = np.where(state.broken, 1.0, self.damage(state.smax) * grow)
+        return new
+
+    def parameters(self) -> dict:
+        return {"law": self.name, "s0": self.s0, "k_r": self.k_r, "sc": self.sc}
+
+
+def pmb_fracture_energy(s0: float, E: float, horizon: float, plane: str) -> float:
+    """G0 that gives critical stretch s0 (inverse of :func:`pdcouple.critical_stretch`)."""
+    check_positive("s0 (critical stretch)", s0)
+    if plane == "stress":
+        return 9.0 * E * horizon * s0**2 / (4.0 * math.pi)
+    return 12.0 * E * horizon * s0**2 / (5.0 * math.pi)

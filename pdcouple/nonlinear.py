@@ -1,0 +1,243 @@
+"""Quasi-static coupled FEM-PD problem with bond damage, solved by PETSc SNES.
+
+Residual at load factor lambda::
+
+    r(u) = element forces (FEM rows) + bond forces (PD rows) - lambda f_ext
+    r_c  = u_c - lambda g_c                  (constrained dofs, identity rows)
+
+with the exact Jacobian: the continuum part is linear and fixed, each bond
+contributes its law's tangent (zero when broken). The bond history is frozen
+during a solve and committed after convergence (:meth:`DamageProblem.commit`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .assembly import CoupledOperator
+from .bcs import Dirichlet, external_force, reactions, resolve_dirichlet
+from .cracks import check_crack_path, crack_cuts, no_fail_bonds
+from .laws import BondState, Elastic
+from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
+from .nodes import ghost_reduce
+
+SNES_DEFAULTS = {
+    "snes_type": "newtonls",
+    "snes_rtol": 1e-9,
+    "snes_stol": 0.0,
+    "snes_max_it": 30,
+    **KSP_DEFAULTS,
+}
+
+
+@dataclass
+class SolveResult:
+    converged: bool
+    iterations: int
+    residual: float
+    reason: int
+
+
+class DamageProblem:
+    """Coupled model + bond law + boundary conditions, one SNES solve per load level.
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        law: a bond law from :mod:`pdcouple.laws` (``Elastic()`` if ``None``).
+        bcs: Dirichlet conditions; their values are scaled by the load factor.
+        loads: tractions / body / nodal forces at load factor 1.
+        cracks: initial cracks, polylines of (x, y) points; every bond they
+            cross is broken from the start. They must run through the PD zone.
+        no_fail: ``(selectors, distance)``: bonds with an end within `distance`
+            of the selected nodes never break.
+        petsc_options: SNES/KSP options without the prefix.
+        prefix: PETSc options prefix.
+        reuse_factorisation: keep one LU factorisation while bonds change and
+            correct it exactly (:mod:`pdcouple.solvers`), unless the options
+            choose another preconditioner.
+    """
+
+    def __init__(
+        self, model, law=None, bcs: list[Dirichlet] = (), loads=(), *, cracks=(), no_fail=None,
+        petsc_options: dict | None = None, prefix: str = DEFAULT_PREFIX, reuse_factorisation: bool = True,
+    ):
+        self.model, self.comm = model, model.comm
+        self.law = law if law is not None else Elastic()
+        self.cracks = [np.asarray(c, dtype=float) for c in cracks]
+        check_crack_path(model, self.cracks)
+        self.constraints = resolve_dirichlet(model, list(bcs))
+        self.op = CoupledOperator(model, self.constraints.dofs)
+        self.f_ext = external_force(model, list(loads))
+        n = self.op.n_bonds
+        self.state = BondState.intact(n)
+        if model.family is not None:
+            self.state.broken |= crack_cuts(model, self.cracks)
+            if no_fail is not None:
+                self.state.no_fail |= no_fail_bonds(model, no_fail[0], no_fail[1])
+            self.state.damage[:] = self.state.broken
+        self.n_initially_cut = self.count(self.state.broken)
+        self.u = dfx.Function(model.V)
+        self.u.name = "displacement"
+        self.load = 0.0
+        self._r = self.f_ext.duplicate()
+        self._cache = None
+        self._scale = 0.0
+        self._converged_residual = 0.0
+        self._lowrank = None
+        self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
+
+    # --- SNES -----------------------------------------------------------------------
+    def _make_snes(self, prefix: str, options: dict | None, reuse: bool) -> PETSc.SNES:
+        snes = PETSc.SNES().create(self.comm)
+        snes.setOptionsPrefix(prefix)
+        defaults = dict(SNES_DEFAULTS)
+        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
+        user_pc = "pc_type" in (options or {}) or PETSc.Options().hasName(prefix + "pc_type")
+        opts = Options(prefix, options, defaults)
+        snes.setFunction(self._residual, self._r)
+        snes.setJacobian(self._jacobian, self.op.A)
+        snes.setFromOptions()
+        ksp = snes.getKSP()
+        ksp.setFromOptions()
+        if reuse and not user_pc and self.op.has_bonds:
+            from .solvers import LowRankLU
+
+            self._lowrank = LowRankLU(self.op, prefix)
+            ksp.setType("preonly")
+            pc = ksp.getPC()
+            pc.setType("python")
+            pc.setPythonContext(self._lowrank)
+        opts.restore()
+        return snes
+
+    def _evaluate(self, x: PETSc.Vec):
+        arr = x.getArray(readonly=True)
+        if self._cache is not None and np.array_equal(self._cache[0], arr):
+            return self._cache[1:]
+        U = self.op.gather(x)
+        s = self.op.stretch(U)
+        phi, dphi = self.law.evaluate(s, self.state)
+        self._cache = (arr.copy(), U, s, phi, dphi)
+        return U, s, phi, dphi
+
+    def _residual(self, snes, x: PETSc.Vec, F: PETSc.Vec) -> None:
+        U, _, phi, _ = self._evaluate(x)
+        self.op.internal_force(x, F, phi, U)
+        F.axpy(-self.load, self.f_ext)
+        c = self.constraints
+        F.getArray()[c.dofs] = x.getArray(readonly=True)[c.dofs] - self.load * c.values
+
+    def _jacobian(self, snes, x, J, P) -> None:
+        _, _, _, dphi = self._evaluate(x)
+        self.op.jacobian(dphi)
+
+    def solve(self, load: float) -> SolveResult:
+        """Equilibrium at load factor `load`, starting from the scaled current state.
+
+        Every load scales the Dirichlet values and forces alike, so while the
+        bond states do not change the solution is linear in the load factor:
+        the predictor ``u * load / load_old`` is then already converged and no
+        Newton iteration is spent (all elastic and PMB steps without new breaks).
+        """
+        x = dfx.function_vector(self.u)
+        c = self.constraints
+        old, self.load = self.load, float(load)
+        if old > 0:
+            x.scale(self.load / old)
+        else:
+            x.getArray()[c.dofs] = self.load * c.values
+        self._cache = None
+        self._residual(None, x, self._r)
+        r0 = self._r.norm()
+        self._scale = max(self._scale, r0, abs(self.load) * self.f_ext.norm())
+        atol = 1e-10 * self._scale
+        if old > 0 and r0 <= max(atol, 1.01 * abs(self.load / old) * self._converged_residual):
+            self._converged_residual = r0
+            dfx.scatter_forward(self.u)
+            return SolveResult(True, 0, r0, 0)
+        rtol, _, stol, maxit = self.snes.getTolerances()
+        self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
+        self.snes.solve(None, x)
+        dfx.scatter_forward(self.u)
+        reason = self.snes.getConvergedReason()
+        its = self.snes.getIterationNumber()
+        self._residual(None, x, self._r)
+        r = self._r.norm()
+        self._converged_residual = r
+        return SolveResult(reason > 0, its, r, reason)
+
+    # --- history --------------------------------------------------------------------
+    def stretch(self) -> np.ndarray:
+        return self.op.stretch(self.op.gather(dfx.function_vector(self.u)))
+
+    def commit(self, min_ratio: float = 1.0) -> int:
+        """Record the converged state in the bond history; returns bonds broken now (global)."""
+        new = self.law.commit(self.stretch(), self.state, min_ratio)
+        self._cache = None
+        return self.count(new)
+
+    def worst_excess(self) -> float:
+        """Largest s / s0 among bonds that would break now (0 if none), over all ranks."""
+        from mpi4py import MPI
+
+        ex = self.law.excess(self.stretch(), self.state)
+        return self.comm.allreduce(float(ex.max()) if len(ex) else 0.0, op=MPI.MAX)
+
+    def count(self, mask: np.ndarray) -> int:
+        """Global number of physical bonds in a per-bond mask (PD-PD pairs once)."""
+        fam = self.model.family
+        if fam is None:
+            return 0
+        w = np.where(fam.is_pd[fam.j], 0.5, 1.0)
+        return int(round(self.comm.allreduce(float(w[mask].sum()))))
+
+    @property
+    def broken(self) -> int:
+        return self.count(self.state.broken)
+
+    def snapshot(self) -> tuple:
+        return dfx.function_array(self.u).copy(), self.state.copy(), self.load, self._converged_residual
+
+    def restore(self, snap: tuple) -> None:
+        dfx.function_array(self.u)[:] = snap[0]
+        s = snap[1]
+        self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
+        self.load, self._converged_residual = snap[2], snap[3]
+        self._cache = None
+
+    # --- results --------------------------------------------------------------------
+    def residual_force(self) -> np.ndarray:
+        """Internal minus external force at the owned dofs (reactions at constrained ones)."""
+        r = self.f_ext.duplicate()
+        U, _, phi, _ = self._evaluate(dfx.function_vector(self.u))
+        self.op.internal_force(dfx.function_vector(self.u), r, phi, U)
+        out = r.getArray() - self.load * self.f_ext.getArray(readonly=True)
+        r.destroy()
+        return out
+
+    def reactions(self) -> dict[str, list[float]]:
+        return reactions(self.constraints, self.residual_force(), self.comm)
+
+    def node_damage(self) -> np.ndarray:
+        """phi = 1 - intact beta V / all beta V of each local node's family (0 for FEM nodes)."""
+        nodes, fam = self.model.nodes, self.model.family
+        phi = np.zeros(nodes.n_local)
+        if fam is not None and fam.n_bonds:
+            beta = fam.beta
+            total = np.bincount(fam.i, beta, minlength=nodes.n_owned)
+            intact = np.bincount(fam.i, beta * ~self.state.broken, minlength=nodes.n_owned)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                phi[: nodes.n_owned] = np.where(total > 0, 1.0 - intact / total, 0.0)
+        phi[nodes.n_owned :] = 0.0
+        return ghost_reduce(nodes.imap, phi)
+
+    def destroy(self) -> None:
+        for obj in (self.snes, self._r, self.f_ext):
+            obj.destroy()
+        if self._lowrank is not None:
+            self._lowrank.destroy()
+        self.op.destroy()

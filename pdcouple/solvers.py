@@ -1,0 +1,204 @@
+"""Exact solves that reuse one LU factorisation while bonds break.
+
+Between two factorisations the Jacobian changes only where bond tangents
+changed (a bond breaking, softening, unloading). Each directed bond b with a
+tangent change dt_b adds a rank-one term to the matrix::
+
+    A = A0 + sum_b u_b d_b v_b^T,   d_b = k_b dt_b,
+    u_b = e_b at the (unconstrained) dofs of node i,   v_b^T x = e_b . (x_i - x_j) = L_b s_b(x)
+
+so A^{-1} follows from the factorisation of A0 by the Sherman-Morrison-Woodbury
+formula: with W = A0^{-1} U (one multi-right-hand-side solve per batch of new
+bonds) and the small dense capacitance matrix C = D^{-1} + V^T W,
+
+    A^{-1} b = y - W C^{-1} V^T y,   y = A0^{-1} b.
+
+``V^T x`` is the bond stretch of x times L, so no V matrix is stored; W is kept
+with its ghost rows (bond-family nodes of other ranks) so that V^T W needs no
+further communication. A new factorisation is made when the rank would pass
+``max_rank``, when a node's singularity guard switches, or when a tangent goes
+back to its factorised value. The result is exact up to round-off: Newton
+sees its true Jacobian.
+
+Used as a PETSc ``python`` preconditioner under KSP ``preonly``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+from petsc4py import PETSc
+
+
+class LowRankLU:
+    """PETSc python PC context: LU of a reference Jacobian + Woodbury corrections.
+
+    Args:
+        operator: the :class:`~pdcouple.assembly.CoupledOperator` whose matrix A
+            is the Jacobian (its ``tangent`` and ``guarded`` describe A).
+        prefix: options prefix; the inner LU solver uses ``<prefix>lu_``.
+        max_rank: largest number of bond corrections before refactorising.
+    """
+
+    def __init__(self, operator, prefix: str, max_rank: int = 400):
+        self.op = operator
+        self.comm = operator.comm
+        self.max_rank = int(max_rank)
+        self.P = operator.A.duplicate(copy=False)
+        self.lu = PETSc.KSP().create(self.comm)
+        self.lu.setOptionsPrefix(prefix + "lu_")
+        self.lu.setType("preonly")
+        pc = self.lu.getPC()
+        pc.setType("lu")
+        pc.setFactorSolverType("mumps")
+        self.lu.setFromOptions()
+        self.t_ref = None
+        self.guard_ref = None
+        self.factorisations = 0
+        self.n_dof = 2 * operator.n_owned
+        self._reset()
+
+    def _reset(self) -> None:
+        n_ext = self.op.model.family.n_ext if self.op.has_bonds else 0
+        self.W = np.zeros((n_ext, 2, 0))  # A0^{-1} U on every local node incl. ghosts
+        self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
+        self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
+        self.counts: list[np.ndarray] = []  # per block: columns on every rank
+        self.perm = np.zeros(0, dtype=np.int64)  # rank-major gather -> block-major columns
+        self.C = np.zeros((0, 0))
+        self.C_lu = None
+        self.included = np.zeros(self.op.n_bonds, bool)
+
+    @property
+    def rank(self) -> int:
+        return int(sum(c.sum() for c in self.counts))
+
+    # --- PETSc python PC interface ----------------------------------------------------
+    def setUp(self, pc) -> None:
+        op = self.op
+        if self.t_ref is None or not op.has_bonds:
+            return self._refactor()
+        dt = op.tangent - self.t_ref
+        changed = dt != 0.0
+        lost = self.included & ~changed
+        new = np.flatnonzero(changed & ~self.included)
+        m = self.mates >= 0
+        split = np.any(dt[self.cols[m]] != dt[self.mates[m]])
+        n_new = self.comm.allreduce(len(new))
+        guard = not np.array_equal(op.guarded, self.guard_ref)
+        bad = self.comm.allreduce(int(guard or split or np.any(lost)))
+        if bad or self.rank + n_new > self.max_rank:
+            return self._refactor()
+        if n_new:
+            self._add(new)
+        if self.rank:
+            d = (op.k * dt)[self.cols]
+            d = np.concatenate(self.comm.allgather(d))[self.perm] if self.comm.size > 1 else d
+            C = self.C.copy()
+            C[np.diag_indices_from(C)] += 1.0 / d
+            self.C_lu = sla.lu_factor(C, check_finite=False)
+
+    def apply(self, pc, b: PETSc.Vec, x: PETSc.Vec) -> None:
+        self.lu.solve(b, x)
+        if not self.rank:
+            return
+        z = sla.lu_solve(self.C_lu, self._vt(self.op.gather(x)), check_finite=False)
+        Wz = self.W[: self.op.n_owned].reshape(self.n_dof, -1) @ z
+        x.getArray()[:] -= Wz
+
+    # --- internals --------------------------------------------------------------------
+    def _vt(self, X: np.ndarray) -> np.ndarray:
+        """V^T of nodal fields X (n_ext, 2[, m]) for the columns, in global column order."""
+        fam = self.op.model.family
+        b = self.cols
+        d = X[fam.i[b]] - X[fam.j[b]]
+        local = np.einsum("bc,bc...->b...", self.op.e[b], d)
+        if self.comm.size == 1:
+            return local
+        return np.concatenate(self.comm.allgather(local))[self.perm]
+
+    def _refactor(self) -> None:
+        self.op.A.copy(self.P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        self.lu.setOperators(self.P)
+        self.lu.setUp()
+        self.factorisations += 1
+        if self.op.has_bonds:
+            self.t_ref = self.op.tangent.copy()
+            self.guard_ref = self.op.guarded.copy()
+        self._reset()
+
+    def _pair(self, bonds: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Merge i -> j and j -> i into one column when both change alike.
+
+        Their v vectors are equal (e_ji = -e_ij), so u_ij d v^T + u_ji d v^T
+        = (u_ij + u_ji) d v^T: a broken PD-PD bond pair costs one column.
+        """
+        mate = self.op.partner[bonds]
+        is_new = np.zeros(self.op.n_bonds, bool)
+        is_new[bonds] = True
+        ok = mate >= 0
+        ok[ok] = is_new[mate[ok]] & (dt[mate[ok]] == dt[bonds[ok]])
+        keep = ~ok | (bonds < mate)
+        return bonds[keep], np.where(ok, mate, -1)[keep]
+
+    def _add(self, bonds: np.ndarray) -> None:
+        """Append the columns of newly changed bonds: W, and the capacitance blocks."""
+        op, fam, comm = self.op, self.op.model.family, self.comm
+        reps, mates = self._pair(bonds, op.tangent - self.t_ref)
+        n_loc = len(reps)
+        counts = np.array(comm.allgather(n_loc))
+        n, off = int(counts.sum()), int(counts[: comm.rank].sum())
+        rows, N = op.A.getLocalSize()[0], op.A.getSize()[0]
+        U = PETSc.Mat().createDense([(rows, N), (None, n)], comm=comm)
+        U.setUp()
+        dense = np.zeros((rows, n))
+        col = off + np.arange(n_loc)[:, None]
+        dense[2 * fam.i[reps][:, None] + np.arange(2), col] = op.e[reps]
+        paired = mates >= 0
+        dense[2 * fam.i[mates[paired]][:, None] + np.arange(2), col[paired]] = op.e[mates[paired]]
+        dense[op.constrained] = 0.0
+        U.getDenseArray()[:] = dense
+        U.assemble()
+        Wm = U.duplicate()
+        self.lu.getPC().getFactorMatrix().matSolve(U, Wm)
+        W_new = np.stack([self._column_ext(Wm, c) for c in range(n)], axis=2)
+        U.destroy()
+        Wm.destroy()
+        # Capacitance blocks: old rows x new columns, new rows x all columns.
+        old_new = self._vt(W_new) if self.rank else np.zeros((0, n))
+        self.cols = np.concatenate([self.cols, reps])
+        self.mates = np.concatenate([self.mates, mates])
+        self.counts.append(counts)
+        self._permutation()
+        self.W = np.concatenate([self.W, W_new], axis=2)
+        m = self.rank
+        r_old = m - n
+        d = self.W[fam.i[reps]] - self.W[fam.j[reps]]
+        new_rows = np.einsum("bc,bc...->b...", op.e[reps], d)
+        new_rows = np.concatenate(comm.allgather(new_rows)) if comm.size > 1 else new_rows
+        C = np.zeros((m, m))
+        C[:r_old, :r_old] = self.C
+        C[:r_old, r_old:] = old_new
+        C[r_old:, :] = new_rows
+        self.C = C
+        self.included[bonds] = True
+
+    def _column_ext(self, Wm: PETSc.Mat, c: int) -> np.ndarray:
+        v = Wm.getColumnVector(c)
+        out = self.op.gather(v).copy()
+        v.destroy()
+        return out
+
+    def _permutation(self) -> None:
+        """Map the rank-major allgather of local columns to block-major global columns."""
+        counts = np.array(self.counts)  # blocks x ranks
+        nb, nr = counts.shape
+        starts = np.concatenate([[0], np.cumsum(counts.ravel())])  # block-major, rank-minor
+        per_rank = [np.concatenate([np.arange(starts[b * nr + r], starts[b * nr + r + 1]) for b in range(nb)])
+                    for r in range(nr)]
+        gathered = np.concatenate(per_rank)  # column index of each gathered entry
+        self.perm = np.argsort(gathered, kind="stable")
+
+    def destroy(self, pc=None) -> None:
+        self.lu.destroy()
+        self.P.destroy()

@@ -1,0 +1,215 @@
+"""Load stepping with automatic step control for :class:`~pdcouple.nonlinear.DamageProblem`.
+
+The load factor goes from 0 to ``max_load`` in ``steps`` equal increments.
+A step whose SNES solve diverges, or that breaks more than ``max_broken``
+bonds, is undone and retried with half the increment; after an easy step
+(few Newton iterations) the increment grows back towards the nominal one.
+With PMB bonds the load is held while solve -> break over-stretched bonds is
+repeated until no bond exceeds s0 (``sequential=True`` breaks only the most
+stretched bond per solve: the sequentially linear scheme).
+
+Displacement or force control is the same thing here: the load factor scales
+the Dirichlet values and the external forces together.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .errors import ConvergenceError, PdcoupleError, check_positive
+
+
+@dataclass
+class StepControl:
+    """Parameters of the load stepping.
+
+    Attributes:
+        steps: nominal number of equal increments up to `max_load`.
+        max_load: final load factor.
+        min_fraction: smallest increment, as a fraction of the nominal one.
+        growth: increment growth factor after an easy step.
+        easy_iterations: Newton iterations at or below which a step is easy.
+        max_broken: undo and cut a step breaking more bonds than this (None: no limit).
+        sequential: PMB only: break only the most stretched bond per solve.
+        max_rounds: PMB break-and-solve rounds allowed at one load level.
+    """
+
+    steps: int = 60
+    max_load: float = 1.0
+    min_fraction: float = 1.0 / 1024
+    growth: float = 1.5
+    easy_iterations: int = 4
+    max_broken: int | None = None
+    sequential: bool = False
+    max_rounds: int = 100000
+
+    def __post_init__(self):
+        if not (isinstance(self.steps, (int, np.integer)) and self.steps > 0):
+            raise PdcoupleError(f"parameter steps = {self.steps!r} (load steps) must be an integer > 0")
+        check_positive("max_load", self.max_load)
+        check_positive("min_fraction", self.min_fraction)
+        if self.growth < 1.0:
+            raise PdcoupleError(f"parameter growth = {self.growth!r} must be >= 1")
+
+
+@dataclass
+class StepRecord:
+    step: int
+    load: float
+    displacement: float
+    reaction: float
+    broken: int
+    new_broken: int
+    newton: int
+    solves: int
+    residual: float
+    cuts: int
+    elapsed: float
+
+
+@dataclass
+class Curve:
+    """The load history: one record per accepted step (step 0 is the unloaded state)."""
+
+    records: list[StepRecord] = field(default_factory=list)
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array([getattr(r, name) for r in self.records])
+
+    def columns(self) -> dict[str, np.ndarray]:
+        names = list(StepRecord.__dataclass_fields__)
+        return {n: self.column(n) for n in names}
+
+    def peak(self) -> tuple[float, float]:
+        """(peak reaction, displacement at the peak)."""
+        if not self.records:
+            return 0.0, 0.0
+        R = np.abs(self.column("reaction"))
+        k = int(np.argmax(R))
+        return float(self.records[k].reaction), float(self.records[k].displacement)
+
+    def as_dicts(self) -> list[dict]:
+        return [asdict(r) for r in self.records]
+
+
+class LoadStepper:
+    """Drive a damage problem through the load history.
+
+    Args:
+        problem: the :class:`~pdcouple.nonlinear.DamageProblem`.
+        control: :class:`StepControl`.
+        reaction: Dirichlet condition label whose reaction is recorded.
+        component: 0 (x) or 1 (y) of that reaction.
+        displacement: load-point displacement at a load factor (default: the factor).
+        on_step: ``f(stepper, record)`` after each accepted step (writers, checkpoints).
+        progress: ``f(record, fraction_done)`` printing a line (rank 0), or None.
+    """
+
+    def __init__(
+        self, problem, control: StepControl | None = None, *, reaction: str, component: int = 1,
+        displacement: Callable[[float], float] | None = None, on_step=None, progress=None,
+    ):
+        self.problem = problem
+        self.control = control or StepControl()
+        if reaction not in problem.constraints.labels:
+            raise PdcoupleError(
+                f"reaction {reaction!r} is not a Dirichlet condition; labels: {problem.constraints.labels}"
+            )
+        self.reaction, self.component = reaction, component
+        self.displacement = displacement or (lambda lam: lam)
+        self.on_step, self.progress = on_step, progress
+        self.curve = Curve()
+        self.increment = self.control.max_load / self.control.steps
+        self.newton_total = 0
+        self.solves_total = 0
+        self.t0 = time.perf_counter()
+        self.elapsed_before = 0.0
+
+    @property
+    def nominal(self) -> float:
+        return self.control.max_load / self.control.steps
+
+    def _record(self, step, new, newton, solves, residual, cuts) -> StepRecord:
+        p = self.problem
+        R = p.reactions()[self.reaction][self.component]
+        rec = StepRecord(
+            step, p.load, float(self.displacement(p.load)), R, p.broken, new, newton, solves, residual,
+            cuts, self.elapsed_before + time.perf_counter() - self.t0,
+        )
+        self.curve.records.append(rec)
+        return rec
+
+    def _hold(self, target: float) -> tuple[bool, int, int, int, float]:
+        """Solve at `target` and, for breaking laws, break and re-solve until stable.
+
+        Returns (ok, newly broken, Newton iterations, solves, residual).
+        """
+        p, c = self.problem, self.control
+        res = p.solve(target)
+        newton, solves, new = res.iterations, 1, 0
+        if not res.converged:
+            return False, 0, newton, solves, res.residual
+        breaking = getattr(p.law, "name", "") == "pmb"
+        for _ in range(c.max_rounds):
+            if not breaking:
+                return True, p.commit(), newton, solves, res.residual
+            # Sequential: only the globally most stretched bond (pair) breaks per solve.
+            worst = p.worst_excess() if c.sequential else 1.0
+            n = p.commit(min_ratio=worst) if worst > 0 else p.commit(min_ratio=np.inf)
+            new += n
+            if n == 0:
+                return True, new, newton, solves, res.residual
+            if c.max_broken is not None and new > c.max_broken and self.increment > self._min_step:
+                return False, new, newton, solves, res.residual
+            res = p.solve(target)
+            newton, solves = newton + res.iterations, solves + 1
+            if not res.converged:
+                return False, new, newton, solves, res.residual
+        raise ConvergenceError(f"more than {c.max_rounds} break-and-solve rounds at load {target:.6g}")
+
+    @property
+    def _min_step(self) -> float:
+        return self.nominal * self.control.min_fraction
+
+    def run(self) -> Curve:
+        """Step to the final load; raises ConvergenceError (after on_step of the last good step)."""
+        p, c = self.problem, self.control
+        if not self.curve.records:
+            rec = self._record(0, 0, 0, 0, 0.0, 0)
+            self._after(rec)
+        step = self.curve.records[-1].step
+        while p.load < c.max_load * (1 - 1e-12):
+            cuts = 0
+            while True:
+                target = min(p.load + self.increment, c.max_load)
+                snap = p.snapshot()
+                ok, new, newton, solves, residual = self._hold(target)
+                self.newton_total += newton
+                self.solves_total += solves
+                if ok:
+                    break
+                p.restore(snap)
+                cuts += 1
+                self.increment *= 0.5
+                if self.increment < self._min_step * (1 - 1e-12):
+                    raise ConvergenceError(
+                        f"step {step + 1}: no convergence at load factor {target:.6g} "
+                        f"(displacement {self.displacement(target):.6g}) after {cuts} step cuts; "
+                        f"last residual norm {residual:.3e}"
+                    )
+            step += 1
+            rec = self._record(step, new, newton, solves, residual, cuts)
+            if cuts == 0 and newton <= c.easy_iterations * solves:
+                self.increment = min(self.increment * c.growth, self.nominal)
+            self._after(rec)
+        return self.curve
+
+    def _after(self, rec: StepRecord) -> None:
+        if self.on_step is not None:
+            self.on_step(self, rec)
+        if self.progress is not None:
+            self.progress(rec, self.problem.load / self.control.max_load)
