@@ -172,3 +172,12 @@ def vector_for_form(L) -> PETSc.Vec:
 # --- files --------------------------------------------------------------------------
 def xdmf_file(comm, path: str, mode: str = "w"):
     return dolfinx.io.XDMFFile(comm, str(path), mode)
+
+
+def input_node_index(mesh, cells: np.ndarray) -> np.ndarray:
+    """Index of every local node in the mesh file (independent of the partition)."""
+    geo = mesh.geometry.dofmap.array.reshape(len(cells), -1)  # 0.9+: mesh.geometry.dofmap (2D)
+    original = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    out = np.empty(int(cells.max()) + 1 if cells.size else 0, dtype=np.int64)
+    out[cells.ravel()] = original[geo.ravel()]
+    return out

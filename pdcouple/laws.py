@@ -62,8 +62,11 @@ class Elastic:
     name = "elastic"
     smooth = True
 
-    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
         return s, np.ones_like(s)
+
+    def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        return np.zeros(len(s), bool)
 
     def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
         return np.zeros(len(s), bool)
@@ -90,9 +93,13 @@ class PMB:
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
 
-    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
         intact = (~state.broken).astype(float)
         return s * intact, intact
+
+    def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        """Bonds that the current state would break."""
+        return self.excess(s, state) > 0
 
     def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
         """Break the over-stretched bonds of a converged state; returns the new breaks.
@@ -153,9 +160,10 @@ class Bilinear:
             d = (smax - s0) / smax * sc / (sc - s0)
         return np.where(smax <= s0, 0.0, np.where(smax >= sc, 1.0, d))
 
-    def evaluate(self, s: np.ndarray, state: BondState) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Force factor and tangent; `frozen` keeps the damage of the history (secant, linear)."""
         s0, sc = self.s0, self.sc
-        elastic = state.no_fail
+        elastic = state.no_fail | frozen
         trial = np.where(elastic, state.smax, np.maximum(state.smax, s))
         d = self.damage(trial)
         phi = (1.0 - d) * s
@@ -164,6 +172,11 @@ class Bilinear:
         dphi = np.where(softening, -s0 / (sc - s0), dphi)
         dead = state.broken | (~elastic & (trial >= sc))
         return np.where(dead, 0.0, phi), np.where(dead, 0.0, dphi)
+
+    def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        """Bonds stretched past their history on the damaging side (beyond round-off)."""
+        tol = 1e-9 * self.s0
+        return ~state.broken & ~state.no_fail & (s > self.s0 + tol) & (s > state.smax + tol)
 
     def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
         return np.zeros(len(s))

@@ -88,6 +88,10 @@ class DamageProblem:
         self._scale = 0.0
         self._converged_residual = 0.0
         self._lowrank = None
+        self._secant = False
+        self._frozen = False
+        self.secant_solves = 0
+        self.relaxations = 0
         self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
 
     # --- SNES -----------------------------------------------------------------------
@@ -120,7 +124,7 @@ class DamageProblem:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)
-        phi, dphi = self.law.evaluate(s, self.state)
+        phi, dphi = self.law.evaluate(s, self.state, self._frozen)
         self._cache = (arr.copy(), U, s, phi, dphi)
         return U, s, phi, dphi
 
@@ -132,10 +136,14 @@ class DamageProblem:
         F.getArray()[c.dofs] = x.getArray(readonly=True)[c.dofs] - self.load * c.values
 
     def _jacobian(self, snes, x, J, P) -> None:
-        _, _, _, dphi = self._evaluate(x)
+        _, s, phi, dphi = self._evaluate(x)
+        if self._secant:
+            # Secant stiffness phi/s: positive on the softening branch (Picard iteration).
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dphi = np.where(np.abs(s) > 0, phi / s, dphi)
         self.op.jacobian(dphi)
 
-    def solve(self, load: float) -> SolveResult:
+    def solve(self, load: float, fallback: bool = True) -> SolveResult:
         """Equilibrium at load factor `load`, starting from the scaled current state.
 
         Every load scales the Dirichlet values and forces alike, so while the
@@ -161,14 +169,68 @@ class DamageProblem:
             return SolveResult(True, 0, r0, 0)
         rtol, _, stol, maxit = self.snes.getTolerances()
         self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
+        start = x.copy()
         self.snes.solve(None, x)
-        dfx.scatter_forward(self.u)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
+        if reason <= 0 and fallback and not self.law.smooth and not self._frozen:
+            # Where bonds soften together the exact tangent can be indefinite and
+            # Newton stalls; the secant (Picard) iteration from the same start is
+            # slower but keeps the matrix positive along the softening branch.
+            start.copy(x)
+            self._secant, self._cache = True, None
+            self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=10 * maxit)
+            try:
+                self.snes.solve(None, x)
+            finally:
+                self._secant, self._cache = False, None
+                self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
+            self.secant_solves += 1
+            reason = self.snes.getConvergedReason()
+            its += self.snes.getIterationNumber()
+        start.destroy()
+        dfx.scatter_forward(self.u)
         self._residual(None, x, self._r)
         r = self._r.norm()
         self._converged_residual = r
         return SolveResult(reason > 0, its, r, reason)
+
+    def relax(self, load: float, max_rounds: int = 1000) -> SolveResult:
+        """Equilibrium at a fixed load by monotone damage relaxation.
+
+        For when the load step cannot be cut further (a local snap-back: the
+        damaged state jumps). Repeat: solve with the damage of the history
+        frozen (a linear, secant system), then record the stretches reached in
+        the history; stop when no bond is stretched past its history. Damage
+        only grows along the way, like the break-and-solve rounds of PMB, and
+        the end state is in equilibrium with a consistent history.
+        """
+        its, attempt = 0, 4
+        self.relaxations += 1
+        for k in range(max_rounds):
+            self._frozen = True
+            try:
+                res = self.solve(load)
+            finally:
+                self._frozen, self._cache = False, None
+            its += res.iterations
+            if not res.converged:
+                return SolveResult(False, its, res.residual, res.reason)
+            if self.count(self.law.loading(self.stretch(), self.state)) == 0:
+                self._cache = None
+                self._residual(None, dfx.function_vector(self.u), self._r)
+                return SolveResult(True, its, self._r.norm(), res.reason)
+            self.commit()
+            if k + 1 == attempt:
+                # Once the jump is under way, Newton from here often converges at once.
+                attempt *= 2
+                snap = self.snapshot()
+                res = self.solve(load, fallback=False)
+                its += res.iterations
+                if res.converged:
+                    return res
+                self.restore(snap)
+        return SolveResult(False, its, res.residual, 0)
 
     # --- history --------------------------------------------------------------------
     def stretch(self) -> np.ndarray:
@@ -207,6 +269,14 @@ class DamageProblem:
         s = snap[1]
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
         self.load, self._converged_residual = snap[2], snap[3]
+        self._cache = None
+
+    def state_dict(self) -> dict:
+        """Scalars of the solver state (arrays are checkpointed separately)."""
+        return {"load": self.load, "converged_residual": self._converged_residual, "scale": self._scale}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.load, self._converged_residual, self._scale = d["load"], d["converged_residual"], d["scale"]
         self._cache = None
 
     # --- results --------------------------------------------------------------------

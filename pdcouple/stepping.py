@@ -105,13 +105,16 @@ class LoadStepper:
         reaction: Dirichlet condition label whose reaction is recorded.
         component: 0 (x) or 1 (y) of that reaction.
         displacement: load-point displacement at a load factor (default: the factor).
-        on_step: ``f(stepper, record)`` after each accepted step (writers, checkpoints).
+        on_step: ``f(stepper, record)`` after each accepted step (writers).
         progress: ``f(record, fraction_done)`` printing a line (rank 0), or None.
+        checkpoint: a :class:`~pdcouple.checkpoint.Checkpoint` written after
+            every accepted step (before `on_step`).
     """
 
     def __init__(
         self, problem, control: StepControl | None = None, *, reaction: str, component: int = 1,
         displacement: Callable[[float], float] | None = None, on_step=None, progress=None,
+        checkpoint=None,
     ):
         self.problem = problem
         self.control = control or StepControl()
@@ -121,7 +124,7 @@ class LoadStepper:
             )
         self.reaction, self.component = reaction, component
         self.displacement = displacement or (lambda lam: lam)
-        self.on_step, self.progress = on_step, progress
+        self.on_step, self.progress, self.checkpoint = on_step, progress, checkpoint
         self.curve = Curve()
         self.increment = self.control.max_load / self.control.steps
         self.newton_total = 0
@@ -194,6 +197,15 @@ class LoadStepper:
                     break
                 p.restore(snap)
                 cuts += 1
+                if self.increment * 0.5 < self._min_step * (1 - 1e-12) and not p.law.smooth:
+                    # Smallest step and still no convergence: the state jumps here.
+                    res = p.relax(target)
+                    self.newton_total += res.iterations
+                    ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
+                    if ok:
+                        new = 0
+                        break
+                    p.restore(snap)
                 self.increment *= 0.5
                 if self.increment < self._min_step * (1 - 1e-12):
                     raise ConvergenceError(
@@ -208,7 +220,30 @@ class LoadStepper:
             self._after(rec)
         return self.curve
 
+    def state_dict(self) -> dict:
+        return {
+            "increment": self.increment,
+            "newton_total": self.newton_total,
+            "solves_total": self.solves_total,
+            "elapsed": self.elapsed_before + time.perf_counter() - self.t0,
+        }
+
+    def load_state_dict(self, d: dict, curve: list[dict]) -> None:
+        self.increment = d["increment"]
+        self.newton_total, self.solves_total = d["newton_total"], d["solves_total"]
+        self.elapsed_before, self.t0 = d["elapsed"], time.perf_counter()
+        self.curve = Curve([StepRecord(**r) for r in curve])
+
+    def resume(self) -> bool:
+        """Restore from the checkpoint if there is one; True if resumed."""
+        if self.checkpoint is None or not self.checkpoint.exists(self.problem.comm):
+            return False
+        self.checkpoint.load(self)
+        return True
+
     def _after(self, rec: StepRecord) -> None:
+        if self.checkpoint is not None:
+            self.checkpoint.save(self)
         if self.on_step is not None:
             self.on_step(self, rec)
         if self.progress is not None:

@@ -1,0 +1,137 @@
+"""Checkpoints of load-stepping runs: written atomically after every step, resumable.
+
+A checkpoint holds the displacement, the bond history (largest stretch,
+broken, damage), the load-stepping state and the curve so far. Nodes are keyed
+by their index in the mesh file and bonds by (node, family offset), so a run
+may resume on another number of ranks. The file is written to a temporary
+name and renamed, so a run killed at any moment leaves the previous complete
+checkpoint. A fingerprint of the model and parameters is stored and checked:
+a checkpoint of another mesh or parameter set is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import _dolfinx as dfx
+from .errors import PdcoupleError, raise_on_all
+
+FILE = "checkpoint.npz"
+
+
+def _gather(comm, *arrays):
+    parts = comm.gather(arrays, root=0)
+    if comm.rank != 0:
+        return None
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
+
+
+class Checkpoint:
+    """Save and restore a :class:`~pdcouple.stepping.LoadStepper` run in `directory`.
+
+    Args:
+        directory: where ``checkpoint.npz`` lives (created if needed).
+        fingerprint: JSON-serialisable description of the run; a checkpoint
+            is only resumed when it matches exactly.
+    """
+
+    def __init__(self, directory: str | os.PathLike, fingerprint: dict):
+        self.directory = Path(directory)
+        self.path = self.directory / FILE
+        self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
+
+    def _keys(self, problem):
+        model = problem.model
+        nodes = model.nodes
+        node_key = dfx.input_node_index(model.domain.mesh, nodes.cells)
+        fam = model.family
+        bond_key = np.zeros(0, dtype=np.int64)
+        if fam is not None:
+            T = np.int64(len(fam.template.beta))
+            bond_key = node_key[fam.i] * T + fam.kind
+        return node_key, bond_key
+
+    def save(self, stepper) -> None:
+        """Write the state after the last accepted step (collective)."""
+        p, comm = stepper.problem, stepper.problem.comm
+        node_key, bond_key = self._keys(p)
+        n_own = p.model.nodes.n_owned
+        U = dfx.function_array(p.u).reshape(-1, 2)[:n_own]
+        st = p.state
+        nodes = _gather(comm, node_key[:n_own], U)
+        bonds = _gather(comm, bond_key, st.smax, st.broken, st.damage)
+        message = None
+        if comm.rank == 0:
+            try:
+                self._write(stepper, nodes, bonds)
+            except OSError as err:
+                message = f"cannot write checkpoint {self.path}: {err}"
+        raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
+
+    def _write(self, stepper, nodes, bonds) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        o, b = np.argsort(nodes[0]), np.argsort(bonds[0])
+        meta = {
+            "fingerprint": self.fingerprint,
+            "stepper": stepper.state_dict(),
+            "problem": stepper.problem.state_dict(),
+            "curve": stepper.curve.as_dicts(),
+        }
+        tmp = self.directory / f".{FILE}.tmp"
+        with open(tmp, "wb") as f:
+            np.savez(
+                f, node_key=nodes[0][o], u=nodes[1][o], bond_key=bonds[0][b], smax=bonds[1][b],
+                broken=bonds[2][b], damage=bonds[3][b], meta=np.array(json.dumps(meta, default=float)),
+            )
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+    def exists(self, comm) -> bool:
+        return bool(comm.bcast(self.path.is_file(), root=0))
+
+    def load(self, stepper) -> int:
+        """Restore the run; returns the step it resumes after (collective)."""
+        p, comm = stepper.problem, stepper.problem.comm
+        data, message = None, None
+        if comm.rank == 0:
+            try:
+                with np.load(self.path) as z:
+                    data = {k: z[k] for k in z.files}
+                meta = json.loads(str(data["meta"]))
+                message = self._compare(meta["fingerprint"])
+            except (OSError, KeyError, ValueError) as err:
+                message = f"cannot read checkpoint {self.path}: {err}"
+        message = comm.bcast(message, root=0)
+        raise_on_all(comm, message, PdcoupleError)
+        data = comm.bcast(data, root=0)
+        meta = json.loads(str(data["meta"]))
+        node_key, bond_key = self._keys(p)
+        n_own = p.model.nodes.n_owned
+        U = dfx.function_array(p.u).reshape(-1, 2)
+        pos = np.searchsorted(data["node_key"], node_key[:n_own])
+        U[:n_own] = data["u"][pos]
+        dfx.scatter_forward(p.u)
+        pos = np.searchsorted(data["bond_key"], bond_key)
+        p.state.smax[:] = data["smax"][pos]
+        p.state.broken[:] = data["broken"][pos]
+        p.state.damage[:] = data["damage"][pos]
+        p.load_state_dict(meta["problem"])
+        stepper.load_state_dict(meta["stepper"], meta["curve"])
+        return stepper.curve.records[-1].step
+
+    def _compare(self, stored: dict) -> str | None:
+        if stored == self.fingerprint:
+            return None
+        keys = sorted(set(stored) | set(self.fingerprint))
+        diff = [k for k in keys if stored.get(k) != self.fingerprint.get(k)]
+        k = diff[0]
+        return (
+            f"checkpoint {self.path} belongs to another model or parameter set: {k!r} is "
+            f"{stored.get(k)!r} there but {self.fingerprint.get(k)!r} here; use another directory "
+            "or start without --restart"
+        )
