@@ -86,6 +86,37 @@ def from_gmsh_model(gmsh, comm, rank: int = 0, source: str = "gmsh model") -> Do
     return Domain(mesh, ct, ft, cell_groups, facet_groups, source)
 
 
+_LINEAR_CELLS = {2: "triangle", 3: "quadrilateral"}  # gmsh element types pdcouple can use
+
+
+def check_model(gmsh) -> None:
+    """Refuse a gmsh model that dolfinx would distribute wrongly or not at all.
+
+    dolfinx keeps only the elements of physical groups, of a single cell type:
+    anything else would be dropped silently (or crash), so it is an error here.
+    """
+    groups = gmsh.model.getPhysicalGroups(2)
+    if not groups:
+        raise MeshError("it defines no physical surface group (PD zone / materials)")
+    tagged = {int(e) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
+    types = set()
+    for _, s in gmsh.model.getEntities(2):
+        here = [int(t) for t in gmsh.model.mesh.getElementTypes(2, s)]
+        if here and s not in tagged:
+            raise MeshError(
+                f"gmsh surface {s} holds elements but belongs to no physical surface group "
+                "(dolfinx would drop them)"
+            )
+        types.update(here)
+    if not types:
+        raise MeshError("it holds no 2D elements")
+    if len(types) > 1:
+        raise MeshError("it mixes triangles and quadrilaterals (or other 2D elements); use one cell type")
+    if not types <= _LINEAR_CELLS.keys():
+        name = gmsh.model.mesh.getElementProperties(types.pop())[0]
+        raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
+
+
 def _on_root(comm, rank: int, work: Callable[[], None], what: str) -> None:
     """Run gmsh work on `rank` and raise its failure on every rank."""
     message = None
@@ -125,13 +156,7 @@ def read_mesh(path: str | os.PathLike, comm, rank: int = 0) -> Domain:
         gmsh.merge(str(path))
         if path.suffix == ".geo":
             gmsh.model.mesh.generate(2)
-        if not gmsh.model.getPhysicalGroups(2):
-            raise MeshError("it defines no physical surface group (PD zone / materials)")
-        types = {t for t in gmsh.model.mesh.getElementTypes(2)}
-        if not types:
-            raise MeshError("it holds no 2D elements")
-        if len(types) > 1:
-            raise MeshError("it mixes triangles and quadrilaterals; use one cell type")
+        check_model(gmsh)
 
     try:
         _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh")
@@ -152,6 +177,7 @@ def mesh_from_script(script: str | os.PathLike, comm, rank: int = 0, **params) -
 
     def build():
         runpy.run_path(str(script))["build"](gmsh, **params)
+        check_model(gmsh)
 
     try:
         _on_root(comm, rank, build, f"gmsh script {script.name} failed")
