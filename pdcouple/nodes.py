@@ -137,8 +137,7 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
     d = np.abs(nodes.x[edges[:, 1]] - nodes.x[edges[:, 0]])
     lengths = np.linalg.norm(d, axis=1)
     axis = np.min(d, axis=1) <= 1e-8 * lengths
-    local_min = lengths[axis].min() if np.any(axis) else np.inf
-    dx = comm.allreduce(local_min, op=_min_op())
+    dx = _common_length(lengths[axis], comm)
     if not np.isfinite(dx):
         raise MeshError("the PD zone holds no cells: check the PD physical group")
     message = None
@@ -146,11 +145,14 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
     diagonal_ok = axis | ((cell_type == "triangle") & (np.abs(d[:, 0] - d[:, 1]) <= 1e-6 * dx))
     bad = np.flatnonzero(~(ok_len & diagonal_ok))
     if len(bad):
-        e = edges[bad[0]]
+        k = bad[0]
+        what = f"has length {lengths[k]:.6g}"
+        if not axis[k]:
+            what = f"is not along a grid line ({what}; a cell diagonal is at 45 degrees)"
         message = (
-            f"the PD zone is not a regular grid: edge from {_fmt(nodes.x[e[0]])} to "
-            f"{_fmt(nodes.x[e[1]])} has length {lengths[bad[0]]:.6g}, the grid spacing "
-            f"found elsewhere in the zone is dx = {dx:.6g} (grid spacing differs inside the zone)"
+            f"the PD zone is not a regular grid: edge from {_fmt(nodes.x[edges[k, 0]])} to "
+            f"{_fmt(nodes.x[edges[k, 1]])} {what}, the grid spacing of most of the zone is "
+            f"dx = {dx:.6g} (a node off the grid, or grid spacing differs inside the zone)"
         )
     raise_on_all(comm, message, MeshError)
     pd = nodes.is_pd
@@ -166,6 +168,25 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
         )
     raise_on_all(comm, message, MeshError)
     return grid
+
+
+def _common_length(lengths: np.ndarray, comm) -> float:
+    """The most frequent of `lengths` on all ranks (to 1e-6 relative; inf if none).
+
+    The grid spacing is the length of most axis-aligned PD edges: a minimum
+    would take the spacing from a single misplaced node and blame the others.
+    """
+    from mpi4py import MPI
+
+    top = comm.allreduce(float(lengths.max()) if len(lengths) else 0.0, op=MPI.MAX)
+    if top == 0.0:
+        return np.inf
+    bins = np.rint(lengths / top * 1e6).astype(np.int64)
+    parts = comm.allgather(np.unique(bins, return_counts=True))
+    keys, where = np.unique(np.concatenate([p[0] for p in parts]), return_inverse=True)
+    best = keys[np.argmax(np.bincount(where, np.concatenate([p[1] for p in parts])))]
+    local = lengths[bins == best].min() if np.any(bins == best) else np.inf
+    return comm.allreduce(float(local), op=MPI.MIN)
 
 
 def _min_op():
