@@ -9,6 +9,7 @@ rank found a problem, all of them raise the same error.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable
 
 
@@ -53,9 +54,15 @@ def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleErro
         raise kind(bad[0] + extra)
 
 
+def _is_finite_number(value) -> bool:
+    """A finite real number: Python or numpy scalar (np.float32, np.int64, ...), not a bool."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    return real and math.isfinite(float(value))
+
+
 def check_positive(name: str, value: float, *, strict: bool = True) -> None:
     """Raise if `value` is not a finite number > 0 (or >= 0)."""
-    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    ok = _is_finite_number(value)
     ok = ok and (value > 0 if strict else value >= 0)
     if not ok:
         bound = "> 0" if strict else ">= 0"
@@ -64,13 +71,14 @@ def check_positive(name: str, value: float, *, strict: bool = True) -> None:
 
 def check_range(name: str, value: float, low: float, high: float) -> None:
     """Raise if `value` is not finite and strictly inside (low, high)."""
-    ok = isinstance(value, (int, float)) and math.isfinite(value) and low < value < high
+    ok = _is_finite_number(value) and low < value < high
     if not ok:
         raise MaterialError(f"parameter {name} = {value!r} must lie in ({low}, {high})")
 
 
 def choose(name: str, value: str, allowed: Iterable[str]) -> str:
+    """Return `value` if it is one of `allowed` (a model option), else raise MaterialError."""
     allowed = tuple(allowed)
     if value not in allowed:
-        raise PdcoupleError(f"{name} = {value!r} is not one of {', '.join(map(repr, allowed))}")
+        raise MaterialError(f"{name} = {value!r} is not one of {', '.join(map(repr, allowed))}")
     return value
