@@ -129,6 +129,7 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
             if spec is None:
                 continue
             v = spec if isinstance(spec, np.ndarray) else _values(spec, x)
+            message = message or _non_finite(v, sel, f"Dirichlet condition {bc.label()!r} u{'xy'[c]}", nodes)
             dofs.append(2 * sel + c)
             vals.append(v)
             owner.append(np.full(len(sel), k))
@@ -140,6 +141,15 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
     cons = Constraints(d.astype(np.int64), v[first], o[first], labels)
     _check_rigid(model, cons)
     return cons
+
+
+def _non_finite(values: np.ndarray, sel: np.ndarray, what: str, nodes) -> str | None:
+    bad = np.flatnonzero(~np.isfinite(values))
+    if len(bad) == 0:
+        return None
+    n = sel[bad[0]]
+    at = ", ".join(f"{v:.6g}" for v in nodes.x[n])
+    return f"{what} = {values[bad[0]]} at node {nodes.global_index[n]} ({at}) is not a finite number"
 
 
 def _check_rigid(model, cons: Constraints) -> None:
@@ -171,6 +181,9 @@ def external_force(model, loads: list) -> PETSc.Vec:
     mesh = model.domain.mesh
     terms = []
     for load in loads:
+        value = getattr(load, "value", None)
+        if value is not None and not (np.shape(value) == (2,) and np.all(np.isfinite(value))):
+            raise BoundaryConditionError(f"{type(load).__name__} value {value!r} must be two finite numbers")
         if isinstance(load, Traction):
             ds = dfx.measure("ds", mesh, model.domain.facet_tags)(model.domain.facet_tag(load.where))
             terms.append(h * ufl.inner(dfx.Constant(mesh, np.asarray(load.value, float)), v) * ds)
