@@ -1,0 +1,58 @@
+"""Bad-input cases run as a script under mpirun (by test_bad_input.py).
+
+``mpirun -n 2 python tests/bad_input_cases.py CASE`` must exit non-zero with
+the error on stderr, on every rank, instead of hanging in a collective call.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from mpi4py import MPI
+
+import pdcouple as pdc
+
+HERE = Path(__file__).parent
+COMM = MPI.COMM_WORLD
+
+
+def _rectangle() -> pdc.Domain:
+    return pdc.mesh_from_script(
+        HERE.parent / "meshes" / "rectangle.py",
+        COMM,
+        length=0.02,
+        height=0.012,
+        dx=1e-3,
+        pd_box=(0.007, 0.004, 0.013, 0.008),
+    )
+
+
+def missing_pd_group():
+    pdc.CoupledModel(_rectangle(), pdc.Material(2e11, 1 / 3), pd_zone="crack")
+
+
+def incomplete_family():
+    domain = pdc.mesh_from_script(HERE / "bad_meshes.py", COMM, kind="coarse_band")
+    pdc.CoupledModel(domain, pdc.Material(2e11, 1 / 3), check_poisson=False)
+
+
+def young_modulus():
+    domain = _rectangle()
+    pdc.CoupledModel(domain, pdc.Material(E=0.0, nu=1 / 3))
+
+
+def no_groups():
+    pdc.mesh_from_script(HERE / "bad_meshes.py", COMM, kind="no_groups")
+
+
+def rigid_free():
+    model = pdc.CoupledModel(_rectangle(), pdc.Material(2e11, 1 / 3))
+    pdc.LinearProblem(model, [pdc.Dirichlet("left", ux=0.0)]).solve()
+
+
+CASES = {f.__name__: f for f in (missing_pd_group, incomplete_family, young_modulus, no_groups, rigid_free)}
+
+if __name__ == "__main__":
+    CASES[sys.argv[1]]()
+    print(f"rank {COMM.rank}: {sys.argv[1]} raised no error", flush=True)

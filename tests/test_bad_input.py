@@ -1,0 +1,396 @@
+"""Bad input gets a specific error naming the problem, on every rank (issue 7).
+
+Every check runs serially and under mpirun: :func:`expect_error` reduces the
+outcome over the ranks, so each assertion is the same on all of them and a
+rank that did not raise fails the test everywhere instead of hanging.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple import errors
+
+COMM = MPI.COMM_WORLD
+HERE = Path(__file__).parent
+RECTANGLE = HERE.parent / "meshes" / "rectangle.py"
+BAD_MESHES = HERE / "bad_meshes.py"
+STEEL = pdc.Material(E=2e11, nu=1 / 3)
+DX = 1e-3
+
+
+def expect_error(kind: type[Exception], fn, *needles: str) -> str:
+    """Run `fn` on every rank; assert it raised `kind` everywhere with all `needles` in the message.
+
+    Returns the message (identical on every rank).
+    """
+    try:
+        fn()
+        outcome = (None, False, "no error")
+    except Exception as err:  # noqa: BLE001 - compared on every rank below
+        outcome = (type(err).__name__, isinstance(err, kind), str(err))
+    seen = COMM.allgather(outcome)
+    assert all(ok for _, ok, _ in seen), f"expected {kind.__name__} on every rank, got {seen}"
+    messages = {m for *_, m in seen}
+    assert len(messages) == 1, f"ranks disagree on the message: {messages}"
+    message = messages.pop()
+    missing = [n for n in needles if n not in message]
+    assert not missing, f"message lacks {missing}: {message}"
+    return message
+
+
+def numbers_in(text: str) -> list[float]:
+    return [float(v) for v in re.findall(r"-?\d+(?:\.\d*)?(?:e-?\d+)?", text)]
+
+
+def rectangle(**params) -> pdc.Domain:
+    p = dict(length=0.02, height=0.012, dx=DX, pd_box=(0.007, 0.004, 0.013, 0.008), cell="quad")
+    p.update(params)
+    return pdc.mesh_from_script(RECTANGLE, COMM, **p)
+
+
+@pytest.fixture(scope="module")
+def domain():
+    return rectangle()
+
+
+@pytest.fixture(scope="module")
+def model(domain):
+    return pdc.CoupledModel(domain, STEEL)
+
+
+@pytest.fixture(scope="module")
+def shared_dir(tmp_path_factory):
+    """One directory seen by every rank (rank 0's temporary directory)."""
+    path = str(tmp_path_factory.mktemp("bad_input")) if COMM.rank == 0 else None
+    return Path(COMM.bcast(path, root=0))
+
+
+def write_on_root(path: Path, data: bytes) -> Path:
+    if COMM.rank == 0:
+        path.write_bytes(data)
+    COMM.barrier()
+    return path
+
+
+FIXED = [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
+
+
+# --- mesh files and physical groups --------------------------------------------------------
+def test_mesh_file_missing(shared_dir):
+    missing = shared_dir / "nowhere.msh"
+    expect_error(errors.MeshError, lambda: pdc.read_mesh(missing, COMM), str(missing), "does not exist")
+
+
+def test_mesh_script_missing(shared_dir):
+    script = shared_dir / "no_such_script.py"
+    expect_error(errors.MeshError, lambda: pdc.mesh_from_script(script, COMM), str(script), "not found")
+
+
+@pytest.mark.parametrize(
+    "name, data",
+    [
+        ("words.msh", b"hello world\n"),
+        ("empty.msh", b""),
+        ("noise.msh", bytes(np.random.default_rng(7).integers(0, 256, 3000, dtype=np.uint8))),
+        ("truncated.msh", b"$MeshFormat\n4.1 0 8\n$EndMeshFormat\n$Nodes\n1 2 3\n"),
+        ("points.geo", b"Point(1) = {0, 0, 0};\nPoint(2) = {1, 0, 0};\n"),
+    ],
+)
+def test_file_that_is_not_a_mesh(shared_dir, name, data):
+    path = write_on_root(shared_dir / name, data)
+    expect_error(errors.MeshError, lambda: pdc.read_mesh(path, COMM), f"cannot read {str(path)!r} as a mesh")
+
+
+@pytest.mark.parametrize(
+    "kind, needle",
+    [
+        ("mixed", "mixes triangles and quadrilaterals"),
+        ("no_groups", "no physical surface group"),
+        ("untagged", "belongs to no physical surface group"),
+        ("quadratic", "Triangle 6"),
+    ],
+)
+def test_mesh_dolfinx_cannot_take(kind, needle):
+    expect_error(
+        errors.MeshError, lambda: pdc.mesh_from_script(BAD_MESHES, COMM, kind=kind), "bad_meshes.py", needle
+    )
+
+
+def test_pd_group_not_found(domain):
+    msg = expect_error(
+        errors.MeshError, lambda: pdc.CoupledModel(domain, STEEL, pd_zone="crack"), "'crack'", "not found"
+    )
+    for name, tag in domain.cell_groups.items():  # lists the groups that exist
+        assert f"'{name}' ({tag})" in msg
+
+
+def test_material_group_not_found(domain):
+    materials = {"PD": STEEL, "bulk": STEEL}
+    msg = expect_error(errors.MeshError, lambda: pdc.CoupledModel(domain, materials), "'bulk'", "not found")
+    assert all(f"'{name}'" in msg for name in domain.cell_groups)
+
+
+def test_material_missing_for_a_group(domain):
+    expect_error(
+        errors.MaterialError, lambda: pdc.CoupledModel(domain, {"PD": STEEL}), "no material", "'band'"
+    )
+
+
+@pytest.mark.parametrize("where", ["Dirichlet", "Traction"])
+def test_boundary_group_not_found(model, where):
+    if where == "Dirichlet":
+        make = lambda: pdc.LinearProblem(model, FIXED + [pdc.Dirichlet("rigth", ux=1e-5)])  # noqa: E731
+    else:
+        make = lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.Traction("rigth", (1e6, 0.0))])  # noqa: E731
+    msg = expect_error(errors.MeshError, make, "physical curve group 'rigth' not found")
+    for name, tag in model.domain.facet_groups.items():
+        assert f"'{name}' ({tag})" in msg
+
+
+# --- Dirichlet conditions -------------------------------------------------------------------
+def test_empty_dirichlet_set(model):
+    nowhere = pdc.Dirichlet(lambda x: x[0] > 1.0, ux=0.0, name="beyond the plate")
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, FIXED + [nowhere]),
+        "'beyond the plate' selects no node",
+    )
+
+
+def test_no_dirichlet_condition(model):
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, []),
+        "no Dirichlet condition",
+        "singular",
+    )
+
+
+@pytest.mark.parametrize(
+    "bcs, mode",
+    [
+        ([pdc.Dirichlet("left", ux=0.0)], "y translation"),
+        ([pdc.Dirichlet("bottom", uy=0.0), pdc.Dirichlet("top", uy=1e-5)], "x translation"),
+        ([pdc.Dirichlet(lambda x: np.isclose(x[0], 0) & np.isclose(x[1], 0), ux=0.0, uy=0.0)], "rotation"),
+    ],
+    ids=["ux-only", "uy-only", "one-point"],
+)
+def test_rigid_body_mode_left_free(model, bcs, mode):
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, bcs),
+        "rigid-body motion free",
+        mode,
+        "singular",
+    )
+
+
+def test_enough_dirichlet_is_accepted(model):
+    """The rigid-body check does not refuse a well-posed problem (its counterpart)."""
+    bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
+    problem = pdc.LinearProblem(model, bcs + [pdc.Dirichlet("right", ux=1e-5)])
+    u = problem.solve()
+    assert COMM.allreduce(bool(np.all(np.isfinite(u.x.array))), op=MPI.LAND)
+    problem.destroy()
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_dirichlet_value(model, value):
+    msg = expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, FIXED + [pdc.Dirichlet("right", ux=value)]),
+        "Dirichlet condition 'right' ux",
+        "at node",
+        "not a finite number",
+    )
+    assert np.isclose(numbers_in(msg.split("at node")[1])[1], 0.02)  # the node is on the right edge
+
+
+def test_non_finite_traction(model):
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.Traction("right", (np.nan, 0.0))]),
+        "Traction value",
+        "finite",
+    )
+
+
+# --- the PD grid and families ---------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kind, needle",
+    [
+        ("perturbed", "(0.0062, 0.004)"),  # every edge it names ends at the node moved by 0.2 dx
+        ("unstructured", "is not along a grid line"),
+        ("two_dx", "has length 0.002"),  # right block has 2 dx along x
+    ],
+)
+def test_pd_zone_not_a_regular_grid(kind, needle):
+    domain = pdc.mesh_from_script(BAD_MESHES, COMM, kind=kind)
+    expect_error(
+        errors.MeshError,
+        lambda: pdc.CoupledModel(domain, STEEL),
+        "the PD zone is not a regular grid",
+        needle,
+        f"dx = {DX:g}",
+    )
+
+
+def test_band_narrower_than_horizon():
+    """A structured band of 2 dx with coarser elements beyond it, horizon 3 dx."""
+    domain = rectangle(
+        length=0.03, height=0.02, pd_box=(0.012, 0.008, 0.018, 0.012), band=2 * DX, coarse=3 * DX, cell="tri"
+    )
+    msg = expect_error(
+        errors.FamilyError,
+        lambda: pdc.CoupledModel(domain, STEEL),
+        "lies within the horizon of PD node",
+        "is not on the PD grid",
+        "at least one horizon (3 dx)",
+    )
+    node = numbers_in(msg.split(" at ", 1)[1])[:2]
+    pd = numbers_in(msg.split("PD node at", 1)[1])[:2]
+    assert 0 < np.hypot(node[0] - pd[0], node[1] - pd[1]) <= 3 * DX * np.sqrt(2) + 1e-9
+
+
+def test_family_incomplete_inside_body():
+    """Band nodes on the grid, but every other grid column missing (spacing 2 dx there)."""
+    domain = pdc.mesh_from_script(BAD_MESHES, COMM, kind="coarse_band")
+    msg = expect_error(
+        errors.FamilyError,
+        lambda: pdc.CoupledModel(domain, STEEL, check_poisson=False),
+        "incomplete family: PD node",
+        "has no mesh node at grid position",
+        "inside the body",
+    )
+    node = int(re.search(r"PD node (\d+) at", msg).group(1))
+    at = np.array(numbers_in(msg.split("PD node", 1)[1].split("has no")[0])[1:3])
+    missing = np.array(numbers_in(msg.split("grid position", 1)[1])[:2])
+    # The named node is a node of the PD strip [4, 8] mm at that position; the named
+    # position lies in the body, within the horizon, and no mesh node sits there.
+    fem = pdc.CoupledModel(domain, STEEL, pd_zone=None)
+    n = fem.nodes
+    own = slice(0, n.n_owned)
+    x_all = np.concatenate(COMM.allgather(n.x[own]))
+    g_all = np.concatenate(COMM.allgather(n.global_index[own]))
+    assert np.allclose(x_all[g_all == node], at, atol=1e-12)
+    assert 0.004 - 1e-12 <= at[0] <= 0.008 + 1e-12
+    assert 0.0 <= missing[0] <= 0.012 and 0.0 <= missing[1] <= 0.008
+    assert np.hypot(*(missing - at)) <= 3 * DX * np.sqrt(2) + 1e-12
+    assert np.min(np.hypot(*(x_all - missing).T)) > 0.5 * DX
+
+
+# --- parameters -----------------------------------------------------------------------------
+@pytest.mark.parametrize("E", [0.0, -2e11, np.nan, np.inf, -np.inf, True, "2e11"])
+def test_young_modulus_out_of_range(E):
+    expect_error(errors.MaterialError, lambda: pdc.Material(E=E, nu=0.3), f"parameter E = {E!r}", "> 0")
+
+
+@pytest.mark.parametrize("nu", [0.5, 0.6, -1.0, -1.5, np.nan, np.inf])
+def test_poisson_ratio_out_of_range(nu):
+    make = lambda: pdc.Material(E=2e11, nu=nu)  # noqa: E731
+    expect_error(errors.MaterialError, make, f"parameter nu = {nu!r}", "(-1.0, 0.5)")
+
+
+def test_numpy_scalars_are_numbers():
+    """The range checks take numpy scalars like Python numbers (the error would be misleading)."""
+    mat = pdc.Material(E=np.float32(2e11), nu=np.float64(0.25))
+    assert np.isclose(mat.E, 2e11, rtol=1e-6) and mat.nu == 0.25
+    pdc.Material(E=np.int64(70_000_000_000), nu=0)
+
+
+@pytest.mark.parametrize(
+    "option, value, needle",
+    [
+        ("thickness", 0.0, "parameter thickness = 0.0"),
+        ("thickness", -1e-3, "parameter thickness = -0.001"),
+        ("thickness", np.nan, "parameter thickness = nan"),
+        ("horizon_factor", 0.5, "parameter horizon_factor = 0.5 must be >= 1"),
+        ("horizon_factor", 0.0, "parameter horizon_factor = 0.0"),
+        ("horizon_factor", np.inf, "parameter horizon_factor = inf"),
+        ("horizon_factor", np.nan, "parameter horizon_factor = nan"),
+        ("plane", "axisymmetric", "plane = 'axisymmetric' is not one of 'stress', 'strain'"),
+        ("plane", None, "plane = None"),
+        ("partial_volume", "cubic", "partial_volume = 'cubic' is not one of 'exact', 'linear', 'none'"),
+    ],
+)
+def test_model_parameter_out_of_range(domain, option, value, needle):
+    expect_error(errors.MaterialError, lambda: pdc.CoupledModel(domain, STEEL, **{option: value}), needle)
+
+
+@pytest.mark.parametrize("G0", [0.0, -10.0, np.nan, np.inf])
+def test_fracture_energy_out_of_range(G0):
+    expect_error(
+        errors.MaterialError,
+        lambda: pdc.critical_stretch(G0, 2e11, 3e-3, "stress"),
+        f"parameter G0 = {G0!r}",
+        "> 0",
+    )
+
+
+def test_fracture_energy_of_model(model):
+    expect_error(errors.MaterialError, lambda: model.critical_stretch(-1.0), "parameter G0 = -1.0")
+    s0 = model.critical_stretch(1000.0)
+    assert np.isclose(s0, np.sqrt(4 * np.pi * 1000.0 / (9 * 2e11 * model.horizon)), rtol=1e-14)
+
+
+def test_critical_stretch_plane_unknown():
+    make = lambda: pdc.critical_stretch(1.0, 2e11, 3e-3, "shell")  # noqa: E731
+    expect_error(errors.MaterialError, make, "plane = 'shell'")
+
+
+# --- no hang under mpirun -------------------------------------------------------------------
+HANG_CASES = {
+    "missing_pd_group": "MeshError: physical surface group 'crack' not found",
+    "incomplete_family": "FamilyError: incomplete family: PD node",
+    "young_modulus": "MaterialError: parameter E = 0.0 must be a finite number > 0",
+    # hung before the model check: rank 0 raised inside dolfinx's model_to_mesh, rank 1 waited
+    "no_groups": "MeshError: gmsh script bad_meshes.py failed: it defines no physical surface group",
+    "rigid_free": "BoundaryConditionError: the Dirichlet conditions leave a rigid-body motion free",
+}
+
+
+@pytest.mark.mpi
+@pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
+@pytest.mark.parametrize("case", sorted(HANG_CASES))
+def test_bad_input_exits_under_mpirun(case):
+    """Two ranks, one bad input: both exit non-zero with the error, well before the timeout."""
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    cmd = ["mpirun", "-n", "2", "--tag-output", sys.executable, str(HERE / "bad_input_cases.py"), case]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
+    )
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks
+        proc.communicate()
+        pytest.fail(f"mpirun -n 2 bad_input_cases.py {case} hung (killed after 60 s)")
+    assert proc.returncode != 0, f"exit status 0; stdout: {out}"
+    assert "raised no error" not in out
+    streams = rank_streams(err)
+    for rank in (0, 1):
+        assert HANG_CASES[case] in streams.get(rank, ""), f"rank {rank} error missing:\n{err[-3000:]}"
+
+
+def rank_streams(text: str) -> dict[int, str]:
+    """Split mpirun --tag-output stderr into one stream per rank.
+
+    Open MPI tags every chunk a rank writes with ``[job,rank]<stderr>:``, and a
+    Python traceback arrives in many small chunks, interleaved between ranks.
+    """
+    parts = re.split(r"\[\d+,(\d+)\]<stderr>:", text)
+    streams: dict[int, str] = {}
+    for rank, chunk in zip(parts[1::2], parts[2::2], strict=True):
+        streams[int(rank)] = streams.get(int(rank), "") + chunk
+    return streams
