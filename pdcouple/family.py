@@ -68,7 +68,8 @@ def partial_volume(offsets: np.ndarray, horizon_factor: float, rule: str = "exac
     m = float(horizon_factor)
     L = np.linalg.norm(np.asarray(offsets, dtype=float).reshape(-1, 2), axis=1)
     if rule == "exact":
-        return np.clip(disc_square_area(offsets, m), 0.0, 1.0)
+        # |offset|: the area is the same for o and -o, so bonds i->j and j->i get the same beta bit for bit
+        return np.clip(disc_square_area(np.abs(np.asarray(offsets, dtype=float)), m), 0.0, 1.0)
     if rule == "linear":
         return np.clip(m + 0.5 - L, 0.0, 1.0)
     return (L <= m + 1e-12).astype(float)
