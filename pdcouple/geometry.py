@@ -92,7 +92,10 @@ class Boundary:
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         inside = self.on_boundary(points)
         rest = np.flatnonzero(~inside)
-        inside[rest] = self._strips.odd_crossings(points[rest])
+        # A +x ray in line with a horizontal boundary edge is ambiguous: the edge's end
+        # points differ in y by round-off (differently on each rank). Cast it from the
+        # point moved up by tol/2, on the same side of the boundary (farther than tol).
+        inside[rest] = self._strips.odd_crossings(points[rest] + np.array([0.0, 0.5 * self.tol]))
         return inside
 
     def visible(self, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
