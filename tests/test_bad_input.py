@@ -21,6 +21,8 @@ from mpi4py import MPI
 import pdcouple as pdc
 from pdcouple import errors
 
+pytestmark = pytest.mark.mpi  # every rank must raise: also run on 3 ranks
+
 COMM = MPI.COMM_WORLD
 HERE = Path(__file__).parent
 RECTANGLE = HERE.parent / "meshes" / "rectangle.py"
@@ -246,10 +248,11 @@ def test_pd_zone_not_a_regular_grid(kind, needle):
     )
 
 
-def test_band_narrower_than_horizon():
+@pytest.mark.parametrize("cell", ["quad", "tri"])
+def test_band_narrower_than_horizon(cell):
     """A structured band of 2 dx with coarser elements beyond it, horizon 3 dx."""
     domain = rectangle(
-        length=0.03, height=0.02, pd_box=(0.012, 0.008, 0.018, 0.012), band=2 * DX, coarse=3 * DX, cell="tri"
+        length=0.03, height=0.02, pd_box=(0.012, 0.008, 0.018, 0.012), band=2 * DX, coarse=3 * DX, cell=cell
     )
     msg = expect_error(
         errors.FamilyError,
@@ -360,7 +363,6 @@ HANG_CASES = {
 }
 
 
-@pytest.mark.mpi
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("case", sorted(HANG_CASES))
 def test_bad_input_exits_under_mpirun(case):
