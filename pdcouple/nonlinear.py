@@ -86,6 +86,7 @@ class DamageProblem:
         self._r = self.f_ext.duplicate()
         self._cache = None
         self._scale = 0.0
+        self._atol = 0.0
         self._converged_residual = 0.0
         self._lowrank = None
         self._secant = False
@@ -143,7 +144,7 @@ class DamageProblem:
                 dphi = np.where(np.abs(s) > 0, phi / s, dphi)
         self.op.jacobian(dphi)
 
-    def solve(self, load: float, fallback: bool = True) -> SolveResult:
+    def solve(self, load: float, fallback: bool = True, max_it: int | None = None) -> SolveResult:
         """Equilibrium at load factor `load`, starting from the scaled current state.
 
         Every load scales the Dirichlet values and forces alike, so while the
@@ -162,13 +163,13 @@ class DamageProblem:
         self._residual(None, x, self._r)
         r0 = self._r.norm()
         self._scale = max(self._scale, r0, abs(self.load) * self.f_ext.norm())
-        atol = 1e-10 * self._scale
+        atol = self._atol = 1e-10 * self._scale
         if old > 0 and r0 <= max(atol, 1.01 * abs(self.load / old) * self._converged_residual):
             self._converged_residual = r0
             dfx.scatter_forward(self.u)
             return SolveResult(True, 0, r0, 0)
         rtol, _, stol, maxit = self.snes.getTolerances()
-        self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
+        self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=max_it or maxit)
         start = x.copy()
         self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
@@ -188,6 +189,7 @@ class DamageProblem:
             self.secant_solves += 1
             reason = self.snes.getConvergedReason()
             its += self.snes.getIterationNumber()
+        self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
         start.destroy()
         dfx.scatter_forward(self.u)
         self._residual(None, x, self._r)
@@ -221,11 +223,17 @@ class DamageProblem:
                 self._residual(None, dfx.function_vector(self.u), self._r)
                 return SolveResult(True, its, self._r.norm(), res.reason)
             self.commit()
+            # With the history recorded, u is an equilibrium of the full law once
+            # the damage stops changing: the fixed point has converged.
+            self._residual(None, dfx.function_vector(self.u), self._r)
+            r = self._r.norm()
+            if r <= self._atol:
+                return SolveResult(True, its, r, res.reason)
             if k + 1 == attempt:
                 # Once the jump is under way, Newton from here often converges at once.
                 attempt *= 2
                 snap = self.snapshot()
-                res = self.solve(load, fallback=False)
+                res = self.solve(load, fallback=False, max_it=8)
                 its += res.iterations
                 if res.converged:
                     return res

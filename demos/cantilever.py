@@ -1,0 +1,183 @@
+"""Pre-cracked cantilever: crack growth with PD only along the crack path.
+
+The test of the thesis' section 4.3 (after Zaccariotto et al. 2018). A plate
+of 6.9e-4 x 4.5e-4 m (70 x 46 nodes at dx = 1e-5 m), thickness 1 m, plane
+stress, E = 72 GPa, nu = 1/3, fracture energy G0 = 5 J/m^2, PMB bonds with
+horizon delta = 3 dx. The right edge is clamped. An initial crack runs on the
+line between two node rows at mid-height, from the left edge to x = 2.3e-4 m.
+The left-edge nodes of the top two rows move up by U, those of the bottom two
+rows down by U, U from 0 to 1.2e-6 m in 60 equal steps (cut automatically when
+the solver needs it). The force is the sum of the vertical reactions at the
+top loaded nodes.
+
+Models:
+
+* ``coupled``: PD zone = the rectangle [0, 6.5e-4] x [1.5e-4, 3.0e-4] m around
+  the crack line (16 node rows, 1056 PD nodes at dx = 1e-5), Q4 elements
+  elsewhere; the continuum has nu = 1/3, the PD value, so no band is needed.
+* ``pd``: every node PD. Bonds within one horizon of the loaded and clamped
+  nodes never break (else they fail next to the imposed displacements).
+
+Other grid spacings keep the node counts of the thesis: at dx = 2e-5 the plate
+is 6.8e-4 x 4.4e-4 m (35 x 23 nodes) with the crack line at y = 2.3e-4 m; at
+dx = 3e-5 it is 6.9e-4 x 4.5e-4 m (24 x 16 nodes). The thesis reports a peak of
+1650 N at 6.5e-7 m for the pure PD grid at all three spacings.
+
+With PMB bonds each load level is held while over-stretched bonds break and
+the model is solved again, until no bond exceeds s0; ``--law bilinear``
+(with ``--k-r``) uses softening bonds instead, solved by Newton.
+
+Run::
+
+    mpirun -n 2 .venv/bin/python demos/cantilever.py --model coupled --out results/cantilever
+
+Writes ``summary.json``, ``curve.csv`` (displacement, reaction, broken bonds),
+``fields.xdmf`` (displacement, damage, node label per step), ``damage.png``,
+``curve.png``, ``model.png`` and ``deformed.png``; ``--restart`` resumes a
+killed run from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.io import write_json
+from pdcouple.laws import PMB, Bilinear
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+ROOT = Path(__file__).resolve().parents[1]
+E, NU, G0, THICKNESS = 72e9, 1.0 / 3.0, 5.0, 1.0
+U_MAX = 1.2e-6
+CRACK_TIP = 2.3e-4
+THESIS_PEAK = (6.5e-7, 1650.0)
+
+
+def geometry(dx: float) -> dict:
+    """Plate size, crack line and PD zone on the grid of spacing dx."""
+    nx, ny = math.floor(6.9e-4 / dx + 1e-6), math.floor(4.5e-4 / dx + 1e-6)
+    length, height = nx * dx, ny * dx
+    crack_y = (math.floor(0.5 * ny) + 0.5) * dx
+    snap = lambda v: round(v / dx) * dx  # noqa: E731
+    pd_box = (0.0, snap(1.5e-4), snap(6.5e-4), snap(3.0e-4))
+    return {"length": length, "height": height, "crack_y": crack_y, "pd_box": pd_box, "dx": dx}
+
+
+def build(args, comm):
+    g = geometry(args.dx)
+    dx, L, H = g["dx"], g["length"], g["height"]
+    coupled = args.model == "coupled"
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py", comm, length=L, height=H, dx=dx,
+        pd_box=g["pd_box"] if coupled else None,
+    )
+    model = pdc.CoupledModel(
+        domain, pdc.Material(E, NU), pd_zone="PD" if coupled else "all", thickness=THICKNESS,
+        horizon_factor=args.m,
+    )
+    tol = 1e-3 * dx
+    top = lambda x: (np.abs(x[0]) < tol) & (x[1] >= H - dx - tol)  # noqa: E731
+    bottom = lambda x: (np.abs(x[0]) < tol) & (x[1] <= dx + tol)  # noqa: E731
+    bcs = [
+        pdc.Dirichlet("right", ux=0.0, uy=0.0, name="clamp"),
+        pdc.Dirichlet(top, uy=U_MAX, name="top"),
+        pdc.Dirichlet(bottom, uy=-U_MAX, name="bottom"),
+    ]
+    s0 = model.critical_stretch(G0)
+    law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
+    no_fail = None if coupled else ([top, bottom, "right"], model.horizon)
+    crack = [(0.0, g["crack_y"]), (CRACK_TIP, g["crack_y"])]
+    options = dict(kv.split("=", 1) for kv in args.petsc_option)
+    problem = DamageProblem(model, law, bcs, cracks=[crack], no_fail=no_fail, petsc_options=options)
+    return g, model, problem, crack
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
+    p.add_argument("--dx", type=float, default=1e-5, help="grid spacing (m)")
+    p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
+    p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
+    p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--sequential", action="store_true", help="PMB: break one bond (pair) per solve")
+    p.add_argument("--out", default="results/cantilever")
+    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-pictures", action="store_true")
+    p.add_argument("--petsc-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="SNES/KSP option under the pdcouple_ prefix, e.g. snes_monitor=")
+    args = p.parse_args(argv)
+    comm = MPI.COMM_WORLD
+    out = Path(args.out)
+
+    g, model, problem, crack = build(args, comm)
+    control = StepControl(steps=args.steps, sequential=args.sequential)
+    run = run_steps(
+        problem, control, out, reaction="top", displacement=lambda lam: lam * U_MAX,
+        fingerprint={"demo": "cantilever", "args": {k: v for k, v in vars(args).items()
+                                                    if k not in ("out", "restart", "quiet", "no_pictures")}},
+        restart=args.restart, quiet=args.quiet,
+    )
+    peak, at = run.curve.peak()
+    info = model.summary()
+    summary = {
+        "demo": "cantilever", "model": args.model, "law": problem.law.parameters(),
+        "peak_force": peak, "displacement_at_peak": at,
+        "n_nodes": info["n_nodes"], "n_pd_nodes": info["n_pd_nodes"], "n_bonds": info["n_bonds"],
+        "bonds_cut_by_initial_crack": problem.n_initially_cut, "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1, "newton_iterations": run.stepper.newton_total,
+        "solves": run.stepper.solves_total,
+        "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
+        "relaxations": problem.relaxations,
+        "wall_time_s": run.wall_time, "ranks": comm.size, "dx": g["dx"], "horizon": model.horizon,
+        "geometry": g, "thesis_peak": {"displacement": THESIS_PEAK[0], "force": THESIS_PEAK[1]},
+        "completed": run.ok, "failure": run.failure, "resumed_from_step": run.resumed_from,
+        "files": run.files,
+    }
+    if not args.no_pictures:
+        summary["files"].update(pictures(out, model, problem, run, crack, args))
+    write_json(out / "summary.json", summary, comm)
+    norm = dfx_norm(problem)
+    if comm.rank == 0:
+        print(f"peak {peak:.6g} N at {at:.6g} m; {problem.broken} bonds broken; "
+              f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}")
+    problem.destroy()
+    return 0 if run.ok else 1
+
+
+def pictures(out, model, problem, run, crack, args) -> dict:
+    cols = run.curve.columns()
+    curves = [
+        {"label": f"{args.model} ({args.law})", "x": cols["displacement"], "y": cols["reaction"]},
+        {"label": "thesis peak, pure PD", "x": [THESIS_PEAK[0]], "y": [THESIS_PEAK[1]], "style": "markers"},
+    ]
+    files = {
+        "curve_png": plot_curves(out / "curve.png", curves, "load-point displacement U (m)",
+                                 "reaction at the top loaded nodes (N)", title="pre-cracked cantilever",
+                                 comm=model.comm),
+        "damage_png": plot_damage(model, problem.node_damage(), out / "damage.png", cracks=[crack],
+                                  title=f"damage at U = {run.curve.records[-1].displacement:.3g} m"),
+        "model_png": plot_model(model, out / "model.png", node=(crack[1][0], crack[1][1] + 0.5 * model.grid.dx)),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+    }
+    return {k: str(v) for k, v in files.items()}
+
+
+def dfx_norm(problem) -> float:
+    from pdcouple import _dolfinx as dfx
+
+    return dfx.function_vector(problem.u).norm()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
