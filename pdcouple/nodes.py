@@ -83,6 +83,20 @@ def ghost_reduce(imap, values: np.ndarray, mode: str = "add") -> np.ndarray:
         v.destroy()
 
 
+def owner_values(imap, values: np.ndarray) -> np.ndarray:
+    """Per-node values with every ghost overwritten by its owner's (bitwise the same on all ranks)."""
+    values = np.asarray(values, dtype=float)
+    v = dfx.ghosted_vector(imap, values.shape[1] if values.ndim == 2 else 1)
+    try:
+        with v.localForm() as loc:
+            loc.array[:] = values.ravel()
+        v.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        with v.localForm() as loc:
+            return loc.array.reshape(values.shape).copy()
+    finally:
+        v.destroy()
+
+
 def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
     """Number the nodes of `V` and label the vertices of `pd_cells` PD.
 
@@ -101,7 +115,10 @@ def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
     starts = np.array(comm.allgather(imap.local_range[0]) + [imap.size_global], dtype=np.int64)
     global_index = imap.local_to_global(np.arange(n_local, dtype=np.int32)).astype(np.int64)
     owner = np.concatenate([np.full(n_owned, comm.rank, dtype=np.int32), imap.owners.astype(np.int32)])
-    return Nodes(dfx.dof_coordinates(V), n_owned, global_index, owner, is_pd, cells, starts, imap)
+    # dolfinx evaluates vertex coordinates cell by cell, so the copies of a shared node can differ
+    # in the last bits between ranks; the outline and the bond visibility tests need one value.
+    x = owner_values(imap, dfx.dof_coordinates(V))
+    return Nodes(x, n_owned, global_index, owner, is_pd, cells, starts, imap)
 
 
 @dataclass(frozen=True)
