@@ -89,8 +89,9 @@ def test_summary_files(tmp_path):
         patch.write_outputs(out, rows, refusals, results)
     COMM.barrier()
     summary = json.loads((out / "summary.json").read_text())
-    keys = {"name", "load", "element", "model", "mesh", "n_nodes", "n_pd_nodes", "n_bonds", "max_rel_error",
-            "reaction_balance"}  # fmt: skip
+    keys = set(
+        "name load element model mesh n_nodes n_pd_nodes n_bonds max_rel_error reaction_balance".split()
+    )
     assert [c["name"] for c in summary["cases"]] == [r["name"] for r in rows]
     assert all(keys <= set(c) for c in summary["cases"])
     assert summary["refusals"] == refusals
