@@ -7,11 +7,13 @@ trivial, but the code path is the same.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mpi4py import MPI
+from scipy.spatial import cKDTree
 
 import pdcouple as pdc
 
@@ -52,3 +54,62 @@ def test_bonds_do_not_depend_on_the_partition(m):
     counts = COMM.allgather((model.n_bonds, serial.n_bonds))
     assert invisible == 0
     assert all(a == b for a, b in counts)
+
+
+# --- solutions --------------------------------------------------------------------------
+SQUARE = dict(length=0.06, height=0.06, dx=1e-3, pd_box=(0.01, 0.01, 0.05, 0.05))
+MESHES = {
+    "Q4": dict(cell="quad"),
+    "TRI-random": dict(cell="tri", diagonal="random"),
+    "gmsh-TRI": dict(cell="tri", band=5e-3, coarse=4e-3),
+}
+CASES = [("coupled", "Q4"), ("coupled", "TRI-random"), ("coupled", "gmsh-TRI"), ("pd", "Q4")]
+
+
+def solve(comm, model_kind: str, mesh: str):
+    """A plate clamped on the left, sheared on the right: a non-uniform field through a large PD zone."""
+    domain = pdc.mesh_from_script(RECTANGLE, comm, **SQUARE, **MESHES[mesh])
+    zone = "PD" if model_kind == "coupled" else pdc.ALL
+    model = pdc.CoupledModel(domain, pdc.Material(2e11, 1 / 3), pd_zone=zone)
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("bottom", uy=0.0)]
+    loads = [pdc.Traction("right", (3e7, 2e7)), pdc.BodyForce((0.0, -1e9))]
+    problem = pdc.LinearProblem(model, bcs, loads)
+    u = problem.solve()
+    n = model.nodes.n_owned
+    x, U = model.nodes.x[:n].copy(), u.x.array.reshape(-1, 2)[:n].copy()
+    reactions = problem.reactions()
+    problem.destroy()
+    return model, x, U, reactions
+
+
+@functools.cache
+def distributed(model_kind: str, mesh: str):
+    return solve(COMM, model_kind, mesh)
+
+
+@pytest.mark.parametrize("model_kind, mesh", CASES, ids=[f"{a}-{b}" for a, b in CASES])
+def test_distributed_equals_serial(model_kind, mesh):
+    model, x, U, reactions = distributed(model_kind, mesh)
+    _, xs, Us, rs = solve(MPI.COMM_SELF, model_kind, mesh)
+    x, U = _gather(x, U)
+    dist, match = cKDTree(x).query(xs)
+    assert len(x) == len(xs) == model.n_nodes
+    assert COMM.allreduce(float(dist.max()), op=MPI.MAX) <= 1e-12
+    assert len(np.unique(match)) == len(xs)
+    diff = np.abs(U[match] - Us).max() / np.abs(Us).max()
+    assert COMM.allreduce(diff, op=MPI.MAX) <= 1e-10
+    scale = max(np.abs(r).max() for r in rs.values())
+    worst = max(np.abs(np.subtract(reactions[k], rs[k])).max() for k in rs) / scale
+    assert COMM.allreduce(worst, op=MPI.MAX) <= 1e-10
+
+
+def test_bonds_cross_ranks_beyond_the_ghost_layer():
+    """The coupled Q4 case above needs extra ghosts: bond ends that no local cell touches."""
+    model, *_ = distributed("coupled", "Q4")
+    extra = COMM.allreduce(model.family.n_ext - model.nodes.n_local, op=MPI.MAX)
+    n_bonds = COMM.allreduce(model.family.n_bonds)
+    assert n_bonds == model.n_bonds > 0
+    if COMM.size > 1:
+        assert extra > 0
+    else:
+        assert extra == 0
