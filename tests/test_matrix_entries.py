@@ -38,6 +38,7 @@ DX, NX, NY = 0.01, 7, 5
 PD_BOX = (2, 1, 4, 3)  # grid indices of the PD zone corners
 E, NU, H = 2.0e11, 1.0 / 3.0, 0.5
 RECTANGLE = Path(__file__).resolve().parents[1] / "meshes" / "rectangle.py"
+pytestmark = pytest.mark.mpi  # cheap, and partition-sensitive: bonds and outlines cross ranks
 CASES = [("quad", "right", 1.5), ("tri", "right", 1.5), ("tri", "left", 1.0), ("quad", "right", 2.0)]
 
 
