@@ -95,8 +95,10 @@ Why pd shows a surface effect
 In a pure PD model the nodes within one horizon of a free surface, or of an
 edge whose nodes are imposed, have truncated families: the sum above no longer
 cancels and those nodes are softer than the bulk (bonds are missing). The
-linear field is then not a solution; the PD answer deviates from it by about
-1e-2 (the PD surface effect), well above the 1e-3 the pass criterion asks.
+linear field is then not a solution; the PD answer deviates from it by 0.7%
+(rigid, boundary imposed) to 3% (plate): the PD surface effect, well above the
+1e-3 the pass criterion asks. Pure PD still balances its reactions to
+round-off: every PD-PD pair is bonded both ways with opposite forces.
 
 Why bending is needed to see the Poisson mismatch
 -------------------------------------------------
@@ -107,12 +109,17 @@ two different materials meeting without a traction condition: PD rows see the
 bond-based material (nu = 1/3 in plane stress), FEM rows the continuum. With
 nu = 0.18 in the band the non-reciprocal coupling injects spurious forces and
 the beam comes out about 2.6 times too stiff; with the PD nu in the elements
-within one horizon of the zone it is within a few percent of FEM. The
-remaining few percent (and a clamp reaction that no longer balances the tip
-force exactly: ``reaction_balance`` of order 0.1 for ``coupled`` in bending)
-come from the discrete PD stiffness, which differs from the continuum one by a
-few percent at delta = 3 dx (it tends to the continuum value as the horizon
-factor grows).
+within one horizon of the zone it is within a few percent of FEM (measured:
+tip force 0.953 of FEM with nu = 1/3, 0.951 with nu = 0.18 and the band;
+pure PD 1.031). The coupled clamp reaction, however, does not balance the tip
+force (``reaction_balance`` 0.14 for ``coupled`` in bending; clamp 1.11 of the
+FEM tip force): a PD-FEM bond pushes on its PD node only and an element on its
+FEM nodes only, so the coupling does not conserve momentum once the field is
+not linear. Both deviations come from the discrete PD stiffness at
+delta = 3 dx, which differs from the continuum one by about 2% (sum of
+beta L e^4 over the family against its integral); they do not shrink with dx
+but do with the horizon factor (tip / clamp: 0.87 / 1.30 at 2 dx, 0.95 / 1.11
+at 3 dx, 0.98 / 1.05 at 4 dx).
 """
 
 from __future__ import annotations
