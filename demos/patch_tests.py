@@ -423,7 +423,7 @@ def _models(mesh: str) -> tuple[str, ...]:
 
 
 VARIANT_MESHES = ("grid-Q4", "grid-TRI-random", "gmsh-Q4")
-QUICK_PLATE = (("grid-Q4", "fem"), ("grid-Q4", "coupled"), ("grid-Q4", "pd"), ("gmsh-TRI", "coupled"))
+QUICK_PLATE = (("grid-Q4", "fem"), ("grid-Q4", "coupled"), ("gmsh-TRI", "coupled"))
 
 
 def patch_cases(quick: bool = False) -> list[Case]:
