@@ -173,3 +173,32 @@ def vector_for_form(L) -> PETSc.Vec:
 # --- files --------------------------------------------------------------------------
 def xdmf_file(comm, path: str, mode: str = "w"):
     return dolfinx.io.XDMFFile(comm, str(path), mode)
+
+
+def xdmf_write_mesh(file, mesh: Mesh) -> None:
+    file.write_mesh(mesh)
+
+
+def xdmf_write_function(file, u: Function, t: float) -> None:
+    """Append `u` at time `t`; P1/Q1 (node) and DG0 (cell) functions."""
+    file.write_function(u, float(t))
+
+
+def named_function(V: FunctionSpace, name: str) -> Function:
+    u = Function(V)
+    u.name = name
+    return u
+
+
+def scalar_node_map(V: FunctionSpace) -> tuple[FunctionSpace, np.ndarray]:
+    """Scalar P1/Q1 space of V's mesh and, per local scalar dof, its node of V."""
+    S, parent = V.sub(0).collapse()  # parent dofs are unrolled: 2 * node + component
+    return S, np.asarray(parent, dtype=np.int64) // V.dofmap.index_map_bs
+
+
+def interpolate(target: Function, source: Function) -> None:
+    target.interpolate(source)
+
+
+def same_space(u: Function, V: FunctionSpace) -> bool:
+    return u.function_space == V
