@@ -358,7 +358,8 @@ class FieldWriter:
         """Append one time step.
 
         Args:
-            t: time or load parameter of the step (ParaView's time axis).
+            t: time or load parameter of the step (ParaView's time axis),
+                increasing from step to step.
             u: displacement, a dolfinx Function (on ``model.V`` or interpolable
                 into it) or an (n, 2) node array; written as ``displacement``.
             fields: name -> node values over the local nodes (``n_local`` entries,
@@ -375,8 +376,8 @@ class FieldWriter:
         for name, values in fields.items():
             self._set_node(name, np.asarray(values, dtype=float))
             names.append(name)
-        # dolfinx names the HDF5 datasets after the time: the step number keeps
-        # them unique (repeated loads); the real time goes into the index on closing.
+        # dolfinx names the HDF5 datasets after the time as printed with 6 digits:
+        # the step number keeps them unique; the exact time goes into the index on closing.
         for name in names:
             dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
         self._steps.append((float(t), names))
@@ -397,6 +398,12 @@ class FieldWriter:
             return f"{self.path} is closed"
         if not (isinstance(t, (int, float, np.number)) and math.isfinite(t)):
             return f"time t = {t!r} must be a finite number"
+        if self._steps and not t > self._steps[-1][0]:
+            return (
+                f"time t = {t!r} of step {len(self._steps)} does not exceed the previous one "
+                f"({self._steps[-1][0]!r}); XDMF readers merge steps of equal time: write once per load "
+                "level or pass the step number as t"
+            )
         nodes = self.model.nodes
         for name, values in fields.items():
             if not isinstance(name, str) or not name or "/" in name or name in _RESERVED:

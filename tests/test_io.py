@@ -1,0 +1,260 @@
+"""pdcouple.io: XDMF time series, JSON/CSV tables, gathers, progress lines."""
+
+import io as stdio
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
+from pdcouple.io import (
+    FieldWriter,
+    Progress,
+    atomic_write,
+    element_kinds,
+    gather_bonds,
+    gather_mesh,
+    gather_nodes,
+    write_csv,
+    write_json,
+)
+from pdcouple.plot import vtk_loading
+
+COMM = MPI.COMM_WORLD
+RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
+
+
+@pytest.fixture(scope="module")
+def model():
+    domain = pdc.mesh_from_script(
+        RECTANGLE,
+        COMM,
+        length=0.06,
+        height=0.04,
+        dx=2e-3,
+        pd_box=(0.02, 0.01, 0.04, 0.03),
+        band=0.008,
+        cell="tri",
+    )
+    return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)
+
+
+def on_root(fn):
+    """Run fn() on rank 0 and broadcast its result (so every rank asserts the same)."""
+    result = None
+    if COMM.rank == 0:
+        try:
+            result = fn()
+        except Exception as err:  # noqa: BLE001 - turned into a failure on every rank
+            result = err
+    result = COMM.bcast(result, root=0)
+    if isinstance(result, Exception):
+        raise result
+    return result
+
+
+def displacement(x, k):
+    return np.column_stack([1e-4 * (k + 1) * x[:, 0] + 2e-5 * x[:, 1], -3e-5 * x[:, 0] + 5e-5 * k * x[:, 1]])
+
+
+def read_xdmf(path):
+    """Every step of the file as VTK (ParaView's reader) sees it: times, then arrays per step."""
+    with vtk_loading():
+        import pyvista as pv
+
+        reader = pv.get_reader(str(path))
+        steps = []
+        for k in range(reader.number_time_points):
+            reader.set_active_time_point(k)
+            grid = reader.read()
+            if not isinstance(grid, pv.UnstructuredGrid):
+                raise AssertionError(f"step {k}: one dataset expected, got {type(grid).__name__}")
+            steps.append(
+                {
+                    "points": np.asarray(grid.points[:, :2]),
+                    "point": {n: np.asarray(grid.point_data[n]) for n in grid.point_data.keys()},
+                    "cell": {n: np.asarray(grid.cell_data[n]) for n in grid.cell_data.keys()},
+                }
+            )
+        return list(reader.time_values), steps
+
+
+@pytest.mark.mpi
+def test_xdmf_time_series_reads_back(model, shared_tmp):
+    nodes = model.nodes
+    u = dfx.Function(model.V)
+    times = [0.0, 0.25, 0.25 + 1e-9, 1.0 / 3.0]  # times that 6 printed digits would not tell apart
+    with FieldWriter(model, shared_tmp / "fields.xdmf") as out:
+        for k, t in enumerate(times):
+            dfx.function_array(u)[:] = displacement(nodes.x, k).ravel()
+            damage = np.where(nodes.is_pd, 0.1 * k + nodes.x[:, 0], 0.0)
+            out.write(t, u=u, fields={"damage": damage, "twice_x": 2.0 * nodes.x[: nodes.n_owned]})
+        assert out.n_steps == len(times)
+    kinds = COMM.allreduce(
+        np.bincount(element_kinds(model)[: dfx.num_owned(model.domain.mesh, 2)], minlength=3)
+    )
+
+    def check():
+        files = sorted(p.name for p in shared_tmp.iterdir())
+        t_read, steps = read_xdmf(shared_tmp / "fields.xdmf")
+        errors = []
+        for k, s in enumerate(steps):
+            x = s["points"]
+            U = s["point"]["displacement"][:, :2]
+            errors.append(np.abs(U - displacement(x, k)).max() / np.abs(displacement(x, k)).max())
+            is_pd = s["point"]["is_pd"] > 0.5
+            expected = np.where(is_pd, 0.1 * k + x[:, 0], 0.0)
+            errors.append(np.abs(s["point"]["damage"] - expected).max())
+            errors.append(np.abs(s["point"]["twice_x"][:, :2] - 2 * x).max() / x.max())
+        last = steps[-1]
+        return {
+            "files": files,
+            "times": t_read,
+            "n_points": len(last["points"]),
+            "error": max(errors),
+            "n_pd": int(np.count_nonzero(last["point"]["is_pd"] > 0.5)),
+            "kinds": np.bincount(last["cell"]["element_kind"].astype(int), minlength=3).tolist(),
+            "fields": sorted(last["point"]),
+        }
+
+    r = on_root(check)
+    assert r["files"] == ["fields.h5", "fields.xdmf"]  # one file pair per run, also under MPI
+    assert r["times"] == pytest.approx(times, rel=1e-15)
+    assert r["n_points"] == model.n_nodes
+    assert r["error"] < 1e-12
+    assert r["n_pd"] == model.n_pd
+    assert r["kinds"] == kinds.tolist()
+    assert r["fields"] == ["damage", "displacement", "is_pd", "twice_x"]
+
+
+@pytest.mark.mpi
+def test_field_writer_rejects_wrong_length_on_every_rank(model, shared_tmp):
+    with FieldWriter(model, shared_tmp / "bad.xdmf") as out:
+        with pytest.raises(pdc.PdcoupleError, match="damage.*local nodes"):
+            out.write(0.0, fields={"damage": np.zeros(model.nodes.n_local + 1)})
+        with pytest.raises(pdc.PdcoupleError, match="reserved|not one of"):
+            out.write(0.0, fields={"is_pd": np.zeros(model.nodes.n_local)})
+        out.write(0.0)  # still usable
+        with pytest.raises(pdc.PdcoupleError, match="does not exceed the previous"):
+            out.write(0.0)
+        assert out.n_steps == 1
+
+
+@pytest.mark.mpi
+def test_json_and_csv_read_back(shared_tmp):
+    data = {
+        "peak_force": np.float64(1650.5),
+        "steps": np.int64(60),
+        "curve": np.linspace(0, 1, 3),
+        "nan": np.nan,
+    }
+    write_json(shared_tmp / "out" / "summary.json", data, COMM)
+    x, y = np.linspace(0.0, 1.2e-6, 7), np.array([0, 1, 2, 3, 2, 1, 0.5]) * 1e3
+    write_csv(
+        shared_tmp / "out" / "curve.csv",
+        {"U (m)": x, "F (N)": y, "short": [1, 2]},
+        COMM,
+        header="units: m, N",
+    )
+
+    def read():
+        d = json.loads((shared_tmp / "out" / "summary.json").read_text())
+        text = (shared_tmp / "out" / "curve.csv").read_text()
+        table = np.genfromtxt(shared_tmp / "out" / "curve.csv", delimiter=",", skip_header=2)
+        names = text.splitlines()[1].split(",")
+        return d, text.splitlines()[0], names, table, sorted(p.name for p in (shared_tmp / "out").iterdir())
+
+    d, first, names, table, files = on_root(read)
+    assert d == {"peak_force": 1650.5, "steps": 60, "curve": [0.0, 0.5, 1.0], "nan": None}
+    assert first == "# units: m, N"
+    assert names == ["U (m)", "F (N)", "short"]
+    np.testing.assert_array_equal(table[:, 0], x)  # repr() keeps every digit
+    np.testing.assert_array_equal(table[:, 1], y)
+    assert table[:2, 2].tolist() == [1, 2] and np.isnan(table[2:, 2]).all()
+    assert files == ["curve.csv", "summary.json"]  # no temporary files left
+
+
+def test_atomic_write_leaves_nothing_when_writing_fails(tmp_path):
+    target = tmp_path / "table.csv"
+    target.write_text("old\n")
+
+    def fail(tmp):
+        Path(tmp).write_text("half a fi")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(target, fail)
+    assert target.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["table.csv"]
+
+
+@pytest.mark.mpi
+def test_write_json_failure_is_raised_on_every_rank(shared_tmp):
+    (shared_tmp / "blocker").write_text("") if COMM.rank == 0 else None
+    COMM.barrier()
+    with pytest.raises(pdc.PdcoupleError, match="cannot write"):
+        write_json(shared_tmp / "blocker" / "x.json", {"a": 1}, COMM)  # parent is a file
+
+
+@pytest.mark.mpi
+def test_gathers_follow_global_numbering(model):
+    nodes = model.nodes
+    x = COMM.bcast(gather_nodes(model, nodes.x), root=0)
+    # every rank's nodes, owned and ghosts, sit where the gathered array puts them (ghost
+    # coordinates are tabulated on the ghost's rank: equal to round-off)
+    owned = nodes.n_owned
+    mismatch = [
+        COMM.allreduce(float(np.abs(x[g] - y).max(initial=0.0)), op=MPI.MAX)
+        for g, y in (
+            (nodes.global_index[:owned], nodes.x[:owned]),
+            (nodes.global_index[owned:], nodes.x[owned:]),
+        )
+    ]
+    assert x.shape == (model.n_nodes, 2)
+    assert mismatch[0] == 0.0 and mismatch[1] < 1e-14 * np.abs(x).max()
+    mesh = COMM.bcast(gather_mesh(model), root=0)
+    bonds = COMM.bcast(gather_bonds(model), root=0)
+    s = model.summary()
+    assert len(mesh.cells) == s["n_cells"] and int(mesh.is_pd.sum()) == s["n_pd_nodes"]
+    assert bonds.n_bonds == s["n_bonds"] and bonds.intact.all()
+    assert mesh.is_pd[bonds.i].all()  # bonds belong to PD nodes
+    length = np.linalg.norm(mesh.x[bonds.j] - mesh.x[bonds.i], axis=1)
+    assert length.max() <= model.family.template.reach * model.grid.dx * (1 + 1e-9)
+    n_local = model.family.n_bonds
+    cut = gather_bonds(model, intact=np.arange(n_local) % 2 == 0)
+    counts = COMM.bcast(None if cut is None else int(cut.intact.sum()), root=0)
+    assert counts == COMM.allreduce((n_local + 1) // 2)
+
+
+@pytest.mark.mpi
+def test_gather_rejects_wrong_length_on_every_rank(model):
+    with pytest.raises(pdc.PdcoupleError, match="one entry per local node"):
+        gather_nodes(model, np.zeros(model.nodes.n_local + 3 * (COMM.rank == 0)))
+
+
+def test_progress_lines_and_time_left(monkeypatch):
+    stream = stdio.StringIO()
+    p = Progress(COMM, target=1.2e-6, load_name="U", load_unit="m", stream=stream)
+    monkeypatch.setattr(p, "elapsed", lambda: 10.0)
+    assert p.time_left(0.3e-6) == pytest.approx(30.0)  # a quarter applied in 10 s
+    assert p.time_left(1.2e-6) == 0.0
+    assert p.time_left(0.0) is None
+    line = p.step(5, 0.3e-6, 1650.0, broken=12, iterations=3)
+    for part in (
+        "step    5",
+        "U  3.0000e-07 m",
+        "reaction  1.6500e+03 N",
+        "broken      12",
+        "newton   3",
+        "elapsed  10.0 s",
+        "left ~ 30.0 s",
+    ):
+        assert part in line
+    printed = stream.getvalue()
+    assert printed == (line + "\n" if COMM.rank == 0 else "")
+    quiet = stdio.StringIO()
+    Progress(COMM, 1.0, quiet=True, stream=quiet).step(1, 0.5, [1.0, 2.0])
+    assert quiet.getvalue() == ""
