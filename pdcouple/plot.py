@@ -151,7 +151,7 @@ def _fit_view(bounds: View, w: int, h: int, margin: float) -> View:
 
 def _font_px(size: Size) -> float:
     """Base font size in pixels for a picture size."""
-    return float(np.clip(min(size[0] / 1.4, size[1]) / 52.0, 9.0, 20.0))
+    return float(np.clip(min(size[0] / 1.4, size[1]) / 48.0, 11.0, 20.0))
 
 
 def _pt(font_px: float, scale: float = 1.0) -> float:
@@ -169,6 +169,14 @@ def _layout(size: Size, panels: Sequence[Panel], colorbar: bool, legend_px: floa
     gap = int(6.0 * font) if n > 1 else 0
     w = (W - left - right - gap * (n - 1)) // n
     return [(left + k * (w + gap), bottom, w, H - top - bottom) for k in range(n)]
+
+
+def _wrap(text: str, width_px: float, font_px: float) -> str:
+    """Wrap each line of a title to the panel width (about 0.55 font sizes per character)."""
+    import textwrap
+
+    chars = max(12, int(width_px / (0.55 * font_px)))
+    return "\n".join(textwrap.fill(line, chars) for line in text.splitlines())
 
 
 def _unit(extent: float) -> tuple[float, str]:
@@ -221,7 +229,11 @@ def _compose(
     font = _font_px(size)
     fig = plt.figure(figsize=(size[0] / DPI, size[1] / DPI), dpi=DPI)
     try:
-        boxes = _layout(size, panels, colorbar is not None, _add_legend(fig, size, legend, font), font)
+        legend_px = _add_legend(fig, size, legend, font)
+        boxes = _layout(size, panels, colorbar is not None, legend_px, font)
+        for panel, box in zip(panels, boxes, strict=True):
+            panel.title = _wrap(panel.title, box[2], _pt(font, 1.1) * DPI / 72)
+        boxes = _layout(size, panels, colorbar is not None, legend_px, font)
         extent = max(max(p.bounds[1] - p.bounds[0], p.bounds[3] - p.bounds[2]) for p in panels)
         unit = _unit(extent)
         for panel, box in zip(panels, boxes, strict=True):

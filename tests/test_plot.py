@@ -1,0 +1,139 @@
+"""pdcouple.plot: every picture is a PNG of the requested size with something drawn on it."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
+from pdcouple import plot
+
+COMM = MPI.COMM_WORLD
+RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
+SIZE = (640, 400)
+
+
+@pytest.fixture(scope="module")
+def model():
+    domain = pdc.mesh_from_script(
+        RECTANGLE,
+        COMM,
+        length=0.06,
+        height=0.04,
+        dx=2e-3,
+        pd_box=(0.02, 0.01, 0.04, 0.03),
+        band=0.008,
+        cell="quad",
+        coarse=4e-3,
+    )
+    return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)
+
+
+def picture(path) -> dict:
+    """Size and colour count of a PNG, read on rank 0 and broadcast."""
+    info = None
+    if COMM.rank == 0:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            rgb = np.asarray(im.convert("RGB")).reshape(-1, 3)
+            info = {
+                "bytes": Path(path).stat().st_size,
+                "size": im.size,
+                "colours": len(np.unique(rgb, axis=0)),
+                "non_white": float(np.mean(np.any(rgb < 250, axis=1))),
+            }
+    return COMM.bcast(info, root=0)
+
+
+def check(info, size=SIZE):
+    assert info["bytes"] > 1000
+    assert tuple(info["size"]) == size
+    assert info["colours"] > 20  # not blank: mesh, colours, text
+    assert info["non_white"] > 0.02
+
+
+def fields(model):
+    x = model.nodes.x
+    phi = np.where(model.nodes.is_pd & (x[:, 0] < 0.03), np.exp(-(((x[:, 1] - 0.02) / 0.003) ** 2)), 0.0)
+    u = np.column_stack([1e-4 * x[:, 0] * x[:, 1], -2e-3 * x[:, 0] ** 2])
+    return phi, u
+
+
+@pytest.mark.mpi
+def test_plot_model(model, shared_tmp):
+    path = plot.plot_model(model, shared_tmp / "model.png", size=SIZE)
+    assert path == shared_tmp / "model.png"
+    check(picture(path))
+    check(
+        picture(plot.plot_model(model, shared_tmp / "node.png", node=(0.03, 0.02), size=(800, 500))),
+        (800, 500),
+    )
+
+
+@pytest.mark.mpi
+def test_plot_damage_with_crack(model, shared_tmp):
+    phi, u = fields(model)
+    crack = np.array([[0.02, 0.02], [0.028, 0.02]])
+    check(picture(plot.plot_damage(model, phi, shared_tmp / "damage.png", cracks=[crack], size=SIZE)))
+    path = plot.plot_damage(model, phi, shared_tmp / "damage_u.png", [crack], u=u, scale=20.0, size=SIZE)
+    check(picture(path))
+
+
+@pytest.mark.mpi
+def test_plot_deformed_takes_functions_and_arrays(model, shared_tmp):
+    _, U = fields(model)
+    u = dfx.Function(model.V)
+    dfx.function_array(u)[:] = U.ravel()
+    check(picture(plot.plot_deformed(model, u, shared_tmp / "deformed.png", size=SIZE)))
+    check(picture(plot.plot_deformed(model, U, shared_tmp / "deformed_5.png", scale=5.0, size=SIZE)))
+    assert plot.auto_scale(model, U) == pytest.approx(
+        0.1 * 0.06 / np.linalg.norm([0.06 * 0.04e-4, 2e-3 * 0.06**2])
+    )
+
+
+@pytest.mark.mpi
+def test_plot_error(model, shared_tmp):
+    x = model.nodes.x
+    err = 1e-14 * (1.0 + np.sin(200 * x[:, 0]))
+    check(
+        picture(
+            plot.plot_error(
+                model, err, shared_tmp / "error.png", "patch test: |u - u_exact| / |u_exact|", size=SIZE
+            )
+        )
+    )
+    check(picture(plot.plot_error(model, err, shared_tmp / "error_log.png", log=True, size=SIZE)))
+
+
+@pytest.mark.mpi
+def test_plot_curves_writes_png_and_csv(shared_tmp):
+    U = np.linspace(0.0, 1.2e-6, 13)
+    curves = [
+        {"label": "coupled", "x": U, "y": 1700 * np.sin(2.5 * U / 1.2e-6)},
+        {"label": "thesis", "x": [0.0, 6.5e-7], "y": [0.0, 1650.0], "style": "markers"},
+    ]
+    path = plot.plot_curves(shared_tmp / "curve.png", curves, "U (m)", "F (N)", title="cantilever", comm=COMM)
+    check(picture(path), (1000, 700))
+    table = None
+    if COMM.rank == 0:
+        lines = (shared_tmp / "curve.csv").read_text().splitlines()
+        table = (lines[0], np.genfromtxt(shared_tmp / "curve.csv", delimiter=",", skip_header=1))
+    header, data = COMM.bcast(table, root=0)
+    assert header == "coupled: U (m),coupled: F (N),thesis: U (m),thesis: F (N)"
+    np.testing.assert_allclose(data[:, 0], U, rtol=1e-15)
+    assert data[1, 3] == 1650.0 and np.isnan(data[2:, 2]).all()
+
+
+@pytest.mark.mpi
+def test_bad_input_raises_on_every_rank(model, shared_tmp):
+    phi, _ = fields(model)
+    with pytest.raises(ValueError, match="crack 0"):
+        plot.plot_damage(model, phi, shared_tmp / "x.png", cracks=[np.zeros((1, 2))])
+    with pytest.raises(ValueError, match="style"):
+        plot.plot_curves(shared_tmp / "c.png", [{"x": [0], "y": [0], "style": "zigzag"}], "x", "y", comm=COMM)
+    with pytest.raises(ValueError, match="at least"):
+        plot.plot_model(model, shared_tmp / "tiny.png", size=(50, 50))
+    assert not any(p.name.startswith(".") for p in shared_tmp.iterdir())
