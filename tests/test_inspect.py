@@ -1,0 +1,129 @@
+"""``python -m pdcouple inspect``: the counts of CoupledModel.summary(), the solver's errors."""
+
+import re
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.cli import main
+
+COMM = MPI.COMM_WORLD
+ROOT = Path(__file__).parents[1]
+RECTANGLE = ROOT / "meshes" / "rectangle.py"
+PLATE = dict(length=0.06, height=0.04, dx=2e-3, pd_box=(0.02, 0.01, 0.04, 0.03), cell="tri")
+
+
+def write_msh(path: Path, **params) -> Path:
+    """Author a mesh with meshes/rectangle.py through gmsh on rank 0 and save it as .msh."""
+    message = None
+    if COMM.rank == 0:
+        import gmsh
+
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        try:
+            runpy.run_path(str(RECTANGLE))["build"](gmsh, **params)
+            gmsh.write(str(path))
+        except Exception as err:  # noqa: BLE001 - raised on every rank below
+            message = str(err)
+        finally:
+            gmsh.finalize()
+    message = COMM.bcast(message, root=0)
+    if message:
+        raise RuntimeError(message)
+    return path
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    d = Path(COMM.bcast(str(tmp_path_factory.mktemp("inspect")), root=0))
+    ok = write_msh(d / "plate.msh", band=0.008, **PLATE)
+    narrow = write_msh(d / "narrow.msh", band=0.002, **PLATE)  # band of 1 dx < horizon of 3 dx
+    return ok, narrow
+
+
+def run(capsys, *args):
+    status = main(["inspect", *map(str, args)], comm=COMM)
+    out = capsys.readouterr()
+    return COMM.bcast((out.out, out.err), root=0), status
+
+
+def shape(message: str) -> str:
+    return re.sub(r"[-+0-9.e]+", "#", message)
+
+
+def number(pattern: str, text: str) -> float:
+    m = re.search(pattern, text)
+    assert m, f"{pattern!r} not in output:\n{text}"
+    return float(m.group(1))
+
+
+@pytest.mark.mpi
+def test_counts_match_the_model_summary(meshes, capsys):
+    ok, _ = meshes
+    (out, err), status = run(capsys, ok)
+    assert status == 0 and err == ""
+    model = pdc.CoupledModel(
+        pdc.read_mesh(ok, COMM), pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False
+    )
+    s = model.summary()
+    assert number(r"nodes\s+(\d+) \(", out) == s["n_nodes"]
+    assert number(r"nodes\s+\d+ \((\d+) PD", out) == s["n_pd_nodes"]
+    assert number(r"elements\s+(\d+) triangles", out) == s["n_cells"]
+    assert number(r"bonds\s+(\d+) directed", out) == s["n_bonds"]
+    assert number(r"dx = ([0-9.e+-]+) m", out) == pytest.approx(s["dx"], rel=1e-5)
+    assert number(r"delta = ([0-9.e+-]+) m", out) == pytest.approx(s["horizon"], rel=1e-5)
+    assert number(r"matrix\s+(\d+) rows", out) == 2 * s["n_nodes"]
+    pd_pd, hybrid = number(r"(\d+) PD-PD", out), number(r"(\d+) hybrid PD-FEM", out)
+    assert pd_pd + hybrid == s["n_bonds"] and hybrid > 0
+    fem, hyb, pd_cells = (number(p, out) for p in (r"(\d+) FEM,", r"(\d+) hybrid \(", r"(\d+) PD cells"))
+    assert fem + hyb + pd_cells == s["n_cells"] and pd_cells == 200  # 10 x 10 grid squares, 2 triangles each
+    assert "family check       passed" in out
+    assert number(r"LU factors\s+([0-9.e+]+) entries", out) > number(r"([0-9.e+]+) nonzeros", out)
+    assert "trial MUMPS factorization" in out
+
+
+@pytest.mark.mpi
+def test_narrow_band_prints_the_family_error_and_exits_1(meshes, capsys):
+    _, narrow = meshes
+    with pytest.raises(pdc.FamilyError) as solver:
+        pdc.CoupledModel(pdc.read_mesh(narrow, COMM), pdc.Material(1.0, 1 / 3), pd_zone="PD")
+    (out, err), status = run(capsys, narrow)
+    assert COMM.allreduce(status, op=MPI.MAX) == 1 and COMM.allreduce(status, op=MPI.MIN) == 1
+    assert err.startswith("error: ") and "band of at least one horizon" in err
+    # the solver's own message (node numbers and places may differ between two partitions)
+    assert shape(err.strip()) == shape(f"error: {solver.value}")
+    assert "family check" not in out
+
+
+@pytest.mark.mpi
+def test_missing_group_and_picture(meshes, capsys, shared_tmp):
+    ok, _ = meshes
+    (out, err), status = run(capsys, ok, "--pd-tag", "crack_zone")
+    assert status == 1 and "'crack_zone' not found" in err and "'PD' (1)" in err
+    png = shared_tmp / "model.png"
+    (out, err), status = run(
+        capsys, ok, "--picture", png, "--node", 0.03, 0.02, "--size", 640, 400, "--no-factor"
+    )
+    assert status == 0 and f"picture            {png}" in out and "not measured" in out
+    size = COMM.bcast(__import__("PIL.Image").Image.open(png).size if COMM.rank == 0 else None, root=0)
+    assert size == (640, 400)
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts a serial python process")
+def test_module_entry_point(meshes):
+    _, narrow = meshes
+    r = subprocess.run(
+        [sys.executable, "-m", "pdcouple", "inspect", str(narrow), "--no-factor"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "error: " in r.stderr and "not on the PD grid" in r.stderr
