@@ -83,6 +83,23 @@ def ghost_reduce(imap, values: np.ndarray, mode: str = "add") -> np.ndarray:
         v.destroy()
 
 
+def owner_values(imap, values: np.ndarray) -> np.ndarray:
+    """Give ghost nodes their owner's values (n_local, 2).
+
+    Coordinates tabulated on each rank can differ from the owner's in the last
+    bit; the body outline gathered from all ranks must close exactly.
+    """
+    v = dfx.ghosted_vector(imap, 2)
+    try:
+        with v.localForm() as loc:
+            loc.array[:] = values.ravel()
+        v.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        with v.localForm() as loc:
+            return loc.array.reshape(-1, 2).copy()
+    finally:
+        v.destroy()
+
+
 def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
     """Number the nodes of `V` and label the vertices of `pd_cells` PD.
 
@@ -101,7 +118,8 @@ def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
     starts = np.array(comm.allgather(imap.local_range[0]) + [imap.size_global], dtype=np.int64)
     global_index = imap.local_to_global(np.arange(n_local, dtype=np.int32)).astype(np.int64)
     owner = np.concatenate([np.full(n_owned, comm.rank, dtype=np.int32), imap.owners.astype(np.int32)])
-    return Nodes(dfx.dof_coordinates(V), n_owned, global_index, owner, is_pd, cells, starts, imap)
+    x = owner_values(imap, dfx.dof_coordinates(V))
+    return Nodes(x, n_owned, global_index, owner, is_pd, cells, starts, imap)
 
 
 @dataclass(frozen=True)
