@@ -151,7 +151,7 @@ def _fit_view(bounds: View, w: int, h: int, margin: float) -> View:
 
 def _font_px(size: Size) -> float:
     """Base font size in pixels for a picture size."""
-    return float(np.clip(min(size[0] / 1.4, size[1]) / 48.0, 11.0, 20.0))
+    return float(np.clip(min(size[0] / 1.4, size[1]) / 48.0, 12.0, 20.0))
 
 
 def _pt(font_px: float, scale: float = 1.0) -> float:
@@ -404,7 +404,7 @@ def plot_model(
     def build():
         has_pd = bool(mesh.is_pd.any())
         overview = Panel(title or _model_title(summary), _bounds(mesh.x), _overview_drawer(mesh))
-        entries = [("patch", FEM_COLOUR, "FEM element")]
+        entries = [("patch", FEM_COLOUR, "FEM element")] if (mesh.kind == FEM).any() else []
         if (mesh.kind == HYBRID).any():
             entries.append(("patch", HYBRID_COLOUR, "hybrid element (FEM touching PD nodes)"))
         if not has_pd:
@@ -422,11 +422,10 @@ def plot_model(
             margin=0.0,
         )
         overview.extra.append(lambda ax: _zoom_frame(ax, family.view))
-        entries += [
-            ("line", BOND_COLOUR, "PD-PD bond"),
-            ("thick", HYBRID_BOND_COLOUR, "hybrid bond (PD-FEM)"),
-            ("line", HORIZON_COLOUR, "horizon"),
-        ]
+        entries.append(("line", BOND_COLOUR, "PD-PD bond"))
+        if hybrid:
+            entries.append(("thick", HYBRID_BOND_COLOUR, "hybrid bond (PD-FEM)"))
+        entries.append(("line", HORIZON_COLOUR, "horizon"))
         return [overview, family], {"legend": _handles(entries)}
 
     return _draw(model.comm, path, size, build)
