@@ -131,8 +131,10 @@ def write_csv(
         path: the file.
         columns: name -> 1D values; shorter columns are padded with empty cells.
         comm: communicator (``None`` writes from the calling process).
-        header: text written first as ``# `` comment lines (units, provenance);
-            ``numpy.genfromtxt(path, delimiter=",", names=True)`` skips them.
+        header: text written first as ``# `` comment lines (units, provenance).
+            Read such a file with ``pandas.read_csv(path, comment="#")`` or
+            ``numpy.genfromtxt(path, delimiter=",", names=True, skip_header=k)``
+            (k comment lines; genfromtxt would take the first one for the names).
     """
     path = Path(path)
     cols = {str(k): np.asarray(v).ravel() for k, v in columns.items()}
