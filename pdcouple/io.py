@@ -69,7 +69,7 @@ def _umask() -> int:
     return mask
 
 
-def _on_root(comm, work: Callable[[], None], what: str) -> None:
+def run_on_root(comm, work: Callable[[], None], what: str) -> None:
     """Run `work` on rank 0; its failure is raised on every rank."""
     message = None
     if comm is None or comm.rank == 0:
@@ -115,7 +115,7 @@ def write_json(path: str | os.PathLike, data: Mapping, comm) -> Path:
         text = json.dumps(to_builtin(data), indent=2, allow_nan=False) + "\n"
         atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
-    _on_root(comm, work, f"cannot write {path}")
+    run_on_root(comm, work, f"cannot write {path}")
     return path
 
 
@@ -155,7 +155,7 @@ def write_csv(
 
         atomic_write(path, write)
 
-    _on_root(comm, work, f"cannot write {path}")
+    run_on_root(comm, work, f"cannot write {path}")
     return path
 
 
@@ -392,7 +392,7 @@ class FieldWriter:
         self._file.close()
         self.comm.barrier()
         steps = self._steps
-        _on_root(self.comm, lambda: merge_time_series(self.path, steps), f"cannot finish {self.path}")
+        run_on_root(self.comm, lambda: merge_time_series(self.path, steps), f"cannot finish {self.path}")
 
     # --- helpers ---------------------------------------------------------------------
     def _check(self, t, fields) -> str | None:

@@ -10,6 +10,7 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
+from pdcouple.figure import vtk_loading
 from pdcouple.io import (
     FieldWriter,
     Progress,
@@ -21,7 +22,6 @@ from pdcouple.io import (
     write_csv,
     write_json,
 )
-from pdcouple.plot import vtk_loading
 
 COMM = MPI.COMM_WORLD
 RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
