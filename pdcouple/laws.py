@@ -190,6 +190,13 @@ class Bilinear:
         state.damage[:] = np.where(state.broken, 1.0, self.damage(state.smax) * grow)
         return new
 
+    def set_history(self, state: BondState, smax: np.ndarray) -> None:
+        """Set the largest stretches (damage relaxation), breaking bonds past sc."""
+        grow = ~state.no_fail & ~state.broken
+        state.smax[:] = np.where(grow, smax, state.smax)
+        state.broken |= grow & (state.smax >= self.sc)
+        state.damage[:] = np.where(state.broken, 1.0, self.damage(state.smax) * ~state.no_fail)
+
     def parameters(self) -> dict:
         return {"law": self.name, "s0": self.s0, "k_r": self.k_r, "sc": self.sc}
 

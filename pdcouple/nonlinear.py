@@ -25,6 +25,8 @@ from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
 from .nodes import ghost_reduce
 
+import os
+_DEBUG = bool(os.environ.get("PDC_DEBUG"))
 SNES_DEFAULTS = {
     "snes_type": "newtonls",
     "snes_rtol": 1e-9,
@@ -197,19 +199,25 @@ class DamageProblem:
         self._converged_residual = r
         return SolveResult(reason > 0, its, r, reason)
 
-    def relax(self, load: float, max_rounds: int = 1000) -> SolveResult:
-        """Equilibrium at a fixed load by monotone damage relaxation.
+    def relax(self, load: float, max_rounds: int = 2000) -> SolveResult:
+        """Equilibrium at a fixed load by damage relaxation (for a state that jumps).
 
-        For when the load step cannot be cut further (a local snap-back: the
-        damaged state jumps). Repeat: solve with the damage of the history
-        frozen (a linear, secant system), then record the stretches reached in
-        the history; stop when no bond is stretched past its history. Damage
-        only grows along the way, like the break-and-solve rounds of PMB, and
-        the end state is in equilibrium with a consistent history.
+        When the load step cannot be cut further (a local snap-back), the state
+        has to jump to more damage. Iterate on the history h (largest
+        stretches): h <- max(h, s(u(h))), where u(h) solves the equilibrium
+        with the damage of h frozen (a linear, secant system). At the fixed
+        point u is an equilibrium of the full law with a consistent history;
+        damage only grows on the way, as in the break-and-solve rounds of PMB.
+        Near the lost equilibrium the plain iteration crawls in a fixed
+        direction; while it does, the update is extrapolated (doubling up to
+        1024 times, at most 0.05 s0 per bond and round).
         """
-        its, attempt = 0, 4
+        from mpi4py import MPI
+
+        law, st, comm = self.law, self.state, self.comm
+        its, omega, prev = 0, 1.0, None
         self.relaxations += 1
-        for k in range(max_rounds):
+        for _ in range(max_rounds):
             self._frozen = True
             try:
                 res = self.solve(load)
@@ -218,27 +226,34 @@ class DamageProblem:
             its += res.iterations
             if not res.converged:
                 return SolveResult(False, its, res.residual, res.reason)
-            if self.count(self.law.loading(self.stretch(), self.state)) == 0:
-                self._cache = None
+            x = st.smax.copy()
+            g = np.where(~st.broken & ~st.no_fail, np.maximum(x, self.stretch()), x)
+            f = np.where(g > law.s0, g - x, 0.0)
+            fmax = comm.allreduce(float(np.abs(f).max()) if len(f) else 0.0, op=MPI.MAX)
+            if _DEBUG and comm.rank == 0:
+                print("relax", f"{omega:.0f}", f"{fmax:.3e}", int(np.count_nonzero(f)), flush=True)
+            if fmax <= 1e-9 * law.s0:
                 self._residual(None, dfx.function_vector(self.u), self._r)
                 return SolveResult(True, its, self._r.norm(), res.reason)
-            self.commit()
-            # With the history recorded, u is an equilibrium of the full law once
-            # the damage stops changing: the fixed point has converged.
-            self._residual(None, dfx.function_vector(self.u), self._r)
-            r = self._r.norm()
-            if r <= self._atol:
-                return SolveResult(True, its, r, res.reason)
-            if k + 1 == attempt:
-                # Once the jump is under way, Newton from here often converges at once.
-                attempt *= 2
-                snap = self.snapshot()
-                res = self.solve(load, fallback=False, max_it=8)
-                its += res.iterations
-                if res.converged:
-                    return res
-                self.restore(snap)
+            omega = self._extrapolation(f, prev, omega)
+            prev = f
+            step = omega * f
+            if omega > 1.0:
+                smax_step = comm.allreduce(float(step.max()), op=MPI.MAX)
+                step *= min(1.0, 0.05 * law.s0 / smax_step)
+            law.set_history(st, x + step)
         return SolveResult(False, its, res.residual, 0)
+
+    def _extrapolation(self, f: np.ndarray, prev, omega: float) -> float:
+        """Double the extrapolation while the history creeps in one direction, else 1."""
+        if prev is None:
+            return 1.0
+        dot = self.comm.allreduce(float(f @ prev))
+        nf = np.sqrt(self.comm.allreduce(float(f @ f)))
+        npv = np.sqrt(self.comm.allreduce(float(prev @ prev)))
+        if dot > 0.95 * nf * npv:
+            return min(2.0 * omega, 1024.0)
+        return max(1.0, 0.25 * omega)
 
     # --- history --------------------------------------------------------------------
     def stretch(self) -> np.ndarray:
