@@ -223,3 +223,30 @@ def reactions(cons: Constraints, residual: np.ndarray, comm) -> dict[str, list[f
         np.add.at(r, cons.dofs[sel] % 2, residual[cons.dofs[sel]])
         out[label] = [float(v) for v in comm.allreduce(r)]
     return out
+
+
+def out_of_balance(cons: Constraints, residual: np.ndarray, f_applied: np.ndarray, comm) -> dict:
+    """Overall equilibrium: the sum of all internal forces, which should vanish.
+
+    With r = f_int - f_ext (zero at free dofs after convergence, the reactions
+    at constrained ones), sum(f_int) = sum(r) + sum(f_ext) = reactions +
+    applied loads. A conservative discretisation gives zero; the FEM-PD
+    coupling does not once the field is not linear (Ongaro et al., CMAME
+    381, 2021). Reported relative to the applied load, or to the largest
+    reaction of one condition when the loading is by imposed displacements.
+
+    Args:
+        residual: f_int - f_ext at the owned dofs.
+        f_applied: the external force actually applied (owned dofs).
+    """
+    total = comm.allreduce(residual.reshape(-1, 2).sum(axis=0) + f_applied.reshape(-1, 2).sum(axis=0))
+    applied = comm.allreduce(f_applied.reshape(-1, 2).sum(axis=0))
+    per_bc = reactions(cons, residual, comm)
+    largest = max([float(np.linalg.norm(v)) for v in per_bc.values()] + [0.0])
+    scale = max(float(np.linalg.norm(applied)), largest, 1e-300)
+    return {
+        "force": [float(v) for v in total],
+        "relative": float(np.linalg.norm(total) / scale),
+        "scale": scale,
+        "reactions": per_bc,
+    }

@@ -83,9 +83,10 @@ class Template:
     beta: np.ndarray  # (T,)
     length: np.ndarray  # (T,) |offset|
     direction: np.ndarray  # (T, 2) unit vectors
+    factor: np.ndarray | None = None  # (T,) bond stiffness correction, None = 1
 
     @classmethod
-    def make(cls, horizon_factor: float, rule: str) -> Template:
+    def make(cls, horizon_factor: float, rule: str, correct: bool = False) -> Template:
         n = int(np.ceil(horizon_factor + 1.0))
         a, b = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
         off = np.column_stack([a.ravel(), b.ravel()])
@@ -96,11 +97,33 @@ class Template:
         keep = beta > 1e-12
         off, beta = off[keep], beta[keep]
         length = np.linalg.norm(off, axis=1)
-        return cls(off.astype(np.int64), beta, length, off / length[:, None])
+        e = off / length[:, None]
+        factor = moment_correction(beta, length, e, horizon_factor) if correct else None
+        return cls(off.astype(np.int64), beta, length, e, factor)
 
     @property
     def reach(self) -> float:
         return float(self.length.max())
+
+
+def moment_correction(beta: np.ndarray, length: np.ndarray, e: np.ndarray, m: float) -> np.ndarray:
+    """Bond factors g = a + b (e_x^4 + e_y^4) matching the horizon's fourth moment.
+
+    The elastic response of a full family, for linear and for quadratic
+    fields alike, is set by the moment M = sum_j g beta L e e e e; the
+    continuum value is the integral over the horizon disc (units of dx):
+    M_xxxx = pi m^3 / 4, M_xxyy = pi m^3 / 12. On the square grid the
+    discrete sum has cubic symmetry and misses both by a few percent, which
+    makes PD a slightly stiffer, slightly anisotropic material: harmless in a
+    patch test, but seen in bending and in the overall equilibrium of the
+    coupling. Two cubic-symmetric factors fix both components exactly.
+    """
+    q = e[:, 0] ** 4 + e[:, 1] ** 4
+    w = beta * length
+    xxxx, xxyy = e[:, 0] ** 4, e[:, 0] ** 2 * e[:, 1] ** 2
+    A = np.array([[w @ xxxx, w @ (q * xxxx)], [w @ xxyy, w @ (q * xxyy)]])
+    a, b = np.linalg.solve(A, np.array([np.pi * m**3 / 4.0, np.pi * m**3 / 12.0]))
+    return a + b * q
 
 
 # --- families -------------------------------------------------------------------------
@@ -149,6 +172,12 @@ class Family:
         return self.template.direction[self.kind]
 
     @property
+    def factor(self) -> np.ndarray:
+        """Bond stiffness correction (ones without the moment correction)."""
+        f = self.template.factor
+        return np.ones(self.n_bonds) if f is None else f[self.kind]
+
+    @property
     def n_ext(self) -> int:
         return len(self.x)
 
@@ -165,10 +194,15 @@ def _gather(comm, *arrays):
 
 
 def build_family(
-    nodes: Nodes, grid: Grid, horizon_factor: float, boundary: Boundary, rule: str, comm
+    nodes: Nodes, grid: Grid, horizon_factor: float, boundary: Boundary, rule: str, comm,
+    correct: bool = False,
 ) -> Family:
-    """Find the families of the owned PD nodes, checking they are complete."""
-    tmpl = Template.make(horizon_factor, rule)
+    """Find the families of the owned PD nodes, checking they are complete.
+
+    Args:
+        correct: apply :func:`moment_correction` to the bond stiffness.
+    """
+    tmpl = Template.make(horizon_factor, rule, correct)
     dx, n_own = grid.dx, nodes.n_owned
     reach = tmpl.reach * dx * (1 + 1e-9)
     pd_own = nodes.pd_owned

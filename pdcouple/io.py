@@ -549,13 +549,21 @@ class Progress:
             return None
         return self.elapsed() * rest / done
 
-    def step(self, step: int, load: float, reaction, broken: int = 0, iterations: int = 0) -> str:
-        """Print (and return) the line of one converged load step."""
+    def step(
+        self, step: int, load: float, reaction, broken: int = 0, iterations: int = 0,
+        imbalance: float | None = None,
+    ) -> str:
+        """Print (and return) the line of one converged load step.
+
+        Args:
+            imbalance: relative out-of-balance force (overall equilibrium), if known.
+        """
         left = self.time_left(float(load))
         unit = f" {self.load_unit}" if self.load_unit else ""
+        balance = "" if imbalance is None else f"  imbalance {imbalance:.1e}"
         line = (
             f"step {step:4d}  {self.load_name} {float(load): .4e}{unit}  reaction {_reaction(reaction)} "
-            f"{self.reaction_unit}  broken {int(broken):7d}  newton {int(iterations):3d}  "
+            f"{self.reaction_unit}  broken {int(broken):7d}  newton {int(iterations):3d}{balance}  "
             f"elapsed {_duration(self.elapsed())}  left {'?' if left is None else '~' + _duration(left)}"
         )
         self.note(line)

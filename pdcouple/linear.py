@@ -7,7 +7,7 @@ from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, external_force, reactions, resolve_dirichlet
+from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 
 DEFAULT_PREFIX = "pdcouple_"
 KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -91,6 +91,10 @@ class LinearProblem:
     def reactions(self) -> dict[str, list[float]]:
         """Total reaction (Fx, Fy) of every Dirichlet condition."""
         return reactions(self.constraints, self.residual(), self.model.comm)
+
+    def out_of_balance(self) -> dict:
+        """Sum of all internal forces against loads and reactions (see :func:`pdcouple.bcs.out_of_balance`)."""
+        return out_of_balance(self.constraints, self.residual(), self.f_ext.getArray(readonly=True), self.model.comm)
 
     def applied_load(self) -> np.ndarray:
         F = self.f_ext.getArray(readonly=True).reshape(-1, 2).sum(axis=0)

@@ -67,6 +67,10 @@ class CoupledModel:
         band_poisson: give the continuum within one horizon of the PD zone the
             PD Poisson ratio (1/3 plane stress, 1/4 plane strain), E unchanged.
         check_poisson: refuse a model whose continuum there has another nu.
+        moment_correction: scale the bond stiffness so that a full family has
+            exactly the continuum elastic response (see
+            :func:`pdcouple.family.moment_correction`); off by default, as in
+            the thesis.
     """
 
     def __init__(
@@ -81,6 +85,7 @@ class CoupledModel:
         partial_volume: str = "exact",
         band_poisson: bool = False,
         check_poisson: bool = True,
+        moment_correction: bool = False,
     ):
         self.domain = domain
         self.comm = domain.comm
@@ -92,6 +97,7 @@ class CoupledModel:
         self.thickness = float(thickness)
         self.horizon_factor = float(horizon_factor)
         self.partial_volume = choose("partial_volume", partial_volume, RULES)
+        self.moment_correction = bool(moment_correction)
         mesh = domain.mesh
         self.V = dfx.vector_space(mesh)
         pd_cells = self._pd_cells(pd_zone)
@@ -135,7 +141,8 @@ class CoupledModel:
         segments = _gather(comm, boundary_segments(domain.mesh, self.nodes.cells, self.nodes.x))[0]
         self.boundary = Boundary(segments, tol=1e-6 * dx)
         self.family = build_family(
-            self.nodes, self.grid, self.horizon_factor, self.boundary, self.partial_volume, comm
+            self.nodes, self.grid, self.horizon_factor, self.boundary, self.partial_volume, comm,
+            self.moment_correction,
         )
         lo = comm.allreduce(float(E[pd_cells].min()) if len(pd_cells) else np.inf, op=MPI.MIN)
         hi = comm.allreduce(float(E[pd_cells].max()) if len(pd_cells) else -np.inf, op=MPI.MAX)
@@ -186,7 +193,7 @@ class CoupledModel:
     def bond_stiffness(self) -> np.ndarray:
         """Truss stiffness k = c beta V_i V_j / L of every local bond."""
         f = self.family
-        return self.micromodulus * f.beta * self.volume**2 / f.length
+        return self.micromodulus * f.beta * f.factor * self.volume**2 / f.length
 
     def summary(self) -> dict:
         """Counts and sizes for reports (identical on every rank)."""

@@ -19,7 +19,7 @@ from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, external_force, reactions, resolve_dirichlet
+from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, no_fail_bonds
 from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
@@ -314,6 +314,11 @@ class DamageProblem:
 
     def reactions(self) -> dict[str, list[float]]:
         return reactions(self.constraints, self.residual_force(), self.comm)
+
+    def out_of_balance(self) -> dict:
+        """Sum of all internal forces against loads and reactions (see :func:`pdcouple.bcs.out_of_balance`)."""
+        applied = self.load * self.f_ext.getArray(readonly=True)
+        return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
 
     def node_damage(self) -> np.ndarray:
         """phi = 1 - intact beta V / all beta V of each local node's family (0 for FEM nodes)."""

@@ -110,7 +110,7 @@ def run_steps(
         if rec.step % fields_every == 0 or rec.load >= control.max_load * (1 - 1e-12):
             write_fields(rec)
         write_csv(curve_csv, _curve_columns(st.curve), comm, header=_header(load_unit))
-        progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton)
+        progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
 
     stepper.on_step = on_step
     failure = None
@@ -131,12 +131,13 @@ def run_steps(
 def _header(unit: str) -> list[str]:
     return [
         f"load history of a pdcouple run; displacement in {unit}, reaction in N,",
-        "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step",
+        "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,",
+        "imbalance = |sum of internal forces| / load scale (overall equilibrium, 0 if conservative)",
     ]
 
 
 def _curve_columns(curve: Curve) -> dict[str, np.ndarray]:
     cols = curve.columns()
     order = ["step", "displacement", "reaction", "broken", "new_broken", "load", "newton", "solves",
-             "residual", "cuts", "elapsed"]
+             "residual", "cuts", "imbalance", "elapsed"]
     return {k: cols[k] for k in order}

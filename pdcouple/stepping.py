@@ -69,6 +69,7 @@ class StepRecord:
     residual: float
     cuts: int
     elapsed: float
+    imbalance: float = 0.0
 
 
 @dataclass
@@ -138,10 +139,11 @@ class LoadStepper:
 
     def _record(self, step, new, newton, solves, residual, cuts) -> StepRecord:
         p = self.problem
-        R = p.reactions()[self.reaction][self.component]
+        balance = p.out_of_balance()
+        R = balance["reactions"][self.reaction][self.component]
         rec = StepRecord(
             step, p.load, float(self.displacement(p.load)), R, p.broken, new, newton, solves, residual,
-            cuts, self.elapsed_before + time.perf_counter() - self.t0,
+            cuts, self.elapsed_before + time.perf_counter() - self.t0, balance["relative"],
         )
         self.curve.records.append(rec)
         return rec
