@@ -31,8 +31,10 @@ $(VENV)/.installed: .apt.stamp pyproject.toml
 		|| (echo "set-up check failed" && exit 1)
 	@touch $@
 
+# The flagship demo: crack growth in the pre-cracked cantilever, PD only along the crack path.
 demo: setup
-	$(MPIRUN) -n 2 $(PY) demos/patch_tests.py --out $(OUT)/patch_tests
+	$(MPIRUN) -n 2 $(PY) demos/cantilever.py --model coupled --out $(OUT)/cantilever
+	@echo "results in $(OUT)/cantilever: summary.json, curve.csv, curve.png, damage.png, fields.xdmf"
 
 test: setup test-serial test-mpi
 
