@@ -1,0 +1,114 @@
+"""Bond laws: force, tangent, history, energy; against closed forms and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pdcouple.laws import PMB, Bilinear, BondState, pmb_fracture_energy
+from pdcouple.material import critical_stretch
+
+S0 = 1e-3
+
+
+def state(n, smax=None, no_fail=None):
+    st = BondState.intact(n)
+    if smax is not None:
+        st.smax[:] = smax
+    if no_fail is not None:
+        st.no_fail[:] = no_fail
+    return st
+
+
+def test_pmb_force_and_breaking():
+    law = PMB(S0)
+    s = np.array([-5e-3, 0.5e-3, 0.999e-3, 1.001e-3, 4e-3])
+    st = state(len(s), no_fail=[False, False, False, False, True])
+    phi, dphi = law.evaluate(s, st)
+    assert np.array_equal(phi, s) and np.array_equal(dphi, np.ones(5))
+    new = law.commit(s, st)
+    # only tension above s0 breaks; compression never; no-fail never
+    assert new.tolist() == [False, False, False, True, False]
+    phi, dphi = law.evaluate(s, st)
+    assert phi[3] == 0.0 and dphi[3] == 0.0 and phi[4] == s[4]
+    # broken for good, even back in compression
+    assert law.commit(-np.abs(s), st).sum() == 0 and st.broken[3]
+
+
+def test_pmb_sequential_breaks_only_the_worst():
+    law = PMB(S0)
+    s = np.array([1.2e-3, 1.5e-3, 1.5e-3, 1.1e-3])
+    st = state(4)
+    worst = law.excess(s, st).max()
+    new = law.commit(s, st, min_ratio=worst)
+    assert new.tolist() == [False, True, True, False]  # both directions of the worst pair
+
+
+def test_bilinear_branches_and_tangent():
+    law = Bilinear(S0, 3.0)
+    sc = law.sc
+    s = np.linspace(0.0, 1.2 * sc, 241)
+    st = state(len(s))
+    phi, dphi = law.evaluate(s, st)
+    expect = np.where(s <= S0, s, np.where(s < sc, S0 * (sc - s) / (sc - S0), 0.0))
+    assert np.allclose(phi, expect, rtol=0, atol=1e-15)
+    # exact tangent: finite differences of phi on every branch (away from the kinks)
+    h = 1e-9
+    fd = (law.evaluate(s + h, st)[0] - law.evaluate(s - h, st)[0]) / (2 * h)
+    away = (np.abs(s - S0) > 2 * h) & (np.abs(s - sc) > 2 * h)
+    assert np.allclose(dphi[away], fd[away], rtol=1e-6, atol=1e-9)
+    assert np.isclose(dphi[(s > S0) & (s < sc)][0], -S0 / (sc - S0))
+
+
+def test_bilinear_secant_unloading_and_irreversibility():
+    law = Bilinear(S0, 3.0)
+    smax = 2e-3
+    st = state(1)
+    law.commit(np.array([smax]), st)
+    d = (smax - S0) / smax * law.sc / (law.sc - S0)
+    assert np.isclose(st.damage[0], d)
+    for s in (1.5e-3, 0.2e-3, -1e-3):
+        phi, dphi = law.evaluate(np.array([s]), st)
+        assert np.isclose(phi[0], (1 - d) * s) and np.isclose(dphi[0], 1 - d)
+    # reloading to smax meets the softening branch continuously
+    phi, _ = law.evaluate(np.array([smax]), st)
+    assert np.isclose(phi[0], S0 * (law.sc - smax) / (law.sc - S0))
+    law.commit(np.array([1e-4]), st)  # unloading never heals
+    assert st.smax[0] == smax and np.isclose(st.damage[0], d)
+    law.commit(np.array([law.sc]), st)
+    assert st.broken[0] and law.evaluate(np.array([1e-4]), st)[0][0] == 0.0
+
+
+def test_bilinear_frozen_is_the_secant_of_the_history():
+    law = Bilinear(S0, 3.0)
+    st = state(3, smax=[0.0, 1.5e-3, 2.5e-3])
+    s = np.array([2e-3, 2e-3, 2e-3])
+    phi, dphi = law.evaluate(s, st, frozen=True)
+    d = law.damage(st.smax)
+    assert np.allclose(phi, (1 - d) * s) and np.allclose(dphi, 1 - d)
+
+
+def test_bilinear_energy_is_k_r_times_pmb():
+    law = Bilinear(S0, 4.0)
+    s = np.linspace(0, law.sc, 200001)
+    phi, _ = law.evaluate(s, state(len(s)))
+    area = np.trapz(phi, s)
+    assert np.isclose(area, 4.0 * 0.5 * S0**2, rtol=1e-6)
+
+
+@pytest.mark.parametrize("plane", ["stress", "strain"])
+def test_fracture_energy_roundtrip(plane):
+    E, delta, G0 = 25.85e9, 0.015, 3.0
+    s0 = critical_stretch(G0, E, delta, plane)
+    assert np.isclose(pmb_fracture_energy(s0, E, delta, plane), G0)
+    law = Bilinear.from_fracture_energy(s0, 65.0, E, delta, plane)
+    assert np.isclose(law.k_r, 65.0 / G0)
+
+
+def test_bilinear_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="k_r"):
+        Bilinear(S0, 1.0)
+    with pytest.raises(ValueError, match="s0"):
+        Bilinear(-1.0, 3.0)
+    with pytest.raises(ValueError, match="G_F"):
+        Bilinear.from_fracture_energy(S0, 0.0, 1e9, 0.01, "stress")

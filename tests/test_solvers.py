@@ -1,0 +1,129 @@
+"""Reused LU factorisation with exact low-rank corrections, and the damage solve around it."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import pdcouple as pdc
+from pdcouple.assembly import CoupledOperator
+from pdcouple.laws import PMB, Bilinear
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.solvers import LowRankLU
+from pdcouple.stepping import LoadStepper, StepControl
+
+ROOT = Path(__file__).resolve().parents[1]
+comm = MPI.COMM_WORLD
+
+
+def small_model(**kw):
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py", comm, length=3e-4, height=2e-4, dx=1e-5,
+        pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4),
+    )
+    return pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD", **kw)
+
+
+@pytest.mark.mpi
+def test_lowrank_equals_fresh_lu():
+    model = small_model()
+    op = CoupledOperator(model, np.arange(0, 2 * model.nodes.n_owned, 37))
+    t = np.ones(op.n_bonds)
+    op.jacobian(t)
+    lr = LowRankLU(op, "test_lowrank_")
+    lr.setUp(None)
+    ref = PETSc.KSP().create(comm)
+    ref.setType("preonly")
+    ref.getPC().setType("lu")
+    ref.getPC().setFactorSolverType("mumps")
+    rng = np.random.default_rng(7 + comm.rank)
+    b = op.A.createVecLeft()
+    b.setArray(rng.random(b.getLocalSize()))
+    x, xr = b.duplicate(), b.duplicate()
+    for rnd in range(4):
+        # break whole PD-PD pairs (merged into one column) and single directions
+        pick = rng.random(op.n_bonds) < 0.004
+        mates = op.partner[pick]
+        pick[mates[(mates >= 0) & (rng.random(len(mates)) < 0.5)]] = True
+        t[pick] = 0.0 if rnd % 2 == 0 else 0.37
+        op.jacobian(t)
+        lr.setUp(None)
+        lr.apply(None, b, x)
+        ref.setOperators(op.A)
+        ref.solve(b, xr)
+        xr.axpy(-1.0, x)
+        assert xr.norm() <= 1e-12 * x.norm()
+    # a pair broken in one direction after both broke together forces one refactorisation
+    assert lr.factorisations <= 2
+    ref.destroy()
+    lr.destroy()
+    op.destroy()
+
+
+def _cantilever():
+    spec = importlib.util.spec_from_file_location("cantilever_demo", ROOT / "demos" / "cantilever.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.mpi
+def test_pure_pd_cantilever_coarse_peak():
+    """The thesis' pure PD cantilever at dx = 3e-5 (24 x 16 nodes): peak near 1650-1700 N."""
+    demo = _cantilever()
+    import argparse
+
+    args = argparse.Namespace(model="pd", dx=3e-5, m=3.0, law="pmb", k_r=3.0, petsc_option=[])
+    _, model, problem, _ = demo.build(args, comm)
+    stepper = LoadStepper(problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX)
+    curve = stepper.run()
+    peak, at = curve.peak()
+    assert abs(peak - 1700.0) <= 0.10 * 1700.0
+    assert 4.5e-7 <= at <= 7.5e-7
+    # the crack grew: bonds beyond the initial cut broke
+    assert problem.broken > problem.n_initially_cut + 100
+    # identical on every rank
+    assert comm.allgather(round(peak, 9)) == [round(peak, 9)] * comm.size
+    problem.destroy()
+
+
+@pytest.mark.mpi
+def test_relaxation_reaches_a_consistent_state():
+    """At a load well past the elastic limit, relax() ends in equilibrium with no bond past its history."""
+    model = small_model()
+    tol = 1e-9
+    bcs = [
+        pdc.Dirichlet("left", ux=0.0, uy=0.0, name="clamp"),
+        pdc.Dirichlet(lambda x: np.abs(x[0] - 3e-4) < tol, ux=6.5e-7, name="pull"),
+    ]
+    law = Bilinear(model.critical_stretch(5.0), 3.0)
+    problem = DamageProblem(model, law, bcs)
+    res = problem.relax(1.0)
+    assert res.converged
+    s = problem.stretch()
+    assert problem.count(law.loading(s, problem.state)) == 0
+    assert problem.count(problem.state.damage > 0) > 0
+    r = problem.residual_force()
+    free = np.setdiff1d(np.arange(len(r)), problem.constraints.dofs)
+    scale = max(np.abs(r).max(), 1e-300)
+    assert comm.allreduce(np.abs(r[free]).max() if len(free) else 0.0, op=MPI.MAX) <= 1e-7 * comm.allreduce(
+        scale, op=MPI.MAX
+    )
+    problem.destroy()
+
+
+def test_elastic_steps_need_no_solve():
+    """With unchanged bond states the scaled previous solution is already converged."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    problem = DamageProblem(model, PMB(1.0), bcs)
+    first = problem.solve(0.5)
+    second = problem.solve(1.0)
+    assert first.converged and first.iterations >= 1
+    assert second.converged and second.iterations == 0
+    problem.destroy()
