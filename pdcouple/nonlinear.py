@@ -31,7 +31,7 @@ SNES_DEFAULTS = {
     "snes_type": "newtonls",
     "snes_rtol": 1e-9,
     "snes_stol": 0.0,
-    "snes_max_it": 30,
+    "snes_max_it": 20,
     **KSP_DEFAULTS,
 }
 
@@ -182,7 +182,7 @@ class DamageProblem:
             # slower but keeps the matrix positive along the softening branch.
             start.copy(x)
             self._secant, self._cache = True, None
-            self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=10 * maxit)
+            self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=2 * maxit)
             try:
                 self.snes.solve(None, x)
             finally:

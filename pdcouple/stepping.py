@@ -40,7 +40,7 @@ class StepControl:
 
     steps: int = 60
     max_load: float = 1.0
-    min_fraction: float = 1.0 / 1024
+    min_fraction: float = 1.0 / 256
     growth: float = 1.5
     easy_iterations: int = 4
     max_broken: int | None = None
