@@ -62,7 +62,7 @@ class Elastic:
     name = "elastic"
     smooth = True
 
-    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, s, state: BondState, frozen: bool = False, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         return s, np.ones_like(s)
 
     def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
@@ -93,7 +93,7 @@ class PMB:
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
 
-    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, s, state: BondState, frozen: bool = False, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         intact = (~state.broken).astype(float)
         return s * intact, intact
 
@@ -160,18 +160,37 @@ class Bilinear:
             d = (smax - s0) / smax * sc / (sc - s0)
         return np.where(smax <= s0, 0.0, np.where(smax >= sc, 1.0, d))
 
-    def evaluate(self, s: np.ndarray, state: BondState, frozen: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Force factor and tangent; `frozen` keeps the damage of the history (secant, linear)."""
+    def evaluate(
+        self, s: np.ndarray, state: BondState, frozen: bool = False, rate: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Force factor and tangent.
+
+        Args:
+            frozen: keep the damage of the history (the secant, linear).
+            rate: history moves only this fraction of the way to a larger stretch,
+                t = smax + rate (s - smax) (pseudo-time relaxation; 1 = the law).
+        """
         s0, sc = self.s0, self.sc
-        elastic = state.no_fail | frozen
-        trial = np.where(elastic, state.smax, np.maximum(state.smax, s))
+        rate = 0.0 if frozen else rate
+        grows = ~state.no_fail & (s > state.smax) & (rate > 0)
+        trial = np.where(grows, state.smax + rate * (s - state.smax), state.smax)
         d = self.damage(trial)
         phi = (1.0 - d) * s
-        dphi = 1.0 - d
-        softening = ~elastic & (s >= state.smax) & (s > s0) & (s < sc)
-        dphi = np.where(softening, -s0 / (sc - s0), dphi)
-        dead = state.broken | (~elastic & (trial >= sc))
+        # d(phi)/ds = (1 - d(t)) - s d'(t) dt/ds, with d'(t) = s0 sc / (t^2 (sc - s0)) between s0 and sc
+        active = grows & (trial > s0) & (trial < sc)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dd = np.where(active, s0 * sc / (trial**2 * (sc - s0)), 0.0)
+        dphi = (1.0 - d) - s * dd * rate
+        dead = state.broken | (grows & (trial >= sc))
         return np.where(dead, 0.0, phi), np.where(dead, 0.0, dphi)
+
+    def advance(self, s: np.ndarray, state: BondState, rate: float) -> np.ndarray:
+        """Move the history the fraction `rate` towards the stretches s; returns new breaks."""
+        grows = ~state.no_fail & ~state.broken & (s > state.smax)
+        new = np.where(grows, state.smax + rate * (s - state.smax), state.smax)
+        before = state.broken.copy()
+        self.set_history(state, new)
+        return state.broken & ~before
 
     def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
         """Bonds stretched past their history on the damaging side (beyond round-off)."""

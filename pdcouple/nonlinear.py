@@ -61,11 +61,14 @@ class DamageProblem:
         reuse_factorisation: keep one LU factorisation while bonds change and
             correct it exactly (:mod:`pdcouple.solvers`), unless the options
             choose another preconditioner.
+        secant_fallback: softening laws: when Newton fails, retry the solve
+            with the secant stiffness (Picard) before the step is cut.
     """
 
     def __init__(
         self, model, law=None, bcs: list[Dirichlet] = (), loads=(), *, cracks=(), no_fail=None,
         petsc_options: dict | None = None, prefix: str = DEFAULT_PREFIX, reuse_factorisation: bool = True,
+        secant_fallback: bool = False,
     ):
         self.model, self.comm = model, model.comm
         self.law = law if law is not None else Elastic()
@@ -92,7 +95,9 @@ class DamageProblem:
         self._converged_residual = 0.0
         self._lowrank = None
         self._secant = False
+        self.secant_fallback = bool(secant_fallback)
         self._frozen = False
+        self._rate = 1.0
         self.secant_solves = 0
         self.relaxations = 0
         self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
@@ -127,7 +132,7 @@ class DamageProblem:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)
-        phi, dphi = self.law.evaluate(s, self.state, self._frozen)
+        phi, dphi = self.law.evaluate(s, self.state, self._frozen, self._rate)
         self._cache = (arr.copy(), U, s, phi, dphi)
         return U, s, phi, dphi
 
@@ -176,7 +181,7 @@ class DamageProblem:
         self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
-        if reason <= 0 and fallback and not self.law.smooth and not self._frozen:
+        if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth and not self._frozen:
             # Where bonds soften together the exact tangent can be indefinite and
             # Newton stalls; the secant (Picard) iteration from the same start is
             # slower but keeps the matrix positive along the softening branch.
@@ -199,61 +204,47 @@ class DamageProblem:
         self._converged_residual = r
         return SolveResult(reason > 0, its, r, reason)
 
-    def relax(self, load: float, max_rounds: int = 2000) -> SolveResult:
-        """Equilibrium at a fixed load by damage relaxation (for a state that jumps).
+    def relax(self, load: float, max_rounds: int = 400) -> SolveResult:
+        """Equilibrium at a fixed load when the damaged state must jump (pseudo-time continuation).
 
-        When the load step cannot be cut further (a local snap-back), the state
-        has to jump to more damage. Iterate on the history h (largest
-        stretches): h <- max(h, s(u(h))), where u(h) solves the equilibrium
-        with the damage of h frozen (a linear, secant system). At the fixed
-        point u is an equilibrium of the full law with a consistent history;
-        damage only grows on the way, as in the break-and-solve rounds of PMB.
-        Near the lost equilibrium the plain iteration crawls in a fixed
-        direction; while it does, the update is extrapolated (doubling up to
-        1024 times, at most 0.05 s0 per bond and round).
+        When the load step cannot be cut further the equilibrium branch has
+        turned back (a local snap-back) and the state has to jump to more
+        damage. The history then moves in pseudo-time: each round solves the
+        equilibrium with the history allowed to grow only the fraction `rate`
+        of the way to the new stretches, t = smax + rate (s - smax) (with rate
+        small every tangent is positive and Newton converges), records that
+        history, and doubles the rate after easy rounds (quarters it after a
+        failed one). A round at rate 1 is the law itself: its converged state
+        is committed, an equilibrium with a consistent history. Damage only
+        grows on the way, as in the break-and-solve rounds of PMB.
         """
-        from mpi4py import MPI
-
-        law, st, comm = self.law, self.state, self.comm
-        its, omega, prev = 0, 1.0, None
+        law = self.law
+        its, rate, ceiling = 0, 0.05, 1.0
         self.relaxations += 1
         for _ in range(max_rounds):
-            self._frozen = True
+            snap = self.snapshot()
+            self._rate, self._cache = rate, None
             try:
-                res = self.solve(load)
+                res = self.solve(load, fallback=False, max_it=12)
             finally:
-                self._frozen, self._cache = False, None
+                self._rate, self._cache = 1.0, None
             its += res.iterations
+            if _DEBUG and self.comm.rank == 0:
+                print(f"relax rate {rate:.3g} converged {res.converged} its {res.iterations}", flush=True)
             if not res.converged:
-                return SolveResult(False, its, res.residual, res.reason)
-            x = st.smax.copy()
-            g = np.where(~st.broken & ~st.no_fail, np.maximum(x, self.stretch()), x)
-            f = np.where(g > law.s0, g - x, 0.0)
-            fmax = comm.allreduce(float(np.abs(f).max()) if len(f) else 0.0, op=MPI.MAX)
-            if _DEBUG and comm.rank == 0:
-                print("relax", f"{omega:.0f}", f"{fmax:.3e}", int(np.count_nonzero(f)), flush=True)
-            if fmax <= 1e-9 * law.s0:
-                self._residual(None, dfx.function_vector(self.u), self._r)
-                return SolveResult(True, its, self._r.norm(), res.reason)
-            omega = self._extrapolation(f, prev, omega)
-            prev = f
-            step = omega * f
-            if omega > 1.0:
-                smax_step = comm.allreduce(float(step.max()), op=MPI.MAX)
-                step *= min(1.0, 0.05 * law.s0 / smax_step)
-            law.set_history(st, x + step)
+                self.restore(snap)
+                ceiling, rate = 0.5 * rate, 0.25 * rate
+                if rate < 1e-6:
+                    return SolveResult(False, its, res.residual, res.reason)
+                continue
+            if rate >= 1.0:
+                self.commit()
+                return SolveResult(True, its, res.residual, res.reason)
+            law.advance(self.stretch(), self.state, rate)
+            ceiling = min(1.0, 1.25 * ceiling)
+            if res.iterations <= 6:
+                rate = min(ceiling, 2.0 * rate)
         return SolveResult(False, its, res.residual, 0)
-
-    def _extrapolation(self, f: np.ndarray, prev, omega: float) -> float:
-        """Double the extrapolation while the history creeps in one direction, else 1."""
-        if prev is None:
-            return 1.0
-        dot = self.comm.allreduce(float(f @ prev))
-        nf = np.sqrt(self.comm.allreduce(float(f @ f)))
-        npv = np.sqrt(self.comm.allreduce(float(prev @ prev)))
-        if dot > 0.95 * nf * npv:
-            return min(2.0 * omega, 1024.0)
-        return max(1.0, 0.25 * omega)
 
     # --- history --------------------------------------------------------------------
     def stretch(self) -> np.ndarray:

@@ -9,15 +9,17 @@ tangent change dt_b adds a rank-one term to the matrix::
 
 so A^{-1} follows from the factorisation of A0 by the Sherman-Morrison-Woodbury
 formula: with W = A0^{-1} U (one multi-right-hand-side solve per batch of new
-bonds) and the small dense capacitance matrix C = D^{-1} + V^T W,
+bonds) and the small dense capacitance matrix C = I + D V^T W,
 
-    A^{-1} b = y - W C^{-1} V^T y,   y = A0^{-1} b.
+    A^{-1} b = y - W C^{-1} D V^T y,   y = A0^{-1} b
+
+(this form needs no D^{-1}: a tangent that goes back to its factorised value,
+as at the kink of the bilinear law, simply gives d_b = 0).
 
 ``V^T x`` is the bond stretch of x times L, so no V matrix is stored; W is kept
 with its ghost rows (bond-family nodes of other ranks) so that V^T W needs no
 further communication. A new factorisation is made when the rank would pass
-``max_rank``, when a node's singularity guard switches, or when a tangent goes
-back to its factorised value. The result is exact up to round-off: Newton
+``max_rank``, or when a node's singularity guard switches. The result is exact up to round-off: Newton
 sees its true Jacobian.
 
 Used as a PETSc ``python`` preconditioner under KSP ``preonly``.
@@ -55,6 +57,7 @@ class LowRankLU:
         self.t_ref = None
         self.guard_ref = None
         self.factorisations = 0
+        self.reasons = {"guard": 0, "split": 0, "rank": 0}
         self.n_dof = 2 * operator.n_owned
         self._reset()
 
@@ -79,30 +82,30 @@ class LowRankLU:
         if self.t_ref is None or not op.has_bonds:
             return self._refactor()
         dt = op.tangent - self.t_ref
-        changed = dt != 0.0
-        lost = self.included & ~changed
-        new = np.flatnonzero(changed & ~self.included)
+        new = np.flatnonzero((dt != 0.0) & ~self.included)
         m = self.mates >= 0
         split = np.any(dt[self.cols[m]] != dt[self.mates[m]])
         n_new = self.comm.allreduce(len(new))
         guard = not np.array_equal(op.guarded, self.guard_ref)
-        bad = self.comm.allreduce(int(guard or split or np.any(lost)))
+        bad = self.comm.allreduce(int(guard or split))
         if bad or self.rank + n_new > self.max_rank:
+            self.reasons[("guard" if guard else "split") if bad else "rank"] += 1
             return self._refactor()
         if n_new:
             self._add(new)
         if self.rank:
             d = (op.k * dt)[self.cols]
-            d = np.concatenate(self.comm.allgather(d))[self.perm] if self.comm.size > 1 else d
-            C = self.C.copy()
-            C[np.diag_indices_from(C)] += 1.0 / d
+            self.d = np.concatenate(self.comm.allgather(d))[self.perm] if self.comm.size > 1 else d
+            # C = I + D V^T W: defined also for columns whose tangent went back (d = 0).
+            C = self.d[:, None] * self.C
+            C[np.diag_indices_from(C)] += 1.0
             self.C_lu = sla.lu_factor(C, check_finite=False)
 
     def apply(self, pc, b: PETSc.Vec, x: PETSc.Vec) -> None:
         self.lu.solve(b, x)
         if not self.rank:
             return
-        z = sla.lu_solve(self.C_lu, self._vt(self.op.gather(x)), check_finite=False)
+        z = sla.lu_solve(self.C_lu, self.d * self._vt(self.op.gather(x)), check_finite=False)
         Wz = self.W[: self.op.n_owned].reshape(self.n_dof, -1) @ z
         x.getArray()[:] -= Wz
 

@@ -36,16 +36,19 @@ class StepControl:
         max_broken: undo and cut a step breaking more bonds than this (None: no limit).
         sequential: PMB only: break only the most stretched bond per solve.
         max_rounds: PMB break-and-solve rounds allowed at one load level.
+        relax_overshoot: softening laws: where even the smallest step fails, the
+            damage is relaxed at this many smallest steps past the last state.
     """
 
     steps: int = 60
     max_load: float = 1.0
-    min_fraction: float = 1.0 / 256
+    min_fraction: float = 1.0 / 64
     growth: float = 1.5
     easy_iterations: int = 4
     max_broken: int | None = None
     sequential: bool = False
     max_rounds: int = 100000
+    relax_overshoot: float = 8.0
 
     def __post_init__(self):
         if not (isinstance(self.steps, (int, np.integer)) and self.steps > 0):
@@ -130,6 +133,7 @@ class LoadStepper:
         self.increment = self.control.max_load / self.control.steps
         self.newton_total = 0
         self.solves_total = 0
+        self.relaxed = 0
         self.t0 = time.perf_counter()
         self.elapsed_before = 0.0
 
@@ -200,12 +204,16 @@ class LoadStepper:
                 p.restore(snap)
                 cuts += 1
                 if self.increment * 0.5 < self._min_step * (1 - 1e-12) and not p.law.smooth:
-                    # Smallest step and still no convergence: the state jumps here.
+                    # Smallest step and still no convergence: the branch turns back here and
+                    # the state jumps. Relax a little past the limit point: right at it the
+                    # relaxation crawls (the lost equilibrium is a bottleneck).
+                    target = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
                     res = p.relax(target)
                     self.newton_total += res.iterations
                     ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
                     if ok:
-                        new = 0
+                        new = p.count(p.state.broken) - p.count(snap[1].broken)
+                        self.relaxed += 1
                         break
                     p.restore(snap)
                 self.increment *= 0.5
