@@ -12,6 +12,7 @@ during a solve and committed after convergence (:meth:`DamageProblem.commit`).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,8 +26,7 @@ from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
 from .nodes import ghost_reduce
 
-import os
-_DEBUG = bool(os.environ.get("PDC_DEBUG"))
+_DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
 SNES_DEFAULTS = {
     "snes_type": "newtonls",
     "snes_rtol": 1e-9,
