@@ -12,6 +12,9 @@ axis-aligned polygon:
   ``coarse``;
 * physical groups: surfaces ``PD`` (PD zone), ``band`` (structured, not PD),
   ``outer`` (unstructured); boundary curves named by the caller's predicates.
+* optional candidate boxes (an adaptive PD zone may grow there, see
+  :mod:`pdcouple.adaptive`): structured like the PD zone, with the band
+  around them, their cells outside the PD boxes form the group ``candidate``.
 
 Scripts under ``meshes/`` use it; any other gmsh model with the same physical
 group conventions works as well.
@@ -67,6 +70,7 @@ def grid_body(
     curves: dict[str, Callable[[float, float], bool]] | None = None,
     origin: tuple[float, float] = (0.0, 0.0),
     seed: int = 0,
+    candidate_boxes: Sequence[Box] = (),
 ) -> None:
     """Create the gmsh model of a body with a structured PD zone and band.
 
@@ -84,14 +88,18 @@ def grid_body(
         curves: boundary curve group name -> predicate on the curve midpoint.
         origin: a grid point.
         seed: random seed for ``diagonal="random"``.
+        candidate_boxes: rectangles where the PD zone may grow (group
+            ``candidate``, cells inside a PD box stay ``PD``); the band
+            surrounds them as it surrounds the PD boxes.
     """
     occ = gmsh.model.occ
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
+    structured = list(pd_boxes) + list(candidate_boxes)
     if band is None:
         region = body_box
     else:
-        grown = [(b[0] - band, b[1] - band, b[2] + band, b[3] + band) for b in pd_boxes]
+        grown = [(b[0] - band, b[1] - band, b[2] + band, b[3] + band) for b in structured]
         region = (
             max(body_box[0], min(b[0] for b in grown)),
             max(body_box[1], min(b[1] for b in grown)),
@@ -99,10 +107,10 @@ def grid_body(
             min(body_box[3], max(b[3] for b in grown)),
         )
         region = tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
-    xb = _breaks(xs + [v for b in pd_boxes for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
-    yb = _breaks(ys + [v for b in pd_boxes for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+    xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
+    yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
 
-    blocks, is_pd = [], []
+    blocks, is_pd, is_candidate = [], [], []
     for x0, x1 in zip(xb[:-1], xb[1:]):
         for y0, y1 in zip(yb[:-1], yb[1:]):
             c = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
@@ -110,6 +118,7 @@ def grid_body(
                 continue
             blocks.append((occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0), (x0, y0, x1, y1)))
             is_pd.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in pd_boxes))
+            is_candidate.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in candidate_boxes))
 
     covered = band is None or all(
         abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)
@@ -142,8 +151,10 @@ def grid_body(
         raise RuntimeError("recombination left triangles in a quad mesh; change coarse or the outline")
 
     pd_tags = [t for (t, _), p in zip(blocks, is_pd) if p]
-    band_tags = [t for (t, _), p in zip(blocks, is_pd) if not p]
-    for name, tags in (("PD", pd_tags), ("band", band_tags), ("outer", outer)):
+    candidate_tags = [t for (t, _), p, q in zip(blocks, is_pd, is_candidate) if q and not p]
+    band_tags = [t for (t, _), p, q in zip(blocks, is_pd, is_candidate) if not (p or q)]
+    groups = (("PD", pd_tags), ("candidate", candidate_tags), ("band", band_tags), ("outer", outer))
+    for name, tags in groups:
         if tags:
             gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, tags), name)
     _name_curves(gmsh, curves or {})
