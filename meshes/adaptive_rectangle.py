@@ -20,14 +20,33 @@ from __future__ import annotations
 import argparse
 
 
-def build(gmsh, length, height, dx, pd_boxes=(), candidate_boxes=(), band=None, cell="quad",
-          diagonal="right", coarse=None, seed=0):
+def build(
+    gmsh,
+    length,
+    height,
+    dx,
+    pd_boxes=(),
+    candidate_boxes=(),
+    band=None,
+    cell="quad",
+    diagonal="right",
+    coarse=None,
+    seed=0,
+):
     from pdcouple.gmshtools import grid_body, rectangle_curves
 
     outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height)]
     grid_body(
-        gmsh, outline, dx, [tuple(b) for b in pd_boxes], band, cell, diagonal, coarse,
-        rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx), seed=seed,
+        gmsh,
+        outline,
+        dx,
+        [tuple(b) for b in pd_boxes],
+        band,
+        cell,
+        diagonal,
+        coarse,
+        rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx),
+        seed=seed,
         candidate_boxes=[tuple(b) for b in candidate_boxes],
     )
 
@@ -40,8 +59,9 @@ if __name__ == "__main__":
     p.add_argument("--height", type=float, required=True)
     p.add_argument("--dx", type=float, required=True)
     p.add_argument("--pd", type=float, nargs=4, action="append", default=[], metavar=("X0", "Y0", "X1", "Y1"))
-    p.add_argument("--candidate", type=float, nargs=4, action="append", default=[],
-                   metavar=("X0", "Y0", "X1", "Y1"))
+    p.add_argument(
+        "--candidate", type=float, nargs=4, action="append", default=[], metavar=("X0", "Y0", "X1", "Y1")
+    )
     p.add_argument("--band", type=float)
     p.add_argument("--cell", choices=["quad", "tri"], default="quad")
     p.add_argument("-o", "--output", default="adaptive.msh")
