@@ -384,6 +384,17 @@ class FieldWriter:
             dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
         self._steps.append((float(t), names))
 
+    def relabel(self, model) -> None:
+        """Take the node labels and element kinds of `model` from the next step on.
+
+        For a PD zone that grows on the same mesh (:mod:`pdcouple.adaptive`):
+        `model` has the same mesh and node numbering as the one given first.
+        """
+        self.model = model
+        self._is_pd = model.nodes.is_pd.astype(float)
+        kind = self._functions["element_kind"]
+        dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
+
     def close(self) -> None:
         """Close the file and rearrange its index into one time series (collective)."""
         if self._closed:
