@@ -1,0 +1,221 @@
+"""When and where an adaptive PD zone grows: the growth criterion.
+
+After a converged load step, a FEM node near the PD zone (within ``reach`` of
+a PD node) *asks* to turn PD when
+
+* the largest principal strain of the cells around it reaches
+  ``strain_fraction * s0`` (bond stretch is the strain along the bond, so
+  this is the stretch the most stretched bond would have there), or
+* it lies within ``damage_distance`` of a PD node damaged by the loading
+  (bonds cut by the initial cracks do not count).
+
+Every cell of the candidate region with a vertex within ``margin`` of an
+asking node turns PD (whole cells, so the zone stays a union of cells; with
+``margin=0`` the cells around the node). Nodes that ask but are not in the
+candidate region stay FEM and are reported: the crack has reached the edge of
+the region.
+
+The decision is taken from globally reduced quantities (node strains reduced
+over the ranks sharing a node, asking nodes gathered on every rank, cells
+picked geometrically), so it does not depend on the number of ranks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import MaterialError, check_positive
+from .family import _gather
+from .nodes import ghost_reduce
+
+# Shape function gradients at the cell centre, reference coordinates (dolfinx vertex order).
+_GRAD_CENTRE = {
+    "quadrilateral": 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]),
+    "triangle": np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]),
+}
+
+
+@dataclass
+class Growth:
+    """Parameters of the growth criterion.
+
+    Attributes:
+        strain_fraction: grow where the largest principal strain reaches this
+            fraction of the critical stretch (``None``: no strain criterion).
+        damage_distance: grow within this distance (m) of PD nodes damaged by
+            the loading (``None``: no distance criterion).
+        damage_threshold: a node counts as damaged above this damage (0..1).
+        margin: cells with a vertex within this distance (m) of an asking node
+            turn PD (``None``: one horizon).
+        reach: only FEM nodes within this distance (m) of a PD node may ask
+            (``None``: one horizon).
+        critical_stretch: s0 of the strain criterion (``None``: the law's s0).
+        stop_outside: stop the run when nodes outside the candidate region ask
+            (else they stay FEM, are reported, and the run goes on).
+        max_rounds: growth and re-solve rounds allowed at one load level.
+    """
+
+    strain_fraction: float | None = 0.5
+    damage_distance: float | None = None
+    damage_threshold: float = 0.0
+    margin: float | None = None
+    reach: float | None = None
+    critical_stretch: float | None = None
+    stop_outside: bool = False
+    max_rounds: int = 100
+
+    def __post_init__(self):
+        if self.strain_fraction is None and self.damage_distance is None:
+            raise MaterialError("the growth criterion needs strain_fraction or damage_distance (or both)")
+        for name in ("strain_fraction", "damage_distance", "critical_stretch"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+        for name in ("margin", "reach"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name), strict=False)
+        if not 0.0 <= self.damage_threshold < 1.0:
+            raise MaterialError(f"parameter damage_threshold = {self.damage_threshold!r} must lie in [0, 1)")
+        if not (isinstance(self.max_rounds, int) and self.max_rounds > 0):
+            raise MaterialError(f"parameter max_rounds = {self.max_rounds!r} must be an integer > 0")
+
+    def parameters(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Decision:
+    """Where the zone grows (identical on every rank except `cells`).
+
+    Attributes:
+        cells: local cells (owned and ghost) that turn PD.
+        n_cells: cells that turn PD, over all ranks.
+        asking: coordinates of the nodes that ask to turn PD (inside the region).
+        outside: coordinates of asking nodes outside the candidate region.
+        by_strain, by_damage: asking nodes per criterion (a node may count twice).
+        outside_by_strain, outside_by_damage: the same for the nodes outside.
+        max_strain_ratio: largest principal strain / s0 among the examined FEM nodes.
+    """
+
+    cells: np.ndarray
+    n_cells: int
+    asking: np.ndarray
+    outside: np.ndarray
+    by_strain: int
+    by_damage: int
+    max_strain_ratio: float
+    outside_by_strain: int = 0
+    outside_by_damage: int = 0
+
+
+def cell_strains(model, U: np.ndarray) -> np.ndarray:
+    """Largest principal strain at the centre of every local cell for nodal displacements U (n, 2)."""
+    nodes = model.nodes
+    dN = _GRAD_CENTRE[model.domain.cell_type]  # (k, 2)
+    xc, uc = nodes.x[nodes.cells], U[nodes.cells]  # (n, k, 2)
+    J = np.einsum("nai,ak->nik", xc, dN)
+    G = np.einsum("nai,ak,nkj->nij", uc, dN, np.linalg.inv(J))
+    exx, eyy, exy = G[:, 0, 0], G[:, 1, 1], 0.5 * (G[:, 0, 1] + G[:, 1, 0])
+    return 0.5 * (exx + eyy) + np.sqrt(0.25 * (exx - eyy) ** 2 + exy**2)
+
+
+def node_strains(model, U: np.ndarray) -> np.ndarray:
+    """Largest principal strain (>= 0) of the cells around every local node, over all ranks."""
+    nodes = model.nodes
+    eps = np.maximum(cell_strains(model, U), 0.0)
+    val = np.zeros(nodes.n_local)
+    np.maximum.at(val, nodes.cells.ravel(), np.repeat(eps, nodes.cells.shape[1]))
+    return ghost_reduce(nodes.imap, val, "max")
+
+
+def loading_damage(problem, initial: np.ndarray) -> np.ndarray:
+    """Damage of every owned node from bonds damaged by the loading (not by the initial cracks)."""
+    nodes, fam = problem.model.nodes, problem.model.family
+    phi = np.zeros(nodes.n_owned)
+    if fam is None or fam.n_bonds == 0:
+        return phi
+    beta = fam.beta
+    total = np.bincount(fam.i, beta, minlength=nodes.n_owned)
+    lost = np.bincount(fam.i, beta * problem.state.damage * ~initial, minlength=nodes.n_owned)
+    ok = total > 0
+    phi[ok] = lost[ok] / total[ok]
+    return phi
+
+
+def decide(problem, growth: Growth, initial: np.ndarray, s0: float) -> Decision:
+    """Apply the growth criterion to the converged state of `problem` (collective).
+
+    Args:
+        problem: the damage problem (its model an :class:`~pdcouple.zone.AdaptiveModel`).
+        growth: the criterion.
+        initial: per local bond, cut by an initial crack.
+        s0: critical stretch of the strain criterion.
+    """
+    from . import _dolfinx as dfx
+
+    model, comm = problem.model, problem.comm
+    nodes = model.nodes
+    n_own = nodes.n_owned
+    horizon = model.horizon
+    reach = horizon if growth.reach is None else growth.reach
+    margin = horizon if growth.margin is None else growth.margin
+    (x_pd,) = _gather(comm, nodes.x[nodes.pd_owned])
+    fem = np.flatnonzero(~nodes.is_pd[:n_own])
+    dist, _ = cKDTree(x_pd).query(nodes.x[fem], distance_upper_bound=reach * (1 + 1e-9) + 1e-12 * horizon)
+    near = fem[np.isfinite(dist)]
+    by_strain = np.zeros(n_own, bool)
+    ratio_max = 0.0
+    if growth.strain_fraction is not None:
+        U = dfx.function_array(problem.u).reshape(-1, 2)
+        ratio = node_strains(model, U)[near] / s0
+        by_strain[near] = ratio >= growth.strain_fraction
+        ratio_max = comm.allreduce(float(ratio.max()) if len(ratio) else 0.0, op=_max())
+    by_damage = np.zeros(n_own, bool)
+    if growth.damage_distance is not None:
+        damaged = nodes.pd_owned[loading_damage(problem, initial)[nodes.pd_owned] > growth.damage_threshold]
+        (x_dmg,) = _gather(comm, nodes.x[damaged])
+        if len(x_dmg):
+            d, _ = cKDTree(x_dmg).query(
+                nodes.x[fem], distance_upper_bound=growth.damage_distance * (1 + 1e-9)
+            )
+            by_damage[fem[np.isfinite(d)]] = True
+    asks = by_strain | by_damage
+    in_region = np.zeros(nodes.n_local)
+    in_region[np.unique(nodes.cells[model.region])] = 1.0
+    in_region = ghost_reduce(nodes.imap, in_region, "max")[:n_own] > 0.5
+    x_ask, x_out = _gather(comm, nodes.x[:n_own][asks & in_region], nodes.x[:n_own][asks & ~in_region])
+    cells = _cells_near(model, x_ask, margin)
+    n_cells = comm.allreduce(int(np.count_nonzero(cells < dfx.num_owned(model.domain.mesh, 2))))
+    out = ~in_region
+    count = lambda mask: comm.allreduce(int(np.count_nonzero(mask)))  # noqa: E731
+    return Decision(
+        cells,
+        n_cells,
+        x_ask,
+        x_out,
+        count(by_strain),
+        count(by_damage),
+        ratio_max,
+        count(by_strain & out),
+        count(by_damage & out),
+    )
+
+
+def _cells_near(model, points: np.ndarray, margin: float) -> np.ndarray:
+    """Local region cells not yet PD with a vertex within `margin` of one of `points`."""
+    free = np.flatnonzero(model.region & ~model.pd_cell)
+    if len(points) == 0 or len(free) == 0:
+        return np.zeros(0, dtype=np.int64)
+    nodes = model.nodes
+    tol = 1e-9 * model.grid.dx
+    d, _ = cKDTree(points).query(nodes.x, distance_upper_bound=margin + tol)
+    close = np.isfinite(d)
+    return free[close[nodes.cells[free]].any(axis=1)]
+
+
+def _max():
+    from mpi4py import MPI
+
+    return MPI.MAX
