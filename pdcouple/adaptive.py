@@ -1,0 +1,471 @@
+"""Crack growth with a PD zone that follows the crack.
+
+The run starts from a small PD zone (e.g. a few horizons around a notch or
+crack tip) inside a larger candidate region. After every converged load step
+the growth criterion (:mod:`pdcouple.growth`) picks the FEM nodes the crack
+is approaching; their cells (with a margin) turn PD, the model, the bond
+arrays and the matrices are rebuilt for the grown zone (families of existing
+PD nodes are kept, :mod:`pdcouple.zone`), the bond history is carried over,
+and the step is solved again at the same load, until the zone stops growing.
+
+Carrying the history over:
+
+* a bond that existed keeps its history (largest stretch, broken, damage);
+* a new bond j -> i of a node j that turned PD takes the history of the
+  reverse bond i -> j when i was PD already: it is the same physical bond
+  (a PD-FEM bond broken before j turned PD stays broken);
+* other new bonds start intact, except those an initial crack cuts.
+
+:class:`AdaptiveProblem` is a :class:`~pdcouple.nonlinear.DamageProblem`
+that can grow its zone in place (the same object, so a
+:class:`~pdcouple.stepping.LoadStepper` keeps working with it);
+:class:`AdaptiveStepper` adds the growth rounds to every load step;
+:func:`run_adaptive` writes fields, curve and progress around it.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from petsc4py import PETSc
+
+from . import _dolfinx as dfx
+from .cracks import crack_cuts
+from .errors import ConvergenceError, MaterialError, PdcoupleError, raise_on_all
+from .growth import Decision, Growth, decide
+from .io import FieldWriter, Progress, write_csv
+from .laws import BondState
+from .linear import DEFAULT_PREFIX
+from .nonlinear import DamageProblem
+from .runner import RunResult
+from .stepping import LoadStepper
+from .zone import AdaptiveModel
+
+
+class OutsideRegionError(RuntimeError):
+    """The growth criterion asks for nodes outside the candidate region and the run was told to stop."""
+
+
+def bond_keys(model) -> np.ndarray:
+    """Key gi * N + gj of every local bond (N = global node count)."""
+    fam = model.family
+    if fam is None:
+        return np.zeros(0, dtype=np.int64)
+    N = np.int64(model.n_nodes)
+    return fam.global_index[fam.i].astype(np.int64) * N + fam.global_index[fam.j].astype(np.int64)
+
+
+def carry_history(
+    model, keys: np.ndarray, state: BondState, keys_old: np.ndarray, state_old: BondState, pd_old: np.ndarray
+) -> None:
+    """Give the bonds of `model` the history of the bonds of an earlier zone (collective).
+
+    Args:
+        model: the current model; `state` (its bonds, keys `keys`) starts fresh.
+        keys_old, state_old: the bonds of the earlier zone, on this rank.
+        pd_old: global numbers of the earlier zone's PD nodes (sorted, every rank).
+    """
+    comm, N = model.comm, np.int64(model.n_nodes)
+    hit, src = _match(keys, keys_old)
+    _copy(state, hit, state_old, src)
+    # Reverse bonds: i -> j held (maybe elsewhere) for nodes j that turned PD since.
+    gj_old = keys_old % N
+    new_pd = np.setdiff1d(model.pd_nodes_global, pd_old)
+    send = np.flatnonzero(np.isin(gj_old, new_pd))
+    rev_keys = gj_old[send] * N + keys_old[send] // N  # the key j -> i of the reverse bond
+    parts = comm.allgather((rev_keys, state_old.smax[send], state_old.broken[send], state_old.damage[send]))
+    rk = np.concatenate([p[0] for p in parts])
+    if len(rk) == 0:
+        return
+    got = BondState(
+        np.concatenate([p[1] for p in parts]),
+        np.concatenate([p[2] for p in parts]),
+        np.zeros(len(rk), bool),
+        np.concatenate([p[3] for p in parts]),
+    )
+    todo = np.flatnonzero(~hit)
+    hit2, src2 = _match(keys[todo], rk)
+    mask = np.zeros(len(keys), bool)
+    mask[todo[hit2]] = True
+    _copy(state, mask, got, src2)
+
+
+def _match(keys: np.ndarray, pool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mask of `keys` found in `pool` and their positions there."""
+    if len(pool) == 0 or len(keys) == 0:
+        return np.zeros(len(keys), bool), np.zeros(0, dtype=np.int64)
+    order = np.argsort(pool, kind="stable")
+    pos = np.minimum(np.searchsorted(pool[order], keys), len(pool) - 1)
+    hit = pool[order][pos] == keys
+    return hit, order[pos[hit]]
+
+
+def _copy(state: BondState, mask: np.ndarray, src_state: BondState, src: np.ndarray) -> None:
+    state.smax[mask] = np.maximum(state.smax[mask], src_state.smax[src])
+    state.broken[mask] |= src_state.broken[src]
+    state.damage[mask] = np.maximum(state.damage[mask], src_state.damage[src])
+
+
+class AdaptiveProblem(DamageProblem):
+    """A damage problem whose PD zone grows where the growth criterion asks.
+
+    Args:
+        model: an :class:`~pdcouple.zone.AdaptiveModel`.
+        law, bcs, loads, cracks, no_fail, petsc_options, prefix,
+            reuse_factorisation: as for :class:`~pdcouple.nonlinear.DamageProblem`.
+        growth: the :class:`~pdcouple.growth.Growth` criterion.
+
+    Attributes:
+        initial_cut: per local bond, cut by an initial crack.
+        events: one dict per growth (load, nodes and cells added, PD nodes after).
+    """
+
+    def __init__(
+        self,
+        model: AdaptiveModel,
+        law=None,
+        bcs=(),
+        loads=(),
+        *,
+        growth: Growth | None = None,
+        cracks=(),
+        no_fail=None,
+        petsc_options: dict | None = None,
+        prefix: str = DEFAULT_PREFIX,
+        reuse_factorisation: bool = True,
+    ):
+        if not isinstance(model, AdaptiveModel):
+            raise PdcoupleError("an AdaptiveProblem needs an AdaptiveModel (pdcouple.zone.AdaptiveModel)")
+        self.growth = growth if growth is not None else Growth()
+        self._setup = (
+            law,
+            list(bcs),
+            list(loads),
+            {
+                "cracks": cracks,
+                "no_fail": no_fail,
+                "petsc_options": petsc_options,
+                "prefix": prefix,
+                "reuse_factorisation": reuse_factorisation,
+            },
+        )
+        self._before = {"relaxations": 0, "secant_solves": 0, "factorisations": 0}
+        self.events: list[dict] = []
+        self.rebuild_time = 0.0
+        self._start(model)
+        self.initial_pd_nodes = model.n_pd
+        s0 = self.growth.critical_stretch or getattr(self.law, "s0", None)
+        if self.growth.strain_fraction is not None and s0 is None:
+            raise MaterialError("the strain criterion needs a critical stretch: Growth(critical_stretch=...)")
+        self.s0 = s0
+
+    def _start(self, model: AdaptiveModel) -> None:
+        law, bcs, loads, kw = self._setup
+        db, key = PETSc.Options(), kw["prefix"] + "pc_type"
+        if not hasattr(self, "_pc_preset"):
+            self._pc_preset = db.hasName(key)
+        elif not self._pc_preset and db.hasName(key):
+            # DamageProblem leaves its default pc_type in the options database and would then take
+            # it for the user's choice: no low-rank LU for the grown zone. Remove it again.
+            db.delValue(key)
+        DamageProblem.__init__(self, model, law, bcs, loads, **kw)
+        fam = model.family
+        self.initial_cut = crack_cuts(model, self.cracks) if fam is not None else np.zeros(0, bool)
+        self._keys = bond_keys(model)
+        self._pd_global = model.pd_nodes_global
+
+    # --- growth -----------------------------------------------------------------------
+    def decide(self) -> Decision:
+        """Apply the growth criterion to the current (converged) state (collective)."""
+        return decide(self, self.growth, self.initial_cut, self.s0)
+
+    def grow(self, decision: Decision) -> dict:
+        """Turn the decided cells PD, rebuild, carry the state over (collective); returns the event."""
+        t0 = time.perf_counter()
+        old = self.model
+        n_before = old.n_pd
+        new_model = old.grow(decision.cells)
+        raise_on_all(
+            self.comm,
+            None
+            if np.array_equal(new_model.nodes.global_index, old.nodes.global_index)
+            else "the grown model numbers its nodes differently",
+            PdcoupleError,
+        )
+        u = dfx.function_array(self.u).copy()
+        keys, pd_old, state = self._keys, self._pd_global, self.state.copy()
+        saved = (self.load, self._converged_residual, self._scale)
+        self._before["relaxations"] += self.relaxations
+        self._before["secant_solves"] += self.secant_solves
+        self._before["factorisations"] += self._lowrank.factorisations if self._lowrank else 0
+        self.destroy()
+        self._start(new_model)
+        self.relaxations, self.secant_solves = self._before["relaxations"], self._before["secant_solves"]
+        self._before["relaxations"] = self._before["secant_solves"] = 0
+        dfx.function_array(self.u)[:] = u
+        self.load, self._converged_residual, self._scale = saved
+        carry_history(new_model, self._keys, self.state, keys, state, pd_old)
+        self._cache = None
+        self.rebuild_time += time.perf_counter() - t0
+        event = {
+            "load": self.load,
+            "generation": new_model.generation,
+            "cells_added": decision.n_cells,
+            "nodes_added": new_model.n_pd - n_before,
+            "n_pd_nodes": new_model.n_pd,
+            "n_bonds": new_model.n_bonds,
+            "asking_nodes": len(decision.asking),
+            "by_strain": decision.by_strain,
+            "by_damage": decision.by_damage,
+            "max_strain_ratio": decision.max_strain_ratio,
+        }
+        self.events.append(event)
+        return event
+
+    @property
+    def factorisations(self) -> int:
+        """LU factorisations of all zones so far."""
+        return self._before["factorisations"] + (self._lowrank.factorisations if self._lowrank else 0)
+
+    # --- snapshots across zones -------------------------------------------------------
+    def snapshot(self) -> tuple:
+        return (self.model.generation, self._keys, self._pd_global, super().snapshot())
+
+    def restore(self, snap: tuple) -> None:
+        """Go back to a snapshot; one of an earlier zone keeps the grown zone and maps its history."""
+        generation, keys, pd_old, base = snap
+        if generation == self.model.generation:
+            return super().restore(base)
+        u, state, load, residual = base
+        dfx.function_array(self.u)[:] = u
+        fresh = BondState.intact(len(self._keys))
+        if self.model.family is not None:
+            fresh.broken |= crack_cuts(self.model, self.cracks)
+            fresh.no_fail[:] = self.state.no_fail
+            fresh.damage[:] = fresh.broken
+        carry_history(self.model, self._keys, fresh, keys, state, pd_old)
+        st = self.state
+        st.smax[:], st.broken[:], st.damage[:] = fresh.smax, fresh.broken, fresh.damage
+        self.load, self._converged_residual = load, residual
+        self._cache = None
+
+    def summary(self) -> dict:
+        """Counts of the adaptive zone (identical on every rank)."""
+        m = self.model
+        return {
+            "n_pd_nodes": m.n_pd,
+            "initial_pd_nodes": self.initial_pd_nodes,
+            "region_nodes": m.region_nodes,
+            "generations": m.generation,
+            "growths": len(self.events),
+            "rebuild_time_s": self.rebuild_time,
+            "growth": self.growth.parameters(),
+        }
+
+
+class AdaptiveStepper(LoadStepper):
+    """A :class:`~pdcouple.stepping.LoadStepper` that grows the PD zone after every converged step.
+
+    Args:
+        problem: the :class:`AdaptiveProblem`.
+        notify: ``f(text)`` for growth and region-edge messages (default: print on rank 0).
+        on_grow: ``f(stepper, event)`` after each growth (e.g. relabel a field writer).
+        **kwargs: as for :class:`~pdcouple.stepping.LoadStepper`.
+
+    Attributes:
+        pd_nodes: PD node count of every record of the curve.
+        outside: one dict per load level where new nodes outside the candidate region asked.
+    """
+
+    def __init__(self, problem: AdaptiveProblem, control=None, *, notify=None, on_grow=None, **kwargs):
+        super().__init__(problem, control, **kwargs)
+        self.notify = notify or (lambda text: print(text, flush=True) if problem.comm.rank == 0 else None)
+        self.on_grow = on_grow
+        self.pd_nodes: list[int] = []
+        self.outside: list[dict] = []
+        self._seen_outside = np.zeros((0, 2))
+        self._stop: str | None = None
+
+    def _record(self, *args):
+        rec = super()._record(*args)
+        self.pd_nodes.append(self.problem.model.n_pd)
+        return rec
+
+    def _hold(self, target: float):
+        p = self.problem
+        ok, new, newton, solves, residual = super()._hold(target)
+        rounds = 0
+        while ok and self._stop is None:
+            decision = p.decide()
+            self._check_outside(decision, target)
+            if decision.n_cells == 0 or self._stop is not None:
+                break
+            rounds += 1
+            if rounds > p.growth.max_rounds:
+                raise ConvergenceError(
+                    f"the PD zone grew {p.growth.max_rounds} times at load factor {target:.6g} "
+                    "and still asks to grow (raise Growth.max_rounds or the margin)"
+                )
+            event = p.grow(decision)
+            event["displacement"] = float(self.displacement(target))
+            self.notify(
+                f"  PD zone +{event['nodes_added']} nodes ({event['cells_added']} cells) -> "
+                f"{event['n_pd_nodes']} PD nodes at U = {event['displacement']:.4e}; solving again"
+            )
+            if self.on_grow is not None:
+                self.on_grow(self, event)
+            ok, n2, it2, s2, residual = super()._hold(target)
+            new, newton, solves = new + n2, newton + it2, solves + s2
+        return ok, new, newton, solves, residual
+
+    def _check_outside(self, decision: Decision, target: float) -> None:
+        """Report (once per node) FEM nodes outside the candidate region that ask to turn PD."""
+        pts = decision.outside
+        if len(pts) == 0:
+            return
+        dx = self.problem.model.grid.dx
+        seen = self._seen_outside
+        fresh = pts
+        if len(seen):
+            d = np.min(np.linalg.norm(pts[:, None, :] - seen[None], axis=2), axis=1)
+            fresh = pts[d > 1e-9 * dx]
+        if len(fresh) == 0:
+            return
+        self._seen_outside = np.concatenate([seen, fresh])
+        first = fresh[np.lexsort((fresh[:, 1], fresh[:, 0]))[0]]
+        first = np.where(np.abs(first) < 1e-9 * dx, 0.0, first)
+        stop = self.problem.growth.stop_outside
+        info = {
+            "load": float(target),
+            "displacement": float(self.displacement(target)),
+            "new_nodes": len(fresh),
+            "nodes": len(pts),
+            "by_strain": decision.outside_by_strain,
+            "by_damage": decision.outside_by_damage,
+            "first": [float(first[0]), float(first[1])],
+            "stopped": stop,
+        }
+        self.outside.append(info)
+        why = " and ".join(
+            w
+            for w, n in (("strain", decision.outside_by_strain), ("damage", decision.outside_by_damage))
+            if n
+        )
+        text = (
+            f"  adaptive PD zone: {len(fresh)} more FEM node(s) outside the candidate region "
+            f"{self.problem.model.candidate} ask to turn PD by the {why} criterion (first at "
+            f"({first[0]:.6g}, {first[1]:.6g}) m, U = {info['displacement']:.4e}): the crack or its strain "
+            "field reaches the edge of the region; "
+            + ("stopping after this step" if stop else "they stay FEM (enlarge the region to let PD follow)")
+        )
+        self.notify(text)
+        if stop:
+            self._stop = text.strip()
+
+    def _after(self, rec) -> None:
+        super()._after(rec)
+        if self._stop is not None:
+            raise OutsideRegionError(self._stop)
+
+
+def run_adaptive(
+    problem: AdaptiveProblem,
+    control,
+    out: str | Path,
+    *,
+    reaction: str,
+    component: int = 1,
+    displacement=None,
+    quiet: bool = False,
+    fields_every: int = 1,
+    load_name: str = "U",
+    load_unit: str = "m",
+) -> RunResult:
+    """Run the load history of an adaptive problem, writing results under `out`.
+
+    Writes ``fields.xdmf`` (displacement, damage, node label per step),
+    ``curve.csv`` (with the PD node count of every step) and one progress line
+    per step; growth and region-edge messages go to the progress stream. A
+    convergence failure or a stop at the region edge ends the run after
+    everything so far is written (``RunResult.failure`` says why). No restart.
+    """
+    out = Path(out)
+    comm = problem.comm
+    if comm.rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    comm.barrier()
+    t0 = time.perf_counter()
+    displacement = displacement or (lambda lam: lam)
+    progress = Progress(
+        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
+    )
+    writer = FieldWriter(problem.model, out / "fields.xdmf")
+    curve_csv = out / "curve.csv"
+    written = [-1]
+
+    def write_fields(rec):
+        writer.write(rec.displacement, u=problem.u, fields={"damage": problem.node_damage()})
+        written[0] = rec.step
+
+    def on_step(st, rec):
+        if rec.step % fields_every == 0 or rec.load >= control.max_load * (1 - 1e-12):
+            write_fields(rec)
+        write_csv(curve_csv, _columns(st), comm, header=_HEADER.format(unit=load_unit))
+        progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
+
+    stepper = AdaptiveStepper(
+        problem,
+        control,
+        reaction=reaction,
+        component=component,
+        displacement=displacement,
+        on_step=on_step,
+        notify=progress.note,
+        on_grow=lambda st, ev: writer.relabel(problem.model),
+    )
+    progress.restart(displacement(problem.load))
+    failure = None
+    try:
+        stepper.run()
+    except (ConvergenceError, OutsideRegionError) as err:
+        failure = str(err)
+        if not isinstance(err, OutsideRegionError):
+            progress.note(f"stopped: {failure}")
+        last = stepper.curve.records[-1]
+        if written[0] != last.step:
+            writer.relabel(problem.model)
+            write_fields(last)
+    finally:
+        writer.close()
+    files = {"fields": str(out / "fields.xdmf"), "curve": str(curve_csv)}
+    return RunResult(stepper.curve, stepper, time.perf_counter() - t0, None, failure, files)
+
+
+_HEADER = (
+    "load history of an adaptive pdcouple run; displacement in {unit}, reaction in N,\n"
+    "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,\n"
+    "imbalance = |sum of internal forces| / load scale, n_pd = PD nodes after the step"
+)
+
+
+def _columns(stepper: AdaptiveStepper) -> dict[str, np.ndarray]:
+    cols = stepper.curve.columns()
+    order = [
+        "step",
+        "displacement",
+        "reaction",
+        "broken",
+        "new_broken",
+        "load",
+        "newton",
+        "solves",
+        "residual",
+        "cuts",
+        "imbalance",
+        "elapsed",
+    ]
+    out = {k: cols[k] for k in order}
+    out["n_pd"] = np.array(stepper.pd_nodes)
+    return out
