@@ -1,0 +1,281 @@
+"""Pre-cracked cantilever with a PD zone that follows the crack.
+
+The case of ``demos/cantilever.py`` (geometry, material, loading and bond
+law are taken from it): a plate of 6.9e-4 x 4.5e-4 m at dx = 1e-5 m, an
+initial crack from the left edge to x = 2.3e-4 m at mid-height, the left-edge
+nodes of the top (bottom) two rows pulled up (down) by U up to 1.2e-6 m,
+the right edge clamped, PMB bonds with G0 = 5 J/m^2.
+
+Instead of the fixed PD zone of that demo (the rectangle
+[0, 6.5e-4] x [1.5e-4, 3.0e-4] m, 1056 PD nodes), the run starts with a thin
+PD strip along the crack faces (a crack may only run through PD cells) and a
+box of a few horizons around the crack tip. The fixed zone's rectangle is the
+candidate region: after every converged step FEM nodes there that are near
+the PD zone and strained to ``--strain-fraction`` of s0, or lie within
+``--damage-distance`` of nodes damaged by the loading, turn PD with a margin
+of whole cells, and the step is solved again (:mod:`pdcouple.adaptive`).
+
+Run::
+
+    .venv/bin/python demos/adaptive.py --out results/adaptive
+    .venv/bin/python demos/adaptive.py --reference results/cantilever/summary.json
+
+``--reference`` compares with a fixed-zone run of ``demos/cantilever.py
+--model coupled`` (same dx, law and steps): peak, PD nodes, wall time.
+
+Writes ``summary.json``, ``curve.csv`` (with the PD node count of every
+step), ``fields.xdmf`` (displacement, damage, node label per step),
+``zone.png`` (final PD zone) and ``damage.png``, ``curve.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.adaptive import AdaptiveProblem, run_adaptive
+from pdcouple.growth import Growth
+from pdcouple.io import write_json
+from pdcouple.laws import PMB, Bilinear
+from pdcouple.stepping import StepControl
+from pdcouple.zone import AdaptiveModel
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cantilever():
+    """demos/cantilever.py as a module (its case definition)."""
+    spec = importlib.util.spec_from_file_location("demos_cantilever", ROOT / "demos" / "cantilever.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("demos_cantilever", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+cantilever = _cantilever()
+
+
+def initial_zone(g: dict, horizon: float, tip_box: float, strip_rows: int) -> list[tuple]:
+    """PD boxes: a strip of `strip_rows` node rows on each side of the crack, a box around its tip."""
+    dx, y, tip = g["dx"], g["crack_y"], cantilever.CRACK_TIP
+    half = (strip_rows - 0.5) * dx  # the crack line lies half-way between two node rows
+    strip = (0.0, y - half, _snap(tip, dx, False), y + half)
+    r = tip_box * horizon
+    box = (
+        max(0.0, _snap(tip - r, dx, True)),
+        _snap(y - r, dx, True),
+        _snap(tip + r, dx, False),
+        _snap(y + r, dx, False),
+    )
+    return [strip, box]
+
+
+def _snap(v: float, dx: float, down: bool) -> float:
+    """The grid line at or below (above) v."""
+    return (math.floor(v / dx + 1e-9) if down else math.ceil(v / dx - 1e-9)) * dx
+
+
+def build(args, comm):
+    g = cantilever.geometry(args.dx)
+    dx, L, H = g["dx"], g["length"], g["height"]
+    horizon = args.m * dx
+    boxes = initial_zone(g, horizon, args.tip_box, args.strip_rows)
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "adaptive_rectangle.py",
+        comm,
+        length=L,
+        height=H,
+        dx=dx,
+        pd_boxes=boxes,
+        candidate_boxes=[g["pd_box"]],
+    )
+    model = AdaptiveModel(
+        domain,
+        pdc.Material(cantilever.E, cantilever.NU),
+        pd_zone="PD",
+        candidate="candidate",
+        thickness=cantilever.THICKNESS,
+        horizon_factor=args.m,
+    )
+    # The loading of demos/cantilever.py (its build() makes them inline).
+    tol = 1e-3 * dx
+    top = lambda x: (np.abs(x[0]) < tol) & (x[1] >= H - dx - tol)  # noqa: E731
+    bottom = lambda x: (np.abs(x[0]) < tol) & (x[1] <= dx + tol)  # noqa: E731
+    U = cantilever.U_MAX
+    bcs = [
+        pdc.Dirichlet("right", ux=0.0, uy=0.0, name="clamp"),
+        pdc.Dirichlet(top, uy=U, name="top"),
+        pdc.Dirichlet(bottom, uy=-U, name="bottom"),
+    ]
+    s0 = model.critical_stretch(cantilever.G0)
+    law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
+    growth = Growth(
+        strain_fraction=args.strain_fraction,
+        damage_distance=None if args.damage_distance is None else args.damage_distance * horizon,
+        margin=args.margin * horizon,
+        reach=args.reach * horizon,
+        stop_outside=args.stop_outside,
+    )
+    crack = [(0.0, g["crack_y"]), (cantilever.CRACK_TIP, g["crack_y"])]
+    problem = AdaptiveProblem(model, law, bcs, growth=growth, cracks=[crack])
+    return g, boxes, model, problem, crack
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dx", type=float, default=1e-5, help="grid spacing (m)")
+    p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
+    p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
+    p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument(
+        "--tip-box", type=float, default=2.0, help="initial box around the crack tip: half-size in horizons"
+    )
+    p.add_argument("--strip-rows", type=int, default=2, help="initial PD node rows on each side of the crack")
+    p.add_argument("--strain-fraction", type=float, default=0.7, help="grow where strain >= this * s0")
+    p.add_argument(
+        "--damage-distance",
+        type=float,
+        default=1.0,
+        help="grow within this many horizons of nodes damaged by the loading (negative: off)",
+    )
+    p.add_argument("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
+    p.add_argument("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
+    p.add_argument("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
+    p.add_argument(
+        "--reference", help="summary.json of a fixed-zone run of demos/cantilever.py to compare with"
+    )
+    p.add_argument("--out", default="results/adaptive")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-pictures", action="store_true")
+    args = p.parse_args(argv)
+    if args.damage_distance is not None and args.damage_distance < 0:
+        args.damage_distance = None
+    comm = MPI.COMM_WORLD
+    out = Path(args.out)
+
+    g, boxes, model, problem, crack = build(args, comm)
+    control = StepControl(steps=args.steps)
+    U = cantilever.U_MAX
+    run = run_adaptive(
+        problem, control, out, reaction="top", displacement=lambda lam: lam * U, quiet=args.quiet
+    )
+    peak, at = run.curve.peak()
+    zone = problem.summary()
+    summary = {
+        "demo": "adaptive",
+        "case": "pre-cracked cantilever (demos/cantilever.py)",
+        "law": problem.law.parameters(),
+        "peak_force": peak,
+        "displacement_at_peak": at,
+        "n_nodes": problem.model.n_nodes,
+        **zone,
+        "n_bonds": problem.model.n_bonds,
+        "initial_pd_boxes": boxes,
+        "candidate_box": g["pd_box"],
+        "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1,
+        "newton_iterations": run.stepper.newton_total,
+        "solves": run.stepper.solves_total,
+        "factorisations": problem.factorisations,
+        "relaxations": problem.relaxations,
+        "growth_events": problem.events,
+        "outside_region": run.stepper.outside,
+        "wall_time_s": run.wall_time,
+        "ranks": comm.size,
+        "dx": g["dx"],
+        "horizon": problem.model.horizon,
+        "completed": run.ok,
+        "failure": run.failure,
+        "files": run.files,
+        "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
+    }
+    if args.reference:
+        summary["reference"] = compare(Path(args.reference), summary)
+    if not args.no_pictures:
+        summary["files"].update(pictures(out, problem, run, crack, g))
+    write_json(out / "summary.json", summary, comm)
+    norm = pdc_norm(problem)
+    if comm.rank == 0:
+        ref = summary.get("reference")
+        extra = ""
+        if ref:
+            extra = (
+                f"; fixed zone: peak {ref['peak_force']:.6g} N at {ref['displacement_at_peak']:.6g} m "
+                f"({100 * ref['peak_difference']:+.2f} %), {ref['n_pd_nodes']} PD nodes, "
+                f"wall {ref['wall_time_s']:.1f} s"
+            )
+        print(
+            f"peak {peak:.6g} N at {at:.6g} m; {zone['n_pd_nodes']} PD nodes "
+            f"(from {zone['initial_pd_nodes']}, {zone['growths']} growths); "
+            f"{summary['bonds_broken']} bonds broken; "
+            f"wall {run.wall_time:.2f} s{extra}; |u| = {norm:.12e}"
+        )
+    problem.destroy()
+    return 0 if run.ok or summary["stopped_at_region_edge"] else 1
+
+
+def compare(path: Path, summary: dict) -> dict:
+    """Peak, PD nodes and time of a fixed-zone summary.json against this run."""
+    ref = json.loads(path.read_text())
+    keys = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s", "ranks", "dx")
+    out = {k: ref.get(k) for k in keys}
+    out["file"] = str(path)
+    out["peak_difference"] = summary["peak_force"] / ref["peak_force"] - 1.0
+    out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
+    out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
+    return out
+
+
+def pictures(out, problem, run, crack, g) -> dict:
+    from pdcouple.plot import plot_curves, plot_damage, plot_model
+
+    model = problem.model
+    cols = run.curve.columns()
+    U = run.curve.records[-1].displacement
+    curves = [{"label": "adaptive PD zone", "x": cols["displacement"], "y": cols["reaction"]}]
+    tip = (cantilever.CRACK_TIP, g["crack_y"] + 0.5 * g["dx"])
+    files = {
+        "curve_png": plot_curves(
+            out / "curve.png",
+            curves,
+            "load-point displacement U (m)",
+            "reaction at the top loaded nodes (N)",
+            title="pre-cracked cantilever, adaptive PD zone",
+            comm=model.comm,
+            csv=False,  # beside curve.png it would replace the run's curve.csv
+        ),
+        "zone_png": plot_model(
+            model,
+            out / "zone.png",
+            node=tip,
+            title=f"final PD zone at U = {U:.3g} m: {model.n_pd} PD nodes "
+            f"(candidate region {model.region_nodes})",
+        ),
+        "damage_png": plot_damage(
+            model,
+            problem.node_damage(),
+            out / "damage.png",
+            cracks=[crack],
+            title=f"damage at U = {U:.3g} m, adaptive PD zone ({model.n_pd} PD nodes)",
+        ),
+    }
+    return {k: str(v) for k, v in files.items()}
+
+
+def pdc_norm(problem) -> float:
+    from pdcouple import _dolfinx as dfx
+
+    return dfx.function_vector(problem.u).norm()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
