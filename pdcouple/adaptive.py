@@ -154,12 +154,12 @@ class AdaptiveProblem(DamageProblem):
         self._before = {"relaxations": 0, "secant_solves": 0, "factorisations": 0}
         self.events: list[dict] = []
         self.rebuild_time = 0.0
-        self._start(model)
-        self.initial_pd_nodes = model.n_pd
-        s0 = self.growth.critical_stretch or getattr(self.law, "s0", None)
+        s0 = self.growth.critical_stretch or getattr(law, "s0", None)
         if self.growth.strain_fraction is not None and s0 is None:
             raise MaterialError("the strain criterion needs a critical stretch: Growth(critical_stretch=...)")
         self.s0 = s0
+        self._start(model)
+        self.initial_pd_nodes = model.n_pd
 
     def _start(self, model: AdaptiveModel) -> None:
         law, bcs, loads, kw = self._setup
