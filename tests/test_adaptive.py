@@ -1,0 +1,328 @@
+"""Adaptive PD zone (issue 8): growth criterion, incremental families, history, patch test, ranks.
+
+Small grids (dx = 2 mm, horizon 3 dx). The expected node sets are counted by
+hand from the geometry or found by a plain loop over all cells; every
+assertion is on gathered (global) values, so it holds on every rank.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
+from pdcouple.adaptive import AdaptiveProblem, AdaptiveStepper, OutsideRegionError, bond_keys
+from pdcouple.growth import Decision, Growth
+from pdcouple.laws import PMB, Elastic
+from pdcouple.model import CoupledModel
+from pdcouple.stepping import StepControl
+from pdcouple.zone import AdaptiveModel
+
+COMM = MPI.COMM_WORLD
+MESH = Path(__file__).resolve().parents[1] / "meshes" / "adaptive_rectangle.py"
+DX = 0.002
+PD_BOX = (0.016, 0.010, 0.024, 0.014)
+CANDIDATE = (0.006, 0.006, 0.034, 0.018)
+pytestmark = pytest.mark.mpi
+
+
+def plate(comm=COMM, pd=(PD_BOX,), candidate=(CANDIDATE,), length=0.04, height=0.024, **options):
+    domain = pdc.mesh_from_script(
+        MESH, comm, length=length, height=height, dx=DX, pd_boxes=pd, candidate_boxes=candidate
+    )
+    return AdaptiveModel(domain, pdc.Material(2e11, 1 / 3), **options)
+
+
+def pd_set(model) -> set:
+    """Grid indices (ix, iy) of all PD nodes (every rank)."""
+    nodes = model.nodes
+    idx = np.rint(nodes.x[nodes.pd_owned] / DX).astype(int)
+    return {tuple(p) for p in np.concatenate(model.comm.allgather(idx))}
+
+
+def grid_box(x0, y0, x1, y1) -> set:
+    """Grid indices of the nodes in a box given in units of dx."""
+    return {(i, j) for i in range(x0, x1 + 1) for j in range(y0, y1 + 1)}
+
+
+def set_displacement(problem, f) -> None:
+    """u = f(x) (n, 2) on every local node."""
+    U = f(problem.model.nodes.x)
+    dfx.function_array(problem.u)[:] = U.ravel()
+
+
+def problem_for(model, law=None, growth=None, bcs=None, **kw):
+    bcs = bcs or [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
+    return AdaptiveProblem(model, law or Elastic(), bcs, growth=growth or Growth(critical_stretch=1.0), **kw)
+
+
+# --- the growth criterion ----------------------------------------------------------------
+def test_damage_criterion_adds_exactly_the_expected_nodes():
+    """Node (12, 6) fully damaged, distance dx, no margin: the 2 x 2 cells around (13, 6) turn PD."""
+    model = plate()
+    growth = Growth(strain_fraction=None, damage_distance=1.01 * DX, damage_threshold=0.5, margin=0.0)
+    problem = problem_for(model, growth=growth)
+    fam = model.family
+    target = np.flatnonzero(np.all(np.isclose(fam.x, [0.024, 0.012]), axis=1))
+    hit = np.isin(fam.i, target) | np.isin(fam.j, target)
+    problem.state.broken[hit] = True
+    problem.state.damage[hit] = 1.0
+    before = pd_set(model)
+    decision = problem.decide()
+    assert decision.by_damage == 1 and decision.by_strain == 0 and len(decision.outside) == 0
+    problem.grow(decision)
+    added = pd_set(problem.model) - before
+    assert added == grid_box(13, 5, 14, 7)
+    assert problem.model.n_pd == len(before) + 6
+    problem.destroy()
+
+
+def test_strain_criterion_adds_exactly_the_expected_nodes():
+    """u_x = x^2 / 2: cell-centre strain = x there; with threshold 0.026 only column 13 asks."""
+    model = plate()
+    growth = Growth(strain_fraction=0.026, critical_stretch=1.0, margin=0.0, reach=1.01 * DX)
+    problem = problem_for(model, growth=growth)
+    set_displacement(problem, lambda x: np.column_stack([0.5 * x[:, 0] ** 2, 0 * x[:, 0]]))
+    before = pd_set(model)
+    decision = problem.decide()
+    assert decision.by_strain == 3 and decision.max_strain_ratio == pytest.approx(0.027)
+    problem.grow(decision)
+    assert pd_set(problem.model) - before == grid_box(12, 4, 14, 8) - before
+    assert len(pd_set(problem.model) - before) == 12
+    problem.destroy()
+
+
+def _brute_force(model, asking: np.ndarray, margin: float) -> set:
+    """New PD nodes: every candidate cell (loop) with a vertex within margin of an asking node."""
+    nodes = model.nodes
+    x0, y0, x1, y1 = CANDIDATE
+    cells = np.concatenate(model.comm.allgather(nodes.x[nodes.cells]))
+    new = set()
+    for xc in cells:
+        centre = xc.mean(axis=0)
+        if not (x0 < centre[0] < x1 and y0 < centre[1] < y1):
+            continue
+        if any(np.linalg.norm(v - a) <= margin + 1e-9 * DX for v in xc for a in asking):
+            new |= {tuple(p) for p in np.rint(xc / DX).astype(int)}
+    return new
+
+
+@pytest.mark.parametrize("margin", [0.0, 1.0, 2.5])
+def test_margin_takes_whole_cells(margin):
+    """Grown zone = old zone + all candidate cells within the margin of the asking nodes (a loop)."""
+    model = plate()
+    growth = Growth(strain_fraction=0.026, critical_stretch=1.0, margin=margin * DX, reach=1.01 * DX)
+    problem = problem_for(model, growth=growth)
+    set_displacement(problem, lambda x: np.column_stack([0.5 * x[:, 0] ** 2, 0 * x[:, 0]]))
+    before = pd_set(model)
+    decision = problem.decide()
+    expected = _brute_force(model, decision.asking, margin * DX) | before
+    problem.grow(decision)
+    assert pd_set(problem.model) == expected
+    problem.destroy()
+
+
+def test_no_growth_below_the_threshold():
+    model = plate()
+    problem = problem_for(model, growth=Growth(strain_fraction=0.5, critical_stretch=1.0))
+    set_displacement(problem, lambda x: np.column_stack([0.4 * x[:, 0], 0 * x[:, 0]]))
+    decision = problem.decide()
+    assert decision.n_cells == 0 and decision.by_strain == 0
+    assert decision.max_strain_ratio == pytest.approx(0.4)
+    problem.destroy()
+
+
+# --- the candidate region ----------------------------------------------------------------
+SMALL_REGION = (0.014, 0.008, 0.026, 0.016)  # the PD box and one cell around it
+
+
+def _uniaxial(model, strain):
+    L = 0.04
+    return [
+        pdc.Dirichlet("left", ux=0.0, name="left"),
+        pdc.Dirichlet("bottom", uy=0.0, name="bottom"),
+        pdc.Dirichlet("right", ux=strain * L, name="right"),
+    ]
+
+
+def _edge_run(stop: bool):
+    model = plate(candidate=(SMALL_REGION,))
+    growth = Growth(
+        strain_fraction=0.5, critical_stretch=1e-3, margin=0.0, reach=1.01 * DX, stop_outside=stop
+    )
+    problem = problem_for(model, growth=growth, bcs=_uniaxial(model, 1e-3))
+    messages = []
+    stepper = AdaptiveStepper(
+        problem, StepControl(steps=1), reaction="right", component=0, notify=messages.append
+    )
+    return problem, stepper, messages
+
+
+def test_growth_stops_at_the_region_edge_with_a_message():
+    """Uniform strain above the threshold: the zone fills the region, then nodes outside ask."""
+    problem, stepper, messages = _edge_run(stop=False)
+    stepper.run()
+    region = grid_box(7, 4, 13, 8)
+    assert pd_set(problem.model) == region
+    assert problem.model.n_pd == problem.model.region_nodes == 35
+    assert len(stepper.outside) == 1 and stepper.outside[0]["by_strain"] > 0
+    notes = [m for m in messages if "outside the candidate region" in m]
+    assert len(notes) == 1 and "they stay FEM" in notes[0]
+    assert len(stepper.curve.records) == 2 and stepper.pd_nodes[-1] == 35
+    problem.destroy()
+
+
+def test_stop_outside_ends_the_run_after_the_step():
+    problem, stepper, messages = _edge_run(stop=True)
+    with pytest.raises(OutsideRegionError, match="outside the candidate region"):
+        stepper.run()
+    assert len(stepper.curve.records) == 2  # the step was recorded before stopping
+    assert stepper.outside[0]["stopped"]
+    problem.destroy()
+
+
+def test_growth_outside_the_region_is_refused():
+    model = plate()
+    outside = np.flatnonzero(~model.region)
+    with pytest.raises(pdc.MeshError, match="outside the candidate region"):
+        model.grow(outside[:1] if COMM.rank == 0 else outside[:0])
+
+
+def test_bad_growth_parameters():
+    with pytest.raises(pdc.MaterialError, match="strain_fraction or damage_distance"):
+        Growth(strain_fraction=None)
+    with pytest.raises(pdc.MaterialError, match="margin"):
+        Growth(margin=-1.0)
+    with pytest.raises(pdc.MeshError, match="initial PD zone"):
+        plate(pd_zone=None)
+
+
+# --- families and history ----------------------------------------------------------------
+def _grow_box(problem, box) -> None:
+    """Grow the zone by the local region cells whose centre lies in box."""
+    model = problem.model
+    c = model.nodes.x[model.nodes.cells].mean(axis=1)
+    inside = (c[:, 0] > box[0]) & (c[:, 0] < box[2]) & (c[:, 1] > box[1]) & (c[:, 1] < box[3])
+    cells = np.flatnonzero(inside & model.region & ~model.pd_cell)
+    n = COMM.allreduce(int(np.count_nonzero(cells < dfx.num_owned(model.domain.mesh, 2))))
+    problem.grow(Decision(cells, n, np.zeros((0, 2)), np.zeros((0, 2)), 0, 0, 0.0))
+
+
+def test_grown_family_equals_a_fresh_build():
+    model = plate()
+    grown = model.grow(
+        np.flatnonzero(model.region & (model.nodes.x[model.nodes.cells].mean(axis=1)[:, 0] > 0.02))
+    )
+
+    class Fresh(CoupledModel):
+        def _pd_cells(self, pd_zone):
+            return np.flatnonzero(grown.pd_cell)
+
+    fresh = Fresh(model.domain, pdc.Material(2e11, 1 / 3), pd_zone="given")
+    a, b = grown.family, fresh.family
+    same = all(
+        np.array_equal(getattr(a, k), getattr(b, k)) for k in ("i", "j", "kind", "global_index", "is_pd", "x")
+    )
+    assert COMM.allreduce(int(not same)) == 0
+    assert grown.n_bonds == fresh.n_bonds and grown.n_pd == fresh.n_pd > model.n_pd
+
+
+def _global_state(problem) -> dict:
+    keys = bond_keys(problem.model)
+    st = problem.state
+    parts = COMM.allgather((keys, st.smax, st.broken))
+    return {int(k): (float(s), bool(b)) for p in parts for k, s, b in zip(*p)}
+
+
+def test_bond_history_survives_growth():
+    """Old bonds keep their history, new reverse bonds inherit it, other new bonds start intact."""
+    model = plate()
+    problem = problem_for(model)
+    keys = bond_keys(model)
+    problem.state.smax[:] = (keys % 97) * 1e-5
+    problem.state.broken[:] = keys % 5 == 0
+    old = _global_state(problem)
+    snap = problem.snapshot()
+    N = model.n_nodes
+    _grow_box(problem, (0.024, 0.008, 0.030, 0.016))
+    new = _global_state(problem)
+    assert len(new) > len(old)
+    inherited = fresh = 0
+    for k, value in new.items():
+        reverse = (k % N) * N + k // N
+        if k in old:
+            assert value == old[k]
+        elif reverse in old:
+            assert value == old[reverse]
+            inherited += 1
+        else:
+            assert value == (0.0, False)
+            fresh += 1
+    assert inherited > 0 and fresh > 0
+    # Going back to a snapshot of the earlier zone keeps the grown zone and maps the history again.
+    problem.state.broken[:] = True
+    problem.restore(snap)
+    assert _global_state(problem) == new
+    problem.destroy()
+
+
+def test_patch_test_holds_after_growth():
+    """A linear field imposed on the boundary is reproduced to round-off by the grown model."""
+    A = np.array([[1e-4, 3e-5], [-2e-5, 5e-5]])
+    exact = lambda x: x @ A.T + np.array([1e-6, -2e-6])  # noqa: E731
+    bcs = [
+        pdc.Dirichlet(side, ux=lambda x: exact(x.T)[:, 0], uy=lambda x: exact(x.T)[:, 1], name=side)
+        for side in ("left", "right", "bottom", "top")
+    ]
+    model = plate(pd=((0.016, 0.012, 0.020, 0.016),), candidate=((0.01, 0.01, 0.03, 0.02),), height=0.03)
+    problem = problem_for(model, bcs=bcs)
+    _grow_box(problem, (0.018, 0.010, 0.030, 0.020))
+    assert problem.model.n_pd > model.n_pd
+    assert problem.solve(1.0).converged
+    U = dfx.function_array(problem.u).reshape(-1, 2)
+    ref = exact(problem.model.nodes.x)
+    err = COMM.allreduce(float(np.abs(U - ref).max()), op=MPI.MAX)
+    scale = COMM.allreduce(float(np.abs(ref).max()), op=MPI.MAX)
+    assert err <= 1e-9 * scale
+    problem.destroy()
+
+
+# --- a crack run on 1 and on all ranks ---------------------------------------------------
+def crack_run(comm) -> dict:
+    """Notched plate opened at the top: the zone follows the crack from a box at its tip."""
+    crack_y = 0.011
+    model = plate(
+        comm,
+        pd=((0.0, 0.010, 0.012, 0.012), (0.008, 0.006, 0.016, 0.016)),
+        candidate=((0.0, 0.004, 0.036, 0.018),),
+    )
+    growth = Growth(strain_fraction=0.7, damage_distance=model.horizon, margin=0.5 * model.horizon)
+    bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-5, name="top")]
+    problem = AdaptiveProblem(
+        model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, crack_y), (0.012, crack_y)]]
+    )
+    stepper = AdaptiveStepper(problem, StepControl(steps=8), reaction="top", notify=lambda text: None)
+    curve = stepper.run()
+    out = {
+        "reaction": curve.column("reaction"),
+        "broken": curve.column("broken"),
+        "n_pd": np.array(stepper.pd_nodes),
+        "zone": pd_set(problem.model),
+        "growths": len(problem.events),
+    }
+    problem.destroy()
+    return out
+
+
+def test_crack_run_is_the_same_on_one_and_on_all_ranks():
+    here, alone = crack_run(COMM), crack_run(MPI.COMM_SELF)
+    assert here["growths"] >= 2 and here["broken"][-1] > 0
+    assert here["n_pd"][-1] > here["n_pd"][0]
+    np.testing.assert_array_equal(here["n_pd"], alone["n_pd"])
+    np.testing.assert_array_equal(here["broken"], alone["broken"])
+    np.testing.assert_allclose(here["reaction"], alone["reaction"], rtol=1e-8, atol=1e-12)
+    assert here["zone"] == alone["zone"]
