@@ -230,15 +230,20 @@ class AdaptiveProblem(DamageProblem):
         return self._before["factorisations"] + (self._lowrank.factorisations if self._lowrank else 0)
 
     # --- snapshots across zones -------------------------------------------------------
-    def snapshot(self) -> tuple:
-        return (self.model.generation, self._keys, self._pd_global, super().snapshot())
+    def snapshot(self) -> list:
+        """The state of :meth:`DamageProblem.snapshot` (same items first) and the zone it belongs to."""
+        return [*super().snapshot(), self.model.generation, self._keys, self._pd_global]
 
-    def restore(self, snap: tuple) -> None:
-        """Go back to a snapshot; one of an earlier zone keeps the grown zone and maps its history."""
-        generation, keys, pd_old, base = snap
+    def restore(self, snap: list) -> None:
+        """Go back to a snapshot; one of an earlier zone keeps the grown zone and maps its history.
+
+        The snapshot is then rewritten as one of the current zone (its items
+        describe the same state), so whoever holds it can compare bond arrays.
+        """
+        generation, keys, pd_old = snap[-3:]
         if generation == self.model.generation:
-            return super().restore(base)
-        u, state, load, residual = base
+            return super().restore(tuple(snap[:-3]))
+        u, state, load, residual = snap[:4]
         dfx.function_array(self.u)[:] = u
         fresh = BondState.intact(len(self._keys))
         if self.model.family is not None:
@@ -250,6 +255,7 @@ class AdaptiveProblem(DamageProblem):
         st.smax[:], st.broken[:], st.damage[:] = fresh.smax, fresh.broken, fresh.damage
         self.load, self._converged_residual = load, residual
         self._cache = None
+        snap[:] = self.snapshot()
 
     def summary(self) -> dict:
         """Counts of the adaptive zone (identical on every rank)."""

@@ -267,6 +267,11 @@ def test_bond_history_survives_growth():
     problem.state.broken[:] = True
     problem.restore(snap)
     assert _global_state(problem) == new
+    # ... and the snapshot now describes the grown zone (the stepper compares its bonds).
+    assert len(snap[1].broken) == len(problem.state.broken) and snap[-3] == problem.model.generation
+    problem.state.broken[:] = True
+    problem.restore(snap)
+    assert _global_state(problem) == new
     problem.destroy()
 
 
