@@ -120,6 +120,7 @@ def build(args, comm):
     growth = Growth(
         strain_fraction=args.strain_fraction,
         damage_distance=None if args.damage_distance is None else args.damage_distance * horizon,
+        damage_threshold=args.damage_threshold,
         margin=args.margin * horizon,
         reach=args.reach * horizon,
         stop_outside=args.stop_outside,
@@ -147,6 +148,7 @@ def main(argv=None) -> int:
         default=1.0,
         help="grow within this many horizons of nodes damaged by the loading (negative: off)",
     )
+    p.add_argument("--damage-threshold", type=float, default=0.0, help="a node is damaged above this damage")
     p.add_argument("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
     p.add_argument("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
     p.add_argument("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
