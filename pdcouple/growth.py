@@ -204,11 +204,12 @@ def decide(problem, growth: Growth, initial: np.ndarray, s0: float) -> Decision:
 
 
 def _cells_near(model, points: np.ndarray, margin: float) -> np.ndarray:
-    """Local region cells not yet PD with a vertex within `margin` of one of `points`."""
-    free = np.flatnonzero(model.region & ~model.pd_cell)
+    """Local region cells with a FEM vertex and a vertex within `margin` of one of `points`."""
+    nodes = model.nodes
+    # A cell whose vertices are all PD changes nothing (it is a PD cell already).
+    free = np.flatnonzero(model.region & ~model.pd_cell & ~nodes.is_pd[nodes.cells].all(axis=1))
     if len(points) == 0 or len(free) == 0:
         return np.zeros(0, dtype=np.int64)
-    nodes = model.nodes
     tol = 1e-9 * model.grid.dx
     d, _ = cKDTree(points).query(nodes.x, distance_upper_bound=margin + tol)
     close = np.isfinite(d)
