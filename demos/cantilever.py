@@ -164,7 +164,7 @@ def pictures(out, model, problem, run, crack, args) -> dict:
     files = {
         "curve_png": plot_curves(out / "curve.png", curves, "load-point displacement U (m)",
                                  "reaction at the top loaded nodes (N)", title="pre-cracked cantilever",
-                                 comm=model.comm),
+                                 comm=model.comm, csv=False),  # curve.csv is the run's own history
         "damage_png": plot_damage(model, problem.node_damage(), out / "damage.png", cracks=[crack],
                                   title=f"damage at U = {run.curve.records[-1].displacement:.3g} m"),
         "model_png": plot_model(model, out / "model.png", node=(crack[1][0], crack[1][1] + 0.5 * model.grid.dx)),

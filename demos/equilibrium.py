@@ -102,7 +102,7 @@ def main(argv=None) -> int:
             curves.append({"label": f"{name}, dx = {dx * 1e3:g} mm", "x": [r["m"] for r in sel],
                            "y": [max(r["relative"], 1e-16) for r in sel], "style": "line+markers"})
     plot_curves(out / "equilibrium.png", curves, "horizon factor m", "|sum of internal forces| / tip force",
-                title="overall equilibrium of the coupled cantilever", comm=comm)
+                title="overall equilibrium of the coupled cantilever", comm=comm, csv=False)
     keys = ["model", "dx", "m", "tip_force", "tip_ratio_to_fem", "clamp_force", "relative", "n_nodes",
             "n_pd_nodes", "n_bonds"]
     write_csv(out / "equilibrium.csv", {k: [r.get(k) for r in rows] for k in keys}, comm)

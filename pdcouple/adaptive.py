@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .cracks import crack_cuts
@@ -163,13 +162,6 @@ class AdaptiveProblem(DamageProblem):
 
     def _start(self, model: AdaptiveModel) -> None:
         law, bcs, loads, kw = self._setup
-        db, key = PETSc.Options(), kw["prefix"] + "pc_type"
-        if not hasattr(self, "_pc_preset"):
-            self._pc_preset = db.hasName(key)
-        elif not self._pc_preset and db.hasName(key):
-            # DamageProblem leaves its default pc_type in the options database and would then take
-            # it for the user's choice: no low-rank LU for the grown zone. Remove it again.
-            db.delValue(key)
         DamageProblem.__init__(self, model, law, bcs, loads, **kw)
         fam = model.family
         self.initial_cut = crack_cuts(model, self.cracks) if fam is not None else np.zeros(0, bool)

@@ -15,21 +15,25 @@ KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_ty
 
 class Options:
     """Apply options under a prefix: defaults unless already set (command line wins),
-    user values always; the user values are removed again on :meth:`restore`."""
+    user values always. :meth:`restore` removes what was set here, so the next
+    solver sees only the command line again (a default left behind would look
+    like the user's choice)."""
 
     def __init__(self, prefix: str, user: dict | None, defaults: dict):
         if not prefix:
             raise ValueError("PETSc options need a non-empty prefix")
         self.prefix, self.db = prefix, PETSc.Options()
+        self._set = []
         for key, value in defaults.items():
             if not self.db.hasName(prefix + key) and key not in (user or {}):
                 self.db.setValue(prefix + key, value)
-        self._user = dict(user or {})
-        for key, value in self._user.items():
+                self._set.append(key)
+        for key, value in (user or {}).items():
             self.db.setValue(prefix + key, value)
+            self._set.append(key)
 
     def restore(self) -> None:
-        for key in self._user:
+        for key in self._set:
             self.db.delValue(self.prefix + key)
 
 
