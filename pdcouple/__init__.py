@@ -15,13 +15,22 @@ from .errors import (
     MeshError,
     PdcoupleError,
 )
+from .laws import PMB, Bilinear, Elastic
 from .linear import LinearProblem
 from .material import Material, critical_stretch, micromodulus, pd_poisson_ratio
 from .model import ALL, CoupledModel
+from .nonlinear import DamageProblem
+from .stepping import LoadStepper, StepControl
 
 __all__ = [
     "ALL",
+    "Bilinear",
     "BodyForce",
+    "DamageProblem",
+    "Elastic",
+    "LoadStepper",
+    "PMB",
+    "StepControl",
     "BoundaryConditionError",
     "ConvergenceError",
     "CoupledModel",
