@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
 from .family import _gather
-from .geometry import segments_cross, separates
+from .geometry import cross2, separates
 from .nodes import _fmt
 
 
@@ -39,40 +39,99 @@ def _pairs(mid_a, half_a, mid_b, half_b):
 
 
 def check_crack_path(model, polylines: Sequence) -> None:
-    """Refuse a crack that crosses a FEM element (the continuum cannot open there)."""
+    """Refuse a crack that leaves the PD zone through FEM elements (the continuum cannot open there).
+
+    Every part of a crack inside the body must lie in the closed PD zone (the
+    cells whose nodes are all PD): a crack through the interior of a FEM
+    element, or along an edge between two FEM elements, is an error naming the
+    crack, the point where it leaves the PD zone and the element. Parts
+    outside the body are allowed (a crack drawn from just outside an edge).
+    """
     segs, owner = _segments(polylines)
-    nodes = model.nodes
-    n_own = dfx.num_owned(model.domain.mesh, 2)
-    fem = np.flatnonzero(model.fem_cells[:n_own])
     message = None
     if model.family is None and len(segs):
         message = "an initial crack needs a PD zone (the model is pure FEM)"
-    elif len(fem) and len(segs):
-        xc = nodes.x[nodes.cells[fem]]  # (n, k, 2)
-        centre = xc.mean(axis=1)
-        radius = np.linalg.norm(xc - centre[:, None], axis=2).max(axis=1)
-        smid = segs.mean(axis=1)
-        shalf = 0.5 * np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
-        ic, js = _pairs(centre, radius, smid, shalf)
-        hit = _crosses_cell(xc[ic], segs[js], model.domain.cell_type, 1e-6 * model.grid.dx)
-        if np.any(hit):
-            k = np.flatnonzero(hit)[0]
-            message = (
-                f"initial crack {owner[js[k]]} crosses the FEM element centred at {_fmt(centre[ic[k]])}: "
-                "a crack may only run through the PD zone, where bonds can break (enlarge the PD zone)"
-            )
+    elif len(segs) and model.comm.allreduce(int(np.any(model.fem_cells))):
+        message = _leaves_pd_zone(model, segs, owner)
     raise_on_all(model.comm, message, PdcoupleError)
 
 
-def _crosses_cell(xc: np.ndarray, segs: np.ndarray, cell_type: str, tol: float) -> np.ndarray:
+def _leaves_pd_zone(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
+    """The first place where a crack runs through FEM elements, or None (same on every rank)."""
+    nodes = model.nodes
+    n_own = dfx.num_owned(model.domain.mesh, 2)
+    xc = nodes.x[nodes.cells[:n_own]]  # (n, k, 2)
+    fem = model.fem_cells[:n_own]
+    tol = 1e-6 * model.grid.dx
+    centre = xc.mean(axis=1)
+    radius = np.linalg.norm(xc - centre[:, None], axis=2).max(axis=1) if n_own else np.zeros(0)
+    ic, js = _pairs(centre, radius, segs.mean(axis=1), 0.5 * np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1))
+    t0, t1 = _clip(segs[js], xc[ic], model.domain.cell_type, tol)
+    keep = t1 > t0
+    local = np.column_stack([js, fem[ic], t0, t1, centre[ic]])[keep]
+    rows = np.concatenate(model.comm.allgather(local)) if model.comm.size > 1 else local
+    found = []  # (segment, t where the crack leaves the PD zone, element centre)
+    for s in np.unique(rows[:, 0]).astype(int):
+        mine = rows[rows[:, 0] == s]
+        pd_union = _union(mine[mine[:, 1] == 0, 2:4])
+        eps = 10 * tol / np.linalg.norm(segs[s, 1] - segs[s, 0])
+        for r in mine[mine[:, 1] == 1]:
+            t = _first_gap(r[2], r[3], pd_union, eps)
+            if t is not None:
+                found.append((s, t, r[4], r[5]))
+    if not found:
+        return None
+    s, t, cx, cy = min(found)
+    snap = 1e-4 * model.grid.dx  # the cells were grown by tol: do not print -1e-09 for 0
+    at = np.round((segs[s, 0] + t * (segs[s, 1] - segs[s, 0])) / snap) * snap + 0.0
+    return (
+        f"initial crack {owner[s]} leaves the PD zone at {_fmt(at)}: it runs through the FEM element "
+        f"centred at {_fmt((cx, cy))}; a crack may only run through the PD zone, where bonds can break "
+        "(enlarge the PD zone)"
+    )
+
+
+def _clip(segs: np.ndarray, xc: np.ndarray, cell_type: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Parameter interval [t0, t1] of each segment inside its (convex) cell grown by `tol`."""
     order = [0, 1, 3, 2] if cell_type == "quadrilateral" else [0, 1, 2]
     poly = xc[:, order]
-    hit = np.zeros(len(xc), bool)
-    for k in range(len(order)):
-        a, b = poly[:, k], poly[:, (k + 1) % len(order)]
-        proper, _ = segments_cross(segs[:, 0], segs[:, 1], a, b, tol)
-        hit |= proper
-    return hit
+    a, d = segs[:, 0], segs[:, 1] - segs[:, 0]
+    v, w = poly, np.roll(poly, -1, axis=1) - poly  # vertices and edge vectors
+    area = cross2(w[:, :-1], w[:, 1:]).sum(axis=1)  # sign of the orientation
+    n = np.stack([w[..., 1], -w[..., 0]], axis=-1) * np.sign(area)[:, None, None]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)  # outward unit normals
+    num = tol - np.einsum("pkc,pkc->pk", n, a[:, None] - v)
+    den = np.einsum("pkc,pc->pk", n, d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = num / den
+    t0 = np.max(np.where(den < 0, ratio, 0.0), axis=1, initial=0.0)
+    t1 = np.min(np.where(den > 0, ratio, 1.0), axis=1, initial=1.0)
+    outside = np.any((den == 0) & (num < 0), axis=1)
+    return t0, np.where(outside, -1.0, t1)
+
+
+def _union(intervals: np.ndarray) -> list[tuple[float, float]]:
+    out: list[list[float]] = []
+    for a, b in sorted(map(tuple, intervals)):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [tuple(x) for x in out]
+
+
+def _first_gap(a: float, b: float, union: list[tuple[float, float]], eps: float) -> float | None:
+    """Start of the first part of [a, b] longer than `eps` outside `union` (sorted, disjoint)."""
+    cursor = a
+    for u0, u1 in union:
+        if u1 <= cursor:
+            continue
+        if min(u0, b) - cursor > eps:
+            return cursor
+        cursor = max(cursor, u1)
+        if cursor >= b:
+            return None
+    return cursor if b - cursor > eps else None
 
 
 def crack_cuts(model, polylines: Sequence) -> np.ndarray:
@@ -83,8 +142,12 @@ def crack_cuts(model, polylines: Sequence) -> np.ndarray:
     if fam.n_bonds == 0 or len(segs) == 0:
         return cut
     xa, xb = fam.x[fam.i], fam.x[fam.j]
-    ib, js = _pairs(0.5 * (xa + xb), 0.5 * fam.length, segs.mean(axis=1),
-                    0.5 * np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1))
+    ib, js = _pairs(
+        0.5 * (xa + xb),
+        0.5 * fam.length,
+        segs.mean(axis=1),
+        0.5 * np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1),
+    )
     sep = separates(xa[ib], xb[ib], segs[js, 0], segs[js, 1], 1e-6 * model.grid.dx)
     cut[ib[sep]] = True
     return cut
