@@ -172,7 +172,10 @@ class LoadStepper:
             newton, solves = newton + res.iterations, solves + 1
             if not res.converged:
                 return False, new, newton, solves, res.residual
-        raise ConvergenceError(f"more than {c.max_rounds} break-and-solve rounds at load {target:.6g}")
+        raise ConvergenceError(
+            f"more than {c.max_rounds} break-and-solve rounds at load factor {target:.6g} "
+            f"(displacement {self.displacement(target):.6g}); last residual norm {res.residual:.3e}"
+        )
 
     @property
     def _min_step(self) -> float:
@@ -190,7 +193,11 @@ class LoadStepper:
             while True:
                 target = min(p.load + self.increment, c.max_load)
                 snap = p.snapshot()
-                ok, new, newton, solves, residual = self._hold(target)
+                try:
+                    ok, new, newton, solves, residual = self._hold(target)
+                except ConvergenceError as err:  # back to the last accepted step, which the writers hold
+                    p.restore(snap)
+                    raise ConvergenceError(f"step {step + 1}: {err}") from err
                 self.newton_total += newton
                 self.solves_total += solves
                 if ok:
