@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     write_json(out / "summary.json", summary, comm)
     norm = dfx_norm(problem)
     if comm.rank == 0:
-        print(f"peak {peak:.6g} N at {at:.6g} m; {problem.broken} bonds broken; "
+        print(f"peak {peak:.6g} N at {at:.6g} m; {summary['bonds_broken']} bonds broken; "
               f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}")
     problem.destroy()
     return 0 if run.ok else 1
