@@ -112,11 +112,13 @@ class Checkpoint:
         meta = json.loads(str(data["meta"]))
         node_key, bond_key = self._keys(p)
         n_own = p.model.nodes.n_owned
+        node_pos, message = _find(data["node_key"], node_key[:n_own], "node", self.path)
+        bond_pos, message2 = _find(data["bond_key"], bond_key, "bond", self.path)
+        raise_on_all(comm, message or message2, PdcoupleError)
         U = dfx.function_array(p.u).reshape(-1, 2)
-        pos = np.searchsorted(data["node_key"], node_key[:n_own])
-        U[:n_own] = data["u"][pos]
+        U[:n_own] = data["u"][node_pos]
         dfx.scatter_forward(p.u)
-        pos = np.searchsorted(data["bond_key"], bond_key)
+        pos = bond_pos
         p.state.smax[:] = data["smax"][pos]
         p.state.broken[:] = data["broken"][pos]
         p.state.damage[:] = data["damage"][pos]
@@ -127,11 +129,32 @@ class Checkpoint:
     def _compare(self, stored: dict) -> str | None:
         if stored == self.fingerprint:
             return None
-        keys = sorted(set(stored) | set(self.fingerprint))
-        diff = [k for k in keys if stored.get(k) != self.fingerprint.get(k)]
-        k = diff[0]
+        key, there, here = _first_difference(stored, self.fingerprint)
         return (
-            f"checkpoint {self.path} belongs to another model or parameter set: {k!r} is "
-            f"{stored.get(k)!r} there but {self.fingerprint.get(k)!r} here; use another directory "
-            "or start without --restart"
+            f"checkpoint {self.path} belongs to another model or parameter set: {key} is "
+            f"{there!r} there but {here!r} here; use another directory or start without --restart"
         )
+
+
+_MISSING = "(missing)"
+
+
+def _first_difference(a, b, path: str = "") -> tuple[str, object, object]:
+    """Dotted path and values of the first (sorted) entry where nested dicts `a` and `b` differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k, _MISSING) != b.get(k, _MISSING):
+                return _first_difference(a.get(k, _MISSING), b.get(k, _MISSING), f"{path}.{k}" if path else k)
+    return path or "the fingerprint", a, b
+
+
+def _find(stored: np.ndarray, keys: np.ndarray, what: str, path) -> tuple[np.ndarray, str | None]:
+    """Positions of `keys` in the sorted `stored` keys; a message if one is missing (another mesh)."""
+    pos = np.minimum(np.searchsorted(stored, keys), max(len(stored) - 1, 0))
+    missing = np.flatnonzero(stored[pos] != keys) if len(stored) else np.arange(len(keys))
+    if len(missing) == 0:
+        return pos, None
+    return pos, (
+        f"checkpoint {path} holds no {what} with key {int(keys[missing[0]])} of this model "
+        f"({len(missing)} missing on this rank): it was written for another mesh"
+    )

@@ -83,7 +83,9 @@ def run_steps(
     t0 = time.perf_counter()
     displacement = displacement or (lambda lam: lam)
     progress = Progress(comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit)
-    fp = {"model": problem.model.summary(), "law": problem.law.parameters(), "control": vars(control)}
+    # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
+    model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
+    fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
     fp.update(fingerprint or {})
     checkpoint = Checkpoint(out, fp)
     xdmf = out / "fields.xdmf"
