@@ -92,7 +92,7 @@ def build(args, comm):
         pdc.Dirichlet(top, uy=U_MAX, name="top"),
         pdc.Dirichlet(bottom, uy=-U_MAX, name="bottom"),
     ]
-    s0 = model.critical_stretch(G0)
+    s0 = model.critical_stretch(args.G0)
     law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
     no_fail = None if coupled else ([top, bottom, "right"], model.horizon)
     crack = [(0.0, g["crack_y"]), (CRACK_TIP, g["crack_y"])]
@@ -108,6 +108,7 @@ def main(argv=None) -> int:
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
     p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
+    p.add_argument("--G0", type=float, default=G0, help="fracture energy giving s0 (J/m^2)")
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--sequential", action="store_true", help="PMB: break one bond (pair) per solve")
     p.add_argument("--out", default="results/cantilever")

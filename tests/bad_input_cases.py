@@ -51,7 +51,19 @@ def rigid_free():
     pdc.LinearProblem(model, [pdc.Dirichlet("left", ux=0.0)]).solve()
 
 
-CASES = {f.__name__: f for f in (missing_pd_group, incomplete_family, young_modulus, no_groups, rigid_free)}
+def crack_leaves_pd_zone():
+    from pdcouple.laws import PMB
+    from pdcouple.nonlinear import DamageProblem
+
+    model = pdc.CoupledModel(_rectangle(), pdc.Material(2e11, 1 / 3))
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-5)]
+    DamageProblem(model, PMB(1e-3), bcs, cracks=[[(0.008, 0.0065), (0.016, 0.0065)]])
+
+
+CASES = {
+    f.__name__: f
+    for f in (missing_pd_group, incomplete_family, young_modulus, no_groups, rigid_free, crack_leaves_pd_zone)
+}
 
 if __name__ == "__main__":
     CASES[sys.argv[1]]()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import expect_error, rank_streams
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -29,26 +30,6 @@ RECTANGLE = HERE.parent / "meshes" / "rectangle.py"
 BAD_MESHES = HERE / "bad_meshes.py"
 STEEL = pdc.Material(E=2e11, nu=1 / 3)
 DX = 1e-3
-
-
-def expect_error(kind: type[Exception], fn, *needles: str) -> str:
-    """Run `fn` on every rank; assert it raised `kind` everywhere with all `needles` in the message.
-
-    Returns the message (identical on every rank).
-    """
-    try:
-        fn()
-        outcome = (None, False, "no error")
-    except Exception as err:  # noqa: BLE001 - compared on every rank below
-        outcome = (type(err).__name__, isinstance(err, kind), str(err))
-    seen = COMM.allgather(outcome)
-    assert all(ok for _, ok, _ in seen), f"expected {kind.__name__} on every rank, got {seen}"
-    messages = {m for *_, m in seen}
-    assert len(messages) == 1, f"ranks disagree on the message: {messages}"
-    message = messages.pop()
-    missing = [n for n in needles if n not in message]
-    assert not missing, f"message lacks {missing}: {message}"
-    return message
 
 
 def numbers_in(text: str) -> list[float]:
@@ -383,16 +364,3 @@ def test_bad_input_exits_under_mpirun(case):
     streams = rank_streams(err)
     for rank in (0, 1):
         assert HANG_CASES[case] in streams.get(rank, ""), f"rank {rank} error missing:\n{err[-3000:]}"
-
-
-def rank_streams(text: str) -> dict[int, str]:
-    """Split mpirun --tag-output stderr into one stream per rank.
-
-    Open MPI tags every chunk a rank writes with ``[job,rank]<stderr>:``, and a
-    Python traceback arrives in many small chunks, interleaved between ranks.
-    """
-    parts = re.split(r"\[\d+,(\d+)\]<stderr>:", text)
-    streams: dict[int, str] = {}
-    for rank, chunk in zip(parts[1::2], parts[2::2], strict=True):
-        streams[int(rank)] = streams.get(int(rank), "") + chunk
-    return streams

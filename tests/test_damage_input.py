@@ -1,0 +1,336 @@
+"""Bad input of the damage solver, and runs that stop because the solver does not converge (issue 7).
+
+In-process checks run serially and under mpirun (:func:`expect_error` reduces
+the outcome over the ranks). The tests marked ``serial_only`` start
+``mpirun -n 2`` or the demo themselves, with a timeout that catches a hang.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _support import ROOT, expect_error, load_demo, mpirun, rank_streams, run, serial_only
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.errors import MaterialError, PdcoupleError
+from pdcouple.laws import PMB, Bilinear
+from pdcouple.nonlinear import DamageProblem, SolveResult
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+pytestmark = pytest.mark.mpi  # every rank must raise: also run on 3 ranks
+
+COMM = MPI.COMM_WORLD
+HERE = Path(__file__).parent
+CANTILEVER = ROOT / "demos" / "cantilever.py"
+COARSE = ["--dx", "3e-5", "--no-pictures", "--quiet"]  # 24 x 16 nodes
+STEEL = pdc.Material(E=2e11, nu=1 / 3)
+PD_BOX = (0.007, 0.004, 0.013, 0.008)
+INSIDE = [(0.007, 0.0065), (0.0095, 0.0065)]  # from the PD zone's left edge into the zone
+
+
+def rectangle_model(cell: str = "quad", pd_zone="PD") -> pdc.CoupledModel:
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py", COMM, length=0.02, height=0.012, dx=1e-3, pd_box=PD_BOX, cell=cell
+    )
+    return pdc.CoupledModel(domain, STEEL, pd_zone=pd_zone)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return rectangle_model()
+
+
+@pytest.fixture(scope="module")
+def out_dir(tmp_path_factory):
+    """One directory seen by every rank (rank 0's temporary directory)."""
+    path = str(tmp_path_factory.mktemp("damage_input")) if COMM.rank == 0 else None
+    return Path(COMM.bcast(path, root=0))
+
+
+BCS = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=2e-5, uy=0.0)]
+
+
+def damage_problem(model, law=None, cracks=(INSIDE,), **kw) -> DamageProblem:
+    law = law or PMB(model.critical_stretch(100.0))
+    return DamageProblem(model, law, BCS, cracks=list(cracks), **kw)
+
+
+# --- bond law and load stepping parameters ---------------------------------------------------
+@pytest.mark.parametrize("k_r", [1.0, 0.5, 0.0, -3.0, np.nan, np.inf])
+def test_bilinear_k_r_out_of_range(k_r):
+    expect_error(MaterialError, lambda: Bilinear(1e-3, k_r), f"parameter k_r = {k_r!r}", "> 1")
+
+
+def test_bilinear_k_r_accepted():
+    """The counterpart: k_r just above 1 is a valid (nearly brittle) law, sc = k_r s0."""
+    law = Bilinear(1e-3, 1.01)
+    assert law.sc == pytest.approx(1.01e-3, rel=1e-15)
+
+
+@pytest.mark.parametrize("steps", [0, -5, 2.5, np.nan, None])
+def test_load_steps_out_of_range(steps):
+    expect_error(
+        PdcoupleError, lambda: StepControl(steps=steps), f"parameter steps = {steps!r}", "integer > 0"
+    )
+
+
+@pytest.mark.parametrize(
+    "options, needle",
+    [
+        (["--G0", "0"], "parameter G0 = 0.0 must be a finite number > 0"),
+        (["--G0", "-5"], "parameter G0 = -5.0 must be a finite number > 0"),
+        (["--G0", "nan"], "parameter G0 = nan"),
+        (["--law", "bilinear", "--k-r", "1"], "parameter k_r = 1.0 must be a finite number > 1"),
+        (["--law", "bilinear", "--k-r", "nan"], "parameter k_r = nan"),
+        (["--steps", "0"], "parameter steps = 0 (load steps) must be an integer > 0"),
+    ],
+    ids=["G0=0", "G0<0", "G0=nan", "k_r=1", "k_r=nan", "steps=0"],
+)
+def test_demo_refuses_parameters(out_dir, options, needle):
+    """Through the demo's own path (argparse -> model -> law -> stepping), before any output."""
+    demo = load_demo("cantilever")
+    out = out_dir / "refused"
+    expect_error(
+        PdcoupleError, lambda: demo.main(["--model", "coupled", *COARSE, "--out", str(out), *options]), needle
+    )
+    assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)
+
+
+# --- initial cracks ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "crack, leaves, element",
+    [
+        ([(0.008, 0.0065), (0.016, 0.0065)], "(0.013, 0.0065)", "(0.0135, 0.0065)"),  # out to the right
+        ([(0.008, 0.006), (0.016, 0.006)], "(0.013, 0.006)", "(0.0135, 0.0055)"),  # along element edges
+        ([(0.008, 0.005), (0.010, 0.005), (0.010, 0.0095)], "(0.01, 0.008)", "(0.0095, 0.0085)"),  # bends up
+    ],
+    ids=["through", "along-edges", "second-segment"],
+)
+def test_crack_leaving_pd_zone(model, crack, leaves, element):
+    """Crack 1 leaves the PD zone: the message names the crack, where it leaves and the element."""
+    expect_error(
+        PdcoupleError,
+        lambda: damage_problem(model, cracks=[INSIDE, crack]),
+        f"initial crack 1 leaves the PD zone at {leaves}",
+        f"FEM element centred at {element}",
+        "enlarge the PD zone",
+    )
+
+
+def test_crack_leaving_pd_zone_tri():
+    model = rectangle_model("tri")
+    expect_error(
+        PdcoupleError,
+        lambda: damage_problem(model, cracks=[[(0.008, 0.0065), (0.016, 0.0065)]]),
+        "initial crack 0 leaves the PD zone at (0.013, 0.0065)",
+        "FEM element centred at (0.0133333, 0.00666667)",
+    )
+
+
+def test_crack_inside_pd_zone_is_accepted(model):
+    """Counterparts: across the whole zone, along its border, diagonally corner to corner."""
+    cracks = [
+        [(0.007, 0.0065), (0.013, 0.0065)],
+        [(0.008, 0.008), (0.012, 0.008)],
+        [(0.007, 0.004), (0.013, 0.008)],
+    ]
+    for crack in cracks:
+        problem = damage_problem(model, cracks=[crack])
+        cut = problem.n_initially_cut
+        problem.destroy()
+        assert cut > 0
+
+
+@pytest.mark.parametrize(
+    "crack, needle",
+    [
+        ([(0.008, 0.006)], "crack 1 must be a polyline of at least two (x, y) points"),
+        ([], "crack 1 must be a polyline of at least two (x, y) points"),
+        ([0.008, 0.006], "crack 1 must be a polyline of at least two (x, y) points"),
+        ([(0.008, 0.006, 0.0), (0.01, 0.006, 0.0)], "crack 1 must be a polyline of at least two (x, y)"),
+        ([(0.008, np.nan), (0.01, 0.006)], "crack 1 has non-finite coordinates"),
+        ([(0.008, 0.006), (np.inf, 0.006)], "crack 1 has non-finite coordinates"),
+    ],
+    ids=["one-point", "empty", "flat", "3d", "nan", "inf"],
+)
+def test_crack_not_a_polyline(model, crack, needle):
+    expect_error(PdcoupleError, lambda: damage_problem(model, cracks=[INSIDE, crack]), needle)
+
+
+def test_crack_in_pure_fem_model():
+    fem = rectangle_model(pd_zone=None)
+    expect_error(
+        PdcoupleError,
+        lambda: damage_problem(fem, law=PMB(1e-3), cracks=[INSIDE]),
+        "an initial crack needs a PD zone (the model is pure FEM)",
+    )
+
+
+# --- runs that stop: no convergence -----------------------------------------------------------
+def read_curve(path: Path) -> dict[str, np.ndarray] | None:
+    """curve.csv as columns, read on rank 0 and broadcast."""
+    cols = None
+    if COMM.rank == 0:
+        data = np.genfromtxt(path, delimiter=",", names=True, skip_header=2, ndmin=1)
+        cols = {k: data[k] for k in data.dtype.names}
+    return COMM.bcast(cols, root=0)
+
+
+def read_checkpoint(path: Path) -> dict:
+    data = None
+    if COMM.rank == 0:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        data["meta"] = json.loads(str(data["meta"]))
+    return COMM.bcast(data, root=0)
+
+
+def numbers_after(text: str, label: str) -> float:
+    return float(re.search(re.escape(label) + r" (-?[\d.e+-]+)", text).group(1))
+
+
+def test_snes_failure_stops_the_run(model, out_dir):
+    """SNES with no iteration allowed: step 1 fails after every step cut, with the relaxation too."""
+    problem = damage_problem(
+        model, Bilinear(model.critical_stretch(100.0), 3.0), petsc_options={"snes_max_it": 0}
+    )
+    out = out_dir / "snes_max_it_0"
+    result = run_steps(
+        problem,
+        StepControl(steps=8),
+        out,
+        reaction="right",
+        component=0,
+        quiet=True,
+        displacement=lambda lam: lam * 2e-5,
+    )
+    problem.destroy()
+    assert not result.ok
+    msg = result.failure
+    assert msg.startswith("step 1: no convergence at load factor"), msg
+    assert numbers_after(msg, "load factor") == pytest.approx(0.125 / 1024, rel=1e-5)  # after 10 halvings
+    assert numbers_after(msg, "(displacement") == pytest.approx(2e-5 * 0.125 / 1024, rel=1e-5)
+    assert "after 11 step cuts" in msg
+    assert numbers_after(msg, "last residual norm") > 0
+    curve, saved = read_curve(out / "curve.csv"), read_checkpoint(out / "checkpoint.npz")
+    assert list(curve["step"]) == [0] and len(saved["meta"]["curve"]) == 1
+
+
+class StopsConvergingAbove(DamageProblem):
+    """Stands for a SNES that stops converging beyond a load factor (deterministic on every rank)."""
+
+    fail_above = 0.375
+
+    def solve(self, load, fallback=True, max_it=None):
+        res = super().solve(load, fallback, max_it)
+        return res if load <= self.fail_above else SolveResult(False, res.iterations, res.residual, -5)
+
+
+def test_failure_keeps_every_completed_step(model, out_dir):
+    """Steps 1-3 converge (load factors 1/8, 2/8, 3/8), step 4 not even at the smallest cut.
+
+    curve.csv, the checkpoint and the in-memory state hold exactly the three
+    completed steps, equal to those of the same run that does not fail.
+    """
+    s0 = model.critical_stretch(100.0)
+    control = StepControl(steps=8)
+    kw = dict(reaction="right", component=0, quiet=True, displacement=lambda lam: lam * 2e-5)
+    reference = damage_problem(model, Bilinear(s0, 3.0))
+    full = run_steps(reference, control, out_dir / "reference", **kw)
+    failing = StopsConvergingAbove(model, Bilinear(s0, 3.0), BCS, cracks=[INSIDE])
+    out = out_dir / "stops"
+    result = run_steps(failing, control, out, **kw)
+    assert full.ok and not result.ok
+    msg = result.failure
+    assert msg.startswith("step 4: no convergence at load factor"), msg
+    assert numbers_after(msg, "load factor") == pytest.approx(0.375 + 0.125 / 1024, rel=1e-6)
+    assert numbers_after(msg, "(displacement") == pytest.approx(2e-5 * (0.375 + 0.125 / 1024), rel=1e-6)
+    assert "last residual norm" in msg
+    expected = full.curve.columns()
+    curve = read_curve(out / "curve.csv")
+    assert list(curve["step"]) == [0, 1, 2, 3]
+    for name in ("displacement", "reaction", "broken", "load"):
+        assert np.array_equal(curve[name], expected[name][:4]), name  # written with repr: exact
+    saved = read_checkpoint(out / "checkpoint.npz")
+    assert [r["step"] for r in saved["meta"]["curve"]] == [0, 1, 2, 3]
+    assert saved["meta"]["problem"]["load"] == 0.375
+    # The state is back at step 3: it matches the checkpoint (by mesh-file node index) and the counts.
+    node_key, _ = result.stepper.checkpoint._keys(failing)
+    n = model.nodes.n_owned
+    pos = np.searchsorted(saved["node_key"], node_key[:n])
+    U = failing.u.x.array.reshape(-1, 2)[:n]
+    assert COMM.allreduce(float(np.abs(saved["u"][pos] - U).max(initial=0.0)), op=MPI.MAX) == 0.0
+    assert failing.load == 0.375 and failing.broken == int(curve["broken"][-1])
+    assert int(saved["broken"].sum()) == COMM.allreduce(int(failing.state.broken.sum()))
+    failing.destroy()
+    reference.destroy()
+
+
+def test_break_and_solve_rounds_exhausted(model, out_dir):
+    """PMB with one break-and-solve round per load level: the first level with new breaks stops the run."""
+    problem = damage_problem(model)
+    out = out_dir / "rounds"
+    result = run_steps(
+        problem, StepControl(steps=10, max_rounds=1), out, reaction="right", component=0, quiet=True
+    )
+    assert not result.ok
+    msg = result.failure
+    step = int(re.match(r"step (\d+): more than 1 break-and-solve rounds at load factor", msg).group(1))
+    assert step > 1 and "(displacement" in msg and "last residual norm" in msg
+    curve = read_curve(out / "curve.csv")
+    assert list(curve["step"]) == list(range(step))
+    assert numbers_after(msg, "load factor") == pytest.approx(step / 10, rel=1e-12)
+    # back at the last accepted step (before the cascade of new breaks)
+    assert problem.broken == int(curve["broken"][-1]) == problem.n_initially_cut
+    assert problem.load == pytest.approx((step - 1) / 10, rel=1e-12)
+    problem.destroy()
+
+
+# --- the demo: exit status and outputs (starts processes) -------------------------------------
+@serial_only
+@pytest.mark.slow
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_demo_exits_nonzero_when_snes_fails(tmp_path, ranks):
+    out = tmp_path / "failed"
+    args = [CANTILEVER, "--model", "pd", *COARSE, "--petsc-option", "snes_max_it=0", "--out", out]
+    proc = run(mpirun(ranks, *args), timeout=120)
+    assert proc.returncode != 0, proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] is False
+    assert summary["failure"].startswith("step 1: no convergence at load factor"), summary["failure"]
+    assert "displacement" in summary["failure"] and "last residual norm" in summary["failure"]
+    curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True, skip_header=2, ndmin=1)
+    assert list(curve["step"]) == [0]
+
+
+@serial_only
+@pytest.mark.slow
+def test_demo_bad_parameter_under_mpirun(tmp_path):
+    """Two ranks, G0 < 0: both exit non-zero with the error, well before the timeout.
+
+    (k_r and steps take the same path: raised on every rank before any collective
+    call; test_demo_refuses_parameters checks them in-process on 1, 2 and 3 ranks.)
+    """
+    args = [CANTILEVER, "--model", "coupled", *COARSE, "--out", tmp_path / "x", "--G0", "-1"]
+    proc = run(mpirun(2, *args, tag=True), timeout=120)
+    assert proc.returncode != 0
+    streams = rank_streams(proc.stderr)
+    for rank in (0, 1):
+        needle = "MaterialError: parameter G0 = -1.0 must be a finite number > 0"
+        assert needle in streams.get(rank, ""), f"rank {rank} error missing:\n{proc.stderr[-3000:]}"
+
+
+@serial_only
+@pytest.mark.slow
+def test_crack_error_under_mpirun():
+    proc = run(mpirun(2, HERE / "bad_input_cases.py", "crack_leaves_pd_zone", tag=True), timeout=120)
+    assert proc.returncode != 0 and "raised no error" not in proc.stdout
+    streams = rank_streams(proc.stderr)
+    for rank in (0, 1):
+        assert "PdcoupleError: initial crack 0 leaves the PD zone at (0.013, 0.0065)" in streams.get(rank, "")
