@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import re
 import signal
@@ -10,12 +11,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mpi4py import MPI
 
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
+# yield_when_idle: waiting ranks sleep instead of spinning (the machine is shared, often oversubscribed)
 MPI_ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+MPI_ENV["OMPI_MCA_mpi_yield_when_idle"] = "1"
 # A test that starts mpirun itself must run from a serial pytest (not nested under mpirun).
 serial_only = pytest.mark.skipif(
     MPI.COMM_WORLD.size > 1, reason="starts processes itself: run from a serial pytest"
@@ -66,25 +70,50 @@ def mpirun(n: int, *args, tag: bool = False) -> list[str]:
 
 
 def run(cmd: list[str], timeout: float = 120) -> subprocess.CompletedProcess:
-    """Run `cmd` in its own process group; on a timeout kill the whole group and fail (a hang)."""
+    """Run `cmd` in a session of its own; on a timeout kill everything in it and fail (a hang)."""
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=MPI_ENV, start_new_session=True
     )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        kill_group(proc)
+        kill_session(proc)
         out, err = proc.communicate()
         pytest.fail(f"{' '.join(cmd)} hung (killed after {timeout} s)\n{err[-2000:]}")
     return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
-def kill_group(proc: subprocess.Popen) -> None:
-    """SIGKILL a process started with ``start_new_session=True`` and everything in its group."""
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+def kill_session(proc: subprocess.Popen) -> None:
+    """SIGKILL a process started with ``start_new_session=True`` and everything in its session.
+
+    Open MPI puts every rank in a process group of its own (in mpirun's
+    session), so killing mpirun's group would leave the ranks running.
+    """
+    for _ in range(100):
+        alive = session_processes(proc.pid)
+        if not alive:
+            break
+        for pid in alive:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    proc.wait()
+
+
+def session_processes(sid: int) -> list[int]:
+    """Live (not zombie) processes of session `sid` (Linux /proc)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(entry.name))
+    return pids
 
 
 def rank_streams(text: str) -> dict[int, str]:
@@ -98,3 +127,54 @@ def rank_streams(text: str) -> dict[int, str]:
     for rank, chunk in zip(parts[1::2], parts[2::2], strict=True):
         streams[int(rank)] = streams.get(int(rank), "") + chunk
     return streams
+
+
+# --- the coarse cantilever demo as a subprocess -----------------------------------------------
+CANTILEVER = ROOT / "demos" / "cantilever.py"
+# 24 x 16 nodes, 30 load steps (bonds break from step 14 on); the coupled case has 6 PD node
+# rows around the crack (138 PD nodes), Q4 elsewhere.
+COARSE_CASES = {
+    "pd": ["--model", "pd", "--dx", "3e-5", "--steps", "30"],
+    "coupled": ["--model", "coupled", "--dx", "3e-5", "--steps", "30"],
+}
+
+
+def demo_command(ranks: int, out: Path, *options) -> list[str]:
+    """The cantilever demo writing to `out`: plain python on 1 rank, else under mpirun."""
+    args = [CANTILEVER, *options, "--no-pictures", "--quiet", "--out", out]
+    return [PYTHON, *map(str, args)] if ranks == 1 else mpirun(ranks, *args)
+
+
+def read_curve(out: Path) -> dict[str, np.ndarray]:
+    data = np.genfromtxt(out / "curve.csv", delimiter=",", names=True, skip_header=2, ndmin=1)
+    return {k: data[k] for k in data.dtype.names}
+
+
+def read_checkpoint(out: Path) -> dict:
+    with np.load(out / "checkpoint.npz") as z:
+        data = {k: z[k] for k in z.files}
+    data["meta"] = json.loads(str(data["meta"]))
+    return data
+
+
+def relative_difference(a, b) -> float:
+    """max |a - b| / max |b| (0 for two zero arrays)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    scale = np.abs(b).max(initial=0.0)
+    return float(np.abs(a - b).max(initial=0.0) / scale) if scale > 0 else float(np.abs(a).max(initial=0.0))
+
+
+def compare_runs(out: Path, reference: Path) -> dict[str, float]:
+    """Relative differences of two finished demo runs: curve columns and final bond/node state.
+
+    Asserts first that both hold the same steps and the same bond and node keys.
+    """
+    ca, cb = read_curve(out), read_curve(reference)
+    za, zb = read_checkpoint(out), read_checkpoint(reference)
+    assert np.array_equal(ca["step"], cb["step"]), (ca["step"], cb["step"])
+    assert np.array_equal(za["bond_key"], zb["bond_key"]) and np.array_equal(za["node_key"], zb["node_key"])
+    diff = {k: relative_difference(ca[k], cb[k]) for k in ("displacement", "load", "reaction", "broken")}
+    diff.update({k: relative_difference(za[k], zb[k]) for k in ("u", "smax", "damage")})
+    diff["broken bonds differing"] = int(np.count_nonzero(za["broken"] != zb["broken"]))
+    return diff

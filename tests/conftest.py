@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+from _support import COARSE_CASES, demo_command, run
 from mpi4py import MPI
 
 
@@ -10,3 +11,22 @@ from mpi4py import MPI
 def shared_tmp(tmp_path) -> Path:
     """One directory seen by every rank: rank 0's tmp_path, broadcast."""
     return Path(MPI.COMM_WORLD.bcast(str(tmp_path), root=0))
+
+
+@pytest.fixture(scope="session")
+def cantilever_runs(tmp_path_factory):
+    """Uninterrupted coarse cantilever runs, made once per session (serial pytest only).
+
+    ``cantilever_runs("pd", 2)`` is the output directory of the pure PD case run on 2 ranks.
+    """
+    done = {}
+
+    def get(case: str, ranks: int) -> Path:
+        if (case, ranks) not in done:
+            out = tmp_path_factory.mktemp(f"cantilever_{case}_{ranks}")
+            proc = run(demo_command(ranks, out, *COARSE_CASES[case]), timeout=240)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            done[case, ranks] = out
+        return done[case, ranks]
+
+    return get

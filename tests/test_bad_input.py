@@ -7,16 +7,12 @@ rank that did not raise fails the test everywhere instead of hanging.
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import expect_error, rank_streams
+from _support import expect_error, mpirun, rank_streams, run
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -348,17 +344,8 @@ HANG_CASES = {
 @pytest.mark.parametrize("case", sorted(HANG_CASES))
 def test_bad_input_exits_under_mpirun(case):
     """Two ranks, one bad input: both exit non-zero with the error, well before the timeout."""
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    cmd = ["mpirun", "-n", "2", "--tag-output", sys.executable, str(HERE / "bad_input_cases.py"), case]
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
-    )
-    try:
-        out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks
-        proc.communicate()
-        pytest.fail(f"mpirun -n 2 bad_input_cases.py {case} hung (killed after 60 s)")
+    proc = run(mpirun(2, HERE / "bad_input_cases.py", case, tag=True), timeout=60)
+    out, err = proc.stdout, proc.stderr
     assert proc.returncode != 0, f"exit status 0; stdout: {out}"
     assert "raised no error" not in out
     streams = rank_streams(err)

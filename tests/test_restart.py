@@ -1,0 +1,274 @@
+"""Faults: a run killed with SIGKILL resumes from its checkpoint to the same answer (issue 7).
+
+The kill tests start the coarse cantilever demo (pure PD, 24 x 16 nodes, 30
+steps, bonds breaking from step 14) as a subprocess, kill it once its curve
+holds step 20, restart it with
+``--restart`` and compare curve and final state with an uninterrupted run:
+serially, on 2 ranks, and a 2-rank checkpoint resumed on 1 rank (node and bond
+keys do not depend on the partition). A checkpoint of another mesh or
+parameter set is refused, and the checkpoint file is never partial.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from _support import (
+    COARSE_CASES,
+    MPI_ENV,
+    ROOT,
+    compare_runs,
+    demo_command,
+    expect_error,
+    kill_session,
+    load_demo,
+    read_checkpoint,
+    run,
+    serial_only,
+)
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.checkpoint import Checkpoint
+from pdcouple.errors import PdcoupleError
+from pdcouple.laws import PMB
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+pytestmark = pytest.mark.mpi
+
+COMM = MPI.COMM_WORLD
+KILL_AT = 20  # of 30 steps
+RESTART_TOL = 1e-12
+
+
+def completed_steps(out: Path) -> int:
+    """Highest step in curve.csv (replaced atomically, so never read half-written); -1 if none."""
+    try:
+        lines = (out / "curve.csv").read_text().splitlines()
+    except FileNotFoundError:
+        return -1
+    rows = [line for line in lines if line[:1].isdigit()]
+    return int(rows[-1].split(",", 1)[0]) if rows else -1
+
+
+def kill_after(cmd: list[str], out: Path, step: int, timeout: float = 180) -> None:
+    """Start `cmd`, SIGKILL it (mpirun and every rank) once `out`/curve.csv holds `step`."""
+    with open(out.parent / f"{out.name}.stderr", "w") as err:
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=err, env=MPI_ENV, start_new_session=True
+        )
+        t0 = time.monotonic()
+        try:
+            while completed_steps(out) < step:
+                if proc.poll() is not None:
+                    pytest.fail(f"run ended (status {proc.returncode}) before step {step}")
+                if time.monotonic() - t0 > timeout:
+                    pytest.fail(f"step {step} not reached after {timeout} s")
+                time.sleep(0.005)
+        finally:
+            kill_session(proc)
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory):
+    """Output directories of pure PD runs killed after step 20, by rank count (made once)."""
+    done = {}
+
+    def get(ranks: int) -> Path:
+        if ranks not in done:
+            out = tmp_path_factory.mktemp(f"killed_{ranks}") / "out"
+            kill_after(demo_command(ranks, out, *COARSE_CASES["pd"]), out, KILL_AT)
+            done[ranks] = out
+        return done[ranks]
+
+    return get
+
+
+@serial_only
+@pytest.mark.slow
+@pytest.mark.parametrize("killed_ranks, restart_ranks", [(1, 1), (2, 2), (2, 1)], ids=["1-1", "2-2", "2-1"])
+def test_killed_run_resumes_to_the_same_answer(
+    tmp_path, killed, cantilever_runs, killed_ranks, restart_ranks
+):
+    out = tmp_path / "out"
+    shutil.copytree(killed(killed_ranks), out)
+    stopped = read_checkpoint(out)["meta"]["curve"][-1]["step"]
+    assert KILL_AT <= stopped < 30, f"the kill was not mid-way (checkpoint after step {stopped})"
+    proc = run(demo_command(restart_ranks, out, *COARSE_CASES["pd"], "--restart"), timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] and summary["resumed_from_step"] == stopped
+    assert (out / f"fields_from_step{stopped}.xdmf").is_file()
+    for ranks in sorted({killed_ranks, restart_ranks}):
+        reference = cantilever_runs("pd", ranks)
+        diff = compare_runs(out, reference)
+        print(
+            f"killed at step {stopped} on {killed_ranks} rank(s), resumed on {restart_ranks}, "
+            f"vs {ranks}: {diff}"
+        )
+        assert diff.pop("broken bonds differing") == 0
+        assert max(diff.values()) <= RESTART_TOL, diff
+        ref = json.loads((reference / "summary.json").read_text())
+        assert summary["bonds_broken"] == ref["bonds_broken"]
+        assert abs(summary["peak_force"] - ref["peak_force"]) <= RESTART_TOL * abs(ref["peak_force"])
+
+
+# --- refusing a checkpoint of another run (in-process, every rank raises) ----------------------
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """A finished 3-step pure PD demo run (its checkpoint is at step 3)."""
+    path = str(tmp_path_factory.mktemp("short")) if COMM.rank == 0 else None
+    out = Path(COMM.bcast(path, root=0)) / "out"
+    base = [*COARSE_CASES["pd"], "--steps", "3", "--no-pictures", "--quiet", "--out", str(out)]
+    assert load_demo("cantilever").main(base) == 0
+    return out, base
+
+
+@pytest.mark.parametrize(
+    "change, key",
+    [
+        (["--dx", "2e-5"], "args.dx is 3e-05 there but 2e-05 here"),
+        (["--law", "bilinear"], "args.law is 'pmb' there but 'bilinear' here"),
+        (["--G0", "6"], "args.G0 is 5.0 there but 6.0 here"),
+        (["--steps", "4"], "args.steps is 3 there but 4 here"),
+    ],
+    ids=["dx", "law", "G0", "steps"],
+)
+def test_restart_refuses_another_parameter_set(short_run, change, key):
+    out, base = short_run
+    demo = load_demo("cantilever")
+    expect_error(
+        PdcoupleError,
+        lambda: demo.main(base + change + ["--restart"]),
+        f"checkpoint {out / 'checkpoint.npz'} belongs to another model or parameter set: {key}",
+        "use another directory or start without --restart",
+    )
+
+
+def test_restart_of_a_finished_run_is_accepted(short_run):
+    """The counterpart: same parameters resume (here: nothing left to do)."""
+    out, base = short_run
+    assert load_demo("cantilever").main(base + ["--restart"]) == 0
+    summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
+    assert summary["resumed_from_step"] == 3 and summary["load_steps"] == 3
+
+
+def small_problem(length: float) -> DamageProblem:
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py",
+        COMM,
+        length=length,
+        height=0.012,
+        dx=1e-3,
+        pd_box=(0.007, 0.004, 0.013, 0.008),
+    )
+    model = pdc.CoupledModel(domain, pdc.Material(2e11, 1 / 3))
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=2e-5, uy=0.0)]
+    return DamageProblem(
+        model, PMB(model.critical_stretch(100.0)), bcs, cracks=[[(0.007, 0.0065), (0.0095, 0.0065)]]
+    )
+
+
+def test_runner_refuses_a_checkpoint_of_another_mesh(shared_tmp):
+    """With no fingerprint from the caller, the runner's own (counts, law, control) tells meshes apart."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    first.destroy()
+    other = small_problem(0.021)
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(other, StepControl(steps=2), shared_tmp, restart=True, **kw),
+        "belongs to another model or parameter set: model.n_cells is 240 there but 252 here",
+    )
+    other.destroy()
+
+
+def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
+    """Same fingerprint, but the stored node keys are not this mesh's: refused on every rank, no hang."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    problem = small_problem(0.02)
+    assert run_steps(problem, StepControl(steps=2), shared_tmp, **kw).ok
+    path = shared_tmp / "checkpoint.npz"
+    if COMM.rank == 0:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        data["node_key"] = data["node_key"] + 10_000
+        np.savez(path, **data)
+    COMM.barrier()
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(problem, StepControl(steps=2), shared_tmp, restart=True, **kw),
+        f"checkpoint {path} holds no node with key",
+        "it was written for another mesh",
+    )
+    problem.destroy()
+
+
+# --- the write is atomic -------------------------------------------------------------------------
+def _fake_stepper(k: int) -> SimpleNamespace:
+    """What Checkpoint._write reads from a stepper, tagged with the write number k."""
+    return SimpleNamespace(
+        state_dict=lambda: {"k": k},
+        problem=SimpleNamespace(state_dict=lambda: {"load": k}),
+        curve=SimpleNamespace(as_dicts=lambda: [{"step": s} for s in range(k + 1)]),
+    )
+
+
+@serial_only
+def test_checkpoint_file_is_never_partial(tmp_path):
+    """Kill a process writing checkpoints in a loop at random moments, 40 times.
+
+    The file always loads whole and self-consistent (write k holds k
+    everywhere), also when the kill landed inside a write (the temporary file
+    is then left behind).
+    """
+    checkpoint = Checkpoint(tmp_path, {"case": "atomic"})
+    n = 300_000  # about 12 MB per file, written with fsync: a kill often lands mid-write
+    keys = np.arange(n, dtype=np.int64)
+    rng = np.random.default_rng(11)
+
+    def write(k: int) -> None:
+        full = np.full(n, float(k))
+        checkpoint._write(
+            _fake_stepper(k), (keys, np.column_stack([full, -full])), (keys, full, full >= 0, full)
+        )
+
+    write(0)  # a complete checkpoint exists before the first kill
+    mid_write = 0
+    for _ in range(40):
+        pid = os.fork()
+        if pid == 0:  # the child only writes files (no MPI) until it is killed
+            try:
+                k = 0
+                while True:
+                    k += 1
+                    write(k)
+            finally:
+                os._exit(0)
+        time.sleep(rng.uniform(0.0, 0.08))
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        tmp = tmp_path / ".checkpoint.npz.tmp"
+        mid_write += tmp.exists()
+        tmp.unlink(missing_ok=True)
+        data = read_checkpoint(tmp_path)
+        k = data["meta"]["stepper"]["k"]
+        assert data["meta"]["fingerprint"] == {"case": "atomic"}
+        assert data["meta"]["problem"]["load"] == k and len(data["meta"]["curve"]) == k + 1
+        assert np.array_equal(data["node_key"], keys) and np.array_equal(data["bond_key"], keys)
+        assert np.all(data["u"][:, 0] == k) and np.all(data["u"][:, 1] == -k)
+        assert np.all(data["smax"] == k) and np.all(data["damage"] == k) and np.all(data["broken"])
+    print(f"40 kills, {mid_write} inside a write: the checkpoint loaded whole every time")
+    assert mid_write >= 5, f"only {mid_write} of 40 kills landed inside a write: the test did not test much"
