@@ -113,3 +113,36 @@ def test_bonds_cross_ranks_beyond_the_ghost_layer():
         assert extra > 0
     else:
         assert extra == 0
+
+
+# --- every rank count of this run -----------------------------------------------------------
+def solve_on_first(k: int, model_kind: str, mesh: str):
+    """Solve on the first k ranks of this run; (x, U, reactions, owned nodes per rank) on every rank."""
+    sub = COMM.Split(0 if COMM.rank < k else MPI.UNDEFINED, COMM.rank)
+    part = None
+    if sub != MPI.COMM_NULL:
+        model, x, U, reactions = solve(sub, model_kind, mesh)
+        part = (x, U, reactions, model.nodes.n_owned)
+        sub.Free()
+    parts = [p for p in COMM.allgather(part) if p is not None]
+    x = np.concatenate([p[0] for p in parts])
+    U = np.concatenate([p[1] for p in parts])
+    return x, U, parts[0][2], [p[3] for p in parts]
+
+
+@pytest.mark.parametrize("model_kind, mesh", [("coupled", "Q4"), ("coupled", "gmsh-TRI")])
+def test_every_rank_count_agrees(model_kind, mesh):
+    """1, 2, ..., n ranks (the first k of an n-rank run), each partitioned its own way: one solution.
+
+    Under ``mpirun -n 3`` this compares 1, 2 and 3 ranks directly (to 1e-10 relative),
+    where test_distributed_equals_serial compares each rank count with a serial solve.
+    """
+    x1, U1, r1, _ = solve_on_first(1, model_kind, mesh)
+    scale = max(np.abs(r).max() for r in r1.values())
+    for k in range(2, COMM.size + 1):
+        x, U, r, owned = solve_on_first(k, model_kind, mesh)
+        assert len(owned) == k and min(owned) > 0  # k parts, none empty
+        dist, match = cKDTree(x).query(x1)
+        assert dist.max() <= 1e-12 and len(np.unique(match)) == len(x1) == len(x)
+        assert np.abs(U[match] - U1).max() / np.abs(U1).max() <= 1e-10
+        assert max(np.abs(np.subtract(r[key], r1[key])).max() for key in r1) / scale <= 1e-10
