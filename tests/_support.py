@@ -146,8 +146,12 @@ def demo_command(ranks: int, out: Path, *options) -> list[str]:
 
 
 def read_curve(out: Path) -> dict[str, np.ndarray]:
-    data = np.genfromtxt(out / "curve.csv", delimiter=",", names=True, skip_header=2, ndmin=1)
-    return {k: data[k] for k in data.dtype.names}
+    """Columns of ``out/curve.csv`` (any number of ``#`` comment lines before the names)."""
+    lines = [line for line in (out / "curve.csv").read_text().splitlines() if not line.startswith("#")]
+    names = lines[0].split(",")
+    rows = [[float(v) if v else np.nan for v in line.split(",")] for line in lines[1:]]
+    data = np.array(rows, dtype=float).reshape(-1, len(names))
+    return {name: data[:, k] for k, name in enumerate(names)}
 
 
 def read_checkpoint(out: Path) -> dict:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _support import ROOT, expect_error, load_demo, mpirun, rank_streams, run, serial_only
+from _support import read_curve as read_csv_columns
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -176,11 +177,7 @@ def test_crack_in_pure_fem_model():
 # --- runs that stop: no convergence -----------------------------------------------------------
 def read_curve(path: Path) -> dict[str, np.ndarray] | None:
     """curve.csv as columns, read on rank 0 and broadcast."""
-    cols = None
-    if COMM.rank == 0:
-        data = np.genfromtxt(path, delimiter=",", names=True, skip_header=2, ndmin=1)
-        cols = {k: data[k] for k in data.dtype.names}
-    return COMM.bcast(cols, root=0)
+    return COMM.bcast(read_csv_columns(path.parent) if COMM.rank == 0 else None, root=0)
 
 
 def read_checkpoint(path: Path) -> dict:
@@ -310,7 +307,7 @@ def test_demo_exits_nonzero_when_snes_fails(tmp_path, ranks):
     assert summary["completed"] is False
     assert summary["failure"].startswith("step 1: no convergence at load factor"), summary["failure"]
     assert "displacement" in summary["failure"] and "last residual norm" in summary["failure"]
-    curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True, skip_header=2, ndmin=1)
+    curve = read_csv_columns(out)
     assert list(curve["step"]) == [0]
 
 
