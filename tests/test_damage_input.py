@@ -194,10 +194,12 @@ def numbers_after(text: str, label: str) -> float:
 
 
 def test_snes_failure_stops_the_run(model, out_dir):
-    """SNES with no iteration allowed: step 1 fails after every step cut, with the relaxation too."""
-    problem = damage_problem(
-        model, Bilinear(model.critical_stretch(100.0), 3.0), petsc_options={"snes_max_it": 0}
-    )
+    """SNES with no iteration allowed (PMB: the first step needs a solve): step 1 fails at every cut.
+
+    (With a softening law the damage relaxation at the smallest step may rescue
+    the step: it sets its own iteration limit.)
+    """
+    problem = damage_problem(model, petsc_options={"snes_max_it": 0})
     out = out_dir / "snes_max_it_0"
     control = StepControl(steps=8)
     result = run_steps(
