@@ -92,7 +92,7 @@ def build(args, comm):
         pdc.Dirichlet(top, uy=U_MAX, name="top"),
         pdc.Dirichlet(bottom, uy=-U_MAX, name="bottom"),
     ]
-    s0 = model.critical_stretch(args.G0)
+    s0 = model.critical_stretch(getattr(args, "G0", G0))  # args built by hand (tests) may omit it
     law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
     no_fail = None if coupled else ([top, bottom, "right"], model.horizon)
     crack = [(0.0, g["crack_y"]), (CRACK_TIP, g["crack_y"])]
