@@ -259,8 +259,10 @@ def test_failure_keeps_every_completed_step(model, out_dir):
     expected = full.curve.columns()
     curve = read_curve(out / "curve.csv")
     assert list(curve["step"]) == [0, 1, 2, 3]
-    for name in ("displacement", "reaction", "broken", "load"):
+    for name in ("displacement", "broken", "load"):
         assert np.array_equal(curve[name], expected[name][:4]), name  # written with repr: exact
+    # the same solves, but MUMPS on several ranks is not bitwise reproducible from run to run
+    assert np.allclose(curve["reaction"], expected["reaction"][:4], rtol=1e-12, atol=0)
     saved = read_checkpoint(out / "checkpoint.npz")
     assert [r["step"] for r in saved["meta"]["curve"]] == [0, 1, 2, 3]
     assert saved["meta"]["problem"]["load"] == 0.375
