@@ -261,7 +261,7 @@ def test_failure_keeps_every_completed_step(model, out_dir):
     assert list(curve["step"]) == [0, 1, 2, 3]
     for name in ("displacement", "broken", "load"):
         assert np.array_equal(curve[name], expected[name][:4]), name  # written with repr: exact
-    # the same solves, but MUMPS on several ranks is not bitwise reproducible from run to run
+    # the same solves, yet on 3 ranks two runs were seen to differ in the last bits
     assert np.allclose(curve["reaction"], expected["reaction"][:4], rtol=1e-12, atol=0)
     saved = read_checkpoint(out / "checkpoint.npz")
     assert [r["step"] for r in saved["meta"]["curve"]] == [0, 1, 2, 3]
