@@ -7,15 +7,12 @@ rank that did not raise fails the test everywhere instead of hanging.
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import expect_error, mpirun, rank_streams, run
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -29,26 +26,6 @@ RECTANGLE = HERE.parent / "meshes" / "rectangle.py"
 BAD_MESHES = HERE / "bad_meshes.py"
 STEEL = pdc.Material(E=2e11, nu=1 / 3)
 DX = 1e-3
-
-
-def expect_error(kind: type[Exception], fn, *needles: str) -> str:
-    """Run `fn` on every rank; assert it raised `kind` everywhere with all `needles` in the message.
-
-    Returns the message (identical on every rank).
-    """
-    try:
-        fn()
-        outcome = (None, False, "no error")
-    except Exception as err:  # noqa: BLE001 - compared on every rank below
-        outcome = (type(err).__name__, isinstance(err, kind), str(err))
-    seen = COMM.allgather(outcome)
-    assert all(ok for _, ok, _ in seen), f"expected {kind.__name__} on every rank, got {seen}"
-    messages = {m for *_, m in seen}
-    assert len(messages) == 1, f"ranks disagree on the message: {messages}"
-    message = messages.pop()
-    missing = [n for n in needles if n not in message]
-    assert not missing, f"message lacks {missing}: {message}"
-    return message
 
 
 def numbers_in(text: str) -> list[float]:
@@ -367,32 +344,10 @@ HANG_CASES = {
 @pytest.mark.parametrize("case", sorted(HANG_CASES))
 def test_bad_input_exits_under_mpirun(case):
     """Two ranks, one bad input: both exit non-zero with the error, well before the timeout."""
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    cmd = ["mpirun", "-n", "2", "--tag-output", sys.executable, str(HERE / "bad_input_cases.py"), case]
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
-    )
-    try:
-        out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks
-        proc.communicate()
-        pytest.fail(f"mpirun -n 2 bad_input_cases.py {case} hung (killed after 60 s)")
+    proc = run(mpirun(2, HERE / "bad_input_cases.py", case, tag=True), timeout=60)
+    out, err = proc.stdout, proc.stderr
     assert proc.returncode != 0, f"exit status 0; stdout: {out}"
     assert "raised no error" not in out
     streams = rank_streams(err)
     for rank in (0, 1):
         assert HANG_CASES[case] in streams.get(rank, ""), f"rank {rank} error missing:\n{err[-3000:]}"
-
-
-def rank_streams(text: str) -> dict[int, str]:
-    """Split mpirun --tag-output stderr into one stream per rank.
-
-    Open MPI tags every chunk a rank writes with ``[job,rank]<stderr>:``, and a
-    Python traceback arrives in many small chunks, interleaved between ranks.
-    """
-    parts = re.split(r"\[\d+,(\d+)\]<stderr>:", text)
-    streams: dict[int, str] = {}
-    for rank, chunk in zip(parts[1::2], parts[2::2], strict=True):
-        streams[int(rank)] = streams.get(int(rank), "") + chunk
-    return streams
