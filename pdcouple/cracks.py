@@ -14,6 +14,19 @@ from .geometry import cross2, separates
 from .nodes import _fmt
 
 
+def crack_polylines(cracks: Sequence) -> list[np.ndarray]:
+    """Crack polylines as (n, 2) float arrays; a clear error for anything else."""
+    out = []
+    for k, line in enumerate(cracks):
+        try:
+            pts = np.asarray(line, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise PdcoupleError(f"crack {k} is not a list of (x, y) points: {err}") from None
+        out.append(pts)
+    _segments(out)
+    return out
+
+
 def _segments(polylines: Sequence) -> tuple[np.ndarray, np.ndarray]:
     """All crack segments (m, 2, 2) and the polyline each belongs to."""
     segs, owner = [], []

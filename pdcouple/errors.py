@@ -54,7 +54,7 @@ def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleErro
         raise kind(bad[0] + extra)
 
 
-def _is_finite_number(value) -> bool:
+def is_finite_number(value) -> bool:
     """A finite real number: Python or numpy scalar (np.float32, np.int64, ...), not a bool."""
     real = isinstance(value, numbers.Real) and not isinstance(value, bool)
     return real and math.isfinite(float(value))
@@ -62,7 +62,7 @@ def _is_finite_number(value) -> bool:
 
 def check_positive(name: str, value: float, *, strict: bool = True) -> None:
     """Raise if `value` is not a finite number > 0 (or >= 0)."""
-    ok = _is_finite_number(value)
+    ok = is_finite_number(value)
     ok = ok and (value > 0 if strict else value >= 0)
     if not ok:
         bound = "> 0" if strict else ">= 0"
@@ -71,7 +71,7 @@ def check_positive(name: str, value: float, *, strict: bool = True) -> None:
 
 def check_range(name: str, value: float, low: float, high: float) -> None:
     """Raise if `value` is not finite and strictly inside (low, high)."""
-    ok = _is_finite_number(value) and low < value < high
+    ok = is_finite_number(value) and low < value < high
     if not ok:
         raise MaterialError(f"parameter {name} = {value!r} must lie in ({low}, {high})")
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import MaterialError, check_positive
+from .errors import MaterialError, check_positive, is_finite_number
 
 
 @dataclass
@@ -140,7 +140,7 @@ class Bilinear:
 
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
-        if not (isinstance(self.k_r, (int, float)) and math.isfinite(self.k_r) and self.k_r > 1.0):
+        if not (is_finite_number(self.k_r) and self.k_r > 1.0):
             raise MaterialError(f"parameter k_r = {self.k_r!r} must be a finite number > 1 (sc = k_r s0)")
 
     @classmethod

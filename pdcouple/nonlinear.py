@@ -21,7 +21,7 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
-from .cracks import check_crack_path, crack_cuts, no_fail_bonds
+from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
 from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
 from .nodes import ghost_reduce
@@ -72,7 +72,7 @@ class DamageProblem:
     ):
         self.model, self.comm = model, model.comm
         self.law = law if law is not None else Elastic()
-        self.cracks = [np.asarray(c, dtype=float) for c in cracks]
+        self.cracks = crack_polylines(cracks)
         check_crack_path(model, self.cracks)
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.op = CoupledOperator(model, self.constraints.dofs)

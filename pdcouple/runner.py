@@ -127,7 +127,10 @@ def run_steps(
     finally:
         writer.close()
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
-    return RunResult(stepper.curve, stepper, time.perf_counter() - t0, resumed, failure, files)
+    from mpi4py import MPI
+
+    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+    return RunResult(stepper.curve, stepper, wall, resumed, failure, files)
 
 
 def _header(unit: str) -> list[str]:

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import ConvergenceError, PdcoupleError, check_positive
+from .errors import ConvergenceError, PdcoupleError, check_positive, is_finite_number
 
 
 @dataclass
@@ -51,12 +51,14 @@ class StepControl:
     relax_overshoot: float = 8.0
 
     def __post_init__(self):
-        if not (isinstance(self.steps, (int, np.integer)) and self.steps > 0):
+        integer = isinstance(self.steps, (int, np.integer)) and not isinstance(self.steps, bool)
+        if not (integer and self.steps > 0):
             raise PdcoupleError(f"parameter steps = {self.steps!r} (load steps) must be an integer > 0")
         check_positive("max_load", self.max_load)
         check_positive("min_fraction", self.min_fraction)
-        if self.growth < 1.0:
-            raise PdcoupleError(f"parameter growth = {self.growth!r} must be >= 1")
+        check_positive("relax_overshoot", self.relax_overshoot)
+        if not (is_finite_number(self.growth) and self.growth >= 1.0):
+            raise PdcoupleError(f"parameter growth = {self.growth!r} must be a finite number >= 1")
 
 
 @dataclass
