@@ -127,9 +127,10 @@ class Checkpoint:
         return stepper.curve.records[-1].step
 
     def _compare(self, stored: dict) -> str | None:
-        if stored == self.fingerprint:
+        diff = _first_difference(stored, self.fingerprint)
+        if diff is None:
             return None
-        key, there, here = _first_difference(stored, self.fingerprint)
+        key, there, here = diff
         return (
             f"checkpoint {self.path} belongs to another model or parameter set: {key} is "
             f"{there!r} there but {here!r} here; use another directory or start without --restart"
@@ -137,14 +138,38 @@ class Checkpoint:
 
 
 _MISSING = "(missing)"
+_FIRST = ("args", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
 
 
-def _first_difference(a, b, path: str = "") -> tuple[str, object, object]:
-    """Dotted path and values of the first (sorted) entry where nested dicts `a` and `b` differ."""
+def _same(a, b) -> bool:
+    """Equal, with floats equal to 1e-9 relative: dx and the constants derived from it are
+    computed from node coordinates and may differ in the last bits between partitions."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b or abs(a - b) <= 1e-9 * max(abs(a), abs(b))
     if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if a.get(k, _MISSING) != b.get(k, _MISSING):
-                return _first_difference(a.get(k, _MISSING), b.get(k, _MISSING), f"{path}.{k}" if path else k)
+        return set(a) == set(b) and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _first_difference(a, b, path: str = "") -> tuple[str, object, object] | None:
+    """Dotted path and values of the first entry where nested dicts `a` and `b` differ.
+
+    The user's arguments, then the mesh counts are compared first: they name
+    the cause best when several entries differ.
+    """
+    if _same(a, b):
+        return None
+    if isinstance(a, dict) and isinstance(b, dict):
+        rank = {k: n for n, k in enumerate(_FIRST)}
+        keys = sorted(set(a) | set(b), key=lambda k: (rank.get(k, len(rank)), k))
+        for k in keys:
+            d = _first_difference(a.get(k, _MISSING), b.get(k, _MISSING), f"{path}.{k}" if path else k)
+            if d is not None:
+                return d
     return path or "the fingerprint", a, b
 
 
