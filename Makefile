@@ -2,7 +2,11 @@
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := python3-dolfinx python3-gmsh python3-scipy python3-pytest python3-venv openmpi-bin
+# libopenblas0-serial: MUMPS (and numpy) link the generic libblas.so.3, which Debian points at the
+# reference BLAS unless an optimised one is installed; OpenBLAS makes the LU factorisation 3.4 times
+# faster (bench/README.md). The serial build: MPI ranks already use every core.
+APT_PACKAGES := python3-dolfinx python3-gmsh python3-scipy python3-pytest python3-venv openmpi-bin \
+	libopenblas0-serial
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -15,7 +19,7 @@ PYTEST := $(PY) -m pytest -q -p no:cacheprovider
 
 setup: $(VENV)/.installed
 
-.apt.stamp:
+.apt.stamp: Makefile
 	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
 		echo "installing Debian packages: $(APT_PACKAGES)"; \
 		$(SUDO) apt-get update -qq && \
