@@ -152,6 +152,44 @@ def matrix_from_pattern(comm, pattern) -> PETSc.Mat:
     return dolfinx.cpp.la.petsc.create_matrix(comm, pattern)
 
 
+def form_pattern(a) -> tuple[np.ndarray, np.ndarray]:
+    """Element couplings of a bilinear form: block CSR (offsets, global columns) of the owned rows.
+
+    dolfinx builds and communicates the pattern (rows of ghost nodes go to
+    their owners); columns are global node numbers, not sorted within a row.
+    """
+    pattern = dolfinx.fem.create_sparsity_pattern(a)
+    pattern.assemble()  # 0.9+: finalize()
+    graph = pattern.graph  # 0.9+: (columns, offsets) arrays
+    n_owned = pattern.index_map(0).size_local
+    offsets = np.asarray(graph.offsets[: n_owned + 1], dtype=np.int64)
+    local = np.asarray(graph.array[: offsets[-1]], dtype=np.int32)
+    return offsets, pattern.column_index_map().local_to_global(local).astype(np.int64)
+
+
+def matrix_from_csr(comm, ptr: np.ndarray, cols: np.ndarray, n_global: int, blocks: np.ndarray, bs: int):
+    """AIJ matrix holding every entry of a scalar CSR (as zeros), ready for dolfinx assembly.
+
+    Args:
+        ptr, cols: CSR of the owned rows (sorted global columns within rows).
+        n_global: global number of rows (= columns).
+        blocks: global block index of every local block (owned, then ghosts):
+            the local-to-global map dolfinx assembles through
+            (``MatSetValuesBlockedLocal``).
+        bs: block size.
+    """
+    A = PETSc.Mat().create(comm)
+    A.setSizes(((len(ptr) - 1, n_global), (len(ptr) - 1, n_global)), bsize=bs)
+    A.setType(PETSc.Mat.Type.AIJ)
+    A.setPreallocationCSR((np.asarray(ptr, dtype=PETSc.IntType), np.asarray(cols, dtype=PETSc.IntType)))
+    lgmap = PETSc.LGMap().create(np.asarray(blocks, dtype=PETSc.IntType), bsize=bs, comm=comm)
+    A.setLGMap(lgmap, lgmap)
+    lgmap.destroy()
+    A.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATION_ERR, True)
+    A.assemble()
+    return A
+
+
 def matrix_for_form(a) -> PETSc.Mat:
     return dolfinx.fem.petsc.create_matrix(a)
 

@@ -43,13 +43,11 @@ class CoupledOperator:
         self.n_owned = nodes.n_owned
         self.constrained = np.unique(np.asarray(constrained, dtype=np.int64))
         self.imap = fam.imap if fam is not None else nodes.imap
-        pattern, graph = self._pattern()
-        self.A = dfx.matrix_from_pattern(self.comm, pattern)
-        # PETSc stores only entries that were set: set the whole pattern once, so
-        # that every bond entry has a fixed place in the CSR arrays.
-        ptr, cols = graph
-        self.A.setValuesBlockedLocalCSR(ptr, cols, np.zeros(4 * len(cols)))
-        self.A.assemble()
+        # Every entry of the pattern is stored (as zero) from the start, so that
+        # every bond entry has a fixed place in PETSc's CSR arrays.
+        ptr, cols = _scalar_csr(*self._pattern())
+        blocks = fam.global_index if fam is not None else nodes.global_index
+        self.A = dfx.matrix_from_csr(self.comm, ptr, cols, 2 * self.imap.size_global, blocks, 2)
         self.K = dfx.matrix_for_form(model.a)
         self._A, self._K = CSRView(self.A), None
         self._assemble_continuum()
@@ -57,24 +55,26 @@ class CoupledOperator:
         self._u_ext = dfx.ghosted_vector(self.imap, 2) if self.comm.size > 1 else None
 
     # --- structure ------------------------------------------------------------------
-    def _pattern(self):
+    def _pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """Block CSR (owned rows, sorted global columns): elements, bonds, diagonal.
+
+        dolfinx gives the element couplings of the FEM cells (rows of
+        partition-boundary nodes gathered from every rank); the bonds belong
+        to the rank owning their PD node, so they need no communication.
+        """
         model, nodes, fam = self.model, self.model.nodes, self.model.family
-        n_ext = fam.n_ext if fam is not None else nodes.n_local
-        cells = nodes.cells[model.fem_cells]
-        nc, k = cells.shape
-        C = sp.csr_matrix((np.ones(nc * k), cells.ravel(), np.arange(0, nc * k + 1, k)), shape=(nc, n_ext))
-        adj = (C.T @ C).tocsr()
+        n_own = nodes.n_owned
+        offsets, ecols = dfx.form_pattern(model.a)
+        rows = [np.repeat(np.arange(n_own), np.diff(offsets)), np.arange(n_own)]
+        cols = [ecols, nodes.global_index[:n_own]]
         if fam is not None and fam.n_bonds:
-            B = sp.csr_matrix((np.ones(fam.n_bonds), (fam.i, fam.j)), shape=(n_ext, n_ext))
-            adj = (adj + B).tocsr()
-        adj = (adj[: nodes.n_local] + sp.eye(nodes.n_local, n_ext, format="csr")).tocsr()
-        adj.sort_indices()
-        pattern = dfx.empty_pattern(self.comm, self.imap, 2)
-        ptr, cols = adj.indptr.astype(PETSc.IntType), adj.indices.astype(np.int32)
-        for r in range(nodes.n_local):
-            pattern.insert(np.array([r], dtype=np.int32), cols[ptr[r] : ptr[r + 1]])
-        dfx.finalize_pattern(pattern)
-        return pattern, (ptr, cols.astype(PETSc.IntType))
+            rows.append(fam.i)
+            cols.append(fam.global_index[fam.j])
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        ones = np.ones(len(rows), dtype=np.int8)
+        adj = sp.csr_matrix((ones, (rows, cols)), shape=(n_own, self.imap.size_global))
+        adj.sum_duplicates()  # sorts the columns of every row
+        return adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
 
     def _assemble_continuum(self) -> None:
         pd_rows = _dofs(self.model.nodes.pd_owned)
@@ -215,6 +215,17 @@ def _partners(fam) -> np.ndarray:
     pos = np.minimum(np.searchsorted(key[order], want), len(key) - 1)
     hit = key[order][pos] == want
     return np.where(hit, order[pos], -1)
+
+
+def _scalar_csr(ptr: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar CSR of a block CSR with full 2 x 2 blocks: block (r, c) -> rows 2r, 2r+1 x cols 2c, 2c+1."""
+    n = np.diff(ptr)
+    pair = (2 * cols[:, None] + np.arange(2)).ravel()  # scalar columns of each block row, in order
+    length = np.repeat(2 * n, 2)  # both scalar rows of block row r hold the same 2 n_r columns
+    start = np.repeat(2 * ptr[:-1], 2)
+    sptr = np.concatenate([[0], np.cumsum(length)])
+    gather = np.repeat(start - sptr[:-1], length) + np.arange(sptr[-1])
+    return sptr, pair[gather]
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:
