@@ -24,8 +24,7 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .petsc_csr import CSRView, Slots
 
-_BLOCK_R = np.array([0, 0, 1, 1])
-_BLOCK_C = np.array([0, 1, 0, 1])
+_BLOCK_R = np.array([0, 0, 1, 1])  # row of each entry of a 2 x 2 block, row-major
 
 
 class CoupledOperator:
@@ -104,16 +103,10 @@ class CoupledOperator:
         self.e = e
         self._ee = np.column_stack([e[:, 0] ** 2, e[:, 0] * e[:, 1], e[:, 0] * e[:, 1], e[:, 1] ** 2])
         self._kee = self.k[:, None] * self._ee
-        gj = fam.global_index[fam.j]
-        rows = (2 * fam.i[:, None] + _BLOCK_R).ravel()
-        cols = (2 * gj[:, None] + _BLOCK_C).ravel()
-        self._off = self._slots(rows, cols)
+        self._off = self._slots(fam.i, fam.global_index[fam.j])
         self.pd_nodes = model.nodes.pd_owned
         self._owner = np.searchsorted(self.pd_nodes, fam.i)
-        gp = fam.global_index[self.pd_nodes]
-        drows = (2 * self.pd_nodes[:, None] + _BLOCK_R).ravel()
-        dcols = (2 * gp[:, None] + _BLOCK_C).ravel()
-        self._diag = self._slots(drows, dcols)
+        self._diag = self._slots(self.pd_nodes, fam.global_index[self.pd_nodes])
         # Full intact stiffness of each PD node: the scale of the singularity guard
         # (a node without any bond gets the mean, so its block stays invertible).
         k_ref = np.bincount(self._owner, self.k, minlength=len(self.pd_nodes))
@@ -133,10 +126,14 @@ class CoupledOperator:
         )
         self.partner = _partners(fam)
 
-    def _slots(self, rows: np.ndarray, cols: np.ndarray) -> Slots:
-        keep = np.flatnonzero(~np.isin(rows, self.constrained))
-        slots = self._A.locate(rows[keep], cols[keep])
-        return Slots([keep[s] for s in slots.sel], slots.pos)
+    def _slots(self, nodes: np.ndarray, columns: np.ndarray) -> Slots:
+        """Slots of the 2 x 2 blocks (local node, global node) outside constrained rows."""
+        slots = self._A.locate_blocks(nodes, columns, 2)
+        free = np.ones(2 * self.n_owned, dtype=bool)
+        free[self.constrained] = False
+        rows = (2 * np.asarray(nodes, dtype=np.int64)[:, None] + _BLOCK_R).ravel()
+        keep = [free[rows[s]] for s in slots.sel]
+        return Slots([s[k] for s, k in zip(slots.sel, keep)], [p[k] for p, k in zip(slots.pos, keep)])
 
     # --- kinematics -----------------------------------------------------------------
     def gather(self, u: PETSc.Vec) -> np.ndarray:
@@ -204,17 +201,22 @@ class CoupledOperator:
 
 
 def _partners(fam) -> np.ndarray:
-    """Index of the reverse bond j -> i held on this rank, or -1."""
-    if fam.n_bonds == 0:
+    """Index of the reverse bond j -> i held on this rank, or -1.
+
+    A node has at most one bond per template offset, so the reverse of bond
+    (i, kind) is entry (j, opposite kind) of a table of bond numbers.
+    """
+    nb = fam.n_bonds
+    if nb == 0:
         return np.zeros(0, dtype=np.int64)
-    n = np.int64(fam.global_index.max() + 1)
-    gi, gj = fam.global_index[fam.i], fam.global_index[fam.j]
-    key = gi * n + gj
-    order = np.argsort(key)
-    want = gj * n + gi
-    pos = np.minimum(np.searchsorted(key[order], want), len(key) - 1)
-    hit = key[order][pos] == want
-    return np.where(hit, order[pos], -1)
+    nodes = np.unique(fam.i)
+    table = np.full((len(nodes), len(fam.template.beta)), -1, dtype=np.int64)
+    table[np.searchsorted(nodes, fam.i), fam.kind] = np.arange(nb)
+    at = np.minimum(np.searchsorted(nodes, fam.j), len(nodes) - 1)
+    held = nodes[at] == fam.j
+    out = np.full(nb, -1, dtype=np.int64)
+    out[held] = table[at[held], fam.template.opposite[fam.kind[held]]]
+    return out
 
 
 def _scalar_csr(ptr: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

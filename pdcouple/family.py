@@ -83,6 +83,7 @@ class Template:
     beta: np.ndarray  # (T,)
     length: np.ndarray  # (T,) |offset|
     direction: np.ndarray  # (T, 2) unit vectors
+    opposite: np.ndarray  # (T,) index of -offset
 
     @classmethod
     def make(cls, horizon_factor: float, rule: str) -> Template:
@@ -96,7 +97,10 @@ class Template:
         keep = beta > 1e-12
         off, beta = off[keep], beta[keep]
         length = np.linalg.norm(off, axis=1)
-        return cls(off.astype(np.int64), beta, length, off / length[:, None])
+        key = _keys(off)
+        order = np.argsort(key)
+        opposite = order[np.searchsorted(key[order], _keys(-off))]
+        return cls(off.astype(np.int64), beta, length, off / length[:, None], opposite)
 
     @property
     def reach(self) -> float:

@@ -50,7 +50,7 @@ def _csr(handle) -> tuple[np.ndarray, np.ndarray]:
     )
     rows = n.value
     ptr = np.ctypeslib.as_array(ia, shape=(rows + 1,)).astype(np.int64) if rows else np.zeros(1, np.int64)
-    cols = np.ctypeslib.as_array(ja, shape=(int(ptr[-1]),)).astype(np.int64) if ptr[-1] else np.zeros(0, np.int64)
+    cols = np.ctypeslib.as_array(ja, shape=(int(ptr[-1]),)).copy() if ptr[-1] else np.zeros(0, _INT_NP)
     lib.MatRestoreRowIJ(handle, _INT(0), 0, 0, ctypes.byref(n), ctypes.byref(ia), ctypes.byref(ja), ctypes.byref(done))
     return ptr, cols
 
@@ -126,16 +126,32 @@ class CSRView:
         sel, pos = [], []
         for p in range(len(self.ptr)):
             s = np.flatnonzero(part == p)
-            r, c = rows[s], lcol[s]
-            ptr, jcols = self.ptr[p], self.cols[p]
-            width = np.int64(max(int(jcols.max(initial=0)), int(c.max(initial=0))) + 1)
-            keys = np.repeat(np.arange(self.n_rows, dtype=np.int64), np.diff(ptr)) * width + jcols
-            want = r * width + c
-            at = np.minimum(np.searchsorted(keys, want), max(len(keys) - 1, 0))
-            if len(want) and (len(keys) == 0 or np.any(keys[at] != want)):
-                raise RuntimeError("an entry is missing from the matrix pattern")
             sel.append(s)
-            pos.append(at)
+            pos.append(_find(self.ptr[p], self.cols[p], rows[s], lcol[s]))
+        return Slots(sel, pos)
+
+    def locate_blocks(self, rows: np.ndarray, cols: np.ndarray, bs: int = 2) -> Slots:
+        """Slots of the bs x bs entries of blocks (local block row, global block column).
+
+        Entry ``k * bs * bs + a * bs + b`` of the values is entry (a, b) of block k.
+        Searches only the first scalar row of each queried block row, block by
+        block (bs^2 fewer keys than :meth:`locate`); checks that those rows
+        store full blocks.
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        part, lcol = self._part_col(bs * np.asarray(cols, dtype=np.int64))
+        sel, pos = [], []
+        for p in range(len(self.ptr)):
+            s = np.flatnonzero(part == p)
+            r = rows[s]
+            used, rank = _rows_used(r, self.n_rows // bs)
+            bptr, bcols, lead = _block_rows(self.ptr[p], self.cols[p], used, bs)
+            k = _find(bptr, bcols, rank[r], lcol[s] // bs)  # block position within the used rows
+            first = lead[rank[r]] + bs * (k - bptr[rank[r]])  # entry (0, 0) of each block
+            step = self.ptr[p][bs * r + 1] - self.ptr[p][bs * r]  # entries per scalar row of the block row
+            at = first[:, None] + step[:, None] * np.arange(bs)  # (n, a)
+            pos.append((at[:, :, None] + np.arange(bs)).reshape(-1))
+            sel.append((bs * bs * s[:, None] + np.arange(bs * bs)).reshape(-1))
         return Slots(sel, pos)
 
     def row_slots(self, rows: np.ndarray) -> list[np.ndarray]:
@@ -172,3 +188,55 @@ class CSRView:
         cm = ctypes.POINTER(_INT)()
         _petsc().MatMPIAIJGetSeqAIJ(handle, ctypes.byref(ad), ctypes.byref(ao), ctypes.byref(cm))
         return [ad, ao]
+
+
+def _rows_used(rows: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted distinct rows, and the rank of every row among them (O(n), no sort)."""
+    mark = np.zeros(n_rows + 1, dtype=bool)
+    mark[rows] = True
+    return np.flatnonzero(mark[:-1]), np.cumsum(mark) - 1
+
+
+def _block_rows(ptr, cols, used: np.ndarray, bs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block CSR of the block rows `used` (pointers, block columns) and where each row's entries start.
+
+    Raises unless those rows store whole bs x bs blocks (every scalar row of a
+    block row holds the same runs of bs consecutive columns from a multiple of bs).
+    """
+    lead = ptr[bs * used]
+    n = ptr[bs * used + 1] - lead
+    at = np.repeat(lead - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+    runs = cols[at].reshape(-1, bs) if len(at) % bs == 0 else None
+    ok = runs is not None and not np.any(runs[:, 0] % bs) and np.all(runs == runs[:, :1] + np.arange(bs))
+    for a in range(1, bs):
+        if not ok:
+            break
+        start = ptr[bs * used + a]
+        ok = np.array_equal(ptr[bs * used + a + 1] - start, n) and np.array_equal(
+            cols[at + np.repeat(start - lead, n)], cols[at]
+        )
+    if not ok:
+        raise RuntimeError(f"the matrix does not store full {bs} x {bs} blocks")
+    bptr = np.concatenate([[0], np.cumsum(n // bs)])
+    return bptr, runs[:, 0] // bs, lead
+
+
+def _find(ptr: np.ndarray, cols: np.ndarray, rows: np.ndarray, want: np.ndarray) -> np.ndarray:
+    """Positions of entries (row, column) in a CSR with sorted columns; raises if one is missing.
+
+    Only the queried rows are searched: keys (row rank, column) of their
+    entries are sorted by construction.
+    """
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.int64)
+    used, rank = _rows_used(rows, len(ptr) - 1)
+    starts = ptr[used]
+    n = ptr[used + 1] - starts
+    at = np.repeat(starts - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+    width = np.int64(max(int(cols.max(initial=0)), int(want.max(initial=0))) + 1)
+    keys = np.repeat(np.arange(len(used), dtype=np.int64), n) * width + cols[at]
+    q = rank[rows] * width + want
+    k = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
+    if len(keys) == 0 or np.any(keys[k] != q):
+        raise RuntimeError("an entry is missing from the matrix pattern")
+    return at[k]
