@@ -47,8 +47,7 @@ class CoupledOperator:
         ptr, cols = _scalar_csr(*self._pattern())
         blocks = fam.global_index if fam is not None else nodes.global_index
         self.A = dfx.matrix_from_csr(self.comm, ptr, cols, 2 * self.imap.size_global, blocks, 2)
-        self.K = dfx.matrix_for_form(model.a)
-        self._A, self._K = CSRView(self.A), None
+        self._A = CSRView(self.A)
         self._assemble_continuum()
         self._setup_bonds()
         self._u_ext = dfx.ghosted_vector(self.imap, 2) if self.comm.size > 1 else None
@@ -76,14 +75,19 @@ class CoupledOperator:
         return adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
 
     def _assemble_continuum(self) -> None:
+        """Continuum into A (once); K = its element rows, for the internal forces.
+
+        K is a copy of A without the PD rows (their entries removed, so K's
+        product costs the element rows only); A then gets its PD rows cleared
+        and identity rows at the constrained dofs.
+        """
         pd_rows = _dofs(self.model.nodes.pd_owned)
-        for M in (self.A, self.K):
-            M.zeroEntries()
-            dfx.assemble_matrix(M, self.model.a)
-            M.assemble()
-        self._K = CSRView(self.K)
-        self._K.zero_rows(pd_rows)
-        self._K.changed()
+        self.A.zeroEntries()
+        dfx.assemble_matrix(self.A, self.model.a)
+        self.A.assemble()
+        self.K = self.A.duplicate(copy=True)
+        self.K.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, False)
+        self.K.zeroRows((pd_rows + self._A.rstart).astype(PETSc.IntType), diag=0.0)
         self._A.zero_rows(np.concatenate([pd_rows, self.constrained]))
         if len(self.constrained):
             rows = self.constrained
