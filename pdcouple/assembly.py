@@ -110,6 +110,8 @@ class CoupledOperator:
         self._off = self._slots(fam.i, fam.global_index[fam.j])
         self.pd_nodes = model.nodes.pd_owned
         self._owner = np.searchsorted(self.pd_nodes, fam.i)
+        # Bonds are sorted by node: the diagonal blocks are sums over runs of bonds.
+        self._with_bonds, self._first = np.unique(self._owner, return_index=True)
         self._diag = self._slots(self.pd_nodes, fam.global_index[self.pd_nodes])
         # Full intact stiffness of each PD node: the scale of the singularity guard
         # (a node without any bond gets the mean, so its block stays invertible).
@@ -137,7 +139,8 @@ class CoupledOperator:
         free[self.constrained] = False
         rows = (2 * np.asarray(nodes, dtype=np.int64)[:, None] + _BLOCK_R).ravel()
         keep = [free[rows[s]] for s in slots.sel]
-        return Slots([s[k] for s, k in zip(slots.sel, keep)], [p[k] for p, k in zip(slots.pos, keep)])
+        sel = [s[k] for s, k in zip(slots.sel, keep)]
+        return Slots(sel, [p[k] for p, k in zip(slots.pos, keep)], n_values=len(rows))
 
     # --- kinematics -----------------------------------------------------------------
     def gather(self, u: PETSc.Vec) -> np.ndarray:
@@ -161,11 +164,13 @@ class CoupledOperator:
         if self.has_bonds:
             self.tangent = np.ones(self.n_bonds) if tangent is None else np.asarray(tangent, dtype=float)
             kt = self._kee * self.tangent[:, None]
-            n = len(self.pd_nodes)
-            diag = np.column_stack([np.bincount(self._owner, kt[:, c], minlength=n) for c in range(4)])
+            diag = np.zeros((len(self.pd_nodes), 4))
+            if self.n_bonds:
+                diag[self._with_bonds] = np.add.reduceat(kt, self._first, axis=0)
             self.guarded = self._guard(diag)
-            self._A.write(self._off, -kt.ravel())
-            self._A.write(self._diag, diag.ravel())
+            np.negative(kt, out=kt)
+            self._A.write(self._off, kt.reshape(-1))
+            self._A.write(self._diag, diag.reshape(-1))
         self._A.changed()
         return self.A
 

@@ -66,10 +66,19 @@ def _values(handle, nnz: int) -> np.ndarray:
 
 @dataclass
 class Slots:
-    """Positions of a list of entries: ``values[sel[p]]`` goes to ``part p`` at ``pos[p]``."""
+    """Positions of a list of entries: ``values[sel[p]]`` goes to ``part p`` at ``pos[p]``.
 
-    sel: list[np.ndarray]
+    ``sel`` is ``[None]`` when a single part takes all ``n_values`` values in
+    order (no gather).
+    """
+
+    sel: list[np.ndarray | None]
     pos: list[np.ndarray]
+    n_values: int | None = None  # length of the value arrays, if known
+
+    def __post_init__(self):
+        if len(self.sel) == 1 and self.n_values is not None and _is_range(self.sel[0], self.n_values):
+            self.sel = [None]
 
 
 class CSRView:
@@ -165,7 +174,7 @@ class CSRView:
 
     def write(self, slots: Slots, values: np.ndarray) -> None:
         for vals, s, p in zip(self.vals, slots.sel, slots.pos):
-            vals[p] = values[s]
+            vals[p] = values if s is None else values[s]
 
     def zero_rows(self, rows: np.ndarray) -> None:
         for vals, pos in zip(self.vals, self.row_slots(rows)):
@@ -188,6 +197,10 @@ class CSRView:
         cm = ctypes.POINTER(_INT)()
         _petsc().MatMPIAIJGetSeqAIJ(handle, ctypes.byref(ad), ctypes.byref(ao), ctypes.byref(cm))
         return [ad, ao]
+
+
+def _is_range(s: np.ndarray, n: int) -> bool:
+    return len(s) == n and (n == 0 or (s[0] == 0 and s[-1] == n - 1 and bool(np.all(np.diff(s) == 1))))
 
 
 def _rows_used(rows: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
