@@ -212,20 +212,27 @@ def build_family(
     bi, bt = np.nonzero(found)
     src = pos[bi, bt]
     i_loc = pd_own[bi]
-    visible = _visible(boundary, nodes.x[i_loc], x_c[src], reach)
+    visible = _visible(boundary, nodes.x[pd_own], bi, x_c[src], reach)
     i_loc, src, bt = i_loc[visible], src[visible], bt[visible]
     n_invisible = int(np.count_nonzero(~visible))
     return _extend(nodes, grid, tmpl, horizon_factor * dx, i_loc, src, bt, g_c, x_c, pd_c, n_invisible, comm)
 
 
-def _visible(boundary: Boundary, xa: np.ndarray, xb: np.ndarray, reach: float) -> np.ndarray:
-    ok = np.ones(len(xa), dtype=bool)
-    if len(xa) == 0:
+def _visible(boundary: Boundary, x_pd: np.ndarray, bi: np.ndarray, xb: np.ndarray, reach: float) -> np.ndarray:
+    """Visibility of bonds from PD node bi (coordinates x_pd[bi]) to xb.
+
+    Only bonds of PD nodes within reach of the boundary can leave the body:
+    the near-boundary search runs over the PD nodes, not over every bond.
+    """
+    ok = np.ones(len(bi), dtype=bool)
+    if len(bi) == 0:
         return ok
-    ip, _ = boundary.near_pairs(xa, reach + boundary.tol)
-    test = np.unique(ip)
+    ip, _ = boundary.near_pairs(x_pd, reach + boundary.tol)
+    near = np.zeros(len(x_pd), dtype=bool)
+    near[ip] = True
+    test = np.flatnonzero(near[bi])
     if len(test):
-        ok[test] = boundary.visible(xa[test], xb[test])
+        ok[test] = boundary.visible(x_pd[bi[test]], xb[test])
     return ok
 
 
