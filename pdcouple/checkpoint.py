@@ -43,6 +43,7 @@ class Checkpoint:
         self.directory = Path(directory)
         self.path = self.directory / FILE
         self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
+        self._saved = None  # (what the keys depend on, gathered keys, sort orders)
 
     def _keys(self, problem):
         model = problem.model
@@ -58,23 +59,31 @@ class Checkpoint:
     def save(self, stepper) -> None:
         """Write the state after the last accepted step (collective)."""
         p, comm = stepper.problem, stepper.problem.comm
-        node_key, bond_key = self._keys(p)
         n_own = p.model.nodes.n_owned
+        # The keys change only when the bonds do (an adaptive PD zone replaces the family).
+        fam = p.model.family
+        depends = (p.model, fam, None if fam is None else fam.i)
+        if self._saved is None or any(a is not b for a, b in zip(self._saved[0], depends)):
+            node_key, bond_key = self._keys(p)
+            keys = _gather(comm, node_key[:n_own], bond_key)
+            order = (np.argsort(keys[0]), np.argsort(keys[1])) if comm.rank == 0 else None
+            self._saved = (depends, keys, order)
+        _, keys, order = self._saved
         U = dfx.function_array(p.u).reshape(-1, 2)[:n_own]
         st = p.state
-        nodes = _gather(comm, node_key[:n_own], U)
-        bonds = _gather(comm, bond_key, st.smax, st.broken, st.damage)
+        nodes = _gather(comm, U)
+        bonds = _gather(comm, st.smax, st.broken, st.damage)
         message = None
         if comm.rank == 0:
             try:
-                self._write(stepper, nodes, bonds)
+                self._write(stepper, keys, order, nodes, bonds)
             except OSError as err:
                 message = f"cannot write checkpoint {self.path}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
 
-    def _write(self, stepper, nodes, bonds) -> None:
+    def _write(self, stepper, keys, order, nodes, bonds) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
-        o, b = np.argsort(nodes[0]), np.argsort(bonds[0])
+        o, b = order
         meta = {
             "fingerprint": self.fingerprint,
             "stepper": stepper.state_dict(),
@@ -84,8 +93,8 @@ class Checkpoint:
         tmp = self.directory / f".{FILE}.tmp"
         with open(tmp, "wb") as f:
             np.savez(
-                f, node_key=nodes[0][o], u=nodes[1][o], bond_key=bonds[0][b], smax=bonds[1][b],
-                broken=bonds[2][b], damage=bonds[3][b], meta=np.array(json.dumps(meta, default=float)),
+                f, node_key=keys[0][o], u=nodes[0][o], bond_key=keys[1][b], smax=bonds[0][b],
+                broken=bonds[1][b], damage=bonds[2][b], meta=np.array(json.dumps(meta, default=float)),
             )
             f.flush()
             os.fsync(f.fileno())

@@ -38,6 +38,7 @@ from .errors import PdcoupleError, raise_on_all
 FEM, HYBRID, PD_CELL = 0, 1, 2
 ELEMENT_KINDS = {FEM: "FEM element", HYBRID: "hybrid element (FEM touching PD nodes)", PD_CELL: "PD cell"}
 _RESERVED = ("displacement", "is_pd", "element_kind")
+_CONSTANT = ("is_pd", "element_kind")  # the same at every step: stored once
 _XI = "http://www.w3.org/2001/XInclude"
 
 
@@ -373,14 +374,17 @@ class FieldWriter:
         if u is not None:
             self._set_displacement(u)
             names.append("displacement")
-        self._set_node("is_pd", self._is_pd)
-        names += ["is_pd", "element_kind"]
+        if not self._steps:  # constant: written once, every step refers to it (merge_time_series)
+            self._set_node("is_pd", self._is_pd)
+        names += list(_CONSTANT)
         for name, values in fields.items():
             self._set_node(name, np.asarray(values, dtype=float))
             names.append(name)
         # dolfinx names the HDF5 datasets after the time as printed with 6 digits:
         # the step number keeps them unique; the exact time goes into the index on closing.
         for name in names:
+            if self._steps and name in _CONSTANT:
+                continue
             dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
         self._steps.append((float(t), names))
 
@@ -456,7 +460,9 @@ def merge_time_series(path: str | os.PathLike, steps: Sequence[tuple[float, Sequ
     dolfinx writes the mesh and one temporal collection per function, which
     ParaView shows as separate blocks. Here the file holds one collection: step
     k is one grid (the mesh's topology and geometry, the exact time value) with
-    the attributes of every function written at step k. Data items without a
+    the attributes of every function written at step k (a function written
+    fewer times than it is listed, such as the constant node label, keeps
+    referring to its last written data). Data items without a
     number type (dolfinx 0.5 leaves them out: readers then assume 4-byte
     floats) are declared as the 8-byte floats dolfinx stores.
     """
@@ -481,7 +487,9 @@ def merge_time_series(path: str | os.PathLike, steps: Sequence[tuple[float, Sequ
         step.extend(copy.deepcopy(shape))
         ET.SubElement(step, "Time", Value=repr(float(t)))
         for name in names:
-            step.extend(series[name][used[name]].findall("Attribute"))
+            grids = series[name]
+            attributes = grids[min(used[name], len(grids) - 1)].findall("Attribute")
+            step.extend(copy.deepcopy(attributes) if used[name] >= len(grids) else attributes)
             used[name] += 1
     for item in domain.iter("DataItem"):
         if "NumberType" not in item.attrib:
