@@ -24,8 +24,7 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .petsc_csr import CSRView, Slots
 
-_BLOCK_R = np.array([0, 0, 1, 1])
-_BLOCK_C = np.array([0, 1, 0, 1])
+_BLOCK_R = np.array([0, 0, 1, 1])  # row of each entry of a 2 x 2 block, row-major
 
 
 class CoupledOperator:
@@ -43,48 +42,52 @@ class CoupledOperator:
         self.n_owned = nodes.n_owned
         self.constrained = np.unique(np.asarray(constrained, dtype=np.int64))
         self.imap = fam.imap if fam is not None else nodes.imap
-        pattern, graph = self._pattern()
-        self.A = dfx.matrix_from_pattern(self.comm, pattern)
-        # PETSc stores only entries that were set: set the whole pattern once, so
-        # that every bond entry has a fixed place in the CSR arrays.
-        ptr, cols = graph
-        self.A.setValuesBlockedLocalCSR(ptr, cols, np.zeros(4 * len(cols)))
-        self.A.assemble()
-        self.K = dfx.matrix_for_form(model.a)
-        self._A, self._K = CSRView(self.A), None
+        # Every entry of the pattern is stored (as zero) from the start, so that
+        # every bond entry has a fixed place in PETSc's CSR arrays.
+        ptr, cols = _scalar_csr(*self._pattern())
+        blocks = fam.global_index if fam is not None else nodes.global_index
+        self.A = dfx.matrix_from_csr(self.comm, ptr, cols, 2 * self.imap.size_global, blocks, 2)
+        self._A = CSRView(self.A)
         self._assemble_continuum()
         self._setup_bonds()
         self._u_ext = dfx.ghosted_vector(self.imap, 2) if self.comm.size > 1 else None
 
     # --- structure ------------------------------------------------------------------
-    def _pattern(self):
+    def _pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """Block CSR (owned rows, sorted global columns): elements, bonds, diagonal.
+
+        dolfinx gives the element couplings of the FEM cells (rows of
+        partition-boundary nodes gathered from every rank); the bonds belong
+        to the rank owning their PD node, so they need no communication.
+        """
         model, nodes, fam = self.model, self.model.nodes, self.model.family
-        n_ext = fam.n_ext if fam is not None else nodes.n_local
-        cells = nodes.cells[model.fem_cells]
-        nc, k = cells.shape
-        C = sp.csr_matrix((np.ones(nc * k), cells.ravel(), np.arange(0, nc * k + 1, k)), shape=(nc, n_ext))
-        adj = (C.T @ C).tocsr()
+        n_own = nodes.n_owned
+        offsets, ecols = dfx.form_pattern(model.a)
+        rows = [np.repeat(np.arange(n_own), np.diff(offsets)), np.arange(n_own)]
+        cols = [ecols, nodes.global_index[:n_own]]
         if fam is not None and fam.n_bonds:
-            B = sp.csr_matrix((np.ones(fam.n_bonds), (fam.i, fam.j)), shape=(n_ext, n_ext))
-            adj = (adj + B).tocsr()
-        adj = (adj[: nodes.n_local] + sp.eye(nodes.n_local, n_ext, format="csr")).tocsr()
-        adj.sort_indices()
-        pattern = dfx.empty_pattern(self.comm, self.imap, 2)
-        ptr, cols = adj.indptr.astype(PETSc.IntType), adj.indices.astype(np.int32)
-        for r in range(nodes.n_local):
-            pattern.insert(np.array([r], dtype=np.int32), cols[ptr[r] : ptr[r + 1]])
-        dfx.finalize_pattern(pattern)
-        return pattern, (ptr, cols.astype(PETSc.IntType))
+            rows.append(fam.i)
+            cols.append(fam.global_index[fam.j])
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        ones = np.ones(len(rows), dtype=np.int8)
+        adj = sp.csr_matrix((ones, (rows, cols)), shape=(n_own, self.imap.size_global))
+        adj.sum_duplicates()  # sorts the columns of every row
+        return adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
 
     def _assemble_continuum(self) -> None:
+        """Continuum into A (once); K = its element rows, for the internal forces.
+
+        K is a copy of A without the PD rows (their entries removed, so K's
+        product costs the element rows only); A then gets its PD rows cleared
+        and identity rows at the constrained dofs.
+        """
         pd_rows = _dofs(self.model.nodes.pd_owned)
-        for M in (self.A, self.K):
-            M.zeroEntries()
-            dfx.assemble_matrix(M, self.model.a)
-            M.assemble()
-        self._K = CSRView(self.K)
-        self._K.zero_rows(pd_rows)
-        self._K.changed()
+        self.A.zeroEntries()
+        dfx.assemble_matrix(self.A, self.model.a)
+        self.A.assemble()
+        self.K = self.A.duplicate(copy=True)
+        self.K.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, False)
+        self.K.zeroRows((pd_rows + self._A.rstart).astype(PETSc.IntType), diag=0.0)
         self._A.zero_rows(np.concatenate([pd_rows, self.constrained]))
         if len(self.constrained):
             rows = self.constrained
@@ -104,16 +107,12 @@ class CoupledOperator:
         self.e = e
         self._ee = np.column_stack([e[:, 0] ** 2, e[:, 0] * e[:, 1], e[:, 0] * e[:, 1], e[:, 1] ** 2])
         self._kee = self.k[:, None] * self._ee
-        gj = fam.global_index[fam.j]
-        rows = (2 * fam.i[:, None] + _BLOCK_R).ravel()
-        cols = (2 * gj[:, None] + _BLOCK_C).ravel()
-        self._off = self._slots(rows, cols)
+        self._off = self._slots(fam.i, fam.global_index[fam.j])
         self.pd_nodes = model.nodes.pd_owned
         self._owner = np.searchsorted(self.pd_nodes, fam.i)
-        gp = fam.global_index[self.pd_nodes]
-        drows = (2 * self.pd_nodes[:, None] + _BLOCK_R).ravel()
-        dcols = (2 * gp[:, None] + _BLOCK_C).ravel()
-        self._diag = self._slots(drows, dcols)
+        # Bonds are sorted by node: the diagonal blocks are sums over runs of bonds.
+        self._with_bonds, self._first = np.unique(self._owner, return_index=True)
+        self._diag = self._slots(self.pd_nodes, fam.global_index[self.pd_nodes])
         # Full intact stiffness of each PD node: the scale of the singularity guard
         # (a node without any bond gets the mean, so its block stays invertible).
         k_ref = np.bincount(self._owner, self.k, minlength=len(self.pd_nodes))
@@ -133,10 +132,15 @@ class CoupledOperator:
         )
         self.partner = _partners(fam)
 
-    def _slots(self, rows: np.ndarray, cols: np.ndarray) -> Slots:
-        keep = np.flatnonzero(~np.isin(rows, self.constrained))
-        slots = self._A.locate(rows[keep], cols[keep])
-        return Slots([keep[s] for s in slots.sel], slots.pos)
+    def _slots(self, nodes: np.ndarray, columns: np.ndarray) -> Slots:
+        """Slots of the 2 x 2 blocks (local node, global node) outside constrained rows."""
+        slots = self._A.locate_blocks(nodes, columns, 2)
+        free = np.ones(2 * self.n_owned, dtype=bool)
+        free[self.constrained] = False
+        rows = (2 * np.asarray(nodes, dtype=np.int64)[:, None] + _BLOCK_R).ravel()
+        keep = [free[rows[s]] for s in slots.sel]
+        sel = [s[k] for s, k in zip(slots.sel, keep)]
+        return Slots(sel, [p[k] for p, k in zip(slots.pos, keep)], n_values=len(rows))
 
     # --- kinematics -----------------------------------------------------------------
     def gather(self, u: PETSc.Vec) -> np.ndarray:
@@ -160,11 +164,13 @@ class CoupledOperator:
         if self.has_bonds:
             self.tangent = np.ones(self.n_bonds) if tangent is None else np.asarray(tangent, dtype=float)
             kt = self._kee * self.tangent[:, None]
-            n = len(self.pd_nodes)
-            diag = np.column_stack([np.bincount(self._owner, kt[:, c], minlength=n) for c in range(4)])
+            diag = np.zeros((len(self.pd_nodes), 4))
+            if self.n_bonds:
+                diag[self._with_bonds] = np.add.reduceat(kt, self._first, axis=0)
             self.guarded = self._guard(diag)
-            self._A.write(self._off, -kt.ravel())
-            self._A.write(self._diag, diag.ravel())
+            np.negative(kt, out=kt)
+            self._A.write(self._off, kt.reshape(-1))
+            self._A.write(self._diag, diag.reshape(-1))
         self._A.changed()
         return self.A
 
@@ -204,17 +210,33 @@ class CoupledOperator:
 
 
 def _partners(fam) -> np.ndarray:
-    """Index of the reverse bond j -> i held on this rank, or -1."""
-    if fam.n_bonds == 0:
+    """Index of the reverse bond j -> i held on this rank, or -1.
+
+    A node has at most one bond per template offset, so the reverse of bond
+    (i, kind) is entry (j, opposite kind) of a table of bond numbers.
+    """
+    nb = fam.n_bonds
+    if nb == 0:
         return np.zeros(0, dtype=np.int64)
-    n = np.int64(fam.global_index.max() + 1)
-    gi, gj = fam.global_index[fam.i], fam.global_index[fam.j]
-    key = gi * n + gj
-    order = np.argsort(key)
-    want = gj * n + gi
-    pos = np.minimum(np.searchsorted(key[order], want), len(key) - 1)
-    hit = key[order][pos] == want
-    return np.where(hit, order[pos], -1)
+    nodes = np.unique(fam.i)
+    table = np.full((len(nodes), len(fam.template.beta)), -1, dtype=np.int64)
+    table[np.searchsorted(nodes, fam.i), fam.kind] = np.arange(nb)
+    at = np.minimum(np.searchsorted(nodes, fam.j), len(nodes) - 1)
+    held = nodes[at] == fam.j
+    out = np.full(nb, -1, dtype=np.int64)
+    out[held] = table[at[held], fam.template.opposite[fam.kind[held]]]
+    return out
+
+
+def _scalar_csr(ptr: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar CSR of a block CSR with full 2 x 2 blocks: block (r, c) -> rows 2r, 2r+1 x cols 2c, 2c+1."""
+    n = np.diff(ptr)
+    pair = (2 * cols[:, None] + np.arange(2)).ravel()  # scalar columns of each block row, in order
+    length = np.repeat(2 * n, 2)  # both scalar rows of block row r hold the same 2 n_r columns
+    start = np.repeat(2 * ptr[:-1], 2)
+    sptr = np.concatenate([[0], np.cumsum(length)])
+    gather = np.repeat(start - sptr[:-1], length) + np.arange(sptr[-1])
+    return sptr, pair[gather]
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:

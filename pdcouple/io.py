@@ -38,6 +38,7 @@ from .errors import PdcoupleError, raise_on_all
 FEM, HYBRID, PD_CELL = 0, 1, 2
 ELEMENT_KINDS = {FEM: "FEM element", HYBRID: "hybrid element (FEM touching PD nodes)", PD_CELL: "PD cell"}
 _RESERVED = ("displacement", "is_pd", "element_kind")
+_LABELS = ("is_pd", "element_kind")  # written again only after relabel()
 _XI = "http://www.w3.org/2001/XInclude"
 
 
@@ -340,8 +341,9 @@ class FieldWriter:
         self._S, self._scalar_node = dfx.scalar_node_map(model.V)
         self._Q = dfx.cell_space(mesh)
         self._functions: dict[str, dfx.Function] = {}
-        self._steps: list[tuple[float, list[str]]] = []
+        self._steps: list[tuple[float, list[str], set[str]]] = []
         self._is_pd = model.nodes.is_pd.astype(float)
+        self._labels_new = True
         kind = self._function("element_kind", self._Q)
         dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
         self._closed = False
@@ -373,16 +375,22 @@ class FieldWriter:
         if u is not None:
             self._set_displacement(u)
             names.append("displacement")
-        self._set_node("is_pd", self._is_pd)
-        names += ["is_pd", "element_kind"]
+        fresh = set(names)
+        if self._labels_new:  # the labels are stored when they change, steps refer to them
+            self._set_node("is_pd", self._is_pd)
+            fresh.update(_LABELS)
+            self._labels_new = False
+        names += list(_LABELS)
         for name, values in fields.items():
             self._set_node(name, np.asarray(values, dtype=float))
             names.append(name)
+            fresh.add(name)
         # dolfinx names the HDF5 datasets after the time as printed with 6 digits:
         # the step number keeps them unique; the exact time goes into the index on closing.
         for name in names:
-            dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
-        self._steps.append((float(t), names))
+            if name in fresh:
+                dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
+        self._steps.append((float(t), names, fresh))
 
     def relabel(self, model) -> None:
         """Take the node labels and element kinds of `model` from the next step on.
@@ -392,6 +400,7 @@ class FieldWriter:
         """
         self.model = model
         self._is_pd = model.nodes.is_pd.astype(float)
+        self._labels_new = True
         kind = self._functions["element_kind"]
         dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
 
@@ -461,13 +470,18 @@ class FieldWriter:
             dfx.scatter_forward(f)
 
 
-def merge_time_series(path: str | os.PathLike, steps: Sequence[tuple[float, Sequence[str]]]) -> None:
+def merge_time_series(
+    path: str | os.PathLike, steps: Sequence[tuple[float, Sequence[str]] | tuple[float, Sequence[str], set]]
+) -> None:
     """Rewrite a dolfinx XDMF file as one temporal collection of all fields.
 
     dolfinx writes the mesh and one temporal collection per function, which
     ParaView shows as separate blocks. Here the file holds one collection: step
     k is one grid (the mesh's topology and geometry, the exact time value) with
-    the attributes of every function written at step k. Data items without a
+    the attributes of every function listed for step k. A step given as
+    ``(t, names, fresh)`` lists in `fresh` the functions written at that step;
+    the others (the node labels between relabellings) refer to their last
+    written data. ``(t, names)`` means all were written. Data items without a
     number type (dolfinx 0.5 leaves them out: readers then assume 4-byte
     floats) are declared as the 8-byte floats dolfinx stores.
     """
@@ -486,14 +500,17 @@ def merge_time_series(path: str | os.PathLike, steps: Sequence[tuple[float, Sequ
     collection = ET.SubElement(
         domain, "Grid", Name="fields", GridType="Collection", CollectionType="Temporal"
     )
-    used = {name: 0 for name in series}
-    for k, (t, names) in enumerate(steps):
+    last = {name: -1 for name in series}
+    for k, (t, names, *rest) in enumerate(steps):
+        fresh = set(rest[0]) if rest else set(names)
         step = ET.SubElement(collection, "Grid", Name=f"step {k}", GridType="Uniform")
         step.extend(copy.deepcopy(shape))
         ET.SubElement(step, "Time", Value=repr(float(t)))
         for name in names:
-            step.extend(series[name][used[name]].findall("Attribute"))
-            used[name] += 1
+            if name in fresh:
+                last[name] += 1
+            attributes = series[name][last[name]].findall("Attribute")
+            step.extend(attributes if name in fresh else copy.deepcopy(attributes))
     for item in domain.iter("DataItem"):
         if "NumberType" not in item.attrib:
             item.set("NumberType", "Float")

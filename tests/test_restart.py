@@ -241,9 +241,9 @@ def test_checkpoint_file_is_never_partial(tmp_path):
 
     def write(k: int) -> None:
         full = np.full(n, float(k))
-        checkpoint._write(
-            _fake_stepper(k), (keys, np.column_stack([full, -full])), (keys, full, full >= 0, full)
-        )
+        order = (np.arange(n), np.arange(n))
+        nodes, bonds = (np.column_stack([full, -full]),), (full, full >= 0, full)
+        checkpoint._write(_fake_stepper(k), (keys, keys), order, nodes, bonds)
 
     write(0)  # a complete checkpoint exists before the first kill
     mid_write = 0
