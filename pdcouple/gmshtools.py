@@ -67,6 +67,7 @@ def grid_body(
     curves: dict[str, Callable[[float, float], bool]] | None = None,
     origin: tuple[float, float] = (0.0, 0.0),
     seed: int = 0,
+    refine: Sequence[tuple[float, float, float]] = (),
 ) -> None:
     """Create the gmsh model of a body with a structured PD zone and band.
 
@@ -84,6 +85,10 @@ def grid_body(
         curves: boundary curve group name -> predicate on the curve midpoint.
         origin: a grid point.
         seed: random seed for ``diagonal="random"``.
+        refine: extra points ``(x, y, size)`` of the unstructured part where the
+            element size is at most `size`, growing to `coarse` over ``4 * coarse``
+            (e.g. a loading patch far from the band; put the point on the outline
+            as a vertex so that a node lies there).
     """
     occ = gmsh.model.occ
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
@@ -130,7 +135,7 @@ def grid_body(
 
     _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
     if outer:
-        _size_field(gmsh, blocks, dx, coarse or 10 * dx)
+        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine)
         if cell == "quad":
             for t in outer:
                 gmsh.model.mesh.setRecombine(2, t)
@@ -172,22 +177,35 @@ def _constrain_blocks(gmsh, blocks, dx, cell, diagonal):
             gmsh.model.mesh.setRecombine(2, tag)
 
 
-def _size_field(gmsh, blocks, dx, coarse):
+def _size_field(gmsh, blocks, dx, coarse, refine=()):
     curves = sorted({c for t, _ in blocks for _, c in gmsh.model.getBoundary([(2, t)], oriented=False)})
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
     f.setNumbers(dist, "CurvesList", curves)
     f.setNumber(dist, "NumPointsPerCurve", 50)  # "Sampling" in gmsh >= 4.9
-    thr = f.add("Threshold")
-    f.setNumber(thr, "InField", dist)
-    f.setNumber(thr, "SizeMin", dx)
-    f.setNumber(thr, "SizeMax", coarse)
-    f.setNumber(thr, "DistMin", 0.0)
-    f.setNumber(thr, "DistMax", 4 * coarse)
-    f.setAsBackgroundMesh(thr)
+    fields = [_threshold(f, dist, dx, coarse)]
+    for x, y, size in refine:
+        d = f.add("MathEval")  # distance to the point, without adding a geometric entity
+        f.setString(d, "F", f"Sqrt((x - ({x!r}))^2 + (y - ({y!r}))^2)")
+        fields.append(_threshold(f, d, size, coarse))
+    if len(fields) > 1:
+        both = f.add("Min")
+        f.setNumbers(both, "FieldsList", fields)
+        fields = [both]
+    f.setAsBackgroundMesh(fields[0])
     gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+
+
+def _threshold(f, dist: int, size: float, coarse: float) -> int:
+    thr = f.add("Threshold")
+    f.setNumber(thr, "InField", dist)
+    f.setNumber(thr, "SizeMin", size)
+    f.setNumber(thr, "SizeMax", coarse)
+    f.setNumber(thr, "DistMin", 0.0)
+    f.setNumber(thr, "DistMax", 4 * coarse)
+    return thr
 
 
 def _name_curves(gmsh, curves):
