@@ -10,8 +10,9 @@ regular grid (pure PD or FEM reference).
 ``patch=(x_c, width)`` puts outline vertices at x_c - width/2, x_c, x_c + width/2
 on the lower face y = 0.25 (so nodes lie exactly at the ends of the loading
 patch) and refines the unstructured mesh there to ``patch_size`` (default
-width / 4). The vertices must lie on the grid if the patch is in the structured
-region (always the case without ``pd_box``, where the patch is not needed).
+min(dx, width / 4)); ``width = 0`` puts one vertex at x_c (a point load). The
+vertices must lie on the grid if the patch is in the structured region (always
+the case without ``pd_box``, where the patch is not needed).
 
 Boundary curves: ``support`` (bottom of the vertical leg, y = 0), ``ledge``
 (lower face of the horizontal leg, y = 0.25), ``patch`` (the part of the
@@ -36,7 +37,7 @@ def outline(patch=None) -> list[tuple[float, float]]:
     ledge = []
     if patch is not None:
         xc, w = patch
-        ledge = [(xc - 0.5 * w, c[1]), (xc, c[1]), (xc + 0.5 * w, c[1])]
+        ledge = [(xc - 0.5 * w, c[1]), (xc, c[1]), (xc + 0.5 * w, c[1])] if w > 0 else [(xc, c[1])]
     return [(0.0, 0.0), (c[0], 0.0), c, *ledge, (a, c[1]), (a, a), (0.0, a)]
 
 
@@ -44,7 +45,7 @@ def curves(tol: float, patch=None) -> dict:
     c = CORNER
 
     def on_patch(x, y):
-        return patch is not None and abs(y - c[1]) < tol and abs(x - patch[0]) < 0.5 * patch[1]
+        return patch is not None and abs(y - c[1]) < tol and abs(x - patch[0]) < 0.5 * patch[1] - tol
 
     return {
         "support": lambda x, y: abs(y) < tol and x < c[0],
@@ -57,16 +58,25 @@ def curves(tol: float, patch=None) -> dict:
     }
 
 
-def build(gmsh, dx, pd_box=None, band=None, cell="tri", diagonal="right", coarse=None, patch=None,
-          patch_size=None):
+def build(
+    gmsh, dx, pd_box=None, band=None, cell="tri", diagonal="right", coarse=None, patch=None, patch_size=None
+):
     from pdcouple.gmshtools import grid_body
 
     refine = ()
     if patch is not None and pd_box is not None:
-        refine = [(patch[0], CORNER[1], patch_size or 0.25 * patch[1])]
+        size = patch_size or (min(dx, 0.25 * patch[1]) if patch[1] > 0 else dx)
+        refine = [(patch[0], CORNER[1], size)]
     grid_body(
-        gmsh, outline(patch), dx, [tuple(pd_box)] if pd_box is not None else [],
-        band if pd_box is not None else None, cell, diagonal, coarse, curves(1e-6 * dx, patch),
+        gmsh,
+        outline(patch),
+        dx,
+        [tuple(pd_box)] if pd_box is not None else [],
+        band if pd_box is not None else None,
+        cell,
+        diagonal,
+        coarse,
+        curves(1e-6 * dx, patch),
         refine=refine,
     )
 

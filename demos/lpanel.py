@@ -1,0 +1,368 @@
+"""L-shaped concrete panel (Winkler 2001): a crack from the re-entrant corner, against the experiment.
+
+Geometry and loading (Winkler's test series A):
+
+* the panel is the square [0, 0.5] x [0, 0.5] m minus the quadrant
+  [0.25, 0.5] x [0, 0.25] m, thickness 0.1 m, in plane stress;
+* the bottom edge of the vertical leg (y = 0, 0 <= x <= 0.25) is fixed in x and y;
+* the load: an upward displacement U imposed at x = 0.47 m on the lower face
+  y = 0.25 of the horizontal leg, over a patch of width ``--patch`` (default
+  20 mm) centred there. The patch is modelled as a rigid, frictionless loading
+  plate: every node on the segment 0.47 -/+ patch/2 of the lower face gets the
+  same vertical displacement U, the horizontal one is free. The force is the
+  vertical reaction summed over those nodes; the curve plots it against U,
+  like the experiment's load against load-point displacement.
+
+Concrete: E = 25.85 GPa, nu = 0.18, tensile strength f_t = 2.7 MPa, fracture
+energy G_F = 65 J/m^2. Bond law: bilinear softening with critical stretch
+s0 = f_t / E (a bond along a uniaxial stress reaches s0 when the stress
+reaches f_t) and final stretch sc = k_r s0 chosen so that the total energy of
+the bilinear law is G_F: the area under the bilinear law is k_r times that of
+a brittle (PMB) bond with the same s0, whose energy is
+G0(s0) = 9 E delta s0^2 / (4 pi) in plane stress, so k_r = G_F / G0(s0)
+(:meth:`pdcouple.laws.Bilinear.from_fracture_energy`). At dx = 5 mm, m = 3
+(delta = 15 mm): G0 = 3.03 J/m^2, k_r = 21.5, sc = 2.24e-3.
+
+Models (``--model``):
+
+* ``coupled``: PD zone = the rectangle ``--pd-box`` (default
+  [0, 0.28] x [0.20, 0.35] m, clipped to the panel) on a regular grid of
+  spacing dx, triangles (right diagonals) on the grid; a structured band
+  (ceil(m) + 1) dx wide around it (one horizon, plus one cell because the
+  family search reaches m dx + dx / sqrt(2)), then unstructured triangles
+  growing to ``--coarse`` (default 25 mm), refined to min(dx, patch / 4) at
+  the loading patch. Why this zone:
+  the crack starts at the re-entrant corner (0.25, 0.25), the only stress
+  concentration, and runs left across the vertical leg; in the test it meets
+  the left edge a few centimetres above the corner, curving slightly upward.
+  The zone spans the whole width of the leg (x = 0 to 0.25), reaches 5 cm below
+  the corner and 10 cm above it (the observed crack band lies within it with
+  room to spare), and 3 cm (two horizons) into the horizontal leg beyond the
+  corner so the corner's families are all PD. Everything else stays linear
+  elastic. The continuum has nu = 0.18, except within one horizon of the PD
+  zone, where it has the PD value 1/3 (``band_poisson``; required by the
+  coupling, see DEVELOPERS.md).
+* ``pd``: the whole panel is one regular grid of PD nodes (Q4 cells, used only
+  to number the nodes); bond-based PD fixes nu = 1/3 everywhere. Bonds within
+  one horizon of the loaded nodes and of the support never break (else they
+  fail next to the imposed displacements).
+
+The horizon is delta = m dx (``--m``, default 3). Initial stiffness: a linear
+elastic solve of the same model (intact bonds) gives F/U; ``fem_stiffness``
+is the same for a pure FEM model on the same mesh with nu = 0.18 everywhere.
+The experiment's initial stiffness (about 40 kN/mm) is the slope of the
+measured curve up to 40 % of the peak. Plane-stress models of this test are
+stiffer (a pure FEM model gives about 64 kN/mm with a 20 mm patch): the
+measured displacement includes the compliance of the support and loading
+fixtures and any early microcracking, none of which a 2D elastic continuum
+with the nominal E has.
+
+Experimental data: ``demos/data/winkler_lpanel_series_A.csv`` (Winkler 2001,
+Fig. 7.12, test series A; peak 7219 N at 0.208 mm).
+
+Run::
+
+    mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 5e-3 --out results/lpanel
+
+Writes ``summary.json``, ``curve.csv`` (displacement in m, reaction in N,
+broken bonds), ``fields.xdmf`` (displacement, damage, node label per step),
+``curve_vs_experiment.png`` (computed curve over the experimental points,
+its data in ``curve_vs_experiment.csv``), ``damage.png``
+(the crack path: node damage, the ridge of the damage marked in the summary
+as ``crack_path``), ``model.png`` and ``deformed.png``; ``--restart`` resumes
+a killed run from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.io import gather_nodes, write_json
+from pdcouple.laws import Bilinear
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data" / "winkler_lpanel_series_A.csv"
+E, NU, FT, GF, THICKNESS = 25.85e9, 0.18, 2.7e6, 65.0, 0.1
+CORNER = (0.25, 0.25)
+LOAD_X = 0.47
+PD_BOX = (0.0, 0.20, 0.28, 0.35)
+EXPERIMENT_PEAK = (0.208e-3, 7219.0)  # m, N
+PEAK_TOLERANCE = 0.15
+ACROSS, LEVEL = 0.75, 0.05  # crack check: across 3/4 of the leg width, within 5 cm of the corner's level
+
+
+def read_experiment(path: Path = DATA) -> tuple[np.ndarray, np.ndarray]:
+    """Measured (displacement in m, load in N) of test series A."""
+    lines = [ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")]
+    values = np.loadtxt(lines[1:], delimiter=",")  # lines[0]: column names
+    return values[:, 0] * 1e-3, values[:, 1]
+
+
+def experiment_stiffness(d: np.ndarray, F: np.ndarray, fraction: float = 0.4) -> float:
+    """Least-squares slope through the origin of the measured curve up to `fraction` of the peak (N/m)."""
+    k = int(np.argmax(F))
+    d, F = d[: k + 1], F[: k + 1]
+    pre = (F <= fraction * F[-1]) & (d > 0)
+    return float(d[pre] @ F[pre] / (d[pre] @ d[pre]))
+
+
+def snap_box(box, dx: float) -> tuple[float, ...]:
+    return tuple(round(v / dx) * dx for v in box)
+
+
+def check_dx(dx: float) -> None:
+    if abs(CORNER[0] / dx - round(CORNER[0] / dx)) > 1e-6:
+        raise SystemExit(
+            f"--dx {dx}: the re-entrant corner at 0.25 m must be a grid point (0.25 / dx integer)"
+        )
+
+
+def build(args, comm):
+    check_dx(args.dx)
+    dx, coupled = args.dx, args.model == "coupled"
+    patch = (LOAD_X, args.patch)
+    if coupled:
+        box = snap_box(args.pd_box, dx)
+        domain = pdc.mesh_from_script(
+            ROOT / "meshes" / "lpanel.py",
+            comm,
+            dx=dx,
+            pd_box=box,
+            band=(math.ceil(args.m) + 1) * dx,  # family search reach: up to m dx + dx / sqrt(2)
+            cell="tri",
+            coarse=args.coarse,
+            patch=patch,
+        )
+        material, zone = pdc.Material(E, NU), "PD"
+    else:
+        box = None
+        domain = pdc.mesh_from_script(ROOT / "meshes" / "lpanel.py", comm, dx=dx, cell="quad")
+        material, zone = pdc.Material(E, 1.0 / 3.0), "all"
+    model = pdc.CoupledModel(
+        domain,
+        material,
+        pd_zone=zone,
+        thickness=THICKNESS,
+        horizon_factor=args.m,
+        band_poisson=coupled,
+    )
+    tol = 1e-6 * dx
+    on_patch = lambda x: (np.abs(x[1] - CORNER[1]) < tol) & (np.abs(x[0] - LOAD_X) <= 0.5 * args.patch + tol)  # noqa: E731
+    bcs = [
+        pdc.Dirichlet("support", ux=0.0, uy=0.0, name="support"),
+        pdc.Dirichlet(on_patch, uy=args.u_max, name="load"),
+    ]
+    law = Bilinear.from_fracture_energy(FT / E, GF, E, model.horizon, model.plane)
+    no_fail = None if coupled else ([on_patch, "support"], model.horizon)
+    problem = DamageProblem(model, law, bcs, no_fail=no_fail)
+    return model, problem, bcs, box
+
+
+def stiffness(model, bcs, u: float = 1e-5) -> float:
+    """F/U (N/m) of a linear elastic solve with intact bonds."""
+    from dataclasses import replace
+
+    bcs = [bcs[0], replace(bcs[1], uy=u)]
+    lin = pdc.LinearProblem(model, bcs)
+    lin.solve()
+    return lin.reactions()["load"][1] / u
+
+
+def fem_stiffness(model, bcs) -> float:
+    """Initial stiffness of a pure FEM model (nu = 0.18 everywhere) on the same mesh."""
+    fem = pdc.CoupledModel(model.domain, pdc.Material(E, NU), pd_zone=None, thickness=THICKNESS)
+    return stiffness(fem, bcs)
+
+
+def crack_path(model, phi, threshold: float = 0.3) -> list[tuple[float, float]]:
+    """Ridge of the node damage: per grid column, the y of the most damaged PD node (if >= threshold)."""
+    x = gather_nodes(model, model.nodes.x)
+    is_pd = gather_nodes(model, model.nodes.is_pd)
+    d = gather_nodes(model, phi)
+    path = None
+    if model.comm.rank == 0:
+        x, d = x[is_pd], d[is_pd]
+        dx = model.grid.dx
+        col = np.round(x[:, 0] / dx).astype(int)
+        path = []
+        for c in np.unique(col):
+            k = np.flatnonzero(col == c)
+            best = k[np.argmax(d[k])]
+            if d[best] >= threshold:
+                path.append((float(x[best, 0]), float(x[best, 1])))
+    return model.comm.bcast(path, root=0)
+
+
+def judge_crack(path, horizon: float) -> dict:
+    """The crack must start at the corner and run left across the leg, roughly level with the corner.
+
+    Passes if the damage ridge starts within two horizons of the corner, crosses
+    at least 3/4 of the leg's width and stays within 5 cm of the corner's level.
+    """
+    if not path:
+        return {"pass": False, "reason": "no node with damage >= 0.3"}
+    p = np.array(path)
+    right, left = p[np.argmax(p[:, 0])], p[np.argmin(p[:, 0])]
+    starts_at_corner = np.hypot(*(right - CORNER)) <= 2 * horizon + 1e-9
+    reaches_left = left[0] <= (1.0 - ACROSS) * CORNER[0] + 1e-9
+    level = bool(np.all(np.abs(p[:, 1] - CORNER[1]) <= LEVEL))
+    return {
+        "pass": bool(starts_at_corner and reaches_left and level),
+        "right_end": right.tolist(),
+        "left_end": left.tolist(),
+        "y_at_left_end": float(left[1]),
+        "y_range": [float(p[:, 1].min()), float(p[:, 1].max())],
+        "starts_at_corner": bool(starts_at_corner),
+        "across_three_quarters_of_the_leg": bool(reaches_left),
+        "within_5cm_of_corner_level": level,
+    }
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line (tests build their cases from its defaults)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
+    p.add_argument("--dx", type=float, default=5e-3, help="grid spacing (m)")
+    p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
+    p.add_argument("--patch", type=float, default=0.02, help="loading patch width (m)")
+    p.add_argument("--pd-box", type=float, nargs=4, default=PD_BOX, metavar=("X0", "Y0", "X1", "Y1"))
+    p.add_argument("--coarse", type=float, default=0.025, help="coupled: largest element size (m)")
+    p.add_argument("--u-max", type=float, default=0.8e-3, help="final load-point displacement (m)")
+    p.add_argument("--steps", type=int, default=80)
+    p.add_argument("--min-fraction", type=float, default=1.0 / 1024, help="smallest step / nominal step")
+    p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
+    p.add_argument("--out", default="results/lpanel")
+    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-pictures", action="store_true")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    comm = MPI.COMM_WORLD
+    out = Path(args.out)
+
+    model, problem, bcs, box = build(args, comm)
+    k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
+    d_exp, F_exp = read_experiment()
+    control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
+    skip = ("out", "restart", "quiet", "no_pictures")
+    run = run_steps(
+        problem,
+        control,
+        out,
+        reaction="load",
+        displacement=lambda lam: lam * args.u_max,
+        fingerprint={"demo": "lpanel", "args": {k: v for k, v in vars(args).items() if k not in skip}},
+        restart=args.restart,
+        quiet=args.quiet,
+    )
+    peak, at = run.curve.peak()
+    phi = problem.node_damage()
+    path = crack_path(model, phi)
+    crack = judge_crack(path, model.horizon)
+    info = model.summary()
+    error = peak / EXPERIMENT_PEAK[1] - 1.0
+    summary = {
+        "demo": "lpanel",
+        "model": args.model,
+        "law": problem.law.parameters(),
+        "material": {"E": E, "nu": NU, "f_t": FT, "G_F": GF, "thickness": THICKNESS, "plane": model.plane},
+        "peak_force": peak,
+        "displacement_at_peak": at,
+        "experiment": {
+            "peak_force": float(F_exp.max()),
+            "displacement_at_peak": float(d_exp[np.argmax(F_exp)]),
+            "initial_stiffness_kN_per_mm": experiment_stiffness(d_exp, F_exp) * 1e-6,
+        },
+        "peak_error": error,
+        "peak_pass": bool(abs(error) <= PEAK_TOLERANCE),
+        "initial_stiffness_kN_per_mm": k0 * 1e-6,
+        "fem_stiffness_kN_per_mm": k_fem * 1e-6,
+        "crack_path": path,
+        "crack": crack,
+        "n_nodes": info["n_nodes"],
+        "n_pd_nodes": info["n_pd_nodes"],
+        "n_bonds": info["n_bonds"],
+        "n_cells": info["n_cells"],
+        "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1,
+        "newton_iterations": run.stepper.newton_total,
+        "solves": run.stepper.solves_total,
+        "secant_solves": problem.secant_solves,
+        "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
+        "relaxations": problem.relaxations,
+        "wall_time_s": run.wall_time,
+        "ranks": comm.size,
+        "dx": args.dx,
+        "horizon": model.horizon,
+        "patch": args.patch,
+        "pd_box": box,
+        "u_max": args.u_max,
+        "completed": run.ok,
+        "failure": run.failure,
+        "resumed_from_step": run.resumed_from,
+        "files": run.files,
+    }
+    if not args.no_pictures:
+        summary["files"].update(pictures(out, model, problem, run, (d_exp, F_exp), args))
+    write_json(out / "summary.json", summary, comm)
+    norm = pdc._dolfinx.function_vector(problem.u).norm()
+    if comm.rank == 0:
+        print(
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N); "
+            f"k0 {k0 * 1e-6:.1f} kN/mm; crack {'ok' if crack['pass'] else 'NOT ok'}; "
+            f"wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
+        )
+    problem.destroy()
+    return 0 if run.ok else 1
+
+
+def pictures(out, model, problem, run, experiment, args) -> dict:
+    cols = run.curve.columns()
+    curves = [
+        {
+            "label": f"{args.model}, dx = {args.dx * 1e3:g} mm, m = {args.m:g}",
+            "x": 1e3 * cols["displacement"],
+            "y": 1e-3 * cols["reaction"],
+        },
+        {
+            "label": "experiment (Winkler 2001, series A)",
+            "x": 1e3 * experiment[0],
+            "y": 1e-3 * experiment[1],
+            "style": "markers",
+        },
+    ]
+    U = run.curve.records[-1].displacement
+    files = {
+        "curve_png": plot_curves(
+            out / "curve_vs_experiment.png",
+            curves,
+            "load-point displacement (mm)",
+            "load (kN)",
+            title="L-shaped panel",
+            comm=model.comm,
+        ),
+        "damage_png": plot_damage(
+            model, problem.node_damage(), out / "damage.png", title=f"damage at U = {U * 1e3:.3g} mm"
+        ),
+        "model_png": plot_model(model, out / "model.png", node=(CORNER[0] - model.grid.dx, CORNER[1])),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+    }
+    return {k: str(v) for k, v in files.items()}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

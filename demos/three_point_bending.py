@@ -1,0 +1,298 @@
+"""Notched beam in three-point bending after the thesis (section 4.4): coupled model against pure PD.
+
+The thesis's model, as far as it is given, and the assumptions that complete it:
+
+* beam 0.605 x 0.15 m, thickness 0.1 m, as a regular grid of 122 x 31 nodes
+  at dx = 5 mm (121 x 30 square cells); plane stress (assumed: the thesis's
+  plates are plane stress and nu = 1/3 is the plane-stress PD value);
+* PD strip at mid-span over the full depth, 11 node columns wide: mid-span
+  x = 0.3025 m lies between node columns 60 and 61 (x = 0.300 and 0.305 m),
+  so an 11-column strip cannot be symmetric about it; it takes columns 55 to
+  65 (x = 0.275 to 0.325 m), 5 columns left of mid-span and 6 right of it
+  (341 PD nodes, 300 PD cells); every other cell is a Q4 element
+  (3330 elements, the cells touching the strip being hybrid elements);
+* bilinear bonds: E = 35.77 GPa, nu = 1/3 (PD and continuum alike, so no
+  Poisson band is needed), G0 = 9.8 J/m^2 gives the critical stretch
+  s0 = sqrt(4 pi G0 / (9 E delta)), the final stretch is sc = k_r s0 with
+  k_r = 8.56; horizon delta = m dx, m = 3;
+* supports: the two bottom corner nodes, (0, 0) pinned (ux = uy = 0) and
+  (0.605, 0) on a roller (uy = 0): point supports, as the thesis states
+  "supports at the two bottom corners";
+* load: a downward displacement U imposed on the two top nodes next to
+  mid-span (x = 0.300 and 0.305 m, y = 0.15 m), both moving by the same U
+  (a rigid loading point between them), horizontally free; the force is the
+  sum of their vertical reactions (plotted positive downward);
+* notch: from the bottom at mid-span to a depth of 0.075 m, as an initial
+  crack polyline on the line x = 0.3025 m from y = 0 to y = 0.075 m, between
+  node columns 60 and 61. Every bond whose segment the polyline separates is
+  broken from the start; a bond whose interior the crack tip touches counts
+  as cut, so the horizontal bonds of node row 15 (y = 0.075) across mid-span
+  are cut, those of row 16 are not;
+* bonds within one horizon of the loaded nodes and (pure PD) of the support
+  nodes never break, else they fail next to the imposed displacements.
+
+Models (``--model``): ``coupled`` (PD strip + Q4 elsewhere) or ``pd`` (every
+node PD).
+
+Pass (issue 4): coupled and pure-PD peaks within 5 % of each other; the
+softening branch reaches below 50 % of the peak without the solver stalling;
+the crack stays in the strip and runs upward from the notch tip.
+
+Run::
+
+    mpirun -n 2 .venv/bin/python demos/three_point_bending.py --model coupled --out results/3pb
+
+Writes ``summary.json``, ``curve.csv``, ``fields.xdmf``, ``load_deflection.png``
+(with ``--compare DIR``: the other model's curve from DIR/curve.csv as well),
+``damage.png``, ``model.png`` and ``deformed.png``; ``--restart`` resumes a
+killed run from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.io import gather_nodes, write_json
+from pdcouple.laws import Bilinear
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+ROOT = Path(__file__).resolve().parents[1]
+E, NU, G0, K_R, THICKNESS = 35.77e9, 1.0 / 3.0, 9.8, 8.56, 0.1
+NX, NY, DX = 122, 31, 5e-3
+STRIP = (55, 65)  # first and last PD node column
+NOTCH_DEPTH = 0.075
+
+
+def geometry(dx: float = DX) -> dict:
+    """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm)."""
+    scale = dx / DX
+    length, height = (NX - 1) * dx, (NY - 1) * dx
+    mid = 0.5 * length
+    c0, c1 = round(STRIP[0] * scale), round(STRIP[1] * scale)
+    return {
+        "length": length,
+        "height": height,
+        "dx": dx,
+        "mid_span": mid,
+        "pd_box": (c0 * dx, 0.0, c1 * dx, height),
+        "notch": [(mid, 0.0), (mid, NOTCH_DEPTH)],
+        "load_x": (np.floor(mid / dx + 1e-9) * dx, np.ceil(mid / dx - 1e-9) * dx),
+    }
+
+
+def build(args, comm):
+    g = geometry(args.dx)
+    dx, L, H = g["dx"], g["length"], g["height"]
+    coupled = args.model == "coupled"
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py",
+        comm,
+        length=L,
+        height=H,
+        dx=dx,
+        pd_box=g["pd_box"] if coupled else None,
+    )
+    model = pdc.CoupledModel(
+        domain,
+        pdc.Material(E, NU),
+        pd_zone="PD" if coupled else "all",
+        thickness=THICKNESS,
+        horizon_factor=args.m,
+    )
+    tol = 1e-6 * dx
+    at = lambda x0, y0: lambda x: (np.abs(x[0] - x0) < tol) & (np.abs(x[1] - y0) < tol)  # noqa: E731
+    xa, xb = g["load_x"]
+    load = lambda x: (np.abs(x[1] - H) < tol) & ((np.abs(x[0] - xa) < tol) | (np.abs(x[0] - xb) < tol))  # noqa: E731
+    bcs = [
+        pdc.Dirichlet(at(0.0, 0.0), ux=0.0, uy=0.0, name="pin"),
+        pdc.Dirichlet(at(L, 0.0), uy=0.0, name="roller"),
+        pdc.Dirichlet(load, uy=-args.u_max, name="load"),
+    ]
+    law = Bilinear(model.critical_stretch(G0), args.k_r)
+    no_fail = ([load] if coupled else [load, at(0.0, 0.0), at(L, 0.0)], model.horizon)
+    problem = DamageProblem(model, law, bcs, cracks=[g["notch"]], no_fail=no_fail)
+    return g, model, problem
+
+
+def crack_report(model, problem, g) -> dict:
+    """Where the broken bonds are: inside the strip? how high above the notch tip?"""
+    phi = problem.node_damage()
+    x = gather_nodes(model, model.nodes.x)
+    d = gather_nodes(model, phi)
+    out = None
+    if model.comm.rank == 0:
+        damaged = x[d >= 0.3]
+        above = damaged[damaged[:, 1] > NOTCH_DEPTH + 1e-9]
+        x0, _, x1, _ = g["pd_box"]
+        out = {
+            "damaged_nodes": int(len(damaged)),
+            "highest_damaged_y": float(above[:, 1].max()) if len(above) else None,
+            "x_range_above_notch": [float(above[:, 0].min()), float(above[:, 0].max())]
+            if len(above)
+            else None,
+            "in_strip": bool(
+                len(damaged) == 0 or (damaged[:, 0].min() >= x0 - 1e-9 and damaged[:, 0].max() <= x1 + 1e-9)
+            ),
+        }
+        out["runs_upward"] = bool(
+            out["highest_damaged_y"] is not None and out["highest_damaged_y"] >= NOTCH_DEPTH + 3 * g["dx"]
+        )
+    return model.comm.bcast(out, root=0)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line (tests build their cases from its defaults)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
+    p.add_argument("--dx", type=float, default=DX, help="grid spacing (m); the thesis: 5e-3")
+    p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
+    p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
+    p.add_argument("--u-max", type=float, default=0.4e-3, help="final load-point displacement (m)")
+    p.add_argument("--steps", type=int, default=80)
+    p.add_argument("--min-fraction", type=float, default=1.0 / 1024, help="smallest step / nominal step")
+    p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
+    p.add_argument("--compare", help="directory of a run of the other model, for the curve picture")
+    p.add_argument("--out", default="results/three_point_bending")
+    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-pictures", action="store_true")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    comm = MPI.COMM_WORLD
+    out = Path(args.out)
+
+    g, model, problem = build(args, comm)
+    control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
+    skip = ("out", "restart", "quiet", "no_pictures", "compare")
+    run = run_steps(
+        problem,
+        control,
+        out,
+        reaction="load",
+        displacement=lambda lam: lam * args.u_max,
+        fingerprint={
+            "demo": "three_point_bending",
+            "args": {k: v for k, v in vars(args).items() if k not in skip},
+        },
+        restart=args.restart,
+        quiet=args.quiet,
+    )
+    R = -run.curve.column("reaction")
+    k = int(np.argmax(R))
+    peak, at = float(R[k]), float(run.curve.records[k].displacement)
+    post = R[k:]
+    lowest = float(post.min() / peak) if peak > 0 else None
+    info = model.summary()
+    summary = {
+        "demo": "three_point_bending",
+        "model": args.model,
+        "law": problem.law.parameters(),
+        "peak_force": peak,
+        "displacement_at_peak": at,
+        "lowest_post_peak_fraction": lowest,
+        "softening_below_half": bool(lowest is not None and lowest < 0.5),
+        "crack": crack_report(model, problem, g),
+        "n_nodes": info["n_nodes"],
+        "n_pd_nodes": info["n_pd_nodes"],
+        "n_bonds": info["n_bonds"],
+        "n_cells": info["n_cells"],
+        "n_fem_elements": count_fem_elements(model),
+        "bonds_cut_by_notch": problem.n_initially_cut,
+        "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1,
+        "newton_iterations": run.stepper.newton_total,
+        "solves": run.stepper.solves_total,
+        "secant_solves": problem.secant_solves,
+        "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
+        "relaxations": problem.relaxations,
+        "wall_time_s": run.wall_time,
+        "ranks": comm.size,
+        "horizon": model.horizon,
+        "geometry": g,
+        "completed": run.ok,
+        "failure": run.failure,
+        "resumed_from_step": run.resumed_from,
+        "files": run.files,
+    }
+    if not args.no_pictures:
+        summary["files"].update(pictures(out, model, problem, run, g, args))
+    write_json(out / "summary.json", summary, comm)
+    norm = pdc._dolfinx.function_vector(problem.u).norm()
+    if comm.rank == 0:
+        print(
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm; "
+            f"lowest post-peak {100 * (lowest or 0):.0f} % of the peak; "
+            f"{problem.broken} bonds broken; wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
+        )
+    problem.destroy()
+    return 0 if run.ok else 1
+
+
+def count_fem_elements(model) -> int:
+    """Cells assembled as continuum (FEM incl. hybrid), as the thesis counts Q4 elements."""
+    from pdcouple import _dolfinx as dfx
+
+    n_own = dfx.num_owned(model.domain.mesh, 2)
+    return int(model.comm.allreduce(int(np.count_nonzero(model.fem_cells[:n_own]))))
+
+
+def pictures(out, model, problem, run, g, args) -> dict:
+    cols = run.curve.columns()
+    curves = [{"label": args.model, "x": 1e3 * cols["displacement"], "y": -1e-3 * cols["reaction"]}]
+    if args.compare:
+        other = read_curve(Path(args.compare) / "curve.csv")
+        curves.append(
+            {
+                "label": "other model (" + args.compare + ")",
+                "x": 1e3 * other[0],
+                "y": -1e-3 * other[1],
+                "style": "dashed",
+            }
+        )
+    U = run.curve.records[-1].displacement
+    files = {
+        "curve_png": plot_curves(
+            out / "load_deflection.png",
+            curves,
+            "load-point deflection (mm)",
+            "load (kN)",
+            title="notched beam, three-point bending",
+            comm=model.comm,
+        ),
+        "damage_png": plot_damage(
+            model,
+            problem.node_damage(),
+            out / "damage.png",
+            cracks=[g["notch"]],
+            title=f"damage at U = {U * 1e3:.3g} mm",
+        ),
+        "model_png": plot_model(model, out / "model.png", node=(g["load_x"][0], NOTCH_DEPTH)),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+    }
+    return {k: str(v) for k, v in files.items()}
+
+
+def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(displacement, reaction) columns of a runner curve.csv."""
+    import csv
+
+    rows = [r for r in csv.reader(ln for ln in path.read_text().splitlines() if not ln.startswith("#"))]
+    head = rows[0]
+    data = np.array(rows[1:], dtype=float)
+    return data[:, head.index("displacement")], data[:, head.index("reaction")]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

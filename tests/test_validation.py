@@ -1,0 +1,203 @@
+"""Cheap checks of the validation models (the long runs live in demos/lpanel.py,
+demos/three_point_bending.py and bench/payoff.py).
+
+* L-panel mesh: groups, PD node count of the chosen zone, complete families;
+* the copied Winkler data: peak 7219 N at 0.208 mm, initial slope about 40 kN/mm;
+* the bilinear law's fracture energy: k_r G0(s0) = G_F;
+* three-point bending: 122 x 31 nodes, 341 PD nodes, 3330 Q4 elements, and
+  the notch cuts exactly the bonds that cross x = 0.3025 at y <= 0.075;
+* elastic stiffness of each coupled model against a pure FEM model of the
+  same geometry (same mesh, same Poisson ratios) within a few percent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _support import load_demo
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.laws import Bilinear, pmb_fracture_energy
+
+lpanel = load_demo("lpanel")
+tpb = load_demo("three_point_bending")
+COMM = MPI.COMM_WORLD
+
+
+def total(n) -> int:
+    return COMM.allreduce(int(n))
+
+
+# --- L-panel ---------------------------------------------------------------------------
+def args_of(module, *argv: str):
+    """The demo's arguments: its defaults with `argv` on top."""
+    return module.parser().parse_args(list(argv))
+
+
+@pytest.fixture(scope="module")
+def lpanel_coupled():
+    args = args_of(lpanel, "--model", "coupled", "--dx", "1e-2")
+    model, problem, bcs, box = lpanel.build(args, COMM)
+    yield args, model, problem, bcs, box
+    problem.destroy()
+
+
+def test_lpanel_mesh_groups_and_family(lpanel_coupled):
+    args, model, _, _, box = lpanel_coupled
+    d = model.domain
+    assert set(d.cell_groups) == {"PD", "band", "outer"}
+    assert {"support", "patch", "ledge", "left", "top", "right", "inner"} <= set(d.facet_groups)
+    # PD box [0, 0.28] x [0.20, 0.35] at dx = 10 mm: 29 x 16 nodes minus the 3 x 5 below the ledge.
+    assert box == pytest.approx((0.0, 0.2, 0.28, 0.35))
+    assert model.n_pd == 29 * 16 - 3 * 5
+    assert model.grid.dx == pytest.approx(1e-2)
+    # families complete (checked when the model is built); the corner node has its full family
+    fam = model.family
+    x = fam.x[fam.i]
+    at_corner = np.all(np.abs(x - lpanel.CORNER) < 1e-9, axis=1)
+    assert total(np.count_nonzero(at_corner)) > 0
+    # unstructured coarse triangles exist away from the band
+    assert model.summary()["cell_type"] == "triangle"
+    assert total(np.count_nonzero(d.cells_of("outer") < pdc._dolfinx.num_owned(d.mesh, 2))) > 0
+
+
+def test_lpanel_patch_nodes(lpanel_coupled):
+    """The 20 mm patch holds nodes at both of its ends and its centre."""
+    _, model, problem, _, _ = lpanel_coupled
+    x = model.nodes.x[: model.nodes.n_owned]
+    on = (np.abs(x[:, 1] - 0.25) < 1e-9) & (np.abs(x[:, 0] - 0.47) <= 0.01 + 1e-9)
+    xs = np.concatenate(COMM.allgather(x[on, 0]))
+    assert np.isclose(xs.min(), 0.46) and np.isclose(xs.max(), 0.48)
+    assert np.any(np.isclose(xs, 0.47))
+
+
+def test_experimental_data():
+    d, F = lpanel.read_experiment()
+    k = int(np.argmax(F))
+    assert F[k] == pytest.approx(7219.1)
+    assert d[k] == pytest.approx(0.208e-3, abs=0.5e-6)
+    assert lpanel.experiment_stiffness(d, F) * 1e-6 == pytest.approx(40.0, rel=0.05)
+    text = lpanel.DATA.read_text()
+    assert "Winkler" in text and "Fig. 7.12" in text  # the source lines travel with the numbers
+
+
+def test_bilinear_energy_is_the_fracture_energy(lpanel_coupled):
+    _, model, problem, _, _ = lpanel_coupled
+    law = problem.law
+    assert law.s0 == pytest.approx(lpanel.FT / lpanel.E)
+    G0 = pmb_fracture_energy(law.s0, lpanel.E, model.horizon, "stress")
+    assert law.k_r * G0 == pytest.approx(lpanel.GF)
+    ref = Bilinear.from_fracture_energy(law.s0, 65.0, 25.85e9, 0.015, "stress")
+    assert ref.k_r == pytest.approx(21.45, abs=0.01)  # the header's number at dx = 5 mm, m = 3
+
+
+def stiffness(model, bcs) -> float:
+    return lpanel.stiffness(model, bcs)
+
+
+def test_lpanel_elastic_stiffness_against_fem(lpanel_coupled):
+    """Coupled vs pure FEM on the same mesh with the same Poisson ratios (1/3 in PD zone + band)."""
+    _, model, _, bcs, _ = lpanel_coupled
+    k = stiffness(model, bcs)
+    nu = {
+        "PD": pdc.Material(lpanel.E, 1 / 3),
+        "band": pdc.Material(lpanel.E, 1 / 3),
+        "outer": pdc.Material(lpanel.E, lpanel.NU),
+    }
+    fem = pdc.CoupledModel(model.domain, nu, pd_zone=None, thickness=lpanel.THICKNESS)
+    k_fem = stiffness(fem, bcs)
+    assert 60e6 < k_fem < 70e6  # about 64 kN/mm with a 20 mm patch (issue 4)
+    assert k == pytest.approx(k_fem, rel=0.06)
+
+
+def test_lpanel_pure_pd_no_fail_zones():
+    args = args_of(lpanel, "--model", "pd", "--dx", "2.5e-2")
+    model, problem, bcs, _ = lpanel.build(args, COMM)
+    try:
+        assert model.n_pd == model.n_nodes == 21 * 21 - 10 * 10
+        fam = model.family
+        near = np.zeros(fam.n_bonds, bool)
+        for end in (fam.x[fam.i], fam.x[fam.j]):
+            near |= (end[:, 1] <= model.horizon + 1e-9) & (end[:, 0] <= 0.25 + 1e-9)  # support
+            near |= np.hypot(end[:, 0] - 0.47, end[:, 1] - 0.25) <= model.horizon + 0.01 + 1e-9
+        # every bond within a horizon of the support is protected; none far from both zones
+        sup = np.zeros(fam.n_bonds, bool)
+        for end in (fam.x[fam.i], fam.x[fam.j]):
+            sup |= (end[:, 1] <= model.horizon + 1e-9) & (end[:, 0] <= 0.25 + 1e-9)
+        assert total(np.count_nonzero(sup & ~problem.state.no_fail)) == 0
+        assert total(np.count_nonzero(problem.state.no_fail & ~near)) == 0
+    finally:
+        problem.destroy()
+
+
+# --- three-point bending -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def beam():
+    args = args_of(tpb, "--model", "coupled")
+    g, model, problem = tpb.build(args, COMM)
+    yield g, model, problem
+    problem.destroy()
+
+
+def test_beam_counts(beam):
+    g, model, problem = beam
+    info = model.summary()
+    assert info["n_nodes"] == 122 * 31
+    assert info["n_pd_nodes"] == 341
+    assert info["n_cells"] == 121 * 30
+    assert tpb.count_fem_elements(model) == 3330  # all cells minus the 300 PD cells, hybrid included
+    assert g["length"] == pytest.approx(0.605) and g["height"] == pytest.approx(0.15)
+    assert g["load_x"] == pytest.approx((0.300, 0.305))
+    x = model.nodes.x[: model.nodes.n_owned][model.nodes.is_pd[: model.nodes.n_owned]]
+    lo = COMM.allreduce(float(x[:, 0].min()) if len(x) else np.inf, op=MPI.MIN)
+    hi = COMM.allreduce(float(x[:, 0].max()) if len(x) else -np.inf, op=MPI.MAX)
+    assert (lo, hi) == pytest.approx((0.275, 0.325))  # columns 55..65; mid-span 0.3025 inside
+
+
+def test_notch_cuts_the_right_bonds(beam):
+    """Cut iff the bond crosses x = 0.3025 at a height y <= 0.075 (the tip touching counts)."""
+    g, model, problem = beam
+    fam = model.family
+    a, b = fam.x[fam.i], fam.x[fam.j]
+    mid = g["mid_span"]
+    crosses = (a[:, 0] - mid) * (b[:, 0] - mid) < 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (mid - a[:, 0]) / (b[:, 0] - a[:, 0])
+    y = a[:, 1] + t * (b[:, 1] - a[:, 1])
+    expected = crosses & (y <= tpb.NOTCH_DEPTH + 1e-9)
+    cut = problem.state.broken
+    assert total(np.count_nonzero(cut != expected)) == 0
+    assert total(np.count_nonzero(cut)) > 0
+    # row 15 (y = 0.075) is cut across mid-span, row 16 is not
+    horizontal = np.abs(a[:, 1] - b[:, 1]) < 1e-9
+    row15 = crosses & horizontal & np.isclose(a[:, 1], 0.075)
+    row16 = crosses & horizontal & np.isclose(a[:, 1], 0.080)
+    assert total(np.count_nonzero(row15 & ~cut)) == 0 and total(np.count_nonzero(row15)) > 0
+    assert total(np.count_nonzero(row16 & cut)) == 0 and total(np.count_nonzero(row16)) > 0
+
+
+def test_beam_elastic_stiffness_against_fem(beam):
+    """Unnotched beam: coupled model vs pure Q4 FEM on the same grid (nu = 1/3 both)."""
+    g, model, _ = beam
+    tol = 1e-6 * g["dx"]
+    L, H = g["length"], g["height"]
+    xa, xb = g["load_x"]
+    load = lambda x: (np.abs(x[1] - H) < tol) & ((np.abs(x[0] - xa) < tol) | (np.abs(x[0] - xb) < tol))  # noqa: E731
+    bcs = [
+        pdc.Dirichlet(lambda x: (np.abs(x[0]) < tol) & (np.abs(x[1]) < tol), ux=0.0, uy=0.0),
+        pdc.Dirichlet(lambda x: (np.abs(x[0] - L) < tol) & (np.abs(x[1]) < tol), uy=0.0),
+        pdc.Dirichlet(load, uy=-1e-5, name="load"),
+    ]
+
+    def k(m):
+        p = pdc.LinearProblem(m, bcs)
+        p.solve()
+        return -p.reactions()["load"][1] / 1e-5
+
+    fem = pdc.CoupledModel(model.domain, pdc.Material(tpb.E, tpb.NU), pd_zone=None, thickness=tpb.THICKNESS)
+    k_c, k_f = k(model), k(fem)
+    # Timoshenko estimate of a simply supported beam under a central load (no notch): order of magnitude
+    I = tpb.THICKNESS * H**3 / 12
+    assert 0.2 < k_f / (48 * tpb.E * I / L**3) < 1.0
+    assert k_c == pytest.approx(k_f, rel=0.05)  # measured: 3.4 % softer (PD strip over the full depth)
