@@ -21,7 +21,8 @@ The thesis's model, as far as it is given, and the assumptions that complete it:
 * load: a downward displacement U imposed on the two top nodes next to
   mid-span (x = 0.300 and 0.305 m, y = 0.15 m), both moving by the same U
   (a rigid loading point between them), horizontally free; the force is the
-  sum of their vertical reactions (plotted positive downward);
+  sum of their vertical reactions (``--force load``, plotted positive
+  downward), or the sum of the two support reactions (``--force supports``);
 * notch: from the bottom at mid-span to a depth of 0.075 m, as an initial
   crack polyline on the line x = 0.3025 m from y = 0 to y = 0.075 m, between
   node columns 60 and 61. Every bond whose segment the polyline separates is
@@ -32,7 +33,17 @@ The thesis's model, as far as it is given, and the assumptions that complete it:
   nodes never break, else they fail next to the imposed displacements.
 
 Models (``--model``): ``coupled`` (PD strip + Q4 elsewhere) or ``pd`` (every
-node PD).
+node PD). ``--strip`` changes the strip width (node columns), ``--m`` the
+horizon factor, for studies.
+
+Which force: in pure PD the load and the support reactions balance to
+round-off. The coupling does not conserve momentum once the field is not
+linear (a PD-FEM bond pushes on its PD node only, an element on its FEM nodes
+only; see ``demos/patch_tests.py``), so in the coupled beam the two support
+reactions add up to about 1.03 times the load-point reaction (elastic, m = 3)
+and the two "forces" of the coupled model differ by that much. Both are
+written: the curve holds the chosen one, ``final_reactions`` all of them at
+the last step.
 
 Pass (issue 4): coupled and pure-PD peaks within 5 % of each other; the
 softening branch reaches below 50 % of the peak without the solver stalling;
@@ -51,6 +62,7 @@ killed run from its checkpoint.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -72,12 +84,13 @@ STRIP = (55, 65)  # first and last PD node column
 NOTCH_DEPTH = 0.075
 
 
-def geometry(dx: float = DX) -> dict:
-    """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm)."""
+def geometry(dx: float = DX, strip: int = STRIP[1] - STRIP[0] + 1) -> dict:
+    """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm, 11 columns)."""
     scale = dx / DX
     length, height = (NX - 1) * dx, (NY - 1) * dx
     mid = 0.5 * length
-    c0, c1 = round(STRIP[0] * scale), round(STRIP[1] * scale)
+    c0 = round((STRIP[0] + 0.5 * (STRIP[1] - STRIP[0] + 1 - strip)) * scale)
+    c1 = c0 + round((strip - 1) * scale)
     return {
         "length": length,
         "height": height,
@@ -90,7 +103,7 @@ def geometry(dx: float = DX) -> dict:
 
 
 def build(args, comm):
-    g = geometry(args.dx)
+    g = geometry(args.dx, args.strip)
     dx, L, H = g["dx"], g["length"], g["height"]
     coupled = args.model == "coupled"
     domain = pdc.mesh_from_script(
@@ -112,13 +125,14 @@ def build(args, comm):
     at = lambda x0, y0: lambda x: (np.abs(x[0] - x0) < tol) & (np.abs(x[1] - y0) < tol)  # noqa: E731
     xa, xb = g["load_x"]
     load = lambda x: (np.abs(x[1] - H) < tol) & ((np.abs(x[0] - xa) < tol) | (np.abs(x[0] - xb) < tol))  # noqa: E731
+    supports = lambda x: (np.abs(x[1]) < tol) & ((np.abs(x[0]) < tol) | (np.abs(x[0] - L) < tol))  # noqa: E731
     bcs = [
-        pdc.Dirichlet(at(0.0, 0.0), ux=0.0, uy=0.0, name="pin"),
-        pdc.Dirichlet(at(L, 0.0), uy=0.0, name="roller"),
+        pdc.Dirichlet(supports, uy=0.0, name="supports"),
+        pdc.Dirichlet(at(0.0, 0.0), ux=0.0, name="pin"),
         pdc.Dirichlet(load, uy=-args.u_max, name="load"),
     ]
     law = Bilinear(model.critical_stretch(G0), args.k_r)
-    no_fail = ([load] if coupled else [load, at(0.0, 0.0), at(L, 0.0)], model.horizon)
+    no_fail = ([load] if coupled else [load, supports], model.horizon)
     problem = DamageProblem(model, law, bcs, cracks=[g["notch"]], no_fail=no_fail)
     return g, model, problem
 
@@ -156,10 +170,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dx", type=float, default=DX, help="grid spacing (m); the thesis: 5e-3")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
+    p.add_argument(
+        "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
+    )
     p.add_argument("--u-max", type=float, default=0.4e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 1024, help="smallest step / nominal step")
     p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
+    p.add_argument(
+        "--force",
+        choices=["load", "supports"],
+        default="load",
+        help="the curve's force: reaction of the loaded nodes or sum of the support reactions",
+    )
     p.add_argument("--compare", help="directory of a run of the other model, for the curve picture")
     p.add_argument("--out", default="results/three_point_bending")
     p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
@@ -180,7 +203,7 @@ def main(argv=None) -> int:
         problem,
         control,
         out,
-        reaction="load",
+        reaction=args.force,
         displacement=lambda lam: lam * args.u_max,
         fingerprint={
             "demo": "three_point_bending",
@@ -189,7 +212,8 @@ def main(argv=None) -> int:
         restart=args.restart,
         quiet=args.quiet,
     )
-    R = -run.curve.column("reaction")
+    sign = -1.0 if args.force == "load" else 1.0  # the force positive (load downward, supports upward)
+    R = sign * run.curve.column("reaction")
     k = int(np.argmax(R))
     peak, at = float(R[k]), float(run.curve.records[k].displacement)
     post = R[k:]
@@ -199,8 +223,10 @@ def main(argv=None) -> int:
         "demo": "three_point_bending",
         "model": args.model,
         "law": problem.law.parameters(),
+        "force": args.force,
         "peak_force": peak,
         "displacement_at_peak": at,
+        "final_reactions": problem.reactions(),
         "lowest_post_peak_fraction": lowest,
         "softening_below_half": bool(lowest is not None and lowest < 0.5),
         "crack": crack_report(model, problem, g),
@@ -227,7 +253,7 @@ def main(argv=None) -> int:
         "files": run.files,
     }
     if not args.no_pictures:
-        summary["files"].update(pictures(out, model, problem, run, g, args))
+        summary["files"].update(pictures(out, model, problem, run, g, args, sign))
     write_json(out / "summary.json", summary, comm)
     norm = pdc._dolfinx.function_vector(problem.u).norm()
     if comm.rank == 0:
@@ -248,19 +274,20 @@ def count_fem_elements(model) -> int:
     return int(model.comm.allreduce(int(np.count_nonzero(model.fem_cells[:n_own]))))
 
 
-def pictures(out, model, problem, run, g, args) -> dict:
+def pictures(out, model, problem, run, g, args, sign: float) -> dict:
     cols = run.curve.columns()
-    curves = [{"label": args.model, "x": 1e3 * cols["displacement"], "y": -1e-3 * cols["reaction"]}]
+    label = f"{args.model}, m = {args.m:g} ({args.force} force)"
+    curves = [{"label": label, "x": 1e3 * cols["displacement"], "y": sign * 1e-3 * cols["reaction"]}]
     if args.compare:
         other = read_curve(Path(args.compare) / "curve.csv")
-        curves.append(
-            {
-                "label": "other model (" + args.compare + ")",
-                "x": 1e3 * other[0],
-                "y": -1e-3 * other[1],
-                "style": "dashed",
-            }
-        )
+        info = Path(args.compare) / "summary.json"
+        name = args.compare
+        if info.exists():
+            s = json.loads(info.read_text())
+            name = (
+                f"{s['model']}, m = {s['horizon'] / s['geometry']['dx']:g} ({s.get('force', 'load')} force)"
+            )
+        curves.append({"label": name, "x": 1e3 * other[0], "y": 1e-3 * np.abs(other[1]), "style": "dashed"})
     U = run.curve.records[-1].displacement
     files = {
         "curve_png": plot_curves(

@@ -1,0 +1,175 @@
+"""The pay-off of coupling (issue 4): L-panel, coupled model with graded FEM against pure PD at the same dx.
+
+Both models run ``demos/lpanel.py`` over the same load history (up to just
+past the peak, where the two must agree), each in its own process on one
+rank, so that its wall time and peak resident memory are its own:
+
+* ``peak coupled / pd``: the peak forces, target within 5 %;
+* ``wall time coupled / pd``: the demo's ``wall_time_s`` (load stepping only,
+  mesh and model set-up excluded), target <= 0.25;
+* ``peak memory coupled / pd``: the processes' maximum resident set sizes
+  (reported, no target);
+* and the figures of each run (wall time, memory, node and bond counts).
+
+``measure(quick)`` returns a list of ``{case, figure, value, unit, target,
+pass, note}`` for ``bench/run.py``; run standalone it prints them::
+
+    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid), a few minutes
+    .venv/bin/python bench/payoff.py --quick    # dx = 10 mm, seconds
+
+Nothing here asserts: the machine is shared, and a wall-time ratio measured
+while other processes run is only indicative.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "demos" / "lpanel.py"
+CASE = "lpanel payoff"
+# (dx, final displacement, steps): the peak is at about 0.16 mm; the histories stop past it.
+SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.3e-3, 60)}
+PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
+
+
+# The child runs the demo and records its own maximum resident set size on the way out.
+_CHILD = """
+import resource, runpy, sys
+demo, rss_file = sys.argv[1], sys.argv[2]
+sys.argv = [demo] + sys.argv[3:]
+try:
+    runpy.run_path(demo, run_name="__main__")
+finally:
+    with open(rss_file, "w") as f:
+        f.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+"""
+
+
+def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
+    """One demo run in a child process: its summary, the process's wall time and max RSS (MB)."""
+    dx, u_max, steps = SETTINGS[quick]
+    out.mkdir(parents=True, exist_ok=True)
+    rss_file = out / "max_rss_kb"
+    argv = [
+        sys.executable,
+        "-c",
+        _CHILD,
+        str(DEMO),
+        str(rss_file),
+        "--model",
+        model,
+        "--dx",
+        str(dx),
+        "--u-max",
+        str(u_max),
+        "--steps",
+        str(steps),
+        "--quiet",
+        "--no-pictures",
+        "--out",
+        str(out),
+    ]
+    t0 = time.perf_counter()
+    try:
+        done = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"failure": f"timed out after {timeout:.0f} s"}
+    elapsed = time.perf_counter() - t0
+    if done.returncode != 0 or not (out / "summary.json").exists():
+        tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
+        return {"failure": f"exit status {done.returncode}: {tail}"}
+    summary = json.loads((out / "summary.json").read_text())
+    summary["process_s"] = elapsed
+    summary["rss_mb"] = int(rss_file.read_text()) / 1024.0 if rss_file.exists() else None
+    return summary
+
+
+def measure(quick: bool) -> list[dict]:
+    """Run both models and return the bench figures."""
+    dx = SETTINGS[quick][0]
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="pdcouple_payoff_") as tmp:
+        for model in ("coupled", "pd"):
+            results[model] = run(model, quick, Path(tmp) / model)
+    case = f"{CASE} dx = {dx * 1e3:g} mm"
+    out = []
+    for model, r in results.items():
+        if "failure" in r:
+            out.append(_figure(case, f"{model}: run", None, "", None, note=r["failure"]))
+            continue
+        note = (
+            f"{r['n_nodes']} nodes, {r['n_pd_nodes']} PD, {r['n_bonds']} bonds; {r['load_steps']} steps, "
+            f"{r['newton_iterations']} Newton, {r['factorisations']} LU; peak {r['peak_force']:.0f} N "
+            f"at {r['displacement_at_peak'] * 1e3:.3f} mm"
+        )
+        out.append(
+            _figure(case, f"{model}: wall time (load stepping, 1 rank)", r["wall_time_s"], "s", None, note)
+        )
+        out.append(_figure(case, f"{model}: peak memory", r["rss_mb"], "MB", None))
+        out.append(_figure(case, f"{model}: peak force", r["peak_force"], "N", None))
+    c, p = results["coupled"], results["pd"]
+    if "failure" in c or "failure" in p:
+        return out
+    ratio = c["peak_force"] / p["peak_force"]
+    out.append(
+        _figure(
+            case,
+            "peak coupled / pd",
+            ratio,
+            "",
+            f"within {PEAK_TOLERANCE:.0%}",
+            passed=abs(ratio - 1.0) <= PEAK_TOLERANCE,
+        )
+    )
+    t = c["wall_time_s"] / p["wall_time_s"]
+    out.append(_figure(case, "wall time coupled / pd", t, "", f"<= {TIME_TARGET}", passed=t <= TIME_TARGET))
+    if c["rss_mb"] and p["rss_mb"]:
+        out.append(
+            _figure(
+                case,
+                "peak memory coupled / pd",
+                c["rss_mb"] / p["rss_mb"],
+                "",
+                None,
+                note="whole process incl. Python, dolfinx and MPI (about 150 MB each)",
+            )
+        )
+    return out
+
+
+def _figure(case, figure, value, unit, target, note="", passed=None) -> dict:
+    return {
+        "case": case,
+        "figure": figure,
+        "value": value,
+        "unit": unit,
+        "target": target,
+        "pass": passed,
+        "note": note,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="dx = 10 mm instead of 5 mm")
+    p.add_argument("--json", type=Path, help="also write the figures to this file")
+    args = p.parse_args(argv)
+    figures = measure(args.quick)
+    for f in figures:
+        v = "n/a" if f["value"] is None else f"{f['value']:.4g}"
+        ok = {True: "PASS", False: "FAIL", None: ""}[f["pass"]]
+        print(f"{f['figure']:<44s} {v:>10s} {f['unit']:<3s} {f['target'] or '':<12s} {ok:<5s} {f['note']}")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
