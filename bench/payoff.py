@@ -1,8 +1,8 @@
 """The pay-off of coupling (issue 4): L-panel, coupled model with graded FEM against pure PD at the same dx.
 
-Both models run ``demos/lpanel.py`` over the same load history (up to just
-past the peak, where the two must agree), each in its own process on one
-rank, so that its wall time and peak resident memory are its own:
+Both models run ``demos/lpanel.py`` over the same load history, each in its
+own process on one rank, so that its wall time and peak resident memory are
+its own:
 
 * ``peak coupled / pd``: the peak forces, target within 5 %;
 * ``wall time coupled / pd``: the demo's ``wall_time_s`` (load stepping only,
@@ -14,8 +14,8 @@ rank, so that its wall time and peak resident memory are its own:
 ``measure(quick)`` returns a list of ``{case, figure, value, unit, target,
 pass, note}`` for ``bench/run.py``; run standalone it prints them::
 
-    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid), a few minutes
-    .venv/bin/python bench/payoff.py --quick    # dx = 10 mm, seconds
+    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid): pure PD takes ~30 min
+    .venv/bin/python bench/payoff.py --quick    # dx = 10 mm, up to 0.25 mm: about a minute
 
 Nothing here asserts: the machine is shared, and a wall-time ratio measured
 while other processes run is only indicative.
@@ -34,8 +34,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "demos" / "lpanel.py"
 CASE = "lpanel payoff"
-# (dx, final displacement, steps): the peak is at about 0.16 mm; the histories stop past it.
-SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.3e-3, 60)}
+# (dx, final displacement, steps). Full: the demo's defaults (dx = 5 mm, the whole curve to 0.8 mm),
+# so the figures are those of the demo runs; quick: dx = 10 mm up to just past the peak (~0.16 mm).
+SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.8e-3, 80)}
 PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
 
 
@@ -50,6 +51,25 @@ finally:
     with open(rss_file, "w") as f:
         f.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
 """
+
+
+# What every run holds before it builds anything: Python, dolfinx, PETSc, MPI, pdcouple and the demo.
+_BASELINE = """
+import resource, runpy, sys
+runpy.run_path(sys.argv[1])  # imports only: the demo's main() runs under __main__ alone
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def baseline_rss() -> float | None:
+    """Max RSS (MB) of a process that imports the demo and everything it uses, and stops."""
+    done = subprocess.run(
+        [sys.executable, "-c", _BASELINE, str(DEMO)], capture_output=True, text=True, cwd=ROOT
+    )
+    try:
+        return int(done.stdout.strip().splitlines()[-1]) / 1024.0
+    except (ValueError, IndexError):
+        return None
 
 
 def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
@@ -80,11 +100,11 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
     try:
         done = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
     except subprocess.TimeoutExpired:
-        return {"failure": f"timed out after {timeout:.0f} s"}
+        return {"error": f"timed out after {timeout:.0f} s"}
     elapsed = time.perf_counter() - t0
     if done.returncode != 0 or not (out / "summary.json").exists():
         tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
-        return {"failure": f"exit status {done.returncode}: {tail}"}
+        return {"error": f"exit status {done.returncode}: {tail}"}
     summary = json.loads((out / "summary.json").read_text())
     summary["process_s"] = elapsed
     summary["rss_mb"] = int(rss_file.read_text()) / 1024.0 if rss_file.exists() else None
@@ -101,8 +121,9 @@ def measure(quick: bool) -> list[dict]:
     case = f"{CASE} dx = {dx * 1e3:g} mm"
     out = []
     for model, r in results.items():
-        if "failure" in r:
-            out.append(_figure(case, f"{model}: run", None, "", None, note=r["failure"]))
+        problem = r.get("error") or r.get("failure")  # the process failed, or the run stopped early
+        if problem:
+            out.append(_figure(case, f"{model}: run", None, "", None, note=problem))
             continue
         note = (
             f"{r['n_nodes']} nodes, {r['n_pd_nodes']} PD, {r['n_bonds']} bonds; {r['load_steps']} steps, "
@@ -115,7 +136,7 @@ def measure(quick: bool) -> list[dict]:
         out.append(_figure(case, f"{model}: peak memory", r["rss_mb"], "MB", None))
         out.append(_figure(case, f"{model}: peak force", r["peak_force"], "N", None))
     c, p = results["coupled"], results["pd"]
-    if "failure" in c or "failure" in p:
+    if any(r.get("error") or r.get("failure") for r in (c, p)):
         return out
     ratio = c["peak_force"] / p["peak_force"]
     out.append(
@@ -130,6 +151,19 @@ def measure(quick: bool) -> list[dict]:
     )
     t = c["wall_time_s"] / p["wall_time_s"]
     out.append(_figure(case, "wall time coupled / pd", t, "", f"<= {TIME_TARGET}", passed=t <= TIME_TARGET))
+    base = baseline_rss()
+    if base and c["rss_mb"] and p["rss_mb"]:
+        out.append(_figure(case, "baseline memory (imports only)", base, "MB", None))
+        out.append(
+            _figure(
+                case,
+                "peak memory above baseline coupled / pd",
+                (c["rss_mb"] - base) / (p["rss_mb"] - base),
+                "",
+                None,
+                note="what the model and the run add to the imports",
+            )
+        )
     if c["rss_mb"] and p["rss_mb"]:
         out.append(
             _figure(
@@ -138,7 +172,7 @@ def measure(quick: bool) -> list[dict]:
                 c["rss_mb"] / p["rss_mb"],
                 "",
                 None,
-                note="whole process incl. Python, dolfinx and MPI (about 150 MB each)",
+                note="whole processes, imports included",
             )
         )
     return out
