@@ -40,16 +40,17 @@ SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.8e-3, 80)}
 PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
 
 
-# The child runs the demo and records its own maximum resident set size on the way out.
+# The child runs the demo and records its own maximum resident set size and CPU time on the way out.
 _CHILD = """
-import resource, runpy, sys
-demo, rss_file = sys.argv[1], sys.argv[2]
+import json, resource, runpy, sys
+demo, usage_file = sys.argv[1], sys.argv[2]
 sys.argv = [demo] + sys.argv[3:]
 try:
     runpy.run_path(demo, run_name="__main__")
 finally:
-    with open(rss_file, "w") as f:
-        f.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    with open(usage_file, "w") as f:
+        json.dump({"max_rss_kb": r.ru_maxrss, "cpu_s": r.ru_utime + r.ru_stime}, f)
 """
 
 
@@ -76,13 +77,13 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
     """One demo run in a child process: its summary, the process's wall time and max RSS (MB)."""
     dx, u_max, steps = SETTINGS[quick]
     out.mkdir(parents=True, exist_ok=True)
-    rss_file = out / "max_rss_kb"
+    usage_file = out / "usage.json"
     argv = [
         sys.executable,
         "-c",
         _CHILD,
         str(DEMO),
-        str(rss_file),
+        str(usage_file),
         "--model",
         model,
         "--dx",
@@ -107,7 +108,9 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
         return {"error": f"exit status {done.returncode}: {tail}"}
     summary = json.loads((out / "summary.json").read_text())
     summary["process_s"] = elapsed
-    summary["rss_mb"] = int(rss_file.read_text()) / 1024.0 if rss_file.exists() else None
+    usage = json.loads(usage_file.read_text()) if usage_file.exists() else {}
+    summary["rss_mb"] = usage["max_rss_kb"] / 1024.0 if usage else None
+    summary["cpu_s"] = usage.get("cpu_s")
     return summary
 
 
@@ -133,6 +136,7 @@ def measure(quick: bool) -> list[dict]:
         out.append(
             _figure(case, f"{model}: wall time (load stepping, 1 rank)", r["wall_time_s"], "s", None, note)
         )
+        out.append(_figure(case, f"{model}: process CPU time", r["cpu_s"], "s", None, "set-up included"))
         out.append(_figure(case, f"{model}: peak memory", r["rss_mb"], "MB", None))
         out.append(_figure(case, f"{model}: peak force", r["peak_force"], "N", None))
     c, p = results["coupled"], results["pd"]
@@ -151,6 +155,17 @@ def measure(quick: bool) -> list[dict]:
     )
     t = c["wall_time_s"] / p["wall_time_s"]
     out.append(_figure(case, "wall time coupled / pd", t, "", f"<= {TIME_TARGET}", passed=t <= TIME_TARGET))
+    if c["cpu_s"] and p["cpu_s"]:
+        out.append(
+            _figure(
+                case,
+                "process CPU time coupled / pd",
+                c["cpu_s"] / p["cpu_s"],
+                "",
+                None,
+                note="less sensitive to other processes on a shared machine than wall time",
+            )
+        )
     base = baseline_rss()
     if base and c["rss_mb"] and p["rss_mb"]:
         out.append(_figure(case, "baseline memory (imports only)", base, "MB", None))

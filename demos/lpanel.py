@@ -240,7 +240,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--coarse", type=float, default=0.025, help="coupled: largest element size (m)")
     p.add_argument("--u-max", type=float, default=0.8e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=int, default=80)
-    p.add_argument("--min-fraction", type=float, default=1.0 / 1024, help="smallest step / nominal step")
+    p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
     p.add_argument("--out", default="results/lpanel")
     p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
