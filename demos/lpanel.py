@@ -57,8 +57,70 @@ measured displacement includes the compliance of the support and loading
 fixtures and any early microcracking, none of which a 2D elastic continuum
 with the nominal E has.
 
+Load stepping: U from 0 to ``--u-max`` (0.8 mm) in ``--steps`` (80) equal
+increments, cut automatically; the smallest increment is ``--min-fraction``
+(1/64) of the nominal one. With the solver's default 1/1024 the steps near the
+peak are cut ten times before the damage relaxation is tried, and in the pure
+PD model that relaxation then stalls (see the report of issue 4); 1/64 gives
+the same curve (coupled: the same peak to 5 digits) in well under half the
+time (181 s against 461 s for the coupled model on a busy machine).
+
 Experimental data: ``demos/data/winkler_lpanel_series_A.csv`` (Winkler 2001,
 Fig. 7.12, test series A; peak 7219 N at 0.208 mm).
+
+Results (1 rank, dx = 5 mm, m = 3, 20 mm patch, defaults otherwise)
+-------------------------------------------------------------------
+============================  =================  =================  ============
+                              coupled            pd                 experiment
+============================  =================  =================  ============
+nodes (PD) / bonds            3128 (1707) / 73k  7701 (all) / 324k
+peak force                    9430 N (+30.6 %)   9399 N (+30.2 %)   7219 N
+displacement at the peak      0.157 mm           0.167 mm           0.208 mm
+initial stiffness             68.0 kN/mm         64.7 kN/mm         40.4 kN/mm
+crack (damage ridge)          corner -> x = 3.5 cm, y = 0.245 .. 0.265 m
+============================  =================  =================  ============
+
+The crack starts at the corner and runs left, rising by 1.5 cm across the leg,
+as in the test; the peak is 30 % high. Why: with s0 = f_t / E the bond-based
+bilinear material is stronger than f_t. Only the bonds along the principal
+stress reach s0 first; the others keep loading while those soften slowly
+(sc = 21.5 s0), so homogeneous uniaxial tension peaks at 1.25 f_t for
+k_r = 21.5 (1.19 at k_r = 10.7, 1.12 at k_r = 5.4; integral over bond
+directions with the lateral stress kept zero). The peak error follows this
+factor: it falls as the horizon grows (k_r = G_F / G0(s0) falls with delta)
+and barely depends on anything else. Study (coupled, to 0.3 mm):
+
+=====  ===  ======  =====  =========  ======  =======
+dx mm   m   delta   k_r    patch mm   peak N  vs test
+=====  ===  ======  =====  =========  ======  =======
+ 10     2    20     16.1     20        9425   +30.6 %
+ 10     3    30     10.7     20        9127   +26.4 %
+ 10     4    40      8.05    20        8930   +23.7 %
+ 10     3    30     10.7     40        9905   +37.2 %
+ 10     3    30     10.7     10        8813   +22.1 %
+ 10     3    30     10.7      5        8722   +20.8 %
+ 10     3    30     10.7      0        8774   +21.5 %
+ 10     4    40      8.05     0        8580   +18.9 %
+ 10     5    50      6.44     0        8460   +17.2 %
+ 10     6    60      5.36     0        8348   +15.6 %
+  5     3    15     21.5      0        8947   +23.9 %
+  5     4    20     16.1      0        8775   +21.6 %
+=====  ===  ======  =====  =========  ======  =======
+
+(patch 0 = a point load on one node; the dx = 5 mm rows without a patch had a
+band of m dx.) The rigid patch adds up to 14 % more (it also keeps the loaded
+face from rotating, a clamping moment that a hinged load does not apply); a
+point load is the lower limit. Within 15 % of the test only a horizon of
+60 mm (a quarter of the leg's width) comes close; at the issue's dx = 5 mm and
+m = 3 the answer is 24 % (point load) to 31 % (20 mm patch) high. Reaching the
+test would take a critical stretch calibrated to the PD material's strength
+(s0 about f_t / (1.25 E)): a change of the material data, not made here.
+
+Initial stiffness: 68.0 kN/mm coupled, 65.3 kN/mm pure FEM (nu = 0.18) on the
+same mesh, 64.7 kN/mm pure PD, 40.4 kN/mm measured. The coupled model is 3 %
+stiffer than FEM with the same Poisson ratios (the PD zone holds the
+re-entrant corner, where FEM is singular and PD is not); the rigid 20 mm
+patch adds 8 % over a point load (64.9 kN/mm at dx = 10 mm, patch 0).
 
 Run::
 

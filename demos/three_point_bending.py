@@ -49,6 +49,34 @@ Pass (issue 4): coupled and pure-PD peaks within 5 % of each other; the
 softening branch reaches below 50 % of the peak without the solver stalling;
 the crack stays in the strip and runs upward from the notch tip.
 
+Results (1 rank, defaults: U to 0.4 mm in 80 steps)
+---------------------------------------------------
+==========================  ==================  ==================  ==============
+                            pd                  coupled, load       coupled,
+                                                force               supports force
+==========================  ==================  ==================  ==============
+nodes (PD) / bonds          3782 (3782) / 156k  3782 (341) / 14.2k
+Q4 elements (incl. hybrid)  0                   3330
+bonds cut by the notch      536                 536
+peak                        4890 N at 0.105 mm  4594 N (-6.1 %)     4742 N (-3.0 %)
+lowest after the peak       20 %                17 %                21 %
+wall time                   34 s                12 s
+==========================  ==================  ==================  ==============
+
+No step needed a relaxation or a secant solve. In both models the crack
+grows straight up from the notch tip in the two node columns next to
+mid-span, to y = 0.125 m, where the unbreakable bonds around the loaded nodes
+stop it (hence the force rising again after 0.25 mm). The coupled load-point
+force is 6 % below pure PD, the coupled support force 3 %: the two differ by
+3 % at the peak and by 31 % at 0.4 mm, when the pin also takes a horizontal
+force of 221 N (zero in pure PD): the coupling's momentum imbalance grows
+with the damage in the strip. Studies (peak of the load-point force):
+a wider strip barely moves it (21 columns: 4607 N, 41: 4628 N; 101 columns,
+PD almost to the supports: 4785 N); m = 4 gives 4321 N coupled against
+4563 N pure PD (-5.3 %). Elastic stiffness, notched: 53.5 kN/mm coupled,
+56.8 kN/mm pure PD; without the notch 142.5 coupled, 149.4 pure PD,
+147.6 kN/mm pure Q4 FEM.
+
 Run::
 
     mpirun -n 2 .venv/bin/python demos/three_point_bending.py --model coupled --out results/3pb
