@@ -201,3 +201,17 @@ def test_beam_elastic_stiffness_against_fem(beam):
     I = tpb.THICKNESS * H**3 / 12
     assert 0.2 < k_f / (48 * tpb.E * I / L**3) < 1.0
     assert k_c == pytest.approx(k_f, rel=0.05)  # measured: 3.4 % softer (PD strip over the full depth)
+
+
+def test_lpanel_crack_judgement():
+    """The crack check passes a level crack from the corner and fails a short or a plunging one."""
+    xs = np.arange(0.0, 0.2501, 0.005)
+    level = [(x, 0.25 + 0.06 * (0.25 - x)) for x in xs]  # rises 1.5 cm across the leg
+    assert lpanel.judge_crack(level, 0.015)["pass"]
+    short = [p for p in level if p[0] > 0.1]
+    assert not lpanel.judge_crack(short, 0.015)["pass"]
+    plunging = [(x, 0.25 - 0.4 * (0.25 - x)) for x in xs]  # down into the vertical leg
+    assert not lpanel.judge_crack(plunging, 0.015)["pass"]
+    away = [p for p in level if p[0] < 0.18]  # starts 7 cm from the corner
+    assert not lpanel.judge_crack(away, 0.015)["pass"]
+    assert not lpanel.judge_crack([], 0.015)["pass"]
