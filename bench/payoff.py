@@ -1,20 +1,23 @@
 """The pay-off of coupling (issue 4): L-panel, coupled model with graded FEM against pure PD at the same dx.
 
-Both models run ``demos/lpanel.py`` over the same load history, each in its
+Pure PD and two coupled models (the demo's PD zone, and a tighter one:
+``VARIANTS``) run ``demos/lpanel.py`` over the same load history, each in its
 own process on one rank, so that its wall time and peak resident memory are
-its own:
+its own; for each coupled variant:
 
 * ``peak coupled / pd``: the peak forces, target within 5 %;
 * ``wall time coupled / pd``: the demo's ``wall_time_s`` (load stepping only,
   mesh and model set-up excluded), target <= 0.25;
-* ``peak memory coupled / pd``: the processes' maximum resident set sizes
-  (reported, no target);
+* ``process CPU time coupled / pd`` (set-up included; what other processes on
+  a shared machine disturb least);
+* ``peak memory coupled / pd``: the processes' maximum resident set sizes,
+  whole and above the baseline of the imports (reported, no target);
 * and the figures of each run (wall time, memory, node and bond counts).
 
 ``measure(quick)`` returns a list of ``{case, figure, value, unit, target,
 pass, note}`` for ``bench/run.py``; run standalone it prints them::
 
-    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid): pure PD takes ~30 min
+    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid): about 12 min
     .venv/bin/python bench/payoff.py --quick    # dx = 10 mm, up to 0.25 mm: about a minute
 
 Nothing here asserts: the machine is shared, and a wall-time ratio measured
@@ -38,6 +41,14 @@ CASE = "lpanel payoff"
 # so the figures are those of the demo runs; quick: dx = 10 mm up to just past the peak (~0.16 mm).
 SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.8e-3, 80)}
 PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
+# name: (model, extra demo arguments). "coupled": the demo's PD zone [0, 0.28] x [0.20, 0.35];
+# "coupled-tight": [0, 0.28] x [0.215, 0.315], 3 cm below and 5 cm above the corner (the computed
+# crack lies within 0.245 .. 0.265; the test's meets the left edge a few cm above the corner).
+VARIANTS = {
+    "coupled": ("coupled", ()),
+    "coupled-tight": ("coupled", ("--pd-box", "0", "0.215", "0.28", "0.315")),
+    "pd": ("pd", ()),
+}
 
 
 # The child runs the demo and records its own maximum resident set size and CPU time on the way out.
@@ -73,7 +84,7 @@ def baseline_rss() -> float | None:
         return None
 
 
-def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
+def run(model: str, quick: bool, out: Path, timeout: float = 3600.0, extra: tuple = ()) -> dict:
     """One demo run in a child process: its summary, the process's wall time and max RSS (MB)."""
     dx, u_max, steps = SETTINGS[quick]
     out.mkdir(parents=True, exist_ok=True)
@@ -96,6 +107,7 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
         "--no-pictures",
         "--out",
         str(out),
+        *extra,
     ]
     t0 = time.perf_counter()
     try:
@@ -115,18 +127,18 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0) -> dict:
 
 
 def measure(quick: bool) -> list[dict]:
-    """Run both models and return the bench figures."""
+    """Run pure PD and both coupled variants; return the bench figures."""
     dx = SETTINGS[quick][0]
     results = {}
     with tempfile.TemporaryDirectory(prefix="pdcouple_payoff_") as tmp:
-        for model in ("coupled", "pd"):
-            results[model] = run(model, quick, Path(tmp) / model)
+        for name, (model, extra) in VARIANTS.items():
+            results[name] = run(model, quick, Path(tmp) / name, extra=extra)
     case = f"{CASE} dx = {dx * 1e3:g} mm"
     out = []
-    for model, r in results.items():
+    for name, r in results.items():
         problem = r.get("error") or r.get("failure")  # the process failed, or the run stopped early
         if problem:
-            out.append(_figure(case, f"{model}: run", None, "", None, note=problem))
+            out.append(_figure(case, f"{name}: run", None, "", None, note=problem))
             continue
         note = (
             f"{r['n_nodes']} nodes, {r['n_pd_nodes']} PD, {r['n_bonds']} bonds; {r['load_steps']} steps, "
@@ -134,56 +146,66 @@ def measure(quick: bool) -> list[dict]:
             f"at {r['displacement_at_peak'] * 1e3:.3f} mm"
         )
         out.append(
-            _figure(case, f"{model}: wall time (load stepping, 1 rank)", r["wall_time_s"], "s", None, note)
+            _figure(case, f"{name}: wall time (load stepping, 1 rank)", r["wall_time_s"], "s", None, note)
         )
-        out.append(_figure(case, f"{model}: process CPU time", r["cpu_s"], "s", None, "set-up included"))
-        out.append(_figure(case, f"{model}: peak memory", r["rss_mb"], "MB", None))
-        out.append(_figure(case, f"{model}: peak force", r["peak_force"], "N", None))
-    c, p = results["coupled"], results["pd"]
-    if any(r.get("error") or r.get("failure") for r in (c, p)):
+        out.append(_figure(case, f"{name}: process CPU time", r["cpu_s"], "s", None, "set-up included"))
+        out.append(_figure(case, f"{name}: peak memory", r["rss_mb"], "MB", None))
+        out.append(_figure(case, f"{name}: peak force", r["peak_force"], "N", None))
+    p = results["pd"]
+    if p.get("error") or p.get("failure"):
         return out
+    base = baseline_rss()
+    if base:
+        out.append(_figure(case, "baseline memory (imports only)", base, "MB", None))
+    for name in VARIANTS:
+        c = results[name]
+        if name == "pd" or c.get("error") or c.get("failure"):
+            continue
+        out += _ratios(case, name, c, p, base)
+    return out
+
+
+def _ratios(case: str, name: str, c: dict, p: dict, base: float | None) -> list[dict]:
     ratio = c["peak_force"] / p["peak_force"]
-    out.append(
+    t = c["wall_time_s"] / p["wall_time_s"]
+    out = [
         _figure(
             case,
-            "peak coupled / pd",
+            f"peak {name} / pd",
             ratio,
             "",
             f"within {PEAK_TOLERANCE:.0%}",
             passed=abs(ratio - 1.0) <= PEAK_TOLERANCE,
-        )
-    )
-    t = c["wall_time_s"] / p["wall_time_s"]
-    out.append(_figure(case, "wall time coupled / pd", t, "", f"<= {TIME_TARGET}", passed=t <= TIME_TARGET))
+        ),
+        _figure(case, f"wall time {name} / pd", t, "", f"<= {TIME_TARGET}", passed=t <= TIME_TARGET),
+    ]
     if c["cpu_s"] and p["cpu_s"]:
         out.append(
             _figure(
                 case,
-                "process CPU time coupled / pd",
+                f"process CPU time {name} / pd",
                 c["cpu_s"] / p["cpu_s"],
                 "",
                 None,
                 note="less sensitive to other processes on a shared machine than wall time",
             )
         )
-    base = baseline_rss()
-    if base and c["rss_mb"] and p["rss_mb"]:
-        out.append(_figure(case, "baseline memory (imports only)", base, "MB", None))
-        out.append(
-            _figure(
-                case,
-                "peak memory above baseline coupled / pd",
-                (c["rss_mb"] - base) / (p["rss_mb"] - base),
-                "",
-                None,
-                note="what the model and the run add to the imports",
-            )
-        )
     if c["rss_mb"] and p["rss_mb"]:
+        if base:
+            out.append(
+                _figure(
+                    case,
+                    f"peak memory above baseline {name} / pd",
+                    (c["rss_mb"] - base) / (p["rss_mb"] - base),
+                    "",
+                    None,
+                    note="what the model and the run add to the imports",
+                )
+            )
         out.append(
             _figure(
                 case,
-                "peak memory coupled / pd",
+                f"peak memory {name} / pd",
                 c["rss_mb"] / p["rss_mb"],
                 "",
                 None,
@@ -214,7 +236,7 @@ def main(argv=None) -> int:
     for f in figures:
         v = "n/a" if f["value"] is None else f"{f['value']:.4g}"
         ok = {True: "PASS", False: "FAIL", None: ""}[f["pass"]]
-        print(f"{f['figure']:<44s} {v:>10s} {f['unit']:<3s} {f['target'] or '':<12s} {ok:<5s} {f['note']}")
+        print(f"{f["figure"]:<48s} {v:>10s} {f['unit']:<3s} {f['target'] or '':<12s} {ok:<5s} {f['note']}")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
     return 0
