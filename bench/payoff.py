@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     for f in figures:
         v = "n/a" if f["value"] is None else f"{f['value']:.4g}"
         ok = {True: "PASS", False: "FAIL", None: ""}[f["pass"]]
-        print(f"{f["figure"]:<48s} {v:>10s} {f['unit']:<3s} {f['target'] or '':<12s} {ok:<5s} {f['note']}")
+        print(f"{f['figure']:<48s} {v:>10s} {f['unit']:<3s} {f['target'] or '':<12s} {ok:<5s} {f['note']}")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
     return 0
