@@ -41,7 +41,7 @@ MPI_ENV = {
 # --- figures and the registry ---------------------------------------------------------
 @dataclass
 class Figure:
-    """One measured figure: ``value`` in ``unit`` against ``target`` (``"<= 2"``, ``">= 1.5"`` or None)."""
+    """One measured figure: ``value`` in ``unit`` against ``target`` (``"<= 2"``, ``">= 1.5"``, ``"within 5%"`` or None)."""
 
     case: str
     figure: str
@@ -56,6 +56,8 @@ class Figure:
         if self.target is None or self.value is None:
             return None
         op, limit = self.target.split()
+        if op == "within":  # a ratio within limit % of 1
+            return abs(self.value - 1.0) <= float(limit.rstrip("%")) / 100.0
         return self.value <= float(limit) if op == "<=" else self.value >= float(limit)
 
     def as_dict(self) -> dict:

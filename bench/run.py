@@ -30,21 +30,18 @@ import cantilever_runs  # noqa: E402, F401 - registers cases
 import growth  # noqa: E402, F401
 import large  # noqa: E402, F401
 import newton  # noqa: E402, F401
+import payoff  # noqa: E402
 import plate  # noqa: E402, F401
 from harness import BENCH, CASES, Context, Figure, blas_library, case, machine_load  # noqa: E402
 
 
-@case("lpanel")
+_FIELDS = ("case", "figure", "value", "unit", "target", "note")
+
+
+@case("lpanel", quick=False)
 def lpanel(ctx) -> list[Figure]:
-    """L-panel coupled (graded FEM) / pure PD: wall time and memory ratios (issue 4)."""
-    demo = BENCH.parent / "demos" / "lpanel.py"
-    if not demo.exists():
-        note = "not yet measurable: demos/lpanel.py missing"
-        return [
-            Figure("lpanel", "wall time coupled / pure PD", None, "", "<= 0.25", note=note),
-            Figure("lpanel", "peak memory coupled / pure PD", None, "", "<= 0.25", note=note),
-        ]
-    return cantilever_runs.demo_pair(ctx, "lpanel", demo, time_target="<= 0.25", memory_target="<= 0.25")
+    """L-panel coupled (graded FEM) / pure PD: peak, wall time and memory ratios (issue 4)."""
+    return [Figure(**{k: f[k] for k in _FIELDS}) for f in payoff.measure(ctx.quick)]
 
 
 def table(figures: list[dict]) -> str:
