@@ -15,7 +15,7 @@ MPIRUN := mpirun
 OUT ?= results
 PYTEST := $(PY) -m pytest -q -p no:cacheprovider
 
-.PHONY: setup demo test test-serial test-mpi lint bench clean
+.PHONY: setup demo test test-serial test-mpi lint bench pictures clean
 
 setup: $(VENV)/.installed
 
@@ -56,6 +56,16 @@ lint: setup
 
 bench: setup
 	$(PY) bench/run.py
+
+# The README's pictures (docs/img): every demo they show, then docs/pictures.py (about 10 min).
+pictures: demo
+	$(MPIRUN) -n 2 $(PY) demos/cantilever.py --model pd --quiet --out $(OUT)/cantilever_pd
+	$(MPIRUN) -n 2 $(PY) demos/equilibrium.py --out $(OUT)/equilibrium
+	$(MPIRUN) -n 2 $(PY) demos/lpanel.py --model coupled --quiet --out $(OUT)/lpanel
+	$(MPIRUN) -n 2 $(PY) demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --quiet --out $(OUT)/lpanel_m7
+	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model coupled --quiet --out $(OUT)/3pb
+	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model pd --quiet --out $(OUT)/3pb_pd
+	$(PY) docs/pictures.py --results $(OUT)
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -288,7 +288,7 @@ def main(argv=None) -> int:
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm; "
             f"lowest post-peak {100 * (lowest or 0):.0f} % of the peak; "
-            f"{problem.broken} bonds broken; wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
+            f"{summary['bonds_broken']} bonds broken; wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
         )
     problem.destroy()
     return 0 if run.ok else 1

@@ -1,0 +1,36 @@
+"""Every damage demo runs end to end on 2 ranks, pictures included, and exits cleanly.
+
+Short load histories: what is checked is that nothing after the solve (summary,
+pictures, the final print, destroy) calls a collective on some ranks only, which
+would hang mpirun, and that the files the README promises are written. The
+physics of each demo is tested elsewhere (test_validation, test_damage_input,
+test_adaptive).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _support import ROOT, mpirun, run, serial_only
+
+CASES = {
+    "cantilever": ["--model", "coupled", "--dx", "3e-5", "--steps", "3"],
+    "three_point_bending": ["--model", "coupled", "--u-max", "0.02e-3", "--steps", "2"],
+    "lpanel": ["--model", "coupled", "--dx", "10e-3", "--u-max", "0.02e-3", "--steps", "2"],
+    "adaptive": ["--dx", "3e-5", "--steps", "3"],
+}
+
+
+@serial_only
+@pytest.mark.parametrize("demo", sorted(CASES))
+def test_demo_on_two_ranks(demo, tmp_path):
+    out = tmp_path / demo
+    done = run(mpirun(2, ROOT / "demos" / f"{demo}.py", *CASES[demo], "--quiet", "--out", out), timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "|u| =" in done.stdout, done.stdout[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ranks"] == 2
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert "damage.png" in pngs, pngs
+    assert (out / "curve.csv").stat().st_size > 0 and (out / "fields.xdmf").exists()
