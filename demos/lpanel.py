@@ -88,7 +88,7 @@ stress reach s0 first; the others keep loading while those soften slowly
 k_r = 21.5 (1.19 at k_r = 10.7, 1.12 at k_r = 5.4; integral over bond
 directions with the lateral stress kept zero). The peak error follows this
 factor: it falls as the horizon grows (k_r = G_F / G0(s0) falls with delta)
-and barely depends on anything else. Study (coupled, to 0.3 mm):
+and barely depends on anything else. Study (coupled; every peak lies before 0.2 mm):
 
 =====  ===  ======  =====  =========  ======  =======
 dx mm   m   delta   k_r    patch mm   peak N  vs test
@@ -103,18 +103,32 @@ dx mm   m   delta   k_r    patch mm   peak N  vs test
  10     4    40      8.05     0        8580   +18.9 %
  10     5    50      6.44     0        8460   +17.2 %
  10     6    60      5.36     0        8348   +15.6 %
+ 10     7    70      4.60     0        8265   +14.5 %
+ 10     7    70      4.60     5        8292   +14.9 %
   5     3    15     21.5      0        8947   +23.9 %
   5     4    20     16.1      0        8775   +21.6 %
+  5    14    70      4.60     5        8226   +13.9 %
 =====  ===  ======  =====  =========  ======  =======
 
 (patch 0 = a point load on one node; the dx = 5 mm rows without a patch had a
-band of m dx.) The rigid patch adds up to 14 % more (it also keeps the loaded
-face from rotating, a clamping moment that a hinged load does not apply); a
-point load is the lower limit. Within 15 % of the test only a horizon of
-60 mm (a quarter of the leg's width) comes close; at the issue's dx = 5 mm and
-m = 3 the answer is 24 % (point load) to 31 % (20 mm patch) high. Reaching the
-test would take a critical stretch calibrated to the PD material's strength
-(s0 about f_t / (1.25 E)): a change of the material data, not made here.
+band of m dx.) Pure PD at
+dx = 10 mm, m = 7, 5 mm patch: 8014 N (+11.0 %) at 0.22 mm, 3.4 % below the
+coupled model, elastic stiffness 39.2 kN/mm (pure PD is softer near every free
+surface, and with a 70 mm horizon most of the panel is near one). The rigid
+patch adds up to 14 % more (it also keeps the loaded face from rotating, a
+clamping moment that a hinged load does not apply); a point load or a 5 mm
+patch is the lower limit. The peak follows the horizon, not the grid: delta =
+70 mm gives +13.9 % at dx = 5 mm (m = 14) and +14.9 % at dx = 10 mm (m = 7).
+So the 15 % of the issue is met with delta = 70 mm (a little over a quarter of
+the leg's width) and a small patch, e.g.::
+
+    .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --out results/lpanel_m7
+
+(26 s on one rank; the crack starts at the corner and crosses the leg at
+y = 0.24 .. 0.25 m). At the issue's dx = 5 mm and m = 3 the answer is 24 %
+(point load) to 31 % (20 mm patch) high. The other way to the test would be a
+critical stretch calibrated to the PD material's strength (s0 about
+f_t / (1.25 E)): a change of the material data, not made here.
 
 Initial stiffness: 68.0 kN/mm coupled, 65.3 kN/mm pure FEM (nu = 0.18) on the
 same mesh, 64.7 kN/mm pure PD, 40.4 kN/mm measured. The coupled model is 3 %

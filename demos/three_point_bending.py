@@ -148,6 +148,7 @@ def build(args, comm):
         pd_zone="PD" if coupled else "all",
         thickness=THICKNESS,
         horizon_factor=args.m,
+        moment_correction=args.moment_correction,
     )
     tol = 1e-6 * dx
     at = lambda x0, y0: lambda x: (np.abs(x[0] - x0) < tol) & (np.abs(x[1] - y0) < tol)  # noqa: E731
@@ -198,6 +199,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dx", type=float, default=DX, help="grid spacing (m); the thesis: 5e-3")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
+    p.add_argument(
+        "--moment-correction", action="store_true", help="bond stiffness with the exact fourth moment (DEVELOPERS.md)"
+    )
     p.add_argument(
         "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
     )

@@ -15,6 +15,7 @@ A run directory that is missing is skipped with a message.
 from __future__ import annotations
 
 import argparse
+import csv
 import shutil
 import sys
 from pathlib import Path
@@ -28,9 +29,16 @@ IMG = ROOT / "docs" / "img"
 WINKLER = ROOT / "demos" / "data" / "winkler_lpanel_series_A.csv"
 
 
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a CSV file whose header follows ``#`` comment lines."""
+    lines = [ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")]
+    rows = list(csv.DictReader(lines))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
 def curve(run: Path, scale_x: float = 1.0, scale_y: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Displacement and reaction columns of a run's curve.csv."""
-    data = np.genfromtxt(run / "curve.csv", delimiter=",", names=True, comments="#")
+    data = read_csv(run / "curve.csv")
     return scale_x * data["displacement"], scale_y * data["reaction"]
 
 
@@ -54,7 +62,7 @@ def lpanel(res: Path) -> None:
     runs = [("lpanel", "coupled, dx = 5 mm, m = 3, 20 mm patch"),
             ("lpanel_m7", "coupled, dx = 10 mm, m = 7, 5 mm patch")]
     curves = [line(label, res / name, scale_x=1e3) for name, label in runs if (res / name).exists()]
-    test = np.genfromtxt(WINKLER, delimiter=",", names=True, comments="#")
+    test = read_csv(WINKLER)
     curves.append({"label": "experiment (Winkler 2001, series A)", "x": test["displacement_mm"],
                    "y": test["load_N"], "style": "markers"})
     plot_curves(IMG / "lpanel_curve.png", curves, "load-point displacement (mm)", "load (N)",
@@ -63,10 +71,11 @@ def lpanel(res: Path) -> None:
 
 
 def three_point_bending(res: Path) -> None:
-    curves = [line("coupled (PD strip)", res / "3pb", scale_x=1e3)]
+    # curve.csv holds the vertical reaction at the loaded nodes: negative for a downward load
+    curves = [line("coupled (PD strip)", res / "3pb", scale_x=1e3, scale_y=-1.0)]
     if (res / "3pb_pd").exists():
-        curves.append(line("pure PD", res / "3pb_pd", scale_x=1e3) | {"style": "dashed"})
-    plot_curves(IMG / "3pb_curve.png", curves, "load-point deflection (mm)", "load (N)",
+        curves.append(line("pure PD", res / "3pb_pd", scale_x=1e3, scale_y=-1.0) | {"style": "dashed"})
+    plot_curves(IMG / "3pb_curve.png", curves, "load-point deflection (mm)", "load, downward (N)",
                 title="notched beam in three-point bending, bilinear bonds", csv=False)
     shutil.copy(res / "3pb" / "damage.png", IMG / "3pb_damage.png")
 
