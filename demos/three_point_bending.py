@@ -73,7 +73,12 @@ force of 221 N (zero in pure PD): the coupling's momentum imbalance grows
 with the damage in the strip. Studies (peak of the load-point force):
 a wider strip barely moves it (21 columns: 4607 N, 41: 4628 N; 101 columns,
 PD almost to the supports: 4785 N); m = 4 gives 4321 N coupled against
-4563 N pure PD (-5.3 %). Elastic stiffness, notched: 53.5 kN/mm coupled,
+4563 N pure PD (-5.3 %). With ``--moment-correction`` (bond stiffness with the exact
+fourth moment, which restores overall equilibrium in bending, see
+``demos/equilibrium.py``) the coupled load-point peak is 4680 N against
+4826 N pure PD (-3.0 %), the support-force peak 4778 N (-1.0 %); the two
+coupled forces still differ by 2 % at the peak (the correction makes the
+elastic bending field balance; the damaged strip is another matter). Elastic stiffness, notched: 53.5 kN/mm coupled,
 56.8 kN/mm pure PD; without the notch 142.5 coupled, 149.4 pure PD,
 147.6 kN/mm pure Q4 FEM.
 
