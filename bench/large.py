@@ -5,13 +5,15 @@ Q4, a centred PD square of 200 x 200 = 40,000 nodes (1.76 M bonds), the
 force-controlled plate loading (exact answer checked). Each run is a fresh
 process: mesh read (``.msh`` written beforehand) to solution, with its stages,
 and the process's peak resident memory (sum over ranks). 1- and 2-rank runs
-alternate; best of N each.
+alternate; best of N each. Two linear solvers: pdcouple's default
+(MUMPS LU) and GMRES + GAMG (algebraic multigrid on the rigid-body
+near-nullspace that LinearProblem attaches), through ``petsc_options``.
 """
 
 from __future__ import annotations
 
 from harness import Figure, case, rectangle_msh
-from pipeline import STAGES, square_plate
+from pipeline import SOLVERS, STAGES, square_plate
 
 NAME = "1M dofs"
 SIDE, PD_SIDE = 707, 200
@@ -29,15 +31,24 @@ def _totals(runs: list[dict]) -> str:
 def large(ctx) -> list[Figure]:
     """Plate of ~1 M dofs, PD zone 40,000 nodes: 1 rank time and memory, speed-up on 2 ranks."""
     msh = str(rectangle_msh("large", **square_plate(SIDE, PD_SIDE)))
-    runs = {1: [], 2: []}
-    for _ in range(ctx.repeat):
-        for ranks in runs:
-            runs[ranks].append(ctx.worker("pipeline:pipeline_once", ranks=ranks, msh=msh, model="coupled"))
+    out = []
+    for solver in SOLVERS:
+        runs = {1: [], 2: []}
+        for _ in range(ctx.repeat):
+            for ranks in runs:
+                runs[ranks].append(
+                    ctx.worker("pipeline:pipeline_once", ranks=ranks, msh=msh, model="coupled", solver=solver)
+                )
+        out += _figures(solver, runs)
+    return out
+
+
+def _figures(solver: str, runs: dict) -> list[Figure]:
     best = {k: min(v, key=lambda r: r["times"]["total"]) for k, v in runs.items()}
     b1, b2 = best[1], best[2]
     t1, t2 = b1["times"], b2["times"]
-    f = lambda *a, **k: Figure(NAME, *a, **k)  # noqa: E731
-    stages = _stages(t1)
+    f = lambda figure, *a, **k: Figure(NAME, f"{solver}: {figure}", *a, **k)  # noqa: E731
+    its = f"; {b1['iterations']} iterations" if solver != "mumps" else ""
     out = [
         f(
             "mesh read to solution, 1 rank",
@@ -45,7 +56,8 @@ def large(ctx) -> list[Figure]:
             "s",
             "<= 60",
             note=f"{b1['n_nodes']} nodes, {b1['n_pd_nodes']} PD, {b1['n_bonds']} bonds; "
-            f"stages (s): {stages}; max_rel_error {b1['max_rel_error']:.1e}; all runs {_totals(runs[1])} s",
+            f"stages (s): {_stages(t1)}; max_rel_error {b1['max_rel_error']:.1e}{its}; "
+            f"all runs {_totals(runs[1])} s",
         ),
     ]
     out += [f(f"  {s}, 1 rank", t1[s], "s") for s in STAGES]
@@ -55,7 +67,8 @@ def large(ctx) -> list[Figure]:
             "mesh read to solution, 2 ranks",
             t2["total"],
             "s",
-            note=f"stages (s): {_stages(t2)}; all runs {_totals(runs[2])} s",
+            note=f"stages (s): {_stages(t2)}; max_rel_error {b2['max_rel_error']:.1e}; "
+            f"all runs {_totals(runs[2])} s",
         ),
         f("peak memory, 2 ranks (sum)", b2["rss_mb"] / 1024, "GB"),
         f(
@@ -63,7 +76,8 @@ def large(ctx) -> list[Figure]:
             t1["total"] / t2["total"],
             "",
             ">= 1.5",
-            note=f"solve stage alone {t1['solve'] / t2['solve']:.2f}; read {t1['read'] / t2['read']:.2f}",
+            note=f"solve stage alone {t1['solve'] / t2['solve']:.2f}; read {t1['read'] / t2['read']:.2f} "
+            "(gmsh reads the file on rank 0)",
         ),
     ]
     return out

@@ -22,6 +22,12 @@ from pdcouple import model as model_module
 PT = load_demo("patch_tests")
 
 STAGES = ("read", "model", "operator", "problem", "solve")
+# KSP choices: pdcouple's default (MUMPS LU) and algebraic multigrid, which uses the rigid-body
+# near-nullspace that LinearProblem attaches (pdcouple.linear.rigid_body_modes).
+SOLVERS = {
+    "mumps": None,
+    "gamg": {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": 1e-12, "ksp_gmres_restart": 100},
+}
 
 
 def probes() -> tuple:
@@ -35,8 +41,8 @@ def probes() -> tuple:
     )
 
 
-def solve(comm, msh: str, model: str = "coupled") -> tuple[dict, pdc.LinearProblem]:
-    """Read `msh`, build the `model` ("fem" | "coupled" | "pd"), solve the plate loading.
+def solve(comm, msh: str, model: str = "coupled", solver: str = "mumps") -> tuple[dict, pdc.LinearProblem]:
+    """Read `msh`, build the `model` ("fem" | "coupled" | "pd"), solve the plate loading with `solver`.
 
     Returns the stage times (max over ranks), counts and the check, and the
     problem (the caller destroys it).
@@ -52,7 +58,7 @@ def solve(comm, msh: str, model: str = "coupled") -> tuple[dict, pdc.LinearProbl
         t1 = time.perf_counter()
         m = PT.make_model(domain, case)
         t2 = time.perf_counter()
-        problem = pdc.LinearProblem(m, loading.bcs, loading.loads)
+        problem = pdc.LinearProblem(m, loading.bcs, loading.loads, petsc_options=SOLVERS[solver])
         t3 = time.perf_counter()
         u = problem.solve()
         t4 = time.perf_counter()
@@ -62,7 +68,7 @@ def solve(comm, msh: str, model: str = "coupled") -> tuple[dict, pdc.LinearProbl
     t = {k: comm.allreduce(v, op=MPI.MAX) for k, v in t.items()}
     n = m.nodes.n_owned
     x, U = m.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
-    out = {"times": t, **m.summary(), "max_rel_error": PT.max_rel_error(U, loading.exact(x.T).T, comm)}
+    out = {"times": t, "iterations": problem.ksp.getIterationNumber(), **m.summary(), "max_rel_error": PT.max_rel_error(U, loading.exact(x.T).T, comm)}
     return out, problem
 
 
@@ -81,9 +87,9 @@ def stage_times(comm, msh: str, model: str, repeat: int) -> dict:
     return best
 
 
-def pipeline_once(comm, msh: str, model: str = "coupled") -> dict:
+def pipeline_once(comm, msh: str, model: str = "coupled", solver: str = "mumps") -> dict:
     """One fresh-process run (worker task): its stage times and the process's peak memory."""
-    r, p = solve(comm, msh, model)
+    r, p = solve(comm, msh, model, solver)
     p.destroy()
     return r
 

@@ -47,6 +47,34 @@ def make_ksp(comm, A: PETSc.Mat, prefix: str, options: dict | None) -> PETSc.KSP
     return ksp
 
 
+def rigid_body_modes(model, A: PETSc.Mat) -> PETSc.NullSpace:
+    """The three in-plane rigid-body modes as `A`'s near-nullspace, orthonormalised.
+
+    Unused by LU; algebraic multigrid (``pc_type gamg``) builds its coarse spaces
+    from them, which is what makes it converge on elasticity. The caller owns
+    the returned object.
+    """
+    n = model.nodes.n_owned
+    x = model.nodes.x[:n, :2]
+    x = x - model.comm.allreduce(x.sum(axis=0)) / max(model.comm.allreduce(n), 1)
+    modes = np.zeros((3, 2 * n))
+    modes[0, 0::2] = 1.0
+    modes[1, 1::2] = 1.0
+    modes[2, 0::2], modes[2, 1::2] = -x[:, 1], x[:, 0]
+    vecs = []
+    for mode in modes:
+        v = A.createVecLeft()
+        v.getArray()[:] = mode
+        for w in vecs:  # modified Gram-Schmidt
+            v.axpy(-v.dot(w), w)
+        v.normalize()
+        vecs.append(v)
+    space = PETSc.NullSpace().create(vectors=vecs, comm=model.comm)
+    for v in vecs:
+        v.destroy()
+    return space
+
+
 class LinearProblem:
     """K u = f for a coupled model with Dirichlet conditions and loads.
 
@@ -62,6 +90,8 @@ class LinearProblem:
         self.model = model
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.operator = CoupledOperator(model, self.constraints.dofs)
+        self._near_null = rigid_body_modes(model, self.operator.A)
+        self.operator.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
         self.ksp = make_ksp(model.comm, self.operator.A, prefix, petsc_options)
         self.u = dfx.Function(model.V)
@@ -107,4 +137,5 @@ class LinearProblem:
     def destroy(self) -> None:
         self.ksp.destroy()
         self.operator.destroy()
+        self._near_null.destroy()
         self.f_ext.destroy()

@@ -23,7 +23,7 @@ from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
 from .laws import BondState, Elastic
-from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options
+from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, rigid_body_modes
 from .nodes import ghost_reduce
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
@@ -76,6 +76,8 @@ class DamageProblem:
         check_crack_path(model, self.cracks)
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.op = CoupledOperator(model, self.constraints.dofs)
+        self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
+        self.op.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
         n = self.op.n_bonds
         self.state = BondState.intact(n)
@@ -325,7 +327,7 @@ class DamageProblem:
         return ghost_reduce(nodes.imap, phi)
 
     def destroy(self) -> None:
-        for obj in (self.snes, self._r, self.f_ext):
+        for obj in (self.snes, self._r, self.f_ext, self._near_null):
             obj.destroy()
         if self._lowrank is not None:
             self._lowrank.destroy()

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import load_demo
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -126,4 +127,44 @@ def test_elastic_steps_need_no_solve():
     second = problem.solve(1.0)
     assert first.converged and first.iterations >= 1
     assert second.converged and second.iterations == 0
+    problem.destroy()
+
+
+GAMG = {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": 1e-12, "ksp_gmres_restart": 100}
+
+
+def _patch_problem(petsc_options=None):
+    patch = load_demo("patch_tests")
+    case = patch.Case("uniaxial", "coupled", "grid-TRI-random")
+    model = patch.make_model(patch.make_domain(case.load, case.mesh, comm), case)
+    loading = patch.make_loading(case)
+    return patch, model, loading, pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options=petsc_options)
+
+
+@pytest.mark.mpi
+def test_rigid_body_modes_are_the_kernel_of_the_internal_force():
+    """The near-nullspace (for algebraic multigrid) is orthonormal and has zero internal force."""
+    _, model, _, problem = _patch_problem()
+    A = problem.operator.A
+    space = A.getNearNullSpace()
+    modes = space.getVecs()
+    assert len(modes) == 3
+    f = A.createVecLeft()
+    for a, v in enumerate(modes):
+        assert [round(v.dot(w), 12) for w in modes] == [float(a == b) for b in range(3)]
+        problem.operator.internal_force(v, f)
+        scale = problem.operator.K.norm(PETSc.NormType.INFINITY)
+        assert f.norm(PETSc.NormType.INFINITY) <= 1e-12 * scale, a
+    f.destroy()
+    problem.destroy()
+
+
+@pytest.mark.mpi
+def test_algebraic_multigrid_solves_the_coupled_patch_test():
+    """GMRES + GAMG through petsc_options: the linear field to round-off in a few iterations."""
+    patch, model, loading, problem = _patch_problem(GAMG)
+    X, U = patch._owned(model, problem.solve())
+    assert problem.ksp.getType() == "gmres" and problem.ksp.getPC().getType() == "gamg"
+    assert problem.ksp.getIterationNumber() <= 40
+    assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
     problem.destroy()
