@@ -26,7 +26,15 @@ STAGES = ("read", "model", "operator", "problem", "solve")
 # near-nullspace that LinearProblem attaches (pdcouple.linear.rigid_body_modes).
 SOLVERS = {
     "mumps": None,
-    "gamg": {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": 1e-12, "ksp_gmres_restart": 100},
+    "gamg": {
+        "ksp_type": "gmres",
+        "ksp_rtol": 1e-12,
+        "ksp_gmres_restart": 100,
+        "pc_type": "gamg",
+        "pc_gamg_threshold": 0.02,
+        "mg_levels_ksp_type": "chebyshev",
+        "mg_levels_pc_type": "jacobi",
+    },
 }
 
 
