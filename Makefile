@@ -51,8 +51,8 @@ test-mpi: setup
 	timeout 1800 $(MPIRUN) -n 3 $(PYTEST) -m mpi tests
 
 lint: setup
-	$(PY) -m ruff check pdcouple demos tests bench meshes
-	$(PY) -m ruff format --check pdcouple demos tests bench meshes
+	$(PY) -m ruff check pdcouple demos tests bench meshes docs
+	$(PY) -m ruff format --check pdcouple demos tests bench meshes docs
 
 bench: setup
 	$(PY) bench/run.py

@@ -41,7 +41,10 @@ MPI_ENV = {
 # --- figures and the registry ---------------------------------------------------------
 @dataclass
 class Figure:
-    """One measured figure: ``value`` in ``unit`` against ``target`` (``"<= 2"``, ``">= 1.5"``, ``"within 5%"`` or None)."""
+    """One measured figure: ``value`` in ``unit`` against ``target``.
+
+    ``target`` is ``"<= 2"``, ``">= 1.5"``, ``"within 5%"`` (a ratio near 1) or None.
+    """
 
     case: str
     figure: str

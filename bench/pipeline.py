@@ -76,7 +76,12 @@ def solve(comm, msh: str, model: str = "coupled", solver: str = "mumps") -> tupl
     t = {k: comm.allreduce(v, op=MPI.MAX) for k, v in t.items()}
     n = m.nodes.n_owned
     x, U = m.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
-    out = {"times": t, "iterations": problem.ksp.getIterationNumber(), **m.summary(), "max_rel_error": PT.max_rel_error(U, loading.exact(x.T).T, comm)}
+    out = {
+        "times": t,
+        "iterations": problem.ksp.getIterationNumber(),
+        **m.summary(),
+        "max_rel_error": PT.max_rel_error(U, loading.exact(x.T).T, comm),
+    }
     return out, problem
 
 

@@ -34,7 +34,6 @@ import payoff  # noqa: E402
 import plate  # noqa: E402, F401
 from harness import BENCH, CASES, Context, Figure, blas_library, case, machine_load  # noqa: E402
 
-
 _FIELDS = ("case", "figure", "value", "unit", "target", "note")
 
 

@@ -77,11 +77,18 @@ def build(args, comm):
     dx, L, H = g["dx"], g["length"], g["height"]
     coupled = args.model == "coupled"
     domain = pdc.mesh_from_script(
-        ROOT / "meshes" / "rectangle.py", comm, length=L, height=H, dx=dx,
+        ROOT / "meshes" / "rectangle.py",
+        comm,
+        length=L,
+        height=H,
+        dx=dx,
         pd_box=g["pd_box"] if coupled else None,
     )
     model = pdc.CoupledModel(
-        domain, pdc.Material(E, NU), pd_zone="PD" if coupled else "all", thickness=THICKNESS,
+        domain,
+        pdc.Material(E, NU),
+        pd_zone="PD" if coupled else "all",
+        thickness=THICKNESS,
         horizon_factor=args.m,
     )
     tol = 1e-3 * dx
@@ -115,8 +122,13 @@ def main(argv=None) -> int:
     p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
-    p.add_argument("--petsc-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="SNES/KSP option under the pdcouple_ prefix, e.g. snes_monitor=")
+    p.add_argument(
+        "--petsc-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="SNES/KSP option under the pdcouple_ prefix, e.g. snes_monitor=",
+    )
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
@@ -124,25 +136,47 @@ def main(argv=None) -> int:
     g, model, problem, crack = build(args, comm)
     control = StepControl(steps=args.steps, sequential=args.sequential)
     run = run_steps(
-        problem, control, out, reaction="top", displacement=lambda lam: lam * U_MAX,
-        fingerprint={"demo": "cantilever", "args": {k: v for k, v in vars(args).items()
-                                                    if k not in ("out", "restart", "quiet", "no_pictures")}},
-        restart=args.restart, quiet=args.quiet,
+        problem,
+        control,
+        out,
+        reaction="top",
+        displacement=lambda lam: lam * U_MAX,
+        fingerprint={
+            "demo": "cantilever",
+            "args": {
+                k: v for k, v in vars(args).items() if k not in ("out", "restart", "quiet", "no_pictures")
+            },
+        },
+        restart=args.restart,
+        quiet=args.quiet,
     )
     peak, at = run.curve.peak()
     info = model.summary()
     summary = {
-        "demo": "cantilever", "model": args.model, "law": problem.law.parameters(),
-        "peak_force": peak, "displacement_at_peak": at,
-        "n_nodes": info["n_nodes"], "n_pd_nodes": info["n_pd_nodes"], "n_bonds": info["n_bonds"],
-        "bonds_cut_by_initial_crack": problem.n_initially_cut, "bonds_broken": problem.broken,
-        "load_steps": len(run.curve.records) - 1, "newton_iterations": run.stepper.newton_total,
+        "demo": "cantilever",
+        "model": args.model,
+        "law": problem.law.parameters(),
+        "peak_force": peak,
+        "displacement_at_peak": at,
+        "n_nodes": info["n_nodes"],
+        "n_pd_nodes": info["n_pd_nodes"],
+        "n_bonds": info["n_bonds"],
+        "bonds_cut_by_initial_crack": problem.n_initially_cut,
+        "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1,
+        "newton_iterations": run.stepper.newton_total,
         "solves": run.stepper.solves_total,
         "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
         "relaxations": problem.relaxations,
-        "wall_time_s": run.wall_time, "ranks": comm.size, "dx": g["dx"], "horizon": model.horizon,
-        "geometry": g, "thesis_peak": {"displacement": THESIS_PEAK[0], "force": THESIS_PEAK[1]},
-        "completed": run.ok, "failure": run.failure, "resumed_from_step": run.resumed_from,
+        "wall_time_s": run.wall_time,
+        "ranks": comm.size,
+        "dx": g["dx"],
+        "horizon": model.horizon,
+        "geometry": g,
+        "thesis_peak": {"displacement": THESIS_PEAK[0], "force": THESIS_PEAK[1]},
+        "completed": run.ok,
+        "failure": run.failure,
+        "resumed_from_step": run.resumed_from,
         "files": run.files,
     }
     if not args.no_pictures:
@@ -150,8 +184,10 @@ def main(argv=None) -> int:
     write_json(out / "summary.json", summary, comm)
     norm = dfx_norm(problem)
     if comm.rank == 0:
-        print(f"peak {peak:.6g} N at {at:.6g} m; {summary['bonds_broken']} bonds broken; "
-              f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}")
+        print(
+            f"peak {peak:.6g} N at {at:.6g} m; {summary['bonds_broken']} bonds broken; "
+            f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}"
+        )
     problem.destroy()
     return 0 if run.ok else 1
 
@@ -163,12 +199,25 @@ def pictures(out, model, problem, run, crack, args) -> dict:
         {"label": "thesis peak, pure PD", "x": [THESIS_PEAK[0]], "y": [THESIS_PEAK[1]], "style": "markers"},
     ]
     files = {
-        "curve_png": plot_curves(out / "curve.png", curves, "load-point displacement U (m)",
-                                 "reaction at the top loaded nodes (N)", title="pre-cracked cantilever",
-                                 comm=model.comm, csv=False),  # curve.csv is the run's own history
-        "damage_png": plot_damage(model, problem.node_damage(), out / "damage.png", cracks=[crack],
-                                  title=f"damage at U = {run.curve.records[-1].displacement:.3g} m"),
-        "model_png": plot_model(model, out / "model.png", node=(crack[1][0], crack[1][1] + 0.5 * model.grid.dx)),
+        "curve_png": plot_curves(
+            out / "curve.png",
+            curves,
+            "load-point displacement U (m)",
+            "reaction at the top loaded nodes (N)",
+            title="pre-cracked cantilever",
+            comm=model.comm,
+            csv=False,
+        ),  # curve.csv is the run's own history
+        "damage_png": plot_damage(
+            model,
+            problem.node_damage(),
+            out / "damage.png",
+            cracks=[crack],
+            title=f"damage at U = {run.curve.records[-1].displacement:.3g} m",
+        ),
+        "model_png": plot_model(
+            model, out / "model.png", node=(crack[1][0], crack[1][1] + 0.5 * model.grid.dx)
+        ),
         "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
     }
     return {k: str(v) for k, v in files.items()}

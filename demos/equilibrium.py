@@ -57,7 +57,9 @@ def solve(dx: float, m: float, model: str, comm, correct: bool = False) -> dict:
         ROOT / "meshes" / "rectangle.py", comm, length=LENGTH, height=HEIGHT, dx=dx, pd_box=PD_BOX
     )
     zone = {"fem": None, "coupled": "PD", "pd": "all"}[model]
-    cm = pdc.CoupledModel(domain, pdc.Material(E, NU), pd_zone=zone, horizon_factor=m, moment_correction=correct)
+    cm = pdc.CoupledModel(
+        domain, pdc.Material(E, NU), pd_zone=zone, horizon_factor=m, moment_correction=correct
+    )
     bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0, name="clamp"), pdc.Dirichlet("right", uy=V_TIP, name="tip")]
     problem = pdc.LinearProblem(cm, bcs)
     problem.solve()
@@ -67,9 +69,16 @@ def solve(dx: float, m: float, model: str, comm, correct: bool = False) -> dict:
     info = cm.summary()
     problem.destroy()
     return {
-        "dx": dx, "m": m, "model": model + ("+corrected" if correct else ""), "tip_force": tip, "clamp_force": clamp,
-        "out_of_balance": float(np.linalg.norm(balance["force"])), "relative": abs(tip + clamp) / abs(tip),
-        "n_nodes": info["n_nodes"], "n_pd_nodes": info["n_pd_nodes"], "n_bonds": info["n_bonds"],
+        "dx": dx,
+        "m": m,
+        "model": model + ("+corrected" if correct else ""),
+        "tip_force": tip,
+        "clamp_force": clamp,
+        "out_of_balance": float(np.linalg.norm(balance["force"])),
+        "relative": abs(tip + clamp) / abs(tip),
+        "n_nodes": info["n_nodes"],
+        "n_pd_nodes": info["n_pd_nodes"],
+        "n_bonds": info["n_bonds"],
     }
 
 
@@ -91,26 +100,54 @@ def main(argv=None) -> int:
                 r["tip_ratio_to_fem"] = r["tip_force"] / fem["tip_force"]
                 rows.append(r)
                 if comm.rank == 0:
-                    print(f"dx {dx:.4g} m {m:g} {r['model']:18s}: tip {r['tip_force']:.6g} N "
-                          f"({r['tip_ratio_to_fem']:.4f} of FEM), out of balance {r['relative']:.3e} "
-                          "of the tip force", flush=True)
+                    print(
+                        f"dx {dx:.4g} m {m:g} {r['model']:18s}: tip {r['tip_force']:.6g} N "
+                        f"({r['tip_ratio_to_fem']:.4f} of FEM), out of balance {r['relative']:.3e} "
+                        "of the tip force",
+                        flush=True,
+                    )
     rows.append(solve(args.dx[0], 3.0, "pd", comm))
     curves = []
     for name in ("coupled", "coupled+corrected"):
         for dx in args.dx:
             sel = [r for r in rows if r["model"] == name and r["dx"] == dx]
-            curves.append({"label": f"{name}, dx = {dx * 1e3:g} mm", "x": [r["m"] for r in sel],
-                           "y": [max(r["relative"], 1e-16) for r in sel], "style": "line+markers"})
-    plot_curves(out / "equilibrium.png", curves, "horizon factor m", "|sum of internal forces| / tip force",
-                title="overall equilibrium of the coupled cantilever", comm=comm, csv=False)
-    keys = ["model", "dx", "m", "tip_force", "tip_ratio_to_fem", "clamp_force", "relative", "n_nodes",
-            "n_pd_nodes", "n_bonds"]
+            curves.append(
+                {
+                    "label": f"{name}, dx = {dx * 1e3:g} mm",
+                    "x": [r["m"] for r in sel],
+                    "y": [max(r["relative"], 1e-16) for r in sel],
+                    "style": "line+markers",
+                }
+            )
+    plot_curves(
+        out / "equilibrium.png",
+        curves,
+        "horizon factor m",
+        "|sum of internal forces| / tip force",
+        title="overall equilibrium of the coupled cantilever",
+        comm=comm,
+        csv=False,
+    )
+    keys = [
+        "model",
+        "dx",
+        "m",
+        "tip_force",
+        "tip_ratio_to_fem",
+        "clamp_force",
+        "relative",
+        "n_nodes",
+        "n_pd_nodes",
+        "n_bonds",
+    ]
     write_csv(out / "equilibrium.csv", {k: [r.get(k) for r in rows] for k in keys}, comm)
     write_json(out / "summary.json", {"demo": "equilibrium", "cases": rows, "ranks": comm.size}, comm)
     norm = sum(abs(r["tip_force"]) for r in rows)
     if comm.rank == 0:
-        print(f"fem and pd balance to {max(r['relative'] for r in rows if r['model'] in ('fem', 'pd')):.1e}; "
-              f"sum of |tip forces| = {norm:.12e}")
+        print(
+            f"fem and pd balance to {max(r['relative'] for r in rows if r['model'] in ('fem', 'pd')):.1e}; "
+            f"sum of |tip forces| = {norm:.12e}"
+        )
     return 0
 
 

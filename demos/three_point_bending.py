@@ -78,9 +78,9 @@ fourth moment, which restores overall equilibrium in bending, see
 ``demos/equilibrium.py``) the coupled load-point peak is 4680 N against
 4826 N pure PD (-3.0 %), the support-force peak 4778 N (-1.0 %); the two
 coupled forces still differ by 2 % at the peak (the correction makes the
-elastic bending field balance; the damaged strip is another matter). Elastic stiffness, notched: 53.5 kN/mm coupled,
-56.8 kN/mm pure PD; without the notch 142.5 coupled, 149.4 pure PD,
-147.6 kN/mm pure Q4 FEM.
+elastic bending field balance; the damaged strip is another matter).
+Elastic stiffness, notched: 53.5 kN/mm coupled, 56.8 kN/mm pure PD; without
+the notch 142.5 coupled, 149.4 pure PD, 147.6 kN/mm pure Q4 FEM.
 
 Run::
 
@@ -205,7 +205,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
     p.add_argument(
-        "--moment-correction", action="store_true", help="bond stiffness with the exact fourth moment (DEVELOPERS.md)"
+        "--moment-correction",
+        action="store_true",
+        help="bond stiffness with the exact fourth moment (DEVELOPERS.md)",
     )
     p.add_argument(
         "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"

@@ -52,21 +52,40 @@ def cantilever(res: Path) -> None:
     if (res / "cantilever_pd").exists():
         curves.append(line("pure PD", res / "cantilever_pd", scale_x=1e6) | {"style": "dashed"})
     curves.append({"label": "thesis peak, pure PD", "x": [0.65], "y": [1650.0], "style": "markers"})
-    plot_curves(IMG / "cantilever_curve.png", curves, "load-point displacement U (µm)",
-                "reaction at the top loaded nodes (N)", title="pre-cracked cantilever, PMB, dx = 10 µm",
-                csv=False)
+    plot_curves(
+        IMG / "cantilever_curve.png",
+        curves,
+        "load-point displacement U (µm)",
+        "reaction at the top loaded nodes (N)",
+        title="pre-cracked cantilever, PMB, dx = 10 µm",
+        csv=False,
+    )
     shutil.copy(res / "cantilever" / "damage.png", IMG / "cantilever_damage.png")
 
 
 def lpanel(res: Path) -> None:
-    runs = [("lpanel", "coupled, dx = 5 mm, m = 3, 20 mm patch"),
-            ("lpanel_m7", "coupled, dx = 10 mm, m = 7, 5 mm patch")]
+    runs = [
+        ("lpanel", "coupled, dx = 5 mm, m = 3, 20 mm patch"),
+        ("lpanel_m7", "coupled, dx = 10 mm, m = 7, 5 mm patch"),
+    ]
     curves = [line(label, res / name, scale_x=1e3) for name, label in runs if (res / name).exists()]
     test = read_csv(WINKLER)
-    curves.append({"label": "experiment (Winkler 2001, series A)", "x": test["displacement_mm"],
-                   "y": test["load_N"], "style": "markers"})
-    plot_curves(IMG / "lpanel_curve.png", curves, "load-point displacement (mm)", "load (N)",
-                title="L-shaped panel", csv=False)
+    curves.append(
+        {
+            "label": "experiment (Winkler 2001, series A)",
+            "x": test["displacement_mm"],
+            "y": test["load_N"],
+            "style": "markers",
+        }
+    )
+    plot_curves(
+        IMG / "lpanel_curve.png",
+        curves,
+        "load-point displacement (mm)",
+        "load (N)",
+        title="L-shaped panel",
+        csv=False,
+    )
     shutil.copy(res / "lpanel" / "damage.png", IMG / "lpanel_damage.png")
 
 
@@ -75,8 +94,14 @@ def three_point_bending(res: Path) -> None:
     curves = [line("coupled (PD strip)", res / "3pb", scale_x=1e3, scale_y=-1.0)]
     if (res / "3pb_pd").exists():
         curves.append(line("pure PD", res / "3pb_pd", scale_x=1e3, scale_y=-1.0) | {"style": "dashed"})
-    plot_curves(IMG / "3pb_curve.png", curves, "load-point deflection (mm)", "load, downward (N)",
-                title="notched beam in three-point bending, bilinear bonds", csv=False)
+    plot_curves(
+        IMG / "3pb_curve.png",
+        curves,
+        "load-point deflection (mm)",
+        "load, downward (N)",
+        title="notched beam in three-point bending, bilinear bonds",
+        csv=False,
+    )
     shutil.copy(res / "3pb" / "damage.png", IMG / "3pb_damage.png")
 
 
@@ -90,8 +115,12 @@ def main(argv=None) -> int:
     p.add_argument("--results", type=Path, default=ROOT / "results")
     args = p.parse_args(argv)
     IMG.mkdir(parents=True, exist_ok=True)
-    for make, needs in [(cantilever, "cantilever"), (lpanel, "lpanel"), (three_point_bending, "3pb"),
-                        (equilibrium, "equilibrium")]:
+    for make, needs in [
+        (cantilever, "cantilever"),
+        (lpanel, "lpanel"),
+        (three_point_bending, "3pb"),
+        (equilibrium, "equilibrium"),
+    ]:
         if not (args.results / needs).exists():
             print(f"skipped {make.__name__}: {args.results / needs} missing", file=sys.stderr)
             continue

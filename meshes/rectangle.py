@@ -17,14 +17,23 @@ from __future__ import annotations
 import argparse
 
 
-def build(gmsh, length, height, dx, pd_box=None, band=None, cell="quad", diagonal="right",
-          coarse=None, seed=0):
+def build(
+    gmsh, length, height, dx, pd_box=None, band=None, cell="quad", diagonal="right", coarse=None, seed=0
+):
     from pdcouple.gmshtools import grid_body, rectangle_curves
 
     outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height)]
     grid_body(
-        gmsh, outline, dx, [tuple(pd_box)] if pd_box is not None else [], band, cell, diagonal,
-        coarse, rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx), seed=seed,
+        gmsh,
+        outline,
+        dx,
+        [tuple(pd_box)] if pd_box is not None else [],
+        band,
+        cell,
+        diagonal,
+        coarse,
+        rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx),
+        seed=seed,
     )
 
 

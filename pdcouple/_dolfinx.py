@@ -70,9 +70,7 @@ def boundary_facets(mesh: Mesh) -> np.ndarray:
 
 def meshtags(mesh: Mesh, dim: int, entities: np.ndarray, values: np.ndarray):
     order = np.argsort(entities)
-    return dolfinx.mesh.meshtags(
-        mesh, dim, entities[order].astype(np.int32), values[order].astype(np.int32)
-    )
+    return dolfinx.mesh.meshtags(mesh, dim, entities[order].astype(np.int32), values[order].astype(np.int32))
 
 
 def tag_arrays(tags) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +80,9 @@ def tag_arrays(tags) -> tuple[np.ndarray, np.ndarray]:
 
 # --- spaces and dofs ----------------------------------------------------------------
 def vector_space(mesh: Mesh) -> FunctionSpace:
-    return dolfinx.fem.VectorFunctionSpace(mesh, ("CG", 1))  # 0.9+: functionspace(mesh, ("Lagrange", 1, (2,)))
+    return dolfinx.fem.VectorFunctionSpace(
+        mesh, ("CG", 1)
+    )  # 0.9+: functionspace(mesh, ("Lagrange", 1, (2,)))
 
 
 def scalar_space(mesh: Mesh) -> FunctionSpace:

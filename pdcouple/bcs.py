@@ -208,8 +208,11 @@ def external_force(model, loads: list) -> PETSc.Vec:
             sel = select_nodes(model, load.where)
             sel = sel[sel < model.nodes.n_owned]
             n = model.comm.allreduce(len(sel))
-            raise_on_all(model.comm, None if n else f"nodal force at {load.where!r} selects no node",
-                         BoundaryConditionError)
+            raise_on_all(
+                model.comm,
+                None if n else f"nodal force at {load.where!r} selects no node",
+                BoundaryConditionError,
+            )
             F[sel] += np.asarray(load.value, float) / n
     return f
 

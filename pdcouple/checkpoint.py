@@ -93,8 +93,14 @@ class Checkpoint:
         tmp = self.directory / f".{FILE}.tmp"
         with open(tmp, "wb") as f:
             np.savez(
-                f, node_key=keys[0][o], u=nodes[0][o], bond_key=keys[1][b], smax=bonds[0][b],
-                broken=bonds[1][b], damage=bonds[2][b], meta=np.array(json.dumps(meta, default=float)),
+                f,
+                node_key=keys[0][o],
+                u=nodes[0][o],
+                bond_key=keys[1][b],
+                smax=bonds[0][b],
+                broken=bonds[1][b],
+                damage=bonds[2][b],
+                meta=np.array(json.dumps(meta, default=float)),
             )
             f.flush()
             os.fsync(f.fileno())

@@ -198,7 +198,12 @@ def _gather(comm, *arrays):
 
 
 def build_family(
-    nodes: Nodes, grid: Grid, horizon_factor: float, boundary: Boundary, rule: str, comm,
+    nodes: Nodes,
+    grid: Grid,
+    horizon_factor: float,
+    boundary: Boundary,
+    rule: str,
+    comm,
     correct: bool = False,
 ) -> Family:
     """Find the families of the owned PD nodes, checking they are complete.
@@ -234,7 +239,9 @@ def build_family(
     dup = np.flatnonzero(keys[1:] == keys[:-1])
     message = None
     if len(dup):
-        message = f"two mesh nodes ({g_c[dup[0]]}, {g_c[dup[0] + 1]}) at the same grid position {_fmt(x_c[dup[0]])}"
+        message = (
+            f"two mesh nodes ({g_c[dup[0]]}, {g_c[dup[0] + 1]}) at the same grid position {_fmt(x_c[dup[0]])}"
+        )
     raise_on_all(comm, message, FamilyError)
 
     ix = grid.index(nodes.x[pd_own])
@@ -252,7 +259,9 @@ def build_family(
     return _extend(nodes, grid, tmpl, horizon_factor * dx, i_loc, src, bt, g_c, x_c, pd_c, n_invisible, comm)
 
 
-def _visible(boundary: Boundary, x_pd: np.ndarray, bi: np.ndarray, xb: np.ndarray, reach: float) -> np.ndarray:
+def _visible(
+    boundary: Boundary, x_pd: np.ndarray, bi: np.ndarray, xb: np.ndarray, reach: float
+) -> np.ndarray:
     """Visibility of bonds from PD node bi (coordinates x_pd[bi]) to xb.
 
     Only bonds of PD nodes within reach of the boundary can leave the body:
@@ -312,6 +321,15 @@ def _extend(nodes, grid, tmpl, horizon, i_loc, src, kind, g_c, x_c, pd_c, n_invi
     is_pd = np.concatenate([nodes.is_pd, pd_c[pos_extra]])
     gidx = np.concatenate([nodes.global_index, extra])
     return Family(
-        i_loc.astype(np.int32), j_loc.astype(np.int32), kind.astype(np.int32), tmpl, grid, horizon,
-        imap, x, is_pd, gidx, n_invisible,
+        i_loc.astype(np.int32),
+        j_loc.astype(np.int32),
+        kind.astype(np.int32),
+        tmpl,
+        grid,
+        horizon,
+        imap,
+        x,
+        is_pd,
+        gidx,
+        n_invisible,
     )

@@ -71,9 +71,7 @@ class Boundary:
         """(point, segment) index pairs with the segment within `radius` of the point."""
         if self._tree is None or len(points) == 0:
             return np.zeros(0, int), np.zeros(0, int)
-        pairs = cKDTree(points).sparse_distance_matrix(
-            self._tree, radius + self._half, output_type="ndarray"
-        )
+        pairs = cKDTree(points).sparse_distance_matrix(self._tree, radius + self._half, output_type="ndarray")
         return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
 
     def on_boundary(self, points: np.ndarray) -> np.ndarray:
@@ -157,7 +155,9 @@ class _Strips:
         hi = np.clip(np.searchsorted(self.edges, y.max(axis=1), "right") - 1, 0, n - 1)
         counts = hi - lo + 1
         seg_ids = np.repeat(np.arange(len(segments)), counts)
-        bins = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+        bins = np.repeat(lo, counts) + (
+            np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        )
         order = np.argsort(bins, kind="stable")
         self.bin_seg = seg_ids[order]
         self.bin_ptr = np.searchsorted(bins[order], np.arange(n + 1))

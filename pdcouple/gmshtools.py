@@ -125,9 +125,11 @@ def grid_body(
             is_pd.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in pd_boxes))
             is_candidate.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in candidate_boxes))
 
-    covered = band is None or all(
-        abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)
-    ) and _is_rectangle(outline)
+    covered = (
+        band is None
+        or all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box))
+        and _is_rectangle(outline)
+    )
     outer = []
     if not covered:
         pts = [occ.addPoint(x, y, 0.0) for x, y in outline]

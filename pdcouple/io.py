@@ -578,7 +578,12 @@ class Progress:
         return self.elapsed() * rest / done
 
     def step(
-        self, step: int, load: float, reaction, broken: int = 0, iterations: int = 0,
+        self,
+        step: int,
+        load: float,
+        reaction,
+        broken: int = 0,
+        iterations: int = 0,
         imbalance: float | None = None,
     ) -> str:
         """Print (and return) the line of one converged load step.

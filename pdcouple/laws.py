@@ -62,7 +62,9 @@ class Elastic:
     name = "elastic"
     smooth = True
 
-    def evaluate(self, s, state: BondState, frozen: bool = False, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(
+        self, s, state: BondState, frozen: bool = False, rate: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         return s, np.ones_like(s)
 
     def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
@@ -93,7 +95,9 @@ class PMB:
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
 
-    def evaluate(self, s, state: BondState, frozen: bool = False, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(
+        self, s, state: BondState, frozen: bool = False, rate: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         intact = (~state.broken).astype(float)
         return s * intact, intact
 

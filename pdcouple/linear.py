@@ -127,8 +127,13 @@ class LinearProblem:
         return reactions(self.constraints, self.residual(), self.model.comm)
 
     def out_of_balance(self) -> dict:
-        """Sum of all internal forces against loads and reactions (see :func:`pdcouple.bcs.out_of_balance`)."""
-        return out_of_balance(self.constraints, self.residual(), self.f_ext.getArray(readonly=True), self.model.comm)
+        """Sum of all internal forces against loads and reactions.
+
+        See :func:`pdcouple.bcs.out_of_balance`.
+        """
+        return out_of_balance(
+            self.constraints, self.residual(), self.f_ext.getArray(readonly=True), self.model.comm
+        )
 
     def applied_load(self) -> np.ndarray:
         F = self.f_ext.getArray(readonly=True).reshape(-1, 2).sum(axis=0)

@@ -113,8 +113,17 @@ def cell_materials(domain, material, comm) -> tuple[np.ndarray, np.ndarray]:
 
 
 def poisson_band(
-    nodes, cells: np.ndarray, x_pd: np.ndarray, horizon: float, nu: np.ndarray, plane: str,
-    domain, *, band_poisson: bool, check: bool, comm,
+    nodes,
+    cells: np.ndarray,
+    x_pd: np.ndarray,
+    horizon: float,
+    nu: np.ndarray,
+    plane: str,
+    domain,
+    *,
+    band_poisson: bool,
+    check: bool,
+    comm,
 ) -> np.ndarray:
     """Give or check the PD Poisson ratio in the continuum within one horizon of the PD zone.
 

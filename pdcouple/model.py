@@ -114,8 +114,16 @@ class CoupledModel:
             self._build_pd(pd_cells, E, domain)
             (x_pd,) = _gather(self.comm, self.nodes.x[self.nodes.pd_owned])
             nu = poisson_band(
-                self.nodes, self.fem_cells, x_pd, self.horizon, nu, self.plane, domain,
-                band_poisson=band_poisson, check=check_poisson, comm=self.comm,
+                self.nodes,
+                self.fem_cells,
+                x_pd,
+                self.horizon,
+                nu,
+                self.plane,
+                domain,
+                band_poisson=band_poisson,
+                check=check_poisson,
+                comm=self.comm,
             )
         self.E_cell, self.nu_cell = E, nu
         self.n_bonds = self.comm.allreduce(self.family.n_bonds if self.family else 0)
@@ -141,7 +149,12 @@ class CoupledModel:
         segments = _gather(comm, boundary_segments(domain.mesh, self.nodes.cells, self.nodes.x))[0]
         self.boundary = Boundary(segments, tol=1e-6 * dx)
         self.family = build_family(
-            self.nodes, self.grid, self.horizon_factor, self.boundary, self.partial_volume, comm,
+            self.nodes,
+            self.grid,
+            self.horizon_factor,
+            self.boundary,
+            self.partial_volume,
+            comm,
             self.moment_correction,
         )
         lo = comm.allreduce(float(E[pd_cells].min()) if len(pd_cells) else np.inf, op=MPI.MIN)

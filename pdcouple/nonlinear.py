@@ -66,8 +66,17 @@ class DamageProblem:
     """
 
     def __init__(
-        self, model, law=None, bcs: list[Dirichlet] = (), loads=(), *, cracks=(), no_fail=None,
-        petsc_options: dict | None = None, prefix: str = DEFAULT_PREFIX, reuse_factorisation: bool = True,
+        self,
+        model,
+        law=None,
+        bcs: list[Dirichlet] = (),
+        loads=(),
+        *,
+        cracks=(),
+        no_fail=None,
+        petsc_options: dict | None = None,
+        prefix: str = DEFAULT_PREFIX,
+        reuse_factorisation: bool = True,
         secant_fallback: bool = False,
     ):
         self.model, self.comm = model, model.comm
@@ -309,7 +318,10 @@ class DamageProblem:
         return reactions(self.constraints, self.residual_force(), self.comm)
 
     def out_of_balance(self) -> dict:
-        """Sum of all internal forces against loads and reactions (see :func:`pdcouple.bcs.out_of_balance`)."""
+        """Sum of all internal forces against loads and reactions.
+
+        See :func:`pdcouple.bcs.out_of_balance`.
+        """
         applied = self.load * self.f_ext.getArray(readonly=True)
         return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
 

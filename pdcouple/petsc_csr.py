@@ -45,13 +45,17 @@ def _csr(handle) -> tuple[np.ndarray, np.ndarray]:
     n, done = _INT(), ctypes.c_int()
     ia, ja = ctypes.POINTER(_INT)(), ctypes.POINTER(_INT)()
     _check(
-        lib.MatGetRowIJ(handle, _INT(0), 0, 0, ctypes.byref(n), ctypes.byref(ia), ctypes.byref(ja), ctypes.byref(done)),
+        lib.MatGetRowIJ(
+            handle, _INT(0), 0, 0, ctypes.byref(n), ctypes.byref(ia), ctypes.byref(ja), ctypes.byref(done)
+        ),
         "MatGetRowIJ",
     )
     rows = n.value
     ptr = np.ctypeslib.as_array(ia, shape=(rows + 1,)).astype(np.int64) if rows else np.zeros(1, np.int64)
     cols = np.ctypeslib.as_array(ja, shape=(int(ptr[-1]),)).copy() if ptr[-1] else np.zeros(0, _INT_NP)
-    lib.MatRestoreRowIJ(handle, _INT(0), 0, 0, ctypes.byref(n), ctypes.byref(ia), ctypes.byref(ja), ctypes.byref(done))
+    lib.MatRestoreRowIJ(
+        handle, _INT(0), 0, 0, ctypes.byref(n), ctypes.byref(ia), ctypes.byref(ja), ctypes.byref(done)
+    )
     return ptr, cols
 
 
@@ -106,7 +110,11 @@ class CSRView:
             parts = [ad, ao]
             rows, cols = _INT(), _INT()
             _petsc().MatGetSize(ao, ctypes.byref(rows), ctypes.byref(cols))
-            colmap = np.ctypeslib.as_array(cm, shape=(cols.value,)).astype(np.int64) if cols.value else np.zeros(0, np.int64)
+            colmap = (
+                np.ctypeslib.as_array(cm, shape=(cols.value,)).astype(np.int64)
+                if cols.value
+                else np.zeros(0, np.int64)
+            )
         else:
             raise TypeError(f"CSRView needs an AIJ matrix, got {kind}")
         self.ptr, self.cols, self.vals = [], [], []
@@ -123,7 +131,11 @@ class CSRView:
             return np.zeros(len(cols), np.int64), cols - self.cstart
         own = (cols >= self.cstart) & (cols < self.cend)
         local = np.where(own, cols - self.cstart, 0)
-        k = np.searchsorted(self.colmap, cols[~own]) if len(self.colmap) else np.zeros(np.count_nonzero(~own), int)
+        k = (
+            np.searchsorted(self.colmap, cols[~own])
+            if len(self.colmap)
+            else np.zeros(np.count_nonzero(~own), int)
+        )
         local[~own] = k
         return (~own).astype(np.int64), local
 

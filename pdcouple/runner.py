@@ -82,7 +82,9 @@ def run_steps(
     comm.barrier()
     t0 = time.perf_counter()
     displacement = displacement or (lambda lam: lam)
-    progress = Progress(comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit)
+    progress = Progress(
+        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
+    )
     # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
     model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
     fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
@@ -91,8 +93,14 @@ def run_steps(
     xdmf = out / "fields.xdmf"
     curve_csv = out / "curve.csv"
     resumed = None
-    stepper = LoadStepper(problem, control, reaction=reaction, component=component,
-                          displacement=displacement, checkpoint=checkpoint)
+    stepper = LoadStepper(
+        problem,
+        control,
+        reaction=reaction,
+        component=component,
+        displacement=displacement,
+        checkpoint=checkpoint,
+    )
     if restart and stepper.resume():
         resumed = stepper.curve.records[-1].step
         progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
@@ -143,6 +151,18 @@ def _header(unit: str) -> list[str]:
 
 def _curve_columns(curve: Curve) -> dict[str, np.ndarray]:
     cols = curve.columns()
-    order = ["step", "displacement", "reaction", "broken", "new_broken", "load", "newton", "solves",
-             "residual", "cuts", "imbalance", "elapsed"]
+    order = [
+        "step",
+        "displacement",
+        "reaction",
+        "broken",
+        "new_broken",
+        "load",
+        "newton",
+        "solves",
+        "residual",
+        "cuts",
+        "imbalance",
+        "elapsed",
+    ]
     return {k: cols[k] for k in order}

@@ -197,8 +197,10 @@ class LowRankLU:
         counts = np.array(self.counts)  # blocks x ranks
         nb, nr = counts.shape
         starts = np.concatenate([[0], np.cumsum(counts.ravel())])  # block-major, rank-minor
-        per_rank = [np.concatenate([np.arange(starts[b * nr + r], starts[b * nr + r + 1]) for b in range(nb)])
-                    for r in range(nr)]
+        per_rank = [
+            np.concatenate([np.arange(starts[b * nr + r], starts[b * nr + r + 1]) for b in range(nb)])
+            for r in range(nr)
+        ]
         gathered = np.concatenate(per_rank)  # column index of each gathered entry
         self.perm = np.argsort(gathered, kind="stable")
 

@@ -118,8 +118,15 @@ class LoadStepper:
     """
 
     def __init__(
-        self, problem, control: StepControl | None = None, *, reaction: str, component: int = 1,
-        displacement: Callable[[float], float] | None = None, on_step=None, progress=None,
+        self,
+        problem,
+        control: StepControl | None = None,
+        *,
+        reaction: str,
+        component: int = 1,
+        displacement: Callable[[float], float] | None = None,
+        on_step=None,
+        progress=None,
         checkpoint=None,
     ):
         self.problem = problem
@@ -148,8 +155,18 @@ class LoadStepper:
         balance = p.out_of_balance()
         R = balance["reactions"][self.reaction][self.component]
         rec = StepRecord(
-            step, p.load, float(self.displacement(p.load)), R, p.broken, new, newton, solves, residual,
-            cuts, self.elapsed_before + time.perf_counter() - self.t0, balance["relative"],
+            step,
+            p.load,
+            float(self.displacement(p.load)),
+            R,
+            p.broken,
+            new,
+            newton,
+            solves,
+            residual,
+            cuts,
+            self.elapsed_before + time.perf_counter() - self.t0,
+            balance["relative"],
         )
         self.curve.records.append(rec)
         return rec

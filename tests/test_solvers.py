@@ -24,7 +24,11 @@ comm = MPI.COMM_WORLD
 
 def small_model(**kw):
     domain = pdc.mesh_from_script(
-        ROOT / "meshes" / "rectangle.py", comm, length=3e-4, height=2e-4, dx=1e-5,
+        ROOT / "meshes" / "rectangle.py",
+        comm,
+        length=3e-4,
+        height=2e-4,
+        dx=1e-5,
         pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4),
     )
     return pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD", **kw)
@@ -81,7 +85,9 @@ def test_pure_pd_cantilever_coarse_peak():
 
     args = argparse.Namespace(model="pd", dx=3e-5, m=3.0, law="pmb", k_r=3.0, petsc_option=[])
     _, model, problem, _ = demo.build(args, comm)
-    stepper = LoadStepper(problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX)
+    stepper = LoadStepper(
+        problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
+    )
     curve = stepper.run()
     peak, at = curve.peak()
     assert abs(peak - 1700.0) <= 0.10 * 1700.0
@@ -138,7 +144,12 @@ def _patch_problem(petsc_options=None):
     case = patch.Case("uniaxial", "coupled", "grid-TRI-random")
     model = patch.make_model(patch.make_domain(case.load, case.mesh, comm), case)
     loading = patch.make_loading(case)
-    return patch, model, loading, pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options=petsc_options)
+    return (
+        patch,
+        model,
+        loading,
+        pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options=petsc_options),
+    )
 
 
 @pytest.mark.mpi
