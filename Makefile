@@ -63,6 +63,7 @@ pictures: demo
 	$(MPIRUN) -n 2 $(PY) demos/equilibrium.py --out $(OUT)/equilibrium
 	$(MPIRUN) -n 2 $(PY) demos/lpanel.py --model coupled --quiet --out $(OUT)/lpanel
 	$(MPIRUN) -n 2 $(PY) demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --quiet --out $(OUT)/lpanel_m7
+	$(MPIRUN) -n 2 $(PY) demos/lpanel_adaptive.py --reference $(OUT)/lpanel --quiet --out $(OUT)/lpanel_adaptive
 	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model coupled --quiet --out $(OUT)/3pb
 	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model pd --quiet --out $(OUT)/3pb_pd
 	$(PY) docs/pictures.py --results $(OUT)

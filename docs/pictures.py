@@ -6,7 +6,8 @@ fills, draws the comparisons the README shows and copies the demos' own pictures
 * ``cantilever_curve.png``: coupled and pure PD load-displacement curves, thesis peak;
 * ``cantilever_damage.png``: the coupled run's damage map (its ``damage.png``);
 * ``equilibrium.png``: the equilibrium demo's out-of-balance plot;
-* ``lpanel_curve.png``: L-panel curves against Winkler's experiment, ``lpanel_damage.png``;
+* ``lpanel_curve.png``: L-panel curves against Winkler's experiment, ``lpanel_damage.png``,
+  ``lpanel_adaptive_zone.png`` (the adaptive zone's final extent);
 * ``3pb_curve.png``: three-point bending, coupled and pure PD, ``3pb_damage.png``.
 
 A run directory that is missing is skipped with a message.
@@ -87,6 +88,8 @@ def lpanel(res: Path) -> None:
         csv=False,
     )
     shutil.copy(res / "lpanel" / "damage.png", IMG / "lpanel_damage.png")
+    if (res / "lpanel_adaptive").exists():
+        shutil.copy(res / "lpanel_adaptive" / "zone.png", IMG / "lpanel_adaptive_zone.png")
 
 
 def three_point_bending(res: Path) -> None:

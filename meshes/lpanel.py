@@ -17,7 +17,9 @@ the case without ``pd_box``, where the patch is not needed).
 Boundary curves: ``support`` (bottom of the vertical leg, y = 0), ``ledge``
 (lower face of the horizontal leg, y = 0.25), ``patch`` (the part of the
 ledge under the loading patch), ``left``, ``top``, ``right``, ``inner``
-(x = 0.25, y < 0.25). Surfaces: ``PD``, ``band``, ``outer``.
+(x = 0.25, y < 0.25). Surfaces: ``PD``, ``band``, ``outer``; with ``candidate_box``
+(a rectangle on the grid where an adaptive PD zone may grow, structured with
+its band too) also ``candidate``.
 
 Standalone: ``python meshes/lpanel.py --dx 5e-3 --pd 0 0.2 0.28 0.35 --band 0.015
 --patch 0.47 0.02 -o lpanel.msh``.
@@ -59,7 +61,16 @@ def curves(tol: float, patch=None) -> dict:
 
 
 def build(
-    gmsh, dx, pd_box=None, band=None, cell="tri", diagonal="right", coarse=None, patch=None, patch_size=None
+    gmsh,
+    dx,
+    pd_box=None,
+    band=None,
+    cell="tri",
+    diagonal="right",
+    coarse=None,
+    patch=None,
+    patch_size=None,
+    candidate_box=None,
 ):
     from pdcouple.gmshtools import grid_body
 
@@ -78,6 +89,7 @@ def build(
         coarse,
         curves(1e-6 * dx, patch),
         refine=refine,
+        candidate_boxes=[tuple(candidate_box)] if candidate_box is not None else (),
     )
 
 

@@ -331,3 +331,45 @@ def test_crack_run_is_the_same_on_one_and_on_all_ranks():
     np.testing.assert_array_equal(here["broken"], alone["broken"])
     np.testing.assert_allclose(here["reaction"], alone["reaction"], rtol=1e-8, atol=1e-12)
     assert here["zone"] == alone["zone"]
+
+
+# --- the L-panel: the zone follows the crack from the re-entrant corner --------------------
+def test_lpanel_adaptive_zone_matches_the_fixed_zone():
+    """dx = 10 mm to just past the peak: same curve as the fixed zone with far fewer PD nodes.
+
+    Starting from a box of two horizons around the corner, the zone grows only
+    inside the candidate region (the fixed zone of demos/lpanel.py); the peak
+    is within 2 % of the fixed-zone run, the final zone under 3/4 of it, and
+    the most damaged node lies within two horizons of the corner.
+    """
+    from _support import load_demo
+
+    from pdcouple.stepping import LoadStepper
+
+    lp, lpa = load_demo("lpanel"), load_demo("lpanel_adaptive")
+    argv = ["--dx", "10e-3", "--u-max", "0.2e-3", "--steps", "10"]
+    fixed_model, fixed, _, _ = lp.build(lp.parser().parse_args(argv), COMM)
+    ref = LoadStepper(fixed, StepControl(steps=10, min_fraction=1 / 64), reaction="load").run()
+    _, region, model, problem = lpa.build(lpa.parser().parse_args(argv), COMM)
+    stepper = AdaptiveStepper(
+        problem, StepControl(steps=10, min_fraction=1 / 64), reaction="load", notify=lambda text: None
+    )
+    curve = stepper.run()
+    model = problem.model
+    assert len(problem.events) >= 3 and model.n_pd > problem.initial_pd_nodes
+    assert curve.peak()[0] == pytest.approx(ref.peak()[0], rel=0.02)
+    assert model.n_pd < 0.75 * fixed_model.n_pd
+    tol = 1e-9
+    nodes = model.nodes
+    x = np.concatenate(COMM.allgather(nodes.x[nodes.pd_owned, :2]))
+    assert np.all((x[:, 0] >= region[0] - tol) & (x[:, 0] <= region[2] + tol))
+    assert np.all((x[:, 1] >= region[1] - tol) & (x[:, 1] <= region[3] + tol))
+    phi = problem.node_damage()
+    n = model.nodes.n_owned
+    k = int(np.argmax(phi[:n])) if n else 0
+    local = (phi[k], *model.nodes.x[k, :2]) if n else (-1.0, 0.0, 0.0)
+    best = max(COMM.allgather(local))
+    assert best[0] > 0.0
+    assert np.hypot(best[1] - 0.25, best[2] - 0.25) <= 2 * model.horizon + tol
+    problem.destroy()
+    fixed.destroy()
