@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import sys
 from pathlib import Path
@@ -41,7 +40,7 @@ import numpy as np
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple.adaptive import AdaptiveProblem, run_adaptive
+from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive
 from pdcouple.growth import Growth
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
@@ -201,7 +200,7 @@ def main(argv=None) -> int:
         "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }
     if args.reference:
-        summary["reference"] = compare(Path(args.reference), summary)
+        summary["reference"] = compare_with_fixed(Path(args.reference), summary)
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, crack, g))
     write_json(out / "summary.json", summary, comm)
@@ -223,18 +222,6 @@ def main(argv=None) -> int:
         )
     problem.destroy()
     return 0 if run.ok or summary["stopped_at_region_edge"] else 1
-
-
-def compare(path: Path, summary: dict) -> dict:
-    """Peak, PD nodes and time of a fixed-zone summary.json against this run."""
-    ref = json.loads(path.read_text())
-    keys = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s", "ranks", "dx")
-    out = {k: ref.get(k) for k in keys}
-    out["file"] = str(path)
-    out["peak_difference"] = summary["peak_force"] / ref["peak_force"] - 1.0
-    out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
-    out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
-    return out
 
 
 def pictures(out, problem, run, crack, g) -> dict:

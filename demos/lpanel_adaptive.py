@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import sys
 from pathlib import Path
@@ -44,9 +43,9 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
-from pdcouple.adaptive import AdaptiveProblem, run_adaptive
+from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive
 from pdcouple.growth import Growth
-from pdcouple.io import write_json
+from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
@@ -210,7 +209,7 @@ def main(argv=None) -> int:
         "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }
     if args.reference:
-        summary["reference"] = compare(Path(args.reference) / "summary.json", summary)
+        summary["reference"] = compare_with_fixed(Path(args.reference) / "summary.json", summary)
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, phi, args))
     write_json(out / "summary.json", summary, comm)
@@ -233,26 +232,6 @@ def main(argv=None) -> int:
     return 0 if run.ok or summary["stopped_at_region_edge"] else 1
 
 
-def compare(path: Path, summary: dict) -> dict:
-    """Peak, PD nodes and time of a fixed-zone summary.json against this run."""
-    ref = json.loads(path.read_text())
-    keys = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s", "ranks", "dx")
-    out = {k: ref.get(k) for k in keys}
-    out["file"] = str(path)
-    out["peak_difference"] = summary["peak_force"] / ref["peak_force"] - 1.0
-    out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
-    out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
-    return out
-
-
-def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Displacement and reaction columns of a run's curve.csv (header after # comments)."""
-    lines = [ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")]
-    names = lines[0].split(",")
-    values = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
-    return values[:, names.index("displacement")], values[:, names.index("reaction")]
-
-
 def pictures(out, problem, run, phi, args) -> dict:
     from pdcouple.plot import plot_curves, plot_damage, plot_model
 
@@ -265,8 +244,16 @@ def pictures(out, problem, run, phi, args) -> dict:
         {"label": "experiment (Winkler 2001)", "x": 1e3 * d, "y": F, "style": "markers"},
     ]
     if args.reference:
-        x, y = read_curve(Path(args.reference) / "curve.csv")
-        curves.insert(1, {"label": "fixed PD zone", "x": 1e3 * x, "y": y, "style": "dashed"})
+        ref = read_csv(Path(args.reference) / "curve.csv")
+        curves.insert(
+            1,
+            {
+                "label": "fixed PD zone",
+                "x": 1e3 * ref["displacement"],
+                "y": ref["reaction"],
+                "style": "dashed",
+            },
+        )
     files = {
         "curve_png": plot_curves(
             out / "curve.png",

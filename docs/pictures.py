@@ -16,25 +16,18 @@ A run directory that is missing is skipped with a message.
 from __future__ import annotations
 
 import argparse
-import csv
 import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from pdcouple.io import read_csv
 from pdcouple.plot import plot_curves
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG = ROOT / "docs" / "img"
 WINKLER = ROOT / "demos" / "data" / "winkler_lpanel_series_A.csv"
-
-
-def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """Columns of a CSV file whose header follows ``#`` comment lines."""
-    lines = [ln for ln in path.read_text().splitlines() if ln and not ln.startswith("#")]
-    rows = list(csv.DictReader(lines))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
 def curve(run: Path, scale_x: float = 1.0, scale_y: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,9 @@ that can grow its zone in place (the same object, so a
 
 from __future__ import annotations
 
+import json
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -466,4 +468,20 @@ def _columns(stepper: AdaptiveStepper) -> dict[str, np.ndarray]:
     ]
     out = {k: cols[k] for k in order}
     out["n_pd"] = np.array(stepper.pd_nodes)
+    return out
+
+
+def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:
+    """Peak, PD nodes and wall time of a fixed-zone run's summary.json against an adaptive `summary`.
+
+    Both summaries hold ``peak_force``, ``n_pd_nodes`` and ``wall_time_s`` (the demos
+    write them); the differences are adaptive / fixed - 1 and adaptive / fixed ratios.
+    """
+    ref = json.loads(Path(path).read_text())
+    keys = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s", "ranks", "dx")
+    out = {k: ref.get(k) for k in keys}
+    out["file"] = str(path)
+    out["peak_difference"] = summary["peak_force"] / ref["peak_force"] - 1.0
+    out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
+    out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
     return out

@@ -133,9 +133,10 @@ def write_csv(
         columns: name -> 1D values; shorter columns are padded with empty cells.
         comm: communicator (``None`` writes from the calling process).
         header: text written first as ``# `` comment lines (units, provenance).
-            Read such a file with ``pandas.read_csv(path, comment="#")`` or
-            ``numpy.genfromtxt(path, delimiter=",", names=True, skip_header=k)``
-            (k comment lines; genfromtxt would take the first one for the names).
+            Read such a file with :func:`read_csv`, ``pandas.read_csv(path,
+            comment="#")`` or ``numpy.genfromtxt(path, delimiter=",", names=True,
+            skip_header=k)`` (k comment lines; genfromtxt would take the first one
+            for the names).
     """
     path = Path(path)
     cols = {str(k): np.asarray(v).ravel() for k, v in columns.items()}
@@ -158,6 +159,22 @@ def write_csv(
 
     run_on_root(comm, work, f"cannot write {path}")
     return path
+
+
+def read_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Columns of a numeric CSV file written by :func:`write_csv` (``#`` comment lines first).
+
+    Empty cells (padding of shorter columns) read as NaN.
+    """
+    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
+    rows = list(csv.reader(lines))
+    if not rows:
+        raise PdcoupleError(f"{path}: no header line")
+    names, body = rows[0], rows[1:]
+    return {
+        name: np.array([float(r[k]) if k < len(r) and r[k] else np.nan for r in body])
+        for k, name in enumerate(names)
+    }
 
 
 def _cell(v) -> str:
