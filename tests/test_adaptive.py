@@ -373,3 +373,29 @@ def test_lpanel_adaptive_zone_matches_the_fixed_zone():
     assert np.hypot(best[1] - 0.25, best[2] - 0.25) <= 2 * model.horizon + tol
     problem.destroy()
     fixed.destroy()
+
+
+def test_field_file_follows_the_growing_zone(tmp_path_factory):
+    """The node labels in fields.xdmf are those of each step's zone (rewritten only after a growth)."""
+    from test_io import on_root, read_xdmf
+
+    from pdcouple.io import FieldWriter
+
+    out = Path(COMM.bcast(str(tmp_path_factory.mktemp("zone")) if COMM.rank == 0 else None))
+    problem = problem_for(plate())
+    counts = []
+    with FieldWriter(problem.model, out / "fields.xdmf") as writer:
+        for k, box in enumerate([None, None, (0.010, 0.008, 0.030, 0.016), None]):
+            if box is not None:
+                _grow_box(problem, box)
+                writer.relabel(problem.model)
+            writer.write(float(k), u=problem.u, fields={"damage": problem.node_damage()})
+            counts.append(problem.model.n_pd)
+    assert counts[2] > counts[1]
+
+    def labels():
+        _, steps = read_xdmf(out / "fields.xdmf")
+        return [int(np.count_nonzero(s["point"]["is_pd"] > 0.5)) for s in steps]
+
+    assert on_root(labels) == counts
+    problem.destroy()

@@ -19,6 +19,7 @@ from pdcouple.io import (
     gather_bonds,
     gather_mesh,
     gather_nodes,
+    read_csv,
     write_csv,
     write_json,
 )
@@ -175,6 +176,11 @@ def test_json_and_csv_read_back(shared_tmp):
     np.testing.assert_array_equal(table[:, 1], y)
     assert table[:2, 2].tolist() == [1, 2] and np.isnan(table[2:, 2]).all()
     assert files == ["curve.csv", "summary.json"]  # no temporary files left
+    back = read_csv(shared_tmp / "out" / "curve.csv")  # every rank reads it
+    assert list(back) == ["U (m)", "F (N)", "short"]
+    np.testing.assert_array_equal(back["U (m)"], x)
+    np.testing.assert_array_equal(back["F (N)"], y)
+    assert back["short"][:2].tolist() == [1, 2] and np.isnan(back["short"][2:]).all()
 
 
 def test_atomic_write_leaves_nothing_when_writing_fails(tmp_path):
