@@ -40,7 +40,7 @@ from .io import FieldWriter, Progress, write_csv
 from .laws import BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import RunResult
+from .runner import RunResult, curve_columns
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -451,22 +451,7 @@ _HEADER = (
 
 
 def _columns(stepper: AdaptiveStepper) -> dict[str, np.ndarray]:
-    cols = stepper.curve.columns()
-    order = [
-        "step",
-        "displacement",
-        "reaction",
-        "broken",
-        "new_broken",
-        "load",
-        "newton",
-        "solves",
-        "residual",
-        "cuts",
-        "imbalance",
-        "elapsed",
-    ]
-    out = {k: cols[k] for k in order}
+    out = curve_columns(stepper.curve)
     out["n_pd"] = np.array(stepper.pd_nodes)
     return out
 

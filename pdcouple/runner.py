@@ -119,7 +119,7 @@ def run_steps(
     def on_step(st, rec):
         if rec.step % fields_every == 0 or rec.load >= control.max_load * (1 - 1e-12):
             write_fields(rec)
-        write_csv(curve_csv, _curve_columns(st.curve), comm, header=_header(load_unit))
+        write_csv(curve_csv, curve_columns(st.curve), comm, header=_header(load_unit))
         progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
 
     stepper.on_step = on_step
@@ -149,7 +149,8 @@ def _header(unit: str) -> list[str]:
     ]
 
 
-def _curve_columns(curve: Curve) -> dict[str, np.ndarray]:
+def curve_columns(curve: Curve) -> dict[str, np.ndarray]:
+    """The columns of curve.csv, in their order."""
     cols = curve.columns()
     order = [
         "step",
