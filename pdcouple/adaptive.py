@@ -36,11 +36,11 @@ from . import _dolfinx as dfx
 from .cracks import crack_cuts
 from .errors import ConvergenceError, MaterialError, PdcoupleError, raise_on_all
 from .growth import Decision, Growth, decide
-from .io import FieldWriter, Progress, write_csv
+from .io import Progress
 from .laws import BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import RunResult, curve_columns
+from .runner import Recorder, RunResult, curve_columns, start, wall_time
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -391,39 +391,22 @@ def run_adaptive(
     convergence failure or a stop at the region edge ends the run after
     everything so far is written (``RunResult.failure`` says why). No restart.
     """
-    out = Path(out)
-    comm = problem.comm
-    if comm.rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    comm.barrier()
-    t0 = time.perf_counter()
+    out, comm, t0 = start(out, problem.comm)
     displacement = displacement or (lambda lam: lam)
     progress = Progress(
         comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
     )
-    writer = FieldWriter(problem.model, out / "fields.xdmf")
-    curve_csv = out / "curve.csv"
-    written = [-1]
-
-    def write_fields(rec):
-        writer.write(rec.displacement, u=problem.u, fields={"damage": problem.node_damage()})
-        written[0] = rec.step
-
-    def on_step(st, rec):
-        if rec.step % fields_every == 0 or rec.load >= control.max_load * (1 - 1e-12):
-            write_fields(rec)
-        write_csv(curve_csv, _columns(st), comm, header=_HEADER.format(unit=load_unit))
-        progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
-
+    rec = Recorder(problem, out / "fields.xdmf", out / "curve.csv", progress, control.max_load, fields_every)
+    rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
     stepper = AdaptiveStepper(
         problem,
         control,
         reaction=reaction,
         component=component,
         displacement=displacement,
-        on_step=on_step,
+        on_step=rec.on_step,
         notify=progress.note,
-        on_grow=lambda st, ev: writer.relabel(problem.model),
+        on_grow=lambda st, ev: rec.writer.relabel(problem.model),
     )
     progress.restart(displacement(problem.load))
     failure = None
@@ -433,14 +416,11 @@ def run_adaptive(
         failure = str(err)
         if not isinstance(err, OutsideRegionError):
             progress.note(f"stopped: {failure}")
-        last = stepper.curve.records[-1]
-        if written[0] != last.step:
-            writer.relabel(problem.model)
-            write_fields(last)
+        rec.write_last(stepper)
     finally:
-        writer.close()
-    files = {"fields": str(out / "fields.xdmf"), "curve": str(curve_csv)}
-    return RunResult(stepper.curve, stepper, time.perf_counter() - t0, None, failure, files)
+        rec.close()
+    files = {"fields": str(out / "fields.xdmf"), "curve": str(rec.curve_csv)}
+    return RunResult(stepper.curve, stepper, wall_time(comm, t0), None, failure, files)
 
 
 _HEADER = (

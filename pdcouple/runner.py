@@ -75,12 +75,7 @@ def run_steps(
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
     """
-    out = Path(out)
-    comm = problem.comm
-    if comm.rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    comm.barrier()
-    t0 = time.perf_counter()
+    out, comm, t0 = start(out, problem.comm)
     displacement = displacement or (lambda lam: lam)
     progress = Progress(
         comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
@@ -109,36 +104,83 @@ def run_steps(
     progress.restart(displacement(problem.load))
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
-    writer = FieldWriter(problem.model, xdmf)
-    written = [-1]
-
-    def write_fields(rec):
-        writer.write(rec.displacement, u=problem.u, fields={"damage": problem.node_damage()})
-        written[0] = rec.step
-
-    def on_step(st, rec):
-        if rec.step % fields_every == 0 or rec.load >= control.max_load * (1 - 1e-12):
-            write_fields(rec)
-        write_csv(curve_csv, curve_columns(st.curve), comm, header=_header(load_unit))
-        progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
-
-    stepper.on_step = on_step
+    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every)
+    rec.header = _header(load_unit)
+    stepper.on_step = rec.on_step
     failure = None
     try:
         stepper.run()
     except ConvergenceError as err:
         failure = str(err)
         progress.note(f"stopped: {failure}")
-        last = stepper.curve.records[-1]
-        if written[0] != last.step:  # the state is back at the last accepted step
-            write_fields(last)
+        rec.write_last(stepper)
     finally:
-        writer.close()
+        rec.close()
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
+    return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
+
+
+def start(out: str | Path, comm) -> tuple[Path, object, float]:
+    """Create the output directory (rank 0, then everyone waits); the run's start time."""
+    out = Path(out)
+    if comm.rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    comm.barrier()
+    return out, comm, time.perf_counter()
+
+
+def wall_time(comm, t0: float) -> float:
+    """Seconds since `t0` on the slowest rank (the same on every rank)."""
     from mpi4py import MPI
 
-    wall = comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
-    return RunResult(stepper.curve, stepper, wall, resumed, failure, files)
+    return comm.allreduce(time.perf_counter() - t0, op=MPI.MAX)
+
+
+class Recorder:
+    """What a run writes after every accepted step: XDMF fields, curve.csv, the progress line.
+
+    Args:
+        problem: the damage problem (its ``u``, ``node_damage()`` and ``model``).
+        xdmf, curve_csv: output files.
+        progress: the run's :class:`~pdcouple.io.Progress`.
+        max_load: load factor of the last step (its fields are always written).
+        fields_every: write fields every n steps.
+
+    ``columns(stepper)`` and ``header`` give curve.csv's content (attributes, so
+    a variant of the run can replace them).
+    """
+
+    def __init__(
+        self, problem, xdmf: Path, curve_csv: Path, progress, max_load: float, fields_every: int = 1
+    ):
+        self.problem, self.curve_csv, self.progress = problem, curve_csv, progress
+        self.max_load, self.fields_every = max_load, fields_every
+        self.writer = FieldWriter(problem.model, xdmf)
+        self.columns = lambda stepper: curve_columns(stepper.curve)
+        self.header = _header("m")
+        self.written = -1
+
+    def write_fields(self, rec) -> None:
+        p = self.problem
+        self.writer.write(rec.displacement, u=p.u, fields={"damage": p.node_damage()})
+        self.written = rec.step
+
+    def on_step(self, stepper, rec) -> None:
+        if rec.step % self.fields_every == 0 or rec.load >= self.max_load * (1 - 1e-12):
+            self.write_fields(rec)
+        write_csv(self.curve_csv, self.columns(stepper), self.problem.comm, header=self.header)
+        self.progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
+
+    def write_last(self, stepper) -> None:
+        """After a failure: the fields of the last accepted step (the state is back there)."""
+        last = stepper.curve.records[-1]
+        if self.written != last.step:
+            if self.writer.model is not self.problem.model:  # an adaptive zone went back
+                self.writer.relabel(self.problem.model)
+            self.write_fields(last)
+
+    def close(self) -> None:
+        self.writer.close()
 
 
 def _header(unit: str) -> list[str]:
