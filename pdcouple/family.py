@@ -301,18 +301,30 @@ def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | No
     )
 
 
-def _extend(nodes, grid, tmpl, horizon, i_loc, src, kind, g_c, x_c, pd_c, n_invisible, comm) -> Family:
-    j_glob = g_c[src]
+def extended_numbering(nodes, j_glob: np.ndarray, comm) -> tuple[np.ndarray, np.ndarray, object]:
+    """Local numbers of family members given by global number, past the mesh's ghosts where needed.
+
+    Members no rank-local node holds (bonds reach beyond dolfinx's one-cell ghost
+    layer) become extra ghosts numbered after ``nodes.n_local`` in global order.
+
+    Returns:
+        (local numbers of `j_glob`, the extra ghosts' global numbers, the index
+        map of owned + ghosts + extra ghosts).
+    """
     j_loc = nodes.to_local(j_glob)
     extra = np.unique(j_glob[j_loc < 0])
-    n_local = nodes.n_local
     if len(extra):
-        j_loc[j_loc < 0] = n_local + np.searchsorted(extra, j_glob[j_loc < 0])
+        j_loc[j_loc < 0] = nodes.n_local + np.searchsorted(extra, j_glob[j_loc < 0])
     imap = nodes.imap
     if comm.size > 1:
         ghosts = np.concatenate([nodes.global_index[nodes.n_owned :], extra])
         owners = np.concatenate([nodes.owner[nodes.n_owned :], nodes.owner_of(extra)])
         imap = dfx.new_index_map(comm, nodes.n_owned, ghosts, owners)
+    return j_loc, extra, imap
+
+
+def _extend(nodes, grid, tmpl, horizon, i_loc, src, kind, g_c, x_c, pd_c, n_invisible, comm) -> Family:
+    j_loc, extra, imap = extended_numbering(nodes, g_c[src], comm)
     pos_extra = np.zeros(0, dtype=np.int64)
     if len(extra):  # g_c is sorted by grid key, not by global number
         by_g = np.argsort(g_c)

@@ -157,13 +157,7 @@ class CoupledModel:
             comm,
             self.moment_correction,
         )
-        lo = comm.allreduce(float(E[pd_cells].min()) if len(pd_cells) else np.inf, op=MPI.MIN)
-        hi = comm.allreduce(float(E[pd_cells].max()) if len(pd_cells) else -np.inf, op=MPI.MAX)
-        message = None
-        if hi > lo * (1 + 1e-12):
-            message = f"the PD zone must have one Young's modulus; found {lo:.6g} to {hi:.6g}"
-        raise_on_all(comm, message, MaterialError)
-        self.E_pd = lo
+        self.E_pd = pd_modulus(E, pd_cells, comm)
 
     def _continuum_form(self, n_cells: int):
         mesh = self.domain.mesh
@@ -221,3 +215,14 @@ class CoupledModel:
             "plane": self.plane,
             "ranks": self.comm.size,
         }
+
+
+def pd_modulus(E: np.ndarray, pd_cells: np.ndarray, comm) -> float:
+    """The one Young's modulus of the PD zone's cells (collective; refused if they differ)."""
+    lo = comm.allreduce(float(E[pd_cells].min()) if len(pd_cells) else np.inf, op=MPI.MIN)
+    hi = comm.allreduce(float(E[pd_cells].max()) if len(pd_cells) else -np.inf, op=MPI.MAX)
+    message = None
+    if hi > lo * (1 + 1e-12):
+        message = f"the PD zone must have one Young's modulus; found {lo:.6g} to {hi:.6g}"
+    raise_on_all(comm, message, MaterialError)
+    return lo

@@ -22,12 +22,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from mpi4py import MPI
 
 from . import _dolfinx as dfx
-from .errors import MaterialError, MeshError, raise_on_all
-from .family import Family, build_family
-from .model import CoupledModel
+from .errors import MeshError, raise_on_all
+from .family import Family, build_family, extended_numbering
+from .model import CoupledModel, pd_modulus
 from .nodes import Nodes, _fmt, find_grid, owner_values
 
 _GIVEN = "<cells given>"
@@ -75,16 +74,8 @@ def grow_family(
     kind = np.concatenate([old.kind, fresh.kind]).astype(np.int64)
     order = np.lexsort((kind, i))  # as built from scratch: by node, then template offset
     i, gj, kind = i[order], gj[order], kind[order]
-    j = nodes.to_local(gj)
-    extra = np.unique(gj[j < 0])
+    j, extra, imap = extended_numbering(nodes, gj, comm)
     n_local = nodes.n_local
-    if len(extra):
-        j[j < 0] = n_local + np.searchsorted(extra, gj[j < 0])
-    imap = nodes.imap
-    if comm.size > 1:
-        ghosts = np.concatenate([nodes.global_index[nodes.n_owned :], extra])
-        owners = np.concatenate([nodes.owner[nodes.n_owned :], nodes.owner_of(extra)])
-        imap = dfx.new_index_map(comm, nodes.n_owned, ghosts, owners)
     n_ext = n_local + len(extra)
     x = np.zeros((n_ext, 2))
     x[:n_local] = nodes.x
@@ -237,10 +228,4 @@ class AdaptiveModel(CoupledModel):
             rule=self.partial_volume,
             correct=self.moment_correction,
         )
-        lo = comm.allreduce(float(E[pd_cells].min()) if len(pd_cells) else np.inf, op=MPI.MIN)
-        hi = comm.allreduce(float(E[pd_cells].max()) if len(pd_cells) else -np.inf, op=MPI.MAX)
-        message = None
-        if hi > lo * (1 + 1e-12):
-            message = f"the PD zone must have one Young's modulus; found {lo:.6g} to {hi:.6g}"
-        raise_on_all(comm, message, MaterialError)
-        self.E_pd = lo
+        self.E_pd = pd_modulus(E, pd_cells, comm)
