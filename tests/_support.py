@@ -182,3 +182,21 @@ def compare_runs(out: Path, reference: Path) -> dict[str, float]:
     diff.update({k: relative_difference(za[k], zb[k]) for k in ("u", "smax", "damage")})
     diff["broken bonds differing"] = int(np.count_nonzero(za["broken"] != zb["broken"]))
     return diff
+
+
+def small_plate(comm, cell: str = "tri", **mesh):
+    """0.06 x 0.04 m plate, dx = 2 mm, PD square [0.02, 0.04] x [0.01, 0.03], 8 mm band (writers)."""
+    import pdcouple as pdc
+
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py",
+        comm,
+        length=0.06,
+        height=0.04,
+        dx=2e-3,
+        pd_box=(0.02, 0.01, 0.04, 0.03),
+        band=0.008,
+        cell=cell,
+        **mesh,
+    )
+    return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -25,22 +26,11 @@ from pdcouple.io import (
 )
 
 COMM = MPI.COMM_WORLD
-RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
 
 
 @pytest.fixture(scope="module")
 def model():
-    domain = pdc.mesh_from_script(
-        RECTANGLE,
-        COMM,
-        length=0.06,
-        height=0.04,
-        dx=2e-3,
-        pd_box=(0.02, 0.01, 0.04, 0.03),
-        band=0.008,
-        cell="tri",
-    )
-    return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)
+    return small_plate(COMM, "tri")
 
 
 def on_root(fn):

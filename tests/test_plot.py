@@ -4,31 +4,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import small_plate
 from mpi4py import MPI
 
-import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple import plot
 
 COMM = MPI.COMM_WORLD
-RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
 SIZE = (640, 400)
 
 
 @pytest.fixture(scope="module")
 def model():
-    domain = pdc.mesh_from_script(
-        RECTANGLE,
-        COMM,
-        length=0.06,
-        height=0.04,
-        dx=2e-3,
-        pd_box=(0.02, 0.01, 0.04, 0.03),
-        band=0.008,
-        cell="quad",
-        coarse=4e-3,
-    )
-    return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)
+    return small_plate(COMM, "quad", coarse=4e-3)
 
 
 def picture(path) -> dict:
