@@ -40,8 +40,8 @@ import numpy as np
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive
-from pdcouple.growth import Growth
+from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive, run_summary
+from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.stepping import StepControl
@@ -116,14 +116,7 @@ def build(args, comm):
     ]
     s0 = model.critical_stretch(cantilever.G0)
     law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
-    growth = Growth(
-        strain_fraction=args.strain_fraction,
-        damage_distance=None if args.damage_distance is None else args.damage_distance * horizon,
-        damage_threshold=args.damage_threshold,
-        margin=args.margin * horizon,
-        reach=args.reach * horizon,
-        stop_outside=args.stop_outside,
-    )
+    growth = growth_from_arguments(args, horizon)
     crack = [(0.0, g["crack_y"]), (cantilever.CRACK_TIP, g["crack_y"])]
     problem = AdaptiveProblem(model, law, bcs, growth=growth, cracks=[crack])
     return g, boxes, model, problem, crack
@@ -140,17 +133,7 @@ def main(argv=None) -> int:
         "--tip-box", type=float, default=2.0, help="initial box around the crack tip: half-size in horizons"
     )
     p.add_argument("--strip-rows", type=int, default=2, help="initial PD node rows on each side of the crack")
-    p.add_argument("--strain-fraction", type=float, default=0.7, help="grow where strain >= this * s0")
-    p.add_argument(
-        "--damage-distance",
-        type=float,
-        default=1.0,
-        help="grow within this many horizons of nodes damaged by the loading (negative: off)",
-    )
-    p.add_argument("--damage-threshold", type=float, default=0.0, help="a node is damaged above this damage")
-    p.add_argument("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
-    p.add_argument("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
-    p.add_argument("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
+    add_growth_arguments(p)
     p.add_argument(
         "--reference", help="summary.json of a fixed-zone run of demos/cantilever.py to compare with"
     )
@@ -158,8 +141,6 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
     args = p.parse_args(argv)
-    if args.damage_distance is not None and args.damage_distance < 0:
-        args.damage_distance = None
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 
@@ -169,36 +150,16 @@ def main(argv=None) -> int:
     run = run_adaptive(
         problem, control, out, reaction="top", displacement=lambda lam: lam * U, quiet=args.quiet
     )
-    peak, at = run.curve.peak()
-    zone = problem.summary()
     summary = {
         "demo": "adaptive",
         "case": "pre-cracked cantilever (demos/cantilever.py)",
         "law": problem.law.parameters(),
-        "peak_force": peak,
-        "displacement_at_peak": at,
-        "n_nodes": problem.model.n_nodes,
-        **zone,
-        "n_bonds": problem.model.n_bonds,
+        **run_summary(problem, run),
         "initial_pd_boxes": boxes,
         "candidate_box": g["pd_box"],
-        "bonds_broken": problem.broken,
-        "load_steps": len(run.curve.records) - 1,
-        "newton_iterations": run.stepper.newton_total,
-        "solves": run.stepper.solves_total,
-        "factorisations": problem.factorisations,
-        "relaxations": problem.relaxations,
-        "growth_events": problem.events,
-        "outside_region": run.stepper.outside,
-        "wall_time_s": run.wall_time,
-        "ranks": comm.size,
         "dx": g["dx"],
-        "horizon": problem.model.horizon,
-        "completed": run.ok,
-        "failure": run.failure,
-        "files": run.files,
-        "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }
+    peak, at = summary["peak_force"], summary["displacement_at_peak"]
     if args.reference:
         summary["reference"] = compare_with_fixed(Path(args.reference), summary)
     if not args.no_pictures:
@@ -215,8 +176,8 @@ def main(argv=None) -> int:
                 f"wall {ref['wall_time_s']:.1f} s"
             )
         print(
-            f"peak {peak:.6g} N at {at:.6g} m; {zone['n_pd_nodes']} PD nodes "
-            f"(from {zone['initial_pd_nodes']}, {zone['growths']} growths); "
+            f"peak {peak:.6g} N at {at:.6g} m; {summary['n_pd_nodes']} PD nodes "
+            f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths); "
             f"{summary['bonds_broken']} bonds broken; "
             f"wall {run.wall_time:.2f} s{extra}; |u| = {norm:.12e}"
         )

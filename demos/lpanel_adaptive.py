@@ -43,8 +43,8 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
-from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive
-from pdcouple.growth import Growth
+from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive, run_summary
+from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.stepping import StepControl
@@ -116,14 +116,7 @@ def build(args, comm):
         pdc.Dirichlet(on_patch, uy=args.u_max, name="load"),
     ]
     law = Bilinear.from_fracture_energy(lpanel.FT / lpanel.E, lpanel.GF, lpanel.E, model.horizon, model.plane)
-    growth = Growth(
-        strain_fraction=args.strain_fraction,
-        damage_distance=None if args.damage_distance < 0 else args.damage_distance * horizon,
-        damage_threshold=args.damage_threshold,
-        margin=args.margin * horizon,
-        reach=args.reach * horizon,
-        stop_outside=args.stop_outside,
-    )
+    growth = growth_from_arguments(args, horizon)
     problem = AdaptiveProblem(model, law, bcs, growth=growth)
     return box, region, model, problem
 
@@ -141,17 +134,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--u-max", type=float, default=0.8e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
-    p.add_argument("--strain-fraction", type=float, default=0.7, help="grow where strain >= this * s0")
-    p.add_argument(
-        "--damage-distance",
-        type=float,
-        default=1.0,
-        help="grow within this many horizons of damage (<0: off)",
-    )
-    p.add_argument("--damage-threshold", type=float, default=0.0, help="a node is damaged above this damage")
-    p.add_argument("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
-    p.add_argument("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
-    p.add_argument("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
+    add_growth_arguments(p)
     p.add_argument("--reference", help="directory of a fixed-zone run of demos/lpanel.py to compare with")
     p.add_argument("--out", default="results/lpanel_adaptive")
     p.add_argument("--quiet", action="store_true")
@@ -173,41 +156,22 @@ def main(argv=None) -> int:
         displacement=lambda lam: lam * args.u_max,
         quiet=args.quiet,
     )
-    peak, at = run.curve.peak()
-    zone = problem.summary()
     phi = problem.node_damage()
     path = lpanel.crack_path(problem.model, phi)
     summary = {
         "demo": "lpanel_adaptive",
         "case": "L-shaped panel (demos/lpanel.py) with an adaptive PD zone",
         "law": problem.law.parameters(),
-        "peak_force": peak,
-        "displacement_at_peak": at,
-        "peak_error_vs_experiment": peak / lpanel.EXPERIMENT_PEAK[1] - 1.0,
-        "n_nodes": problem.model.n_nodes,
-        **zone,
-        "n_bonds": problem.model.n_bonds,
+        **run_summary(problem, run),
         "initial_pd_box": box,
         "candidate_box": region,
         "crack_path": path,
         "crack": lpanel.judge_crack(path, problem.model.horizon),
-        "bonds_broken": problem.broken,
-        "load_steps": len(run.curve.records) - 1,
-        "newton_iterations": run.stepper.newton_total,
-        "factorisations": problem.factorisations,
-        "relaxations": problem.relaxations,
-        "growth_events": problem.events,
-        "outside_region": run.stepper.outside,
-        "wall_time_s": run.wall_time,
-        "ranks": comm.size,
         "dx": args.dx,
-        "horizon": problem.model.horizon,
         "patch": args.patch,
-        "completed": run.ok,
-        "failure": run.failure,
-        "files": run.files,
-        "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }
+    peak, at = summary["peak_force"], summary["displacement_at_peak"]
+    summary["peak_error_vs_experiment"] = peak / lpanel.EXPERIMENT_PEAK[1] - 1.0
     if args.reference:
         summary["reference"] = compare_with_fixed(Path(args.reference) / "summary.json", summary)
     if not args.no_pictures:
@@ -223,8 +187,9 @@ def main(argv=None) -> int:
                 f"{ref['n_pd_nodes']} PD nodes, wall {ref['wall_time_s']:.1f} s"
             )
         print(
-            f"peak {peak:.6g} N at {at * 1e3:.4g} mm; {zone['n_pd_nodes']} PD nodes "
-            f"(from {zone['initial_pd_nodes']}, {zone['growths']} growths, region {zone['region_nodes']}); "
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm; {summary['n_pd_nodes']} PD nodes "
+            f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths, "
+            f"region {summary['region_nodes']}); "
             f"crack {'ok' if summary['crack']['pass'] else 'NOT ok'}; "
             f"wall {run.wall_time:.1f} s{extra}; |u| = {norm:.12e}"
         )

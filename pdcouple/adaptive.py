@@ -450,3 +450,30 @@ def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:
     out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
     out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
     return out
+
+
+def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
+    """What every adaptive run reports in summary.json: curve peak, zone, counts, solver work, status."""
+    peak, at = run.curve.peak()
+    return {
+        "peak_force": peak,
+        "displacement_at_peak": at,
+        "n_nodes": problem.model.n_nodes,
+        **problem.summary(),
+        "n_bonds": problem.model.n_bonds,
+        "bonds_broken": problem.broken,
+        "load_steps": len(run.curve.records) - 1,
+        "newton_iterations": run.stepper.newton_total,
+        "solves": run.stepper.solves_total,
+        "factorisations": problem.factorisations,
+        "relaxations": problem.relaxations,
+        "growth_events": problem.events,
+        "outside_region": run.stepper.outside,
+        "wall_time_s": run.wall_time,
+        "ranks": problem.comm.size,
+        "horizon": problem.model.horizon,
+        "completed": run.ok,
+        "failure": run.failure,
+        "files": run.files,
+        "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
+    }

@@ -220,3 +220,27 @@ def _max():
     from mpi4py import MPI
 
     return MPI.MAX
+
+
+def add_growth_arguments(parser) -> None:
+    """The growth criterion's options on an argparse parser, in horizons (the adaptive demos' front)."""
+    a = parser.add_argument
+    a("--strain-fraction", type=float, default=0.7, help="grow where strain >= this * s0")
+    a("--damage-distance", type=float, default=1.0, help="grow within this many horizons of damage (<0: off)")
+    a("--damage-threshold", type=float, default=0.0, help="a node is damaged above this damage")
+    a("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
+    a("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
+    a("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
+
+
+def growth_from_arguments(args, horizon: float) -> Growth:
+    """The :class:`Growth` of options added by :func:`add_growth_arguments` (distances in m)."""
+    off = args.damage_distance is None or args.damage_distance < 0
+    return Growth(
+        strain_fraction=args.strain_fraction,
+        damage_distance=None if off else args.damage_distance * horizon,
+        damage_threshold=args.damage_threshold,
+        margin=args.margin * horizon,
+        reach=args.reach * horizon,
+        stop_outside=args.stop_outside,
+    )
