@@ -1,9 +1,9 @@
 """The pay-off of coupling (issue 4): L-panel, coupled model with graded FEM against pure PD at the same dx.
 
-Pure PD and two coupled models (the demo's PD zone, and a tighter one:
-``VARIANTS``) run ``demos/lpanel.py`` over the same load history, each in its
-own process on one rank, so that its wall time and peak resident memory are
-its own; for each coupled variant:
+Pure PD and three coupled models (``VARIANTS``: the demo's PD zone, a tighter
+one, and the zone that ``demos/lpanel_adaptive.py`` grows from the corner) run
+over the same load history, each in its own process on one rank, so that its
+wall time and peak resident memory are its own; for each coupled variant:
 
 * ``peak coupled / pd``: the peak forces, target within 5 %;
 * ``wall time coupled / pd``: the demo's ``wall_time_s`` (load stepping only,
@@ -36,18 +36,22 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "demos" / "lpanel.py"
+ADAPTIVE = ROOT / "demos" / "lpanel_adaptive.py"
 CASE = "lpanel payoff"
 # (dx, final displacement, steps). Full: the demo's defaults (dx = 5 mm, the whole curve to 0.8 mm),
 # so the figures are those of the demo runs; quick: dx = 10 mm up to just past the peak (~0.16 mm).
 SETTINGS = {True: (1e-2, 0.25e-3, 25), False: (5e-3, 0.8e-3, 80)}
 PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
-# name: (model, extra demo arguments). "coupled": the demo's PD zone [0, 0.28] x [0.20, 0.35];
+# name: (demo, model, extra demo arguments). "coupled": the demo's PD zone [0, 0.28] x [0.20, 0.35];
 # "coupled-tight": [0, 0.28] x [0.215, 0.315], 3 cm below and 5 cm above the corner (the computed
-# crack lies within 0.245 .. 0.265; the test's meets the left edge a few cm above the corner).
+# crack lies within 0.245 .. 0.265; the test's meets the left edge a few cm above the corner);
+# "coupled-adaptive": demos/lpanel_adaptive.py, the zone grown from the corner where strain and damage
+# ask for it (issue 8), inside the same region as the demo's zone.
 VARIANTS = {
-    "coupled": ("coupled", ()),
-    "coupled-tight": ("coupled", ("--pd-box", "0", "0.215", "0.28", "0.315")),
-    "pd": ("pd", ()),
+    "coupled": (DEMO, "coupled", ()),
+    "coupled-tight": (DEMO, "coupled", ("--pd-box", "0", "0.215", "0.28", "0.315")),
+    "coupled-adaptive": (ADAPTIVE, None, ()),
+    "pd": (DEMO, "pd", ()),
 }
 
 
@@ -84,8 +88,10 @@ def baseline_rss() -> float | None:
         return None
 
 
-def run(model: str, quick: bool, out: Path, timeout: float = 3600.0, extra: tuple = ()) -> dict:
-    """One demo run in a child process: its summary, the process's wall time and max RSS (MB)."""
+def run(
+    model: str | None, quick: bool, out: Path, timeout: float = 3600.0, extra: tuple = (), demo: Path = DEMO
+) -> dict:
+    """One run of `demo` (``--model model`` unless None) in a child process: summary, times, max RSS (MB)."""
     dx, u_max, steps = SETTINGS[quick]
     out.mkdir(parents=True, exist_ok=True)
     usage_file = out / "usage.json"
@@ -93,10 +99,9 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0, extra: tupl
         sys.executable,
         "-c",
         _CHILD,
-        str(DEMO),
+        str(demo),
         str(usage_file),
-        "--model",
-        model,
+        *(("--model", model) if model else ()),
         "--dx",
         str(dx),
         "--u-max",
@@ -127,12 +132,12 @@ def run(model: str, quick: bool, out: Path, timeout: float = 3600.0, extra: tupl
 
 
 def measure(quick: bool) -> list[dict]:
-    """Run pure PD and both coupled variants; return the bench figures."""
+    """Run pure PD and every coupled variant; return the bench figures."""
     dx = SETTINGS[quick][0]
     results = {}
     with tempfile.TemporaryDirectory(prefix="pdcouple_payoff_") as tmp:
-        for name, (model, extra) in VARIANTS.items():
-            results[name] = run(model, quick, Path(tmp) / name, extra=extra)
+        for name, (demo, model, extra) in VARIANTS.items():
+            results[name] = run(model, quick, Path(tmp) / name, extra=extra, demo=demo)
     case = f"{CASE} dx = {dx * 1e3:g} mm"
     out = []
     for name, r in results.items():

@@ -40,12 +40,14 @@ class LowRankLU:
             is the Jacobian (its ``tangent`` and ``guarded`` describe A).
         prefix: options prefix; the inner LU solver uses ``<prefix>lu_``.
         max_rank: largest number of bond corrections before refactorising.
+        chunk: columns per multi-right-hand-side solve (bounds the work memory).
     """
 
-    def __init__(self, operator, prefix: str, max_rank: int = 400):
+    def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64):
         self.op = operator
         self.comm = operator.comm
         self.max_rank = int(max_rank)
+        self.chunk = max(int(chunk), 1)
         self.P = operator.A.duplicate(copy=False)
         self.lu = PETSc.KSP().create(self.comm)
         self.lu.setOptionsPrefix(prefix + "lu_")
@@ -63,7 +65,8 @@ class LowRankLU:
 
     def _reset(self) -> None:
         n_ext = self.op.model.family.n_ext if self.op.has_bonds else 0
-        self.W = np.zeros((n_ext, 2, 0))  # A0^{-1} U on every local node incl. ghosts
+        self._buffer = np.zeros((n_ext, 2, 0))
+        self.W = self._buffer  # A0^{-1} U on every local node incl. ghosts (a view of the buffer)
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
@@ -148,32 +151,16 @@ class LowRankLU:
         """Append the columns of newly changed bonds: W, and the capacitance blocks."""
         op, fam, comm = self.op, self.op.model.family, self.comm
         reps, mates = self._pair(bonds, op.tangent - self.t_ref)
-        n_loc = len(reps)
-        counts = np.array(comm.allgather(n_loc))
+        counts = np.array(comm.allgather(len(reps)))
         n, off = int(counts.sum()), int(counts[: comm.rank].sum())
-        rows, N = op.A.getLocalSize()[0], op.A.getSize()[0]
-        U = PETSc.Mat().createDense([(rows, N), (None, n)], comm=comm)
-        U.setUp()
-        dense = np.zeros((rows, n))
-        col = off + np.arange(n_loc)[:, None]
-        dense[2 * fam.i[reps][:, None] + np.arange(2), col] = op.e[reps]
-        paired = mates >= 0
-        dense[2 * fam.i[mates[paired]][:, None] + np.arange(2), col[paired]] = op.e[mates[paired]]
-        dense[op.constrained] = 0.0
-        U.getDenseArray()[:] = dense
-        U.assemble()
-        Wm = U.duplicate()
-        self.lu.getPC().getFactorMatrix().matSolve(U, Wm)
-        W_new = np.stack([self._column_ext(Wm, c) for c in range(n)], axis=2)
-        U.destroy()
-        Wm.destroy()
+        W_new = self._solve_columns(reps, mates, off, n)
         # Capacitance blocks: old rows x new columns, new rows x all columns.
         old_new = self._vt(W_new) if self.rank else np.zeros((0, n))
         self.cols = np.concatenate([self.cols, reps])
         self.mates = np.concatenate([self.mates, mates])
         self.counts.append(counts)
         self._permutation()
-        self.W = np.concatenate([self.W, W_new], axis=2)
+        self._append(W_new)
         m = self.rank
         r_old = m - n
         d = self.W[fam.i[reps]] - self.W[fam.j[reps]]
@@ -185,6 +172,51 @@ class LowRankLU:
         C[r_old:, :] = new_rows
         self.C = C
         self.included[bonds] = True
+
+    def _solve_columns(self, reps: np.ndarray, mates: np.ndarray, off: int, n: int) -> np.ndarray:
+        """A0^{-1} U for the n new global columns (this rank's from `off`), as (n_ext, 2, n).
+
+        The columns go through the factorisation ``chunk`` at a time, so the
+        dense work matrices hold rows x chunk values, not rows x n.
+        """
+        op, fam = self.op, self.op.model.family
+        rows, N = op.A.getLocalSize()[0], op.A.getSize()[0]
+        F = self.lu.getPC().getFactorMatrix()
+        col = off + np.arange(len(reps))  # global column of each local one
+        paired = mates >= 0
+        out = np.empty((self.W.shape[0], 2, n))
+        for c0 in range(0, n, self.chunk):
+            k = min(self.chunk, n - c0)
+            U = PETSc.Mat().createDense([(rows, N), (None, k)], comm=self.comm)
+            U.setUp()
+            a = U.getDenseArray()  # zeroed on creation
+            mine = (col >= c0) & (col < c0 + k)
+            both = mine & paired
+            a[2 * fam.i[reps[mine]][:, None] + np.arange(2), col[mine, None] - c0] = op.e[reps[mine]]
+            a[2 * fam.i[mates[both]][:, None] + np.arange(2), col[both, None] - c0] = op.e[mates[both]]
+            a[op.constrained] = 0.0
+            U.assemble()
+            X = U.duplicate()
+            F.matSolve(U, X)
+            if self.comm.size == 1:  # no ghosts: the rows are all the nodes
+                out[:, :, c0 : c0 + k] = X.getDenseArray().reshape(-1, 2, k)
+            else:
+                for c in range(k):
+                    out[:, :, c0 + c] = self._column_ext(X, c)
+            U.destroy()
+            X.destroy()
+        return out
+
+    def _append(self, W_new: np.ndarray) -> None:
+        """Store new columns of W in a buffer that grows geometrically up to ``max_rank`` columns."""
+        r, n = self.W.shape[2], W_new.shape[2]
+        if r + n > self._buffer.shape[2]:
+            cap = max(r + n, min(2 * self._buffer.shape[2], self.max_rank))
+            buffer = np.empty((self.W.shape[0], 2, cap))
+            buffer[:, :, :r] = self.W
+            self._buffer = buffer
+        self._buffer[:, :, r : r + n] = W_new
+        self.W = self._buffer[:, :, : r + n]
 
     def _column_ext(self, Wm: PETSc.Mat, c: int) -> np.ndarray:
         v = Wm.getColumnVector(c)

@@ -35,12 +35,14 @@ def small_model(**kw):
 
 
 @pytest.mark.mpi
-def test_lowrank_equals_fresh_lu():
+@pytest.mark.parametrize("chunk", [64, 3])
+def test_lowrank_equals_fresh_lu(chunk):
+    """Woodbury-corrected solves equal fresh LU solves; `chunk` 3 splits every batch of new columns."""
     model = small_model()
     op = CoupledOperator(model, np.arange(0, 2 * model.nodes.n_owned, 37))
     t = np.ones(op.n_bonds)
     op.jacobian(t)
-    lr = LowRankLU(op, "test_lowrank_")
+    lr = LowRankLU(op, "test_lowrank_", chunk=chunk)
     lr.setUp(None)
     ref = PETSc.KSP().create(comm)
     ref.setType("preonly")
@@ -63,6 +65,7 @@ def test_lowrank_equals_fresh_lu():
         ref.solve(b, xr)
         xr.axpy(-1.0, x)
         assert xr.norm() <= 1e-12 * x.norm()
+        assert lr.W.shape[2] == lr.rank <= lr.max_rank
     # a pair broken in one direction after both broke together forces one refactorisation
     assert lr.factorisations <= 2
     ref.destroy()
