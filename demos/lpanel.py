@@ -251,8 +251,11 @@ def stiffness(model, bcs, u: float = 1e-5) -> float:
 
     bcs = [bcs[0], replace(bcs[1], uy=u)]
     lin = pdc.LinearProblem(model, bcs)
-    lin.solve()
-    return lin.reactions()["load"][1] / u
+    try:
+        lin.solve()
+        return lin.reactions()["load"][1] / u
+    finally:
+        lin.destroy()
 
 
 def fem_stiffness(model, bcs) -> float:
