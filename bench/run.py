@@ -6,11 +6,11 @@
     .venv/bin/python bench/run.py --list
 
 ``results.json`` is a list of ``{case, figure, value, unit, target, pass, note,
-load}``; ``load`` is the number of cores other processes kept busy just before
+load, source}``; ``load`` is the number of cores other processes kept busy just before
 the case ran (the machine is shared: a load near 1 on 2 cores halves what a
-2-rank run can gain). Cases not in ``--cases`` keep their previous entries,
-so one case can be re-measured alone. Nothing here is a test: no assertion,
-no exit status from the targets.
+2-rank run can gain), ``source`` the case of ``--cases`` that measured it. Cases
+not in ``--cases`` keep their previous entries, so one case can be re-measured
+alone. Nothing here is a test: no assertion, no exit status from the targets.
 
 Adding a case is one function ``f(ctx) -> list[Figure]`` decorated with
 ``@case("name")`` in a module imported below (see :mod:`harness`).
@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     print(f"BLAS: {blas_library()}; best of {ctx.repeat}")
     kept = []
     if args.out.exists():
-        kept = [f for f in json.loads(args.out.read_text()) if f["case"] not in names]
+        # `source`: the registry case that produced a figure (its `case` label may say more).
+        kept = [f for f in json.loads(args.out.read_text()) if f.get("source", f["case"]) not in names]
     figures = []
     for name in names:
         load = machine_load()
@@ -86,11 +87,11 @@ def main(argv=None) -> int:
             print(err, file=sys.stderr)
         for f in got:
             f.load = round(load, 2) if f.load is None else f.load
-        figures += [f.as_dict() for f in got]
+        figures += [{**f.as_dict(), "source": name} for f in got]
         print(table([f.as_dict() for f in got]))
         print(f"   ({time.perf_counter() - start:.0f} s)\n", flush=True)
     order = {n: k for k, n in enumerate(CASES)}
-    everything = sorted(kept + figures, key=lambda f: order.get(f["case"], len(order)))
+    everything = sorted(kept + figures, key=lambda f: order.get(f.get("source", f["case"]), len(order)))
     args.out.write_text(json.dumps(everything, indent=1) + "\n")
     print(table(everything))
     print(f"wrote {args.out}")
