@@ -88,8 +88,9 @@ class Checkpoint:
             "fingerprint": self.fingerprint,
             "stepper": stepper.state_dict(),
             "problem": stepper.problem.state_dict(),
-            "curve": stepper.curve.as_dicts(),
         }
+        # The curve grows by one record per step: its JSON comes encoded record by record.
+        text = json.dumps(meta, default=float)[:-1] + ', "curve": ' + stepper.curve.to_json() + "}"
         tmp = self.directory / f".{FILE}.tmp"
         with open(tmp, "wb") as f:
             np.savez(
@@ -100,7 +101,7 @@ class Checkpoint:
                 smax=bonds[0][b],
                 broken=bonds[1][b],
                 damage=bonds[2][b],
-                meta=np.array(json.dumps(meta, default=float)),
+                meta=np.array(text),
             )
             f.flush()
             os.fsync(f.fileno())

@@ -26,6 +26,7 @@ import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from io import StringIO
 from pathlib import Path
 from typing import IO
 
@@ -138,27 +139,48 @@ def write_csv(
             skip_header=k)`` (k comment lines; genfromtxt would take the first one
             for the names).
     """
-    path = Path(path)
-    cols = {str(k): np.asarray(v).ravel() for k, v in columns.items()}
-    lines = [] if header is None else [header] if isinstance(header, str) else list(header)
+    return CsvLog(path, header).write(columns, comm)
 
-    def work():
-        n = max((len(v) for v in cols.values()), default=0)
 
-        def write(tmp):
-            with open(tmp, "w", newline="") as f:
-                for line in lines:
-                    for part in str(line).splitlines() or [""]:
-                        f.write(f"# {part}\n")
-                w = csv.writer(f)
-                w.writerow(cols.keys())
-                for r in range(n):
-                    w.writerow([_cell(v[r]) if r < len(v) else "" for v in cols.values()])
+class CsvLog:
+    """A CSV file rewritten as its columns grow: each write formats only the rows added since the last.
 
-        atomic_write(path, write)
+    For per-step logs such as ``curve.csv``: formatting every earlier row again
+    at every step made a step cost more the longer the run. Columns must grow
+    together (rows already written do not change); the file is replaced
+    atomically at each write, as :func:`write_csv` does. Format and arguments
+    are those of :func:`write_csv`.
+    """
 
-    run_on_root(comm, work, f"cannot write {path}")
-    return path
+    def __init__(self, path: str | os.PathLike, header: str | Sequence[str] | None = None):
+        self.path, self.header = Path(path), header
+        lines = [] if header is None else [header] if isinstance(header, str) else list(header)
+        self._head = "".join(f"# {part}\n" for line in lines for part in (str(line).splitlines() or [""]))
+        self._names: list[str] | None = None
+        self._rows: list[str] = []
+
+    def write(self, columns: Mapping[str, Sequence], comm) -> Path:
+        cols = {str(k): np.asarray(v).ravel() for k, v in columns.items()}
+
+        def work():
+            names, n = list(cols), max((len(v) for v in cols.values()), default=0)
+            if names != self._names or n < len(self._rows) - 1:
+                self._names, self._rows = names, [_csv_line(names)]
+            self._rows.extend(
+                _csv_line([_cell(v[r]) if r < len(v) else "" for v in cols.values()])
+                for r in range(len(self._rows) - 1, n)
+            )
+            text = self._head + "".join(self._rows)
+            atomic_write(self.path, lambda tmp: Path(tmp).write_text(text, newline=""))
+
+        run_on_root(comm, work, f"cannot write {self.path}")
+        return self.path
+
+
+def _csv_line(cells: Sequence[str]) -> str:
+    out = StringIO()
+    csv.writer(out).writerow(cells)
+    return out.getvalue()
 
 
 def read_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:

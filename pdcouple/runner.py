@@ -26,7 +26,7 @@ import numpy as np
 
 from .checkpoint import Checkpoint
 from .errors import ConvergenceError
-from .io import FieldWriter, Progress, write_csv
+from .io import CsvLog, FieldWriter, Progress
 from .stepping import Curve, LoadStepper, StepControl
 
 
@@ -160,6 +160,14 @@ class Recorder:
         self.header = _header("m")
         self.written = -1
 
+    @property
+    def header(self):
+        return self.csv.header
+
+    @header.setter
+    def header(self, value) -> None:
+        self.csv = CsvLog(self.curve_csv, value)
+
     def write_fields(self, rec) -> None:
         p = self.problem
         self.writer.write(rec.displacement, u=p.u, fields={"damage": p.node_damage()})
@@ -168,7 +176,7 @@ class Recorder:
     def on_step(self, stepper, rec) -> None:
         if rec.step % self.fields_every == 0 or rec.load >= self.max_load * (1 - 1e-12):
             self.write_fields(rec)
-        write_csv(self.curve_csv, self.columns(stepper), self.problem.comm, header=self.header)
+        self.csv.write(self.columns(stepper), self.problem.comm)
         self.progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
 
     def write_last(self, stepper) -> None:

@@ -14,9 +14,10 @@ the Dirichlet values and the external forces together.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,12 +80,34 @@ class StepRecord:
 
 @dataclass
 class Curve:
-    """The load history: one record per accepted step (step 0 is the unloaded state)."""
+    """The load history: one record per accepted step (step 0 is the unloaded state).
+
+    Records are only ever appended; the columns are kept as they grow, so that
+    writing the curve after every step costs the new step, not the whole run.
+    """
 
     records: list[StepRecord] = field(default_factory=list)
+    _table: dict[str, list] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _json: list[str] = field(default_factory=list, init=False, repr=False, compare=False)
+    _last: StepRecord | None = field(default=None, init=False, repr=False, compare=False)
+
+    def _sync(self) -> dict[str, list]:
+        t, n = self._table, len(self._json)
+        if n > len(self.records) or (n and self.records[n - 1] is not self._last):
+            t.clear()  # the list was replaced or cut: start again
+            self._json.clear()
+            n = 0
+        for r in self.records[n:]:
+            for name, value in vars(r).items():
+                t.setdefault(name, []).append(value)
+            self._json.append(json.dumps(vars(r), default=float))
+        self._last = self.records[-1] if self.records else None
+        return t
 
     def column(self, name: str) -> np.ndarray:
-        return np.array([getattr(r, name) for r in self.records])
+        if name not in StepRecord.__dataclass_fields__:
+            raise KeyError(name)
+        return np.array(self._sync().get(name, []))
 
     def columns(self) -> dict[str, np.ndarray]:
         names = list(StepRecord.__dataclass_fields__)
@@ -99,7 +122,12 @@ class Curve:
         return float(self.records[k].reaction), float(self.records[k].displacement)
 
     def as_dicts(self) -> list[dict]:
-        return [asdict(r) for r in self.records]
+        return [dict(vars(r)) for r in self.records]
+
+    def to_json(self) -> str:
+        """The records as a JSON array of objects (numpy integers as floats), as checkpoints store them."""
+        self._sync()
+        return "[" + ", ".join(self._json) + "]"
 
 
 class LoadStepper:

@@ -13,6 +13,7 @@ import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple.figure import vtk_loading
 from pdcouple.io import (
+    CsvLog,
     FieldWriter,
     Progress,
     atomic_write,
@@ -171,6 +172,25 @@ def test_json_and_csv_read_back(shared_tmp):
     np.testing.assert_array_equal(back["U (m)"], x)
     np.testing.assert_array_equal(back["F (N)"], y)
     assert back["short"][:2].tolist() == [1, 2] and np.isnan(back["short"][2:]).all()
+
+
+@pytest.mark.mpi
+def test_csv_log_grows_like_write_csv(shared_tmp):
+    """A CsvLog written after every row holds what write_csv writes from the whole columns."""
+    x, y = np.linspace(0.0, 1.0, 9), np.arange(9) ** 2
+    log = CsvLog(shared_tmp / "log" / "grown.csv", header=["first line", "second"])
+    for n in (1, 2, 5, 9):
+        log.write({"x": x[:n], "y": y[:n]}, COMM)
+    write_csv(shared_tmp / "log" / "whole.csv", {"x": x, "y": y}, COMM, header=["first line", "second"])
+    grown = on_root(lambda: (shared_tmp / "log" / "grown.csv").read_bytes())
+    assert grown == on_root(lambda: (shared_tmp / "log" / "whole.csv").read_bytes())
+    # fewer rows or other columns (a curve replaced, as at a restart): written from scratch
+    log.write({"x": x[:3], "y": y[:3]}, COMM)
+    np.testing.assert_array_equal(read_csv(shared_tmp / "log" / "grown.csv")["y"], y[:3])
+    log.write({"x": x[:4], "z": -y[:4]}, COMM)
+    back = read_csv(shared_tmp / "log" / "grown.csv")
+    assert list(back) == ["x", "z"]
+    np.testing.assert_array_equal(back["z"], -y[:4])
 
 
 def test_atomic_write_leaves_nothing_when_writing_fails(tmp_path):

@@ -43,7 +43,7 @@ from pdcouple.errors import PdcoupleError
 from pdcouple.laws import PMB
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.runner import run_steps
-from pdcouple.stepping import StepControl
+from pdcouple.stepping import Curve, StepControl, StepRecord
 
 pytestmark = pytest.mark.mpi
 
@@ -222,7 +222,7 @@ def _fake_stepper(k: int) -> SimpleNamespace:
     return SimpleNamespace(
         state_dict=lambda: {"k": k},
         problem=SimpleNamespace(state_dict=lambda: {"load": k}),
-        curve=SimpleNamespace(as_dicts=lambda: [{"step": s} for s in range(k + 1)]),
+        curve=SimpleNamespace(to_json=lambda: json.dumps([{"step": s} for s in range(k + 1)])),
     )
 
 
@@ -272,3 +272,22 @@ def test_checkpoint_file_is_never_partial(tmp_path):
         assert np.all(data["smax"] == k) and np.all(data["damage"] == k) and np.all(data["broken"])
     print(f"40 kills, {mid_write} inside a write: the checkpoint loaded whole every time")
     assert mid_write >= 5, f"only {mid_write} of 40 kills landed inside a write: the test did not test much"
+
+
+def test_curve_columns_and_json_follow_the_records():
+    """The curve's cached columns and JSON equal a fresh conversion after appends and a replacement."""
+    rec = lambda k: StepRecord(k, 0.1 * k, 1e-7 * k, 10.0 * k, np.int64(k), 1, 2, 3, 1e-9, 0, 0.5 * k)  # noqa: E731
+    curve = Curve([rec(0)])
+    assert curve.column("reaction").tolist() == [0.0]
+    for k in range(1, 5):
+        curve.records.append(rec(k))
+        assert json.loads(curve.to_json()) == json.loads(json.dumps(curve.as_dicts(), default=float))
+    assert curve.column("step").tolist() == [0, 1, 2, 3, 4]
+    assert curve.column("broken").dtype == np.int64 and curve.peak() == (40.0, 4e-7)
+    curve.records = [rec(7), rec(8)]  # replaced (a restart): the cache starts again
+    assert curve.column("step").tolist() == [7, 8]
+    assert [r["step"] for r in json.loads(curve.to_json())] == [7, 8]
+    curve.records[-1] = rec(9)  # the last record swapped for another object
+    assert curve.column("step").tolist() == [7, 9]
+    with pytest.raises(KeyError):
+        curve.column("no such column")
