@@ -185,10 +185,11 @@ def test_csv_log_grows_like_write_csv(shared_tmp):
     grown = on_root(lambda: (shared_tmp / "log" / "grown.csv").read_bytes())
     assert grown == on_root(lambda: (shared_tmp / "log" / "whole.csv").read_bytes())
     # fewer rows or other columns (a curve replaced, as at a restart): written from scratch
+    # (read on rank 0: a rank still reading must not see the next write)
     log.write({"x": x[:3], "y": y[:3]}, COMM)
-    np.testing.assert_array_equal(read_csv(shared_tmp / "log" / "grown.csv")["y"], y[:3])
+    np.testing.assert_array_equal(on_root(lambda: read_csv(shared_tmp / "log" / "grown.csv"))["y"], y[:3])
     log.write({"x": x[:4], "z": -y[:4]}, COMM)
-    back = read_csv(shared_tmp / "log" / "grown.csv")
+    back = on_root(lambda: read_csv(shared_tmp / "log" / "grown.csv"))
     assert list(back) == ["x", "z"]
     np.testing.assert_array_equal(back["z"], -y[:4])
 
