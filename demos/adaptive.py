@@ -140,6 +140,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/adaptive")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument(
+        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
+    )
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
@@ -148,7 +151,13 @@ def main(argv=None) -> int:
     control = StepControl(steps=args.steps)
     U = cantilever.U_MAX
     run = run_adaptive(
-        problem, control, out, reaction="top", displacement=lambda lam: lam * U, quiet=args.quiet
+        problem,
+        control,
+        out,
+        reaction="top",
+        displacement=lambda lam: lam * U,
+        quiet=args.quiet,
+        fields_every=args.fields_every,
     )
     summary = {
         "demo": "adaptive",

@@ -123,6 +123,9 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
     p.add_argument(
+        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
+    )
+    p.add_argument(
         "--petsc-option",
         action="append",
         default=[],
@@ -144,11 +147,14 @@ def main(argv=None) -> int:
         fingerprint={
             "demo": "cantilever",
             "args": {
-                k: v for k, v in vars(args).items() if k not in ("out", "restart", "quiet", "no_pictures")
+                k: v
+                for k, v in vars(args).items()
+                if k not in ("out", "restart", "quiet", "no_pictures", "fields_every")
             },
         },
         restart=args.restart,
         quiet=args.quiet,
+        fields_every=args.fields_every,
     )
     peak, at = run.curve.peak()
     info = model.summary()

@@ -325,6 +325,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument(
+        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
+    )
     return p
 
 
@@ -337,7 +340,7 @@ def main(argv=None) -> int:
     k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
     d_exp, F_exp = read_experiment()
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
-    skip = ("out", "restart", "quiet", "no_pictures")
+    skip = ("out", "restart", "quiet", "no_pictures", "fields_every")
     run = run_steps(
         problem,
         control,
@@ -347,6 +350,7 @@ def main(argv=None) -> int:
         fingerprint={"demo": "lpanel", "args": {k: v for k, v in vars(args).items() if k not in skip}},
         restart=args.restart,
         quiet=args.quiet,
+        fields_every=args.fields_every,
     )
     peak, at = run.curve.peak()
     phi = problem.node_damage()

@@ -139,6 +139,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/lpanel_adaptive")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument(
+        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
+    )
     return p
 
 
@@ -155,6 +158,7 @@ def main(argv=None) -> int:
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
         quiet=args.quiet,
+        fields_every=args.fields_every,
     )
     phi = problem.node_damage()
     path = lpanel.crack_path(problem.model, phi)

@@ -227,6 +227,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--no-pictures", action="store_true")
+    p.add_argument(
+        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
+    )
     return p
 
 
@@ -237,7 +240,7 @@ def main(argv=None) -> int:
 
     g, model, problem = build(args, comm)
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
-    skip = ("out", "restart", "quiet", "no_pictures", "compare")
+    skip = ("out", "restart", "quiet", "no_pictures", "compare", "fields_every")
     run = run_steps(
         problem,
         control,
@@ -250,6 +253,7 @@ def main(argv=None) -> int:
         },
         restart=args.restart,
         quiet=args.quiet,
+        fields_every=args.fields_every,
     )
     sign = -1.0 if args.force == "load" else 1.0  # the force positive (load downward, supports upward)
     R = sign * run.curve.column("reaction")

@@ -391,7 +391,7 @@ def run_adaptive(
     convergence failure or a stop at the region edge ends the run after
     everything so far is written (``RunResult.failure`` says why). No restart.
     """
-    out, comm, t0 = start(out, problem.comm)
+    out, comm, t0 = start(out, problem.comm, fields_every)
     displacement = displacement or (lambda lam: lam)
     progress = Progress(
         comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import Checkpoint
-from .errors import ConvergenceError
+from .errors import ConvergenceError, PdcoupleError
 from .io import CsvLog, FieldWriter, Progress
 from .stepping import Curve, LoadStepper, StepControl
 
@@ -75,7 +75,7 @@ def run_steps(
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
     """
-    out, comm, t0 = start(out, problem.comm)
+    out, comm, t0 = start(out, problem.comm, fields_every)
     displacement = displacement or (lambda lam: lam)
     progress = Progress(
         comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
@@ -120,8 +120,10 @@ def run_steps(
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
 
 
-def start(out: str | Path, comm) -> tuple[Path, object, float]:
-    """Create the output directory (rank 0, then everyone waits); the run's start time."""
+def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, float]:
+    """Check the output options, create the output directory (rank 0, then everyone waits); the start time."""
+    if isinstance(fields_every, bool) or not isinstance(fields_every, (int, np.integer)) or fields_every < 1:
+        raise PdcoupleError(f"parameter fields_every = {fields_every!r} must be an integer >= 1")
     out = Path(out)
     if comm.rank == 0:
         out.mkdir(parents=True, exist_ok=True)

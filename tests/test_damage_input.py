@@ -91,8 +91,9 @@ def test_load_steps_out_of_range(steps):
         (["--law", "bilinear", "--k-r", "1"], "parameter k_r = 1.0 must be a finite number > 1"),
         (["--law", "bilinear", "--k-r", "nan"], "parameter k_r = nan"),
         (["--steps", "0"], "parameter steps = 0 (load steps) must be an integer > 0"),
+        (["--fields-every", "0"], "parameter fields_every = 0 must be an integer >= 1"),
     ],
-    ids=["G0=0", "G0<0", "G0=nan", "k_r=1", "k_r=nan", "steps=0"],
+    ids=["G0=0", "G0<0", "G0=nan", "k_r=1", "k_r=nan", "steps=0", "fields_every=0"],
 )
 def test_demo_refuses_parameters(out_dir, options, needle):
     """Through the demo's own path (argparse -> model -> law -> stepping), before any output."""

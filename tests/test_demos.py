@@ -14,6 +14,8 @@ import json
 import pytest
 from _support import ROOT, mpirun, run, serial_only
 
+from pdcouple.io import read_csv
+
 CASES = {
     "cantilever": ["--model", "coupled", "--dx", "3e-5", "--steps", "3"],
     "three_point_bending": ["--model", "coupled", "--u-max", "0.02e-3", "--steps", "2"],
@@ -27,7 +29,8 @@ CASES = {
 @pytest.mark.parametrize("demo", sorted(CASES))
 def test_demo_on_two_ranks(demo, tmp_path):
     out = tmp_path / demo
-    done = run(mpirun(2, ROOT / "demos" / f"{demo}.py", *CASES[demo], "--quiet", "--out", out), timeout=300)
+    argv = [*CASES[demo], "--quiet", "--fields-every", "2", "--out", out]
+    done = run(mpirun(2, ROOT / "demos" / f"{demo}.py", *argv), timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "|u| =" in done.stdout, done.stdout[-2000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -35,3 +38,7 @@ def test_demo_on_two_ranks(demo, tmp_path):
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert "damage.png" in pngs, pngs
     assert (out / "curve.csv").stat().st_size > 0 and (out / "fields.xdmf").exists()
+    # fields at every second step and at the last one
+    steps = read_csv(out / "curve.csv")["step"]
+    written = (out / "fields.xdmf").read_text().count("<Time ")
+    assert written == len({s for s in steps if s % 2 == 0} | {steps[-1]}), (written, steps)
