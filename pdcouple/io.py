@@ -147,7 +147,8 @@ class CsvLog:
 
     For per-step logs such as ``curve.csv``: formatting every earlier row again
     at every step made a step cost more the longer the run. Columns must grow
-    together (rows already written do not change); the file is replaced
+    together and rows before the last do not change (fewer rows, other columns or
+    another last row start the file again); the file is replaced
     atomically at each write, as :func:`write_csv` does. Format and arguments
     are those of :func:`write_csv`.
     """
@@ -162,14 +163,16 @@ class CsvLog:
     def write(self, columns: Mapping[str, Sequence], comm) -> Path:
         cols = {str(k): np.asarray(v).ravel() for k, v in columns.items()}
 
+        def line(r: int) -> str:
+            return _csv_line([_cell(v[r]) if r < len(v) else "" for v in cols.values()])
+
         def work():
             names, n = list(cols), max((len(v) for v in cols.values()), default=0)
-            if names != self._names or n < len(self._rows) - 1:
+            done = len(self._rows) - 1  # data rows already formatted
+            # Other columns, fewer rows or another last row (a curve replaced): start again.
+            if names != self._names or n < done or (done > 0 and line(done - 1) != self._rows[-1]):
                 self._names, self._rows = names, [_csv_line(names)]
-            self._rows.extend(
-                _csv_line([_cell(v[r]) if r < len(v) else "" for v in cols.values()])
-                for r in range(len(self._rows) - 1, n)
-            )
+            self._rows.extend(line(r) for r in range(len(self._rows) - 1, n))
             text = self._head + "".join(self._rows)
             atomic_write(self.path, lambda tmp: Path(tmp).write_text(text, newline=""))
 

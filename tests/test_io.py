@@ -192,6 +192,10 @@ def test_csv_log_grows_like_write_csv(shared_tmp):
     back = on_root(lambda: read_csv(shared_tmp / "log" / "grown.csv"))
     assert list(back) == ["x", "z"]
     np.testing.assert_array_equal(back["z"], -y[:4])
+    # the same number of rows with another last one: written again too
+    log.write({"x": x[:4], "z": np.r_[-y[:3], 99.0]}, COMM)
+    back = on_root(lambda: read_csv(shared_tmp / "log" / "grown.csv"))
+    np.testing.assert_array_equal(back["z"], np.r_[-y[:3], 99.0])
 
 
 def test_atomic_write_leaves_nothing_when_writing_fails(tmp_path):
