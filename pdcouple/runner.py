@@ -163,11 +163,12 @@ class Recorder:
         self.written = -1
 
     @property
-    def header(self):
+    def header(self) -> str | list[str] | None:
+        """The ``#`` comment lines at the top of curve.csv."""
         return self.csv.header
 
     @header.setter
-    def header(self, value) -> None:
+    def header(self, value: str | list[str] | None) -> None:
         self.csv = CsvLog(self.curve_csv, value)
 
     def write_fields(self, rec) -> None:
