@@ -16,6 +16,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import _dolfinx as dfx
@@ -139,7 +140,13 @@ class DamageProblem:
 
     def _evaluate(self, x: PETSc.Vec):
         arr = x.getArray(readonly=True)
-        if self._cache is not None and np.array_equal(self._cache[0], arr):
+        hit = self._cache is not None and np.array_equal(self._cache[0], arr)
+        if self.comm.size > 1:
+            # Every rank must take the same branch: a miss gathers ghost values (collective).
+            # Late in Newton a rank far from the crack can see its part of x unchanged to the
+            # last bit while another's moved; deciding locally then hung mpirun.
+            hit = self.comm.allreduce(int(hit), op=MPI.MIN) == 1
+        if hit:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)

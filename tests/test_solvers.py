@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import load_demo
+from _support import load_demo, mpirun, run, serial_only
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -182,3 +182,44 @@ def test_algebraic_multigrid_solves_the_coupled_patch_test():
     assert problem.ksp.getIterationNumber() <= 40
     assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
     problem.destroy()
+
+
+_ONE_RANK_UNCHANGED = """
+import sys
+import numpy as np
+from mpi4py import MPI
+import pdcouple as pdc
+from pdcouple.laws import PMB
+from pdcouple.nonlinear import DamageProblem
+
+comm = MPI.COMM_WORLD
+domain = pdc.mesh_from_script(
+    sys.argv[1], comm, length=3e-4, height=2e-4, dx=1e-5, pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4)
+)
+model = pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD")
+bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+problem = DamageProblem(model, PMB(1.0), bcs)
+x, F = problem.f_ext.duplicate(), problem.f_ext.duplicate()
+x.setArray(np.random.default_rng(comm.rank).random(x.getLocalSize()) * 1e-9)
+problem._residual(None, x, F)
+if comm.rank == comm.size - 1:  # only the last rank's part of x moves (as far from a crack late in Newton)
+    x.getArray()[:] *= 1.5
+problem._residual(None, x, F)
+problem._cache = None
+G = F.duplicate()
+problem._residual(None, x, G)
+G.axpy(-1.0, F)
+print("difference", G.norm())
+problem.destroy()
+"""
+
+
+@serial_only
+def test_residual_cache_is_decided_on_all_ranks(tmp_path):
+    """x unchanged on one rank and changed on another: the residual must neither hang nor go stale."""
+    script = tmp_path / "one_rank_unchanged.py"
+    script.write_text(_ONE_RANK_UNCHANGED)
+    done = run(mpirun(2, script, ROOT / "meshes" / "rectangle.py"), timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = [line for line in done.stdout.splitlines() if line.startswith("difference")]
+    assert [float(line.split()[-1]) for line in lines] == [0.0, 0.0], done.stdout
