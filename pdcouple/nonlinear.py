@@ -276,8 +276,6 @@ class DamageProblem:
 
     def worst_excess(self) -> float:
         """Largest s / s0 among bonds that would break now (0 if none), over all ranks."""
-        from mpi4py import MPI
-
         ex = self.law.excess(self.stretch(), self.state)
         return self.comm.allreduce(float(ex.max()) if len(ex) else 0.0, op=MPI.MAX)
 
