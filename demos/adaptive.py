@@ -44,6 +44,7 @@ from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive,
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
+from pdcouple.runner import add_output_arguments
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -137,12 +138,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--reference", help="summary.json of a fixed-zone run of demos/cantilever.py to compare with"
     )
-    p.add_argument("--out", default="results/adaptive")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-pictures", action="store_true")
-    p.add_argument(
-        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
-    )
+    add_output_arguments(p, "results/adaptive", restart=False)
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)

@@ -52,7 +52,7 @@ from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import run_steps
+from pdcouple.runner import add_output_arguments, computed_arguments, run_steps
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,13 +118,7 @@ def main(argv=None) -> int:
     p.add_argument("--G0", type=float, default=G0, help="fracture energy giving s0 (J/m^2)")
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--sequential", action="store_true", help="PMB: break one bond (pair) per solve")
-    p.add_argument("--out", default="results/cantilever")
-    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-pictures", action="store_true")
-    p.add_argument(
-        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
-    )
+    add_output_arguments(p, "results/cantilever")
     p.add_argument(
         "--petsc-option",
         action="append",
@@ -144,14 +138,7 @@ def main(argv=None) -> int:
         out,
         reaction="top",
         displacement=lambda lam: lam * U_MAX,
-        fingerprint={
-            "demo": "cantilever",
-            "args": {
-                k: v
-                for k, v in vars(args).items()
-                if k not in ("out", "restart", "quiet", "no_pictures", "fields_every")
-            },
-        },
+        fingerprint={"demo": "cantilever", "args": computed_arguments(args)},
         restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,

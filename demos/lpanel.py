@@ -164,7 +164,7 @@ from pdcouple.io import gather_nodes, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import run_steps
+from pdcouple.runner import add_output_arguments, computed_arguments, run_steps
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -321,13 +321,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
-    p.add_argument("--out", default="results/lpanel")
-    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-pictures", action="store_true")
-    p.add_argument(
-        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
-    )
+    add_output_arguments(p, "results/lpanel")
     return p
 
 
@@ -340,14 +334,13 @@ def main(argv=None) -> int:
     k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
     d_exp, F_exp = read_experiment()
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
-    skip = ("out", "restart", "quiet", "no_pictures", "fields_every")
     run = run_steps(
         problem,
         control,
         out,
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={"demo": "lpanel", "args": {k: v for k, v in vars(args).items() if k not in skip}},
+        fingerprint={"demo": "lpanel", "args": computed_arguments(args)},
         restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,

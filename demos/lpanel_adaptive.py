@@ -47,6 +47,7 @@ from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive,
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
+from pdcouple.runner import add_output_arguments
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -136,12 +137,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     add_growth_arguments(p)
     p.add_argument("--reference", help="directory of a fixed-zone run of demos/lpanel.py to compare with")
-    p.add_argument("--out", default="results/lpanel_adaptive")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-pictures", action="store_true")
-    p.add_argument(
-        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
-    )
+    add_output_arguments(p, "results/lpanel_adaptive", restart=False)
     return p
 
 

@@ -107,7 +107,7 @@ from pdcouple.io import gather_nodes, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import run_steps
+from pdcouple.runner import add_output_arguments, computed_arguments, run_steps
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -223,13 +223,7 @@ def parser() -> argparse.ArgumentParser:
         help="the curve's force: reaction of the loaded nodes or sum of the support reactions",
     )
     p.add_argument("--compare", help="directory of a run of the other model, for the curve picture")
-    p.add_argument("--out", default="results/three_point_bending")
-    p.add_argument("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--no-pictures", action="store_true")
-    p.add_argument(
-        "--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)"
-    )
+    add_output_arguments(p, "results/three_point_bending")
     return p
 
 
@@ -240,17 +234,13 @@ def main(argv=None) -> int:
 
     g, model, problem = build(args, comm)
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
-    skip = ("out", "restart", "quiet", "no_pictures", "compare", "fields_every")
     run = run_steps(
         problem,
         control,
         out,
         reaction=args.force,
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={
-            "demo": "three_point_bending",
-            "args": {k: v for k, v in vars(args).items() if k not in skip},
-        },
+        fingerprint={"demo": "three_point_bending", "args": computed_arguments(args, "compare")},
         restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,

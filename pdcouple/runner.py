@@ -120,6 +120,28 @@ def run_steps(
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
 
 
+# Demo options that say where and how results are written, not what is computed: they stay out of
+# the restart fingerprint, so a run may resume with other values.
+OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every")
+
+
+def add_output_arguments(parser, out: str, restart: bool = True) -> None:
+    """The output options of a damage demo's argparse front (``OUTPUT_OPTIONS``); `out` is the default."""
+    a = parser.add_argument
+    a("--out", default=out)
+    if restart:
+        a("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
+    a("--quiet", action="store_true")
+    a("--no-pictures", action="store_true")
+    a("--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)")
+
+
+def computed_arguments(args, *more_output: str) -> dict:
+    """The parsed arguments without the output options (and `more_output`): for a run's fingerprint."""
+    skip = OUTPUT_OPTIONS + more_output
+    return {k: v for k, v in vars(args).items() if k not in skip}
+
+
 def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, float]:
     """Check the output options, create the output directory (rank 0, then everyone waits); the start time."""
     if isinstance(fields_every, bool) or not isinstance(fields_every, (int, np.integer)) or fields_every < 1:

@@ -164,6 +164,14 @@ def test_restart_of_a_finished_run_is_accepted(short_run):
     assert summary["resumed_from_step"] == 3 and summary["load_steps"] == 3
 
 
+def test_restart_with_other_output_options_is_accepted(short_run):
+    """Output options (runner.OUTPUT_OPTIONS) are not part of the fingerprint: resuming with others works."""
+    out, base = short_run
+    assert load_demo("cantilever").main(base + ["--fields-every", "2", "--restart"]) == 0
+    summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
+    assert summary["resumed_from_step"] == 3
+
+
 def small_problem(length: float) -> DamageProblem:
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "rectangle.py",
