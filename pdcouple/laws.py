@@ -177,14 +177,17 @@ class Bilinear:
         s0, sc = self.s0, self.sc
         rate = 0.0 if frozen else rate
         grows = ~state.no_fail & (s > state.smax) & (rate > 0)
-        trial = np.where(grows, state.smax + rate * (s - state.smax), state.smax)
+        trial = np.where(grows, s if rate == 1.0 else state.smax + rate * (s - state.smax), state.smax)
         d = self.damage(trial)
         phi = (1.0 - d) * s
-        # d(phi)/ds = (1 - d(t)) - s d'(t) dt/ds, with d'(t) = s0 sc / (t^2 (sc - s0)) between s0 and sc
+        # d(phi)/ds = (1 - d(t)) - s d'(t) dt/ds with d'(t) = s0 sc / (t^2 (sc - s0)) between s0 and sc,
+        # = s0 / (sc - s0) (sc smax (1 - rate) / t^2 - 1): in closed form, so that the softening tangent
+        # is exactly -s0 / (sc - s0) at rate 1 (round-off noise in it would make every softening bond
+        # a new low-rank column at every Newton iteration, see pdcouple.solvers).
         active = grows & (trial > s0) & (trial < sc)
         with np.errstate(divide="ignore", invalid="ignore"):
-            dd = np.where(active, s0 * sc / (trial**2 * (sc - s0)), 0.0)
-        dphi = (1.0 - d) - s * dd * rate
+            soft = s0 / (sc - s0) * (sc * state.smax * (1.0 - rate) / trial**2 - 1.0)
+        dphi = np.where(active, soft, 1.0 - d)
         dead = state.broken | (grows & (trial >= sc))
         return np.where(dead, 0.0, phi), np.where(dead, 0.0, dphi)
 

@@ -60,6 +60,31 @@ def test_bilinear_branches_and_tangent():
     assert np.isclose(dphi[(s > S0) & (s < sc)][0], -S0 / (sc - S0))
 
 
+def test_bilinear_softening_tangent_is_exactly_constant():
+    # The low-rank solver (pdcouple.solvers) takes every bond whose tangent differs, to the
+    # bit, from the factorised one as a new column: round-off noise on the softening branch
+    # made every softening bond a column at every Newton iteration.
+    law = Bilinear(S0, 21.5)
+    rng = np.random.default_rng(0)
+    s = np.sort(rng.uniform(1.01 * S0, 0.99 * law.sc, 5000))
+    st = state(len(s), smax=rng.uniform(0, 1, len(s)) * s)
+    _, dphi = law.evaluate(s, st)
+    assert np.all(dphi == -S0 / (law.sc - S0))
+
+
+@pytest.mark.parametrize("rate", [0.05, 0.5])
+def test_bilinear_relaxed_tangent_matches_finite_differences(rate):
+    law = Bilinear(S0, 3.0)
+    s = np.linspace(1.2 * S0, 0.9 * law.sc, 50)
+    st = state(len(s), smax=0.5 * s)
+    phi, dphi = law.evaluate(s, st, rate=rate)
+    h = 1e-10
+    fd = (law.evaluate(s + h, st, rate=rate)[0] - law.evaluate(s - h, st, rate=rate)[0]) / (2 * h)
+    soft = st.smax + rate * (s - st.smax) > S0
+    assert soft.sum() > 10
+    assert np.allclose(dphi, fd, rtol=1e-6, atol=1e-9)
+
+
 def test_bilinear_secant_unloading_and_irreversibility():
     law = Bilinear(S0, 3.0)
     smax = 2e-3
