@@ -209,7 +209,9 @@ problem._cache = None
 G = F.duplicate()
 problem._residual(None, x, G)
 G.axpy(-1.0, F)
-print("difference", G.norm())
+norm = G.norm()  # collective: one line from rank 0 (two ranks printing may interleave their output)
+if comm.rank == 0:
+    print("difference", norm)
 problem.destroy()
 """
 
@@ -222,4 +224,4 @@ def test_residual_cache_is_decided_on_all_ranks(tmp_path):
     done = run(mpirun(2, script, ROOT / "meshes" / "rectangle.py"), timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     lines = [line for line in done.stdout.splitlines() if line.startswith("difference")]
-    assert [float(line.split()[-1]) for line in lines] == [0.0, 0.0], done.stdout
+    assert [float(line.split()[-1]) for line in lines] == [0.0], done.stdout
