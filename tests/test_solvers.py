@@ -73,6 +73,36 @@ def test_lowrank_equals_fresh_lu(chunk):
     op.destroy()
 
 
+@pytest.mark.mpi
+def test_singularity_guard_only_for_detached_directions():
+    """A node whose bonds are all dead is guarded; one whose block is negative (softening) is not."""
+    model = small_model()
+    op = CoupledOperator(model, np.zeros(0, dtype=np.int64))
+    fam = model.family
+    owner = op._owner  # PD node (index into pd_nodes) of each bond
+    counts = np.bincount(owner, minlength=len(op.pd_nodes))
+    t = np.ones(op.n_bonds)
+    have = np.flatnonzero(counts)
+    dead, soft = (have[0], have[-1]) if len(have) >= 2 else (None, None)
+    if dead is not None:
+        t[owner == dead] = 0.0
+        t[owner == soft] = -0.05  # every bond of the node on the softening branch
+    op.jacobian(t)
+    expect = np.zeros(len(op.pd_nodes), bool)
+    if dead is not None:
+        expect[dead] = True
+    assert np.array_equal(op.guarded, expect)
+    if soft is not None:
+        # the softening node's diagonal block is the plain sum of its bond tangents, unguarded
+        sel = owner == soft
+        block = (op._kee[sel] * t[sel, None]).sum(0)
+        row = 2 * fam.global_index[op.pd_nodes[soft]]
+        got = op.A.getValues([row, row + 1], [row, row + 1]).ravel()
+        assert np.allclose(got, block, rtol=0, atol=1e-12 * np.abs(block).max())
+    assert comm.allreduce(int(expect.sum())) >= 1
+    op.destroy()
+
+
 def _cantilever():
     spec = importlib.util.spec_from_file_location("cantilever_demo", ROOT / "demos" / "cantilever.py")
     mod = importlib.util.module_from_spec(spec)
