@@ -331,7 +331,6 @@ def main(argv=None) -> int:
     out = Path(args.out)
 
     model, problem, bcs, box = build(args, comm)
-    k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
     d_exp, F_exp = read_experiment()
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
     run = run_steps(
@@ -365,8 +364,8 @@ def main(argv=None) -> int:
         },
         "peak_error": error,
         "peak_pass": bool(abs(error) <= PEAK_TOLERANCE),
-        "initial_stiffness_kN_per_mm": k0 * 1e-6,
-        "fem_stiffness_kN_per_mm": k_fem * 1e-6,
+        "initial_stiffness_kN_per_mm": None,  # below, once the damage run is released
+        "fem_stiffness_kN_per_mm": None,
         "crack_path": path,
         "crack": crack,
         "n_nodes": info["n_nodes"],
@@ -394,15 +393,21 @@ def main(argv=None) -> int:
     }
     if not args.no_pictures:
         summary["files"].update(pictures(out, model, problem, run, (d_exp, F_exp), args))
-    write_json(out / "summary.json", summary, comm)
     norm = pdc._dolfinx.function_vector(problem.u).norm()
+    problem.destroy()
+    # The elastic checks solve with their own operator and LU: after the damage run has released
+    # its own, so that they do not add to the run's peak memory (memory freed by PETSc and MUMPS
+    # mostly stays with the process for reuse, it is not returned to the system).
+    k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
+    summary["initial_stiffness_kN_per_mm"] = k0 * 1e-6
+    summary["fem_stiffness_kN_per_mm"] = k_fem * 1e-6
+    write_json(out / "summary.json", summary, comm)
     if comm.rank == 0:
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N); "
             f"k0 {k0 * 1e-6:.1f} kN/mm; crack {'ok' if crack['pass'] else 'NOT ok'}; "
             f"wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
         )
-    problem.destroy()
     return 0 if run.ok else 1
 
 

@@ -153,16 +153,18 @@ class LowRankLU:
         reps, mates = self._pair(bonds, op.tangent - self.t_ref)
         counts = np.array(comm.allgather(len(reps)))
         n, off = int(counts.sum()), int(counts[: comm.rank].sum())
-        W_new = self._solve_columns(reps, mates, off, n)
+        r_old = self.W.shape[2]
+        self._reserve(r_old + n)
+        W_new = self._buffer[:, :, r_old : r_old + n]  # solved in place: no second copy of the batch
+        self._solve_columns(reps, mates, off, W_new)
         # Capacitance blocks: old rows x new columns, new rows x all columns.
         old_new = self._vt(W_new) if self.rank else np.zeros((0, n))
         self.cols = np.concatenate([self.cols, reps])
         self.mates = np.concatenate([self.mates, mates])
         self.counts.append(counts)
         self._permutation()
-        self._append(W_new)
+        self.W = self._buffer[:, :, : r_old + n]
         m = self.rank
-        r_old = m - n
         d = self.W[fam.i[reps]] - self.W[fam.j[reps]]
         new_rows = np.einsum("bc,bc...->b...", op.e[reps], d)
         new_rows = np.concatenate(comm.allgather(new_rows)) if comm.size > 1 else new_rows
@@ -173,8 +175,8 @@ class LowRankLU:
         self.C = C
         self.included[bonds] = True
 
-    def _solve_columns(self, reps: np.ndarray, mates: np.ndarray, off: int, n: int) -> np.ndarray:
-        """A0^{-1} U for the n new global columns (this rank's from `off`), as (n_ext, 2, n).
+    def _solve_columns(self, reps: np.ndarray, mates: np.ndarray, off: int, out: np.ndarray) -> None:
+        """A0^{-1} U for the n new global columns (this rank's from `off`), into `out` (n_ext, 2, n).
 
         The columns go through the factorisation ``chunk`` at a time, so the
         dense work matrices hold rows x chunk values, not rows x n.
@@ -184,7 +186,7 @@ class LowRankLU:
         F = self.lu.getPC().getFactorMatrix()
         col = off + np.arange(len(reps))  # global column of each local one
         paired = mates >= 0
-        out = np.empty((self.W.shape[0], 2, n))
+        n = out.shape[2]
         for c0 in range(0, n, self.chunk):
             k = min(self.chunk, n - c0)
             U = PETSc.Mat().createDense([(rows, N), (None, k)], comm=self.comm)
@@ -205,18 +207,16 @@ class LowRankLU:
                     out[:, :, c0 + c] = self._column_ext(X, c)
             U.destroy()
             X.destroy()
-        return out
 
-    def _append(self, W_new: np.ndarray) -> None:
-        """Store new columns of W in a buffer that grows geometrically up to ``max_rank`` columns."""
-        r, n = self.W.shape[2], W_new.shape[2]
-        if r + n > self._buffer.shape[2]:
-            cap = max(r + n, min(2 * self._buffer.shape[2], self.max_rank))
+    def _reserve(self, columns: int) -> None:
+        """Room for `columns` columns of W: the buffer grows geometrically up to ``max_rank``."""
+        r = self.W.shape[2]
+        if columns > self._buffer.shape[2]:
+            cap = max(columns, min(2 * self._buffer.shape[2], self.max_rank))
             buffer = np.empty((self.W.shape[0], 2, cap))
             buffer[:, :, :r] = self.W
             self._buffer = buffer
-        self._buffer[:, :, r : r + n] = W_new
-        self.W = self._buffer[:, :, : r + n]
+            self.W = buffer[:, :, :r]
 
     def _column_ext(self, Wm: PETSc.Mat, c: int) -> np.ndarray:
         v = Wm.getColumnVector(c)
