@@ -65,8 +65,12 @@ class LowRankLU:
 
     def _reset(self) -> None:
         n_ext = self.op.model.family.n_ext if self.op.has_bonds else 0
-        self._buffer = np.zeros((n_ext, 2, 0))
-        self.W = self._buffer  # A0^{-1} U on every local node incl. ghosts (a view of the buffer)
+        if getattr(self, "_buffer", None) is None or self._buffer.shape[0] != n_ext:
+            self._buffer = np.zeros((n_ext, 2, 0))
+        # A0^{-1} U on every local node incl. ghosts: a view of the buffer, which is kept across
+        # factorisations (allocating it again after each one fragments the heap: the process grew
+        # by a buffer's size at every refactorisation)
+        self.W = self._buffer[:, :, :0]
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
