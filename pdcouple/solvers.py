@@ -65,12 +65,13 @@ class LowRankLU:
 
     def _reset(self) -> None:
         n_ext = self.op.model.family.n_ext if self.op.has_bonds else 0
-        if getattr(self, "_buffer", None) is None or self._buffer.shape[0] != n_ext:
-            self._buffer = np.zeros((n_ext, 2, 0))
-        # A0^{-1} U on every local node incl. ghosts: a view of the buffer, which is kept across
-        # factorisations (allocating it again after each one fragments the heap: the process grew
-        # by a buffer's size at every refactorisation)
-        self.W = self._buffer[:, :, :0]
+        if getattr(self, "_pages", None) is None or self._n_ext != n_ext:
+            # W = A0^{-1} U on every local node incl. ghosts, in pages of `chunk` columns: a batch
+            # of new columns is stored without copying the old ones, and the pages are kept across
+            # factorisations (allocating W again after each one fragmented the heap: the process
+            # grew by W's size at every refactorisation)
+            self._pages: list[np.ndarray] = []
+            self._n_ext = n_ext
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
@@ -113,8 +114,10 @@ class LowRankLU:
         if not self.rank:
             return
         z = sla.lu_solve(self.C_lu, self.d * self._vt(self.op.gather(x)), check_finite=False)
-        Wz = self.W[: self.op.n_owned].reshape(self.n_dof, -1) @ z
-        x.getArray()[:] -= Wz
+        y, n, c0 = x.getArray(), self.op.n_owned, 0
+        for page, k in self._used_pages():
+            y -= page[:n].reshape(self.n_dof, -1)[:, :k] @ z[c0 : c0 + k]
+            c0 += k
 
     # --- internals --------------------------------------------------------------------
     def _vt(self, X: np.ndarray) -> np.ndarray:
@@ -157,19 +160,19 @@ class LowRankLU:
         reps, mates = self._pair(bonds, op.tangent - self.t_ref)
         counts = np.array(comm.allgather(len(reps)))
         n, off = int(counts.sum()), int(counts[: comm.rank].sum())
-        r_old = self.W.shape[2]
-        self._reserve(r_old + n)
-        W_new = self._buffer[:, :, r_old : r_old + n]  # solved in place: no second copy of the batch
-        self._solve_columns(reps, mates, off, W_new)
+        r_old = self.rank
         # Capacitance blocks: old rows x new columns, new rows x all columns.
-        old_new = self._vt(W_new) if self.rank else np.zeros((0, n))
+        old_new = np.zeros((r_old, n))
+        for c0, X in self._solve_columns(reps, mates, off, n):
+            self._store(r_old + c0, X)
+            if r_old:
+                old_new[:, c0 : c0 + X.shape[2]] = self._vt(X)
         self.cols = np.concatenate([self.cols, reps])
         self.mates = np.concatenate([self.mates, mates])
         self.counts.append(counts)
         self._permutation()
-        self.W = self._buffer[:, :, : r_old + n]
         m = self.rank
-        d = self.W[fam.i[reps]] - self.W[fam.j[reps]]
+        d = self._rows(fam.i[reps]) - self._rows(fam.j[reps])
         new_rows = np.einsum("bc,bc...->b...", op.e[reps], d)
         new_rows = np.concatenate(comm.allgather(new_rows)) if comm.size > 1 else new_rows
         C = np.zeros((m, m))
@@ -179,18 +182,17 @@ class LowRankLU:
         self.C = C
         self.included[bonds] = True
 
-    def _solve_columns(self, reps: np.ndarray, mates: np.ndarray, off: int, out: np.ndarray) -> None:
-        """A0^{-1} U for the n new global columns (this rank's from `off`), into `out` (n_ext, 2, n).
+    def _solve_columns(self, reps: np.ndarray, mates: np.ndarray, off: int, n: int):
+        """A0^{-1} U for the n new global columns (this rank's from `off`), ``chunk`` at a time.
 
-        The columns go through the factorisation ``chunk`` at a time, so the
-        dense work matrices hold rows x chunk values, not rows x n.
+        Yields (first column, values (n_ext, 2, k)); the values are valid until the
+        next one is asked for. The dense work matrices hold rows x chunk values, not rows x n.
         """
         op, fam = self.op, self.op.model.family
         rows, N = op.A.getLocalSize()[0], op.A.getSize()[0]
         F = self.lu.getPC().getFactorMatrix()
         col = off + np.arange(len(reps))  # global column of each local one
         paired = mates >= 0
-        n = out.shape[2]
         for c0 in range(0, n, self.chunk):
             k = min(self.chunk, n - c0)
             U = PETSc.Mat().createDense([(rows, N), (None, k)], comm=self.comm)
@@ -205,22 +207,32 @@ class LowRankLU:
             X = U.duplicate()
             F.matSolve(U, X)
             if self.comm.size == 1:  # no ghosts: the rows are all the nodes
-                out[:, :, c0 : c0 + k] = X.getDenseArray().reshape(-1, 2, k)
+                yield c0, X.getDenseArray().reshape(-1, 2, k)
             else:
-                for c in range(k):
-                    out[:, :, c0 + c] = self._column_ext(X, c)
+                yield c0, np.stack([self._column_ext(X, c) for c in range(k)], axis=2)
             U.destroy()
             X.destroy()
 
-    def _reserve(self, columns: int) -> None:
-        """Room for `columns` columns of W: the buffer grows geometrically up to ``max_rank``."""
-        r = self.W.shape[2]
-        if columns > self._buffer.shape[2]:
-            cap = max(columns, min(2 * self._buffer.shape[2], self.max_rank))
-            buffer = np.empty((self.W.shape[0], 2, cap))
-            buffer[:, :, :r] = self.W
-            self._buffer = buffer
-            self.W = buffer[:, :, :r]
+    def _used_pages(self) -> list[tuple[np.ndarray, int]]:
+        """(page, columns used in it) over the columns of W."""
+        r, q = self.rank, self.chunk
+        return [(page, min(q, r - p * q)) for p, page in enumerate(self._pages[: -(-r // q)])]
+
+    def _rows(self, nodes: np.ndarray) -> np.ndarray:
+        """W at the given local nodes, (len(nodes), 2, rank)."""
+        blocks = [page[nodes, :, :k] for page, k in self._used_pages()]
+        return np.concatenate(blocks, axis=2) if blocks else np.zeros((len(nodes), 2, 0))
+
+    def _store(self, start: int, X: np.ndarray) -> None:
+        """Write columns X (n_ext, 2, k) of W from column `start` on, adding pages as needed."""
+        q, c = self.chunk, 0
+        while c < X.shape[2]:
+            p, slot = divmod(start + c, q)
+            while p >= len(self._pages):
+                self._pages.append(np.empty((self._n_ext, 2, q)))
+            k = min(q - slot, X.shape[2] - c)
+            self._pages[p][:, :, slot : slot + k] = X[:, :, c : c + k]
+            c += k
 
     def _column_ext(self, Wm: PETSc.Mat, c: int) -> np.ndarray:
         v = Wm.getColumnVector(c)

@@ -52,6 +52,7 @@ def test_lowrank_equals_fresh_lu(chunk):
     b = op.A.createVecLeft()
     b.setArray(rng.random(b.getLocalSize()))
     x, xr = b.duplicate(), b.duplicate()
+    most = 0
     for rnd in range(4):
         # break whole PD-PD pairs (merged into one column) and single directions
         pick = rng.random(op.n_bonds) < 0.004
@@ -65,7 +66,9 @@ def test_lowrank_equals_fresh_lu(chunk):
         ref.solve(b, xr)
         xr.axpy(-1.0, x)
         assert xr.norm() <= 1e-12 * x.norm()
-        assert lr.W.shape[2] == lr.rank <= lr.max_rank
+        # W in pages of `chunk` columns: as many as its rank has ever needed, kept across factorisations
+        most = max(most, lr.rank)
+        assert lr.rank <= lr.max_rank and len(lr._pages) == -(-most // chunk)
     # a pair broken in one direction after both broke together forces one refactorisation
     assert lr.factorisations <= 2
     ref.destroy()
