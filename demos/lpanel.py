@@ -245,24 +245,12 @@ def build(args, comm):
     return model, problem, bcs, box
 
 
-# The elastic checks solve iteratively: an LU factorisation of their own would add its fill to
-# the process's peak memory (what PETSc and MUMPS free mostly stays with the process).
-ITERATIVE = {
-    "ksp_type": "gmres",
-    "ksp_rtol": 1e-12,
-    "ksp_gmres_restart": 100,
-    "pc_type": "gamg",
-    "mg_levels_ksp_type": "chebyshev",
-    "mg_levels_pc_type": "jacobi",
-}
-
-
 def stiffness(model, bcs, u: float = 1e-5) -> float:
     """F/U (N/m) of a linear elastic solve with intact bonds."""
     from dataclasses import replace
 
     bcs = [bcs[0], replace(bcs[1], uy=u)]
-    lin = pdc.LinearProblem(model, bcs, petsc_options=ITERATIVE)
+    lin = pdc.LinearProblem(model, bcs)
     try:
         lin.solve()
         return lin.reactions()["load"][1] / u

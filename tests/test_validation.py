@@ -111,21 +111,6 @@ def test_lpanel_elastic_stiffness_against_fem(lpanel_coupled):
     assert k == pytest.approx(k_fem, rel=0.06)
 
 
-def test_lpanel_iterative_stiffness_equals_lu(lpanel_coupled):
-    """The demo's elastic checks solve with GMRES + GAMG (no LU of their own): the LU answer."""
-    from dataclasses import replace
-
-    _, model, _, bcs, _ = lpanel_coupled
-    u = 1e-5
-    lin = pdc.LinearProblem(model, [bcs[0], replace(bcs[1], uy=u)])
-    try:
-        lin.solve()
-        k_lu = lin.reactions()["load"][1] / u
-    finally:
-        lin.destroy()
-    assert lpanel.stiffness(model, bcs, u) == pytest.approx(k_lu, rel=1e-9)
-
-
 def test_lpanel_pure_pd_no_fail_zones():
     args = args_of(lpanel, "--model", "pd", "--dx", "2.5e-2")
     model, problem, bcs, _ = lpanel.build(args, COMM)
