@@ -224,9 +224,12 @@ def blas_library() -> str:
 
 # --- meshes ---------------------------------------------------------------------------
 def rectangle_msh(name: str, **params) -> Path:
-    """``meshes/rectangle.py`` written once to ``bench/.cache/<name>.msh`` (keyed by the parameters)."""
+    """``meshes/rectangle.py`` written once to ``bench/.cache/<name>.msh`` (keyed by the parameters).
+
+    Binary ``.msh``: gmsh parses the million-node plate's file in 0.09 s against 0.85 s as text.
+    """
     CACHE.mkdir(exist_ok=True)
-    key = json.dumps(params, sort_keys=True)
+    key = json.dumps({**params, "format": "binary"}, sort_keys=True)  # the stamp: regenerate text files
     path = CACHE / f"{name}.msh"
     stamp = path.with_suffix(".json")
     if path.exists() and stamp.exists() and stamp.read_text() == key:
@@ -236,8 +239,9 @@ def rectangle_msh(name: str, **params) -> Path:
         "import gmsh, json, runpy, sys\n"
         "gmsh.initialize(); gmsh.option.setNumber('General.Terminal', 0)\n"
         f"runpy.run_path({script!r})['build'](gmsh, **json.loads(sys.argv[1]))\n"
-        "gmsh.write(sys.argv[2]); gmsh.finalize()\n"
+        "gmsh.option.setNumber('Mesh.Binary', 1); gmsh.write(sys.argv[2]); gmsh.finalize()\n"
     )
-    subprocess.run([str(PYTHON), "-c", code, key, str(path)], check=True, cwd=ROOT, capture_output=True)
+    built = json.dumps(params, sort_keys=True)
+    subprocess.run([str(PYTHON), "-c", code, built, str(path)], check=True, cwd=ROOT, capture_output=True)
     stamp.write_text(key)
     return path
