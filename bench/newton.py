@@ -53,7 +53,7 @@ def _rhs(problem) -> tuple[PETSc.Vec, PETSc.Vec]:
 def coupled_steps(problem, n: int, breaks: int) -> dict:
     op, comm = problem.operator, problem.model.comm
     b, x = _rhs(problem)
-    ksp = make_ksp(comm, op.A, "benchnewton_", None)
+    ksp, _ = make_ksp(comm, op.A, "benchnewton_", None)
     t_first, _ = best_of(1, lambda: (op.jacobian(), ksp.solve(b, x)))
     scale = iter(np.linspace(0.99, 0.9, 10 * n))
 
@@ -139,7 +139,7 @@ def dolfinx_steps(problem, n: int) -> dict:
         fem_petsc.assemble_matrix(A, a, bcs)
         A.assemble()
 
-    ksp = make_ksp(model.comm, A, "benchdolfinx_", None)
+    ksp, _ = make_ksp(model.comm, A, "benchdolfinx_", None)
 
     def step():
         assemble()

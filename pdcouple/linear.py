@@ -17,34 +17,46 @@ class Options:
     """Apply options under a prefix: defaults unless already set (command line wins),
     user values always. :meth:`restore` removes what was set here, so the next
     solver sees only the command line again (a default left behind would look
-    like the user's choice)."""
+    like the user's choice).
+
+    PETSc reads some options only when a solver is set up, not at ``setFromOptions``:
+    a MUMPS factor's ``mat_mumps_*`` when the first factorisation is made, a
+    multigrid's ``mg_levels_*`` when its levels are built. Solvers therefore hold
+    on to their Options and put them back for every solve (``with options:``)."""
 
     def __init__(self, prefix: str, user: dict | None, defaults: dict):
         if not prefix:
             raise ValueError("PETSc options need a non-empty prefix")
         self.prefix, self.db = prefix, PETSc.Options()
-        self._set = []
-        for key, value in defaults.items():
-            if not self.db.hasName(prefix + key) and key not in (user or {}):
-                self.db.setValue(prefix + key, value)
-                self._set.append(key)
-        for key, value in (user or {}).items():
-            self.db.setValue(prefix + key, value)
-            self._set.append(key)
+        self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in (user or {})}
+        self.values.update(user or {})
+        self.apply()
+
+    def apply(self) -> None:
+        for key, value in self.values.items():
+            self.db.setValue(self.prefix + key, value)
 
     def restore(self) -> None:
-        for key in self._set:
+        for key in self.values:
             self.db.delValue(self.prefix + key)
 
+    def __enter__(self) -> Options:
+        self.apply()
+        return self
 
-def make_ksp(comm, A: PETSc.Mat, prefix: str, options: dict | None) -> PETSc.KSP:
+    def __exit__(self, *exc) -> None:
+        self.restore()
+
+
+def make_ksp(comm, A: PETSc.Mat, prefix: str, options: dict | None) -> tuple[PETSc.KSP, Options]:
+    """A KSP configured under `prefix`, and its Options (to apply again around its solves)."""
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     opts = Options(prefix, options, KSP_DEFAULTS)
     ksp.setOperators(A)
     ksp.setFromOptions()
     opts.restore()
-    return ksp
+    return ksp, opts
 
 
 def rigid_body_modes(model, A: PETSc.Mat) -> PETSc.NullSpace:
@@ -93,7 +105,7 @@ class LinearProblem:
         self._near_null = rigid_body_modes(model, self.operator.A)
         self.operator.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
-        self.ksp = make_ksp(model.comm, self.operator.A, prefix, petsc_options)
+        self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options)
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
         self._residual = None
@@ -104,7 +116,8 @@ class LinearProblem:
         b.getArray()[self.constraints.dofs] = self.constraints.values
         x = dfx.function_vector(self.u)
         self.ksp.setOperators(A)
-        self.ksp.solve(b, x)
+        with self._options:  # the factorisation (or multigrid set-up) reads its options now
+            self.ksp.solve(b, x)
         reason = self.ksp.getConvergedReason()
         b.destroy()
         if reason < 0:

@@ -136,6 +136,7 @@ class DamageProblem:
             pc.setType("python")
             pc.setPythonContext(self._lowrank)
         opts.restore()
+        self._options = opts  # applied again around every SNES solve (see linear.Options)
         return snes
 
     def _evaluate(self, x: PETSc.Vec):
@@ -196,7 +197,8 @@ class DamageProblem:
         rtol, _, stol, maxit = self.snes.getTolerances()
         self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=max_it or maxit)
         start = x.copy()
-        self.snes.solve(None, x)
+        with self._options:
+            self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth and not self._frozen:
@@ -207,7 +209,8 @@ class DamageProblem:
             self._secant, self._cache = True, None
             self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=2 * maxit)
             try:
-                self.snes.solve(None, x)
+                with self._options:
+                    self.snes.solve(None, x)
             finally:
                 self._secant, self._cache = False, None
                 self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)

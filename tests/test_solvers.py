@@ -258,3 +258,31 @@ def test_residual_cache_is_decided_on_all_ranks(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     lines = [line for line in done.stdout.splitlines() if line.startswith("difference")]
     assert [float(line.split()[-1]) for line in lines] == [0.0], done.stdout
+
+
+def _ordering_used(ksp) -> int:
+    return ksp.getPC().getFactorMatrix().getMumpsInfog(7)  # INFOG(7): the ordering MUMPS used
+
+
+@pytest.mark.mpi
+def test_factor_options_reach_the_factorisation():
+    """MUMPS reads mat_mumps_* when it factorises, after set-up: options given as petsc_options must
+    still be there then (they were removed after setFromOptions and silently ignored)."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    lin = pdc.LinearProblem(model, bcs)
+    lin.solve()
+    default = _ordering_used(lin.ksp)
+    lin.destroy()
+    for ordering in [o for o in (0, 2, 4) if o != default][:2]:  # AMD, AMF, PORD: not the default
+        lin = pdc.LinearProblem(model, bcs, petsc_options={"mat_mumps_icntl_7": ordering})
+        lin.solve()
+        assert _ordering_used(lin.ksp) == ordering
+        lin.destroy()
+        problem = DamageProblem(model, PMB(1.0), bcs, petsc_options={"lu_mat_mumps_icntl_7": ordering})
+        assert problem.solve(1.0).converged
+        assert _ordering_used(problem._lowrank.lu) == ordering
+        problem.destroy()
+    # and nothing is left behind for the next solver under the same prefix
+    assert not PETSc.Options().hasName("pdcouple_lu_mat_mumps_icntl_7")
+    assert not PETSc.Options().hasName("pdcouple_mat_mumps_icntl_7")
