@@ -126,8 +126,8 @@ the leg's width) and a small patch, e.g.::
 
     .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --out results/lpanel_m7
 
-(26 s on one rank; the crack starts at the corner and crosses the leg at
-y = 0.24 .. 0.25 m). At the issue's dx = 5 mm and m = 3 the answer is 24 %
+(8.6 s on one rank, 47 factorisations; the crack starts at the corner and
+crosses the leg at y = 0.24 .. 0.25 m). At the issue's dx = 5 mm and m = 3 the answer is 24 %
 (point load) to 31 % (20 mm patch) high. The other way to the test would be a
 critical stretch calibrated to the PD material's strength (s0 about
 f_t / (1.25 E)): a change of the material data, not made here.
