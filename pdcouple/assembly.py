@@ -184,8 +184,10 @@ class CoupledOperator:
         new factorisation, each time softening bonds tip a block over.
         """
         a, b, d = diag[:, 0], diag[:, 1], diag[:, 3]
-        lam_min = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
-        weak = np.abs(lam_min) < 1e-8 * self._k_ref
+        mean, radius = 0.5 * (a + d), np.sqrt(0.25 * (a - d) ** 2 + b * b)
+        # the eigenvalue nearest zero: a block can be negative one way and detached the other
+        smallest = np.minimum(np.abs(mean - radius), np.abs(mean + radius))
+        weak = smallest < 1e-8 * self._k_ref
         if np.any(weak):
             reg = 1e-6 * self._k_ref[weak]
             diag[weak, 0] += reg

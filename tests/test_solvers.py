@@ -78,7 +78,8 @@ def test_lowrank_equals_fresh_lu(chunk):
 
 @pytest.mark.mpi
 def test_singularity_guard_only_for_detached_directions():
-    """A node whose bonds are all dead is guarded; one whose block is negative (softening) is not."""
+    """A node whose bonds are all dead, or dead in one direction, is guarded; one whose block is
+    negative (softening) is not."""
     model = small_model()
     op = CoupledOperator(model, np.zeros(0, dtype=np.int64))
     fam = model.family
@@ -86,14 +87,17 @@ def test_singularity_guard_only_for_detached_directions():
     counts = np.bincount(owner, minlength=len(op.pd_nodes))
     t = np.ones(op.n_bonds)
     have = np.flatnonzero(counts)
-    dead, soft = (have[0], have[-1]) if len(have) >= 2 else (None, None)
+    dead, soft, half = (have[0], have[-1], have[len(have) // 2]) if len(have) >= 3 else (None,) * 3
     if dead is not None:
         t[owner == dead] = 0.0
         t[owner == soft] = -0.05  # every bond of the node on the softening branch
+        # negative along x, detached across: only its horizontal bonds are left, softening
+        e = op.e
+        t[owner == half] = np.where(np.abs(e[owner == half, 1]) < 1e-12, -0.05, 0.0)
     op.jacobian(t)
     expect = np.zeros(len(op.pd_nodes), bool)
     if dead is not None:
-        expect[dead] = True
+        expect[[dead, half]] = True
     assert np.array_equal(op.guarded, expect)
     if soft is not None:
         # the softening node's diagonal block is the plain sum of its bond tangents, unguarded
