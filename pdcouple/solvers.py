@@ -253,5 +253,6 @@ class LowRankLU:
         self.perm = np.argsort(gathered, kind="stable")
 
     def destroy(self, pc=None) -> None:
+        self._pages = []  # W: the problem may outlive its solver (e.g. for its fields)
         self.lu.destroy()
         self.P.destroy()

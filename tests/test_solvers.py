@@ -61,6 +61,10 @@ def test_lowrank_equals_fresh_lu(chunk):
         t[pick] = 0.0 if rnd % 2 == 0 else 0.37
         op.jacobian(t)
         lr.setUp(None)
+        for page, k in lr._used_pages()[-1:]:
+            page[:, :, k:] = np.nan  # unused slots of W's pages (kept across factorisations) never count
+        for page in lr._pages[len(lr._used_pages()) :]:
+            page[:] = np.nan
         lr.apply(None, b, x)
         ref.setOperators(op.A)
         ref.solve(b, xr)
