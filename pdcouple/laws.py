@@ -184,7 +184,10 @@ class Bilinear:
         # = s0 / (sc - s0) (sc smax (1 - rate) / t^2 - 1): in closed form, so that the softening tangent
         # is exactly -s0 / (sc - s0) at rate 1 (round-off noise in it would make every softening bond
         # a new low-rank column at every Newton iteration, see pdcouple.solvers).
-        active = grows & (trial > s0) & (trial < sc)
+        # At s = smax exactly (the state a rebuilt problem starts from: the history was just committed
+        # at these stretches) phi has a kink: take its loading side, as a continued loading would.
+        loading = grows | (~state.no_fail & (s == state.smax) & (rate > 0))
+        active = loading & (trial > s0) & (trial < sc)
         with np.errstate(divide="ignore", invalid="ignore"):
             soft = s0 / (sc - s0) * (sc * state.smax * (1.0 - rate) / trial**2 - 1.0)
         dphi = np.where(active, soft, 1.0 - d)

@@ -72,6 +72,20 @@ def test_bilinear_softening_tangent_is_exactly_constant():
     assert np.all(dphi == -S0 / (law.sc - S0))
 
 
+def test_bilinear_kink_takes_the_loading_side():
+    # A rebuilt problem (a grown PD zone) starts where the history was just committed: s = smax.
+    law = Bilinear(S0, 3.0)
+    smax = np.array([2e-3, 2e-3, 0.5e-3])
+    st = state(3, smax=smax)
+    s = np.array([2e-3, 1.9e-3, 0.5e-3])  # on the envelope; unloading; elastic (smax < s0)
+    phi, dphi = law.evaluate(s, st)
+    d = law.damage(smax)
+    assert np.allclose(phi, (1 - d) * s)  # the force is continuous at the kink
+    assert dphi[0] == -S0 / (law.sc - S0) and np.isclose(dphi[1], 1 - d[1]) and dphi[2] == 1.0
+    _, frozen = law.evaluate(s, st, frozen=True)  # the secant solves keep the secant
+    assert np.isclose(frozen[0], 1 - d[0])
+
+
 @pytest.mark.parametrize("rate", [0.05, 0.5])
 def test_bilinear_relaxed_tangent_matches_finite_differences(rate):
     law = Bilinear(S0, 3.0)
