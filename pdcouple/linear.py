@@ -28,8 +28,10 @@ class Options:
         if not prefix:
             raise ValueError("PETSc options need a non-empty prefix")
         self.prefix, self.db = prefix, PETSc.Options()
-        self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in (user or {})}
-        self.values.update(user or {})
+        user = user or {}
+        # defaults the command line has not set, then the user's values (which win over both)
+        self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in user}
+        self.values.update(user)
         self.apply()
 
     def apply(self) -> None:
