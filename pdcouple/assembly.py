@@ -178,10 +178,10 @@ class CoupledOperator:
         """Keep the diagonal block of a PD node invertible when its bonds are broken.
 
         Only the Jacobian changes (the residual of a detached node is its load,
-        zero in practice), so Newton converges to the same solution. A block
-        with a negative eigenvalue (bonds on the softening branch) is invertible
-        and is left alone: guarding it would change the matrix, and force a
-        new factorisation, each time softening bonds tip a block over.
+        zero in practice), so Newton converges to the same solution. Only the
+        eigenvalue nearest zero counts: a block made negative by softening bonds
+        is invertible and is left alone (guarding it would change the matrix,
+        and force a new factorisation, each time softening bonds tip a block over).
         """
         a, b, d = diag[:, 0], diag[:, 1], diag[:, 3]
         mean, radius = 0.5 * (a + d), np.sqrt(0.25 * (a - d) ** 2 + b * b)

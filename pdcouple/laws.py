@@ -186,7 +186,7 @@ class Bilinear:
         # a new low-rank column at every Newton iteration, see pdcouple.solvers).
         # At s = smax exactly (the state a rebuilt problem starts from: the history was just committed
         # at these stretches) phi has a kink: take its loading side, as a continued loading would.
-        loading = grows | (~state.no_fail & (s == state.smax) & (rate > 0))
+        loading = ~state.no_fail & (s >= state.smax) & (rate > 0)
         active = loading & (trial > s0) & (trial < sc)
         with np.errstate(divide="ignore", invalid="ignore"):
             soft = s0 / (sc - s0) * (sc * state.smax * (1.0 - rate) / trial**2 - 1.0)

@@ -61,17 +61,15 @@ class LowRankLU:
         self.factorisations = 0
         self.reasons = {"guard": 0, "split": 0, "rank": 0}
         self.n_dof = 2 * operator.n_owned
+        # W = A0^{-1} U on every local node incl. ghosts, in pages of `chunk` columns: a batch of new
+        # columns is stored without copying the old ones, and the pages are kept across factorisations
+        # (allocating W again after each one fragmented the heap: the process grew by W's size at
+        # every refactorisation)
+        self._n_ext = operator.model.family.n_ext if operator.has_bonds else 0
+        self._pages: list[np.ndarray] = []
         self._reset()
 
     def _reset(self) -> None:
-        n_ext = self.op.model.family.n_ext if self.op.has_bonds else 0
-        if getattr(self, "_pages", None) is None or self._n_ext != n_ext:
-            # W = A0^{-1} U on every local node incl. ghosts, in pages of `chunk` columns: a batch
-            # of new columns is stored without copying the old ones, and the pages are kept across
-            # factorisations (allocating W again after each one fragmented the heap: the process
-            # grew by W's size at every refactorisation)
-            self._pages: list[np.ndarray] = []
-            self._n_ext = n_ext
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
