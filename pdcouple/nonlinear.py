@@ -102,6 +102,7 @@ class DamageProblem:
         self.load = 0.0
         self._r = self.f_ext.duplicate()
         self._cache = None
+        self._F, self._F_of = self.f_ext.duplicate(), (None, None)  # the last residual and its (x, load)
         self._scale = 0.0
         self._atol = 0.0
         self._converged_residual = 0.0
@@ -157,10 +158,17 @@ class DamageProblem:
 
     def _residual(self, snes, x: PETSc.Vec, F: PETSc.Vec) -> None:
         U, _, phi, _ = self._evaluate(x)
+        # SNES asks again for the residual that solve() has just computed (its start, and the
+        # final state after convergence): the same x (the cache entry) at the same load.
+        if self._F_of[0] is self._cache and self._F_of[1] == self.load:
+            self._F.copy(F)
+            return
         self.op.internal_force(x, F, phi, U)
         F.axpy(-self.load, self.f_ext)
         c = self.constraints
         F.getArray()[c.dofs] = x.getArray(readonly=True)[c.dofs] - self.load * c.values
+        F.copy(self._F)
+        self._F_of = (self._cache, self.load)
 
     def _jacobian(self, snes, x, J, P) -> None:
         _, s, phi, dphi = self._evaluate(x)
@@ -347,7 +355,7 @@ class DamageProblem:
         return ghost_reduce(nodes.imap, phi)
 
     def destroy(self) -> None:
-        for obj in (self.snes, self._r, self.f_ext, self._near_null):
+        for obj in (self.snes, self._r, self._F, self.f_ext, self._near_null):
             obj.destroy()
         if self._lowrank is not None:
             self._lowrank.destroy()
