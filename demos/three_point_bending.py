@@ -34,7 +34,7 @@ The thesis's model, as far as it is given, and the assumptions that complete it:
 
 Models (``--model``): ``coupled`` (PD strip + Q4 elsewhere) or ``pd`` (every
 node PD). ``--strip`` changes the strip width (node columns), ``--m`` the
-horizon factor, for studies.
+horizon factor, ``--partial-volume`` the partial-volume rule, for studies.
 
 Which force: in pure PD the load and the support reactions balance to
 round-off. The coupling does not conserve momentum once the field is not
@@ -73,7 +73,9 @@ force of 221 N (zero in pure PD): the coupling's momentum imbalance grows
 with the damage in the strip. Studies (peak of the load-point force):
 a wider strip barely moves it (21 columns: 4607 N, 41: 4628 N; 101 columns,
 PD almost to the supports: 4785 N); m = 4 gives 4321 N coupled against
-4563 N pure PD (-5.3 %). With ``--moment-correction`` (bond stiffness with the exact
+4563 N pure PD (-5.3 %); the other partial-volume rules (``--partial-volume``)
+widen the gap: linear 4545 N against 4923 N, none 4627 N against 5014 N
+(-7.7 % both). With ``--moment-correction`` (bond stiffness with the exact
 fourth moment, which restores overall equilibrium in bending, see
 ``demos/equilibrium.py``) the coupled load-point peak is 4680 N against
 4826 N pure PD (-3.0 %), the support-force peak 4778 N (-1.0 %); the two
@@ -154,6 +156,7 @@ def build(args, comm):
         thickness=THICKNESS,
         horizon_factor=args.m,
         moment_correction=args.moment_correction,
+        partial_volume=args.partial_volume,
     )
     tol = 1e-6 * dx
     at = lambda x0, y0: lambda x: (np.abs(x[0] - x0) < tol) & (np.abs(x[1] - y0) < tol)  # noqa: E731
@@ -208,6 +211,12 @@ def parser() -> argparse.ArgumentParser:
         "--moment-correction",
         action="store_true",
         help="bond stiffness with the exact fourth moment (DEVELOPERS.md)",
+    )
+    p.add_argument(
+        "--partial-volume",
+        choices=["exact", "linear", "none"],
+        default="exact",
+        help="partial-volume rule of the bonds (pdcouple.family)",
     )
     p.add_argument(
         "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
