@@ -5,15 +5,19 @@ Q4, a centred PD square of 200 x 200 = 40,000 nodes (1.76 M bonds), the
 force-controlled plate loading (exact answer checked). Each run is a fresh
 process: mesh read (``.msh`` written beforehand) to solution, with its stages,
 and the process's peak resident memory (sum over ranks). 1- and 2-rank runs
-alternate; best of N each. Two linear solvers: pdcouple's default
-(MUMPS LU) and GMRES + GAMG (algebraic multigrid on the rigid-body
-near-nullspace that LinearProblem attaches), through ``petsc_options``.
+alternate; best of N each. Two linear solvers: GMRES + GAMG (algebraic
+multigrid on the rigid-body near-nullspace that LinearProblem attaches),
+``LinearProblem``'s default at this size (``solver="auto"`` from
+``pdcouple.linear.ITERATIVE_FROM`` dofs), and MUMPS LU (``solver="lu"``, the
+default below that size).
 """
 
 from __future__ import annotations
 
 from harness import Figure, case, rectangle_msh
 from pipeline import SOLVERS, STAGES, square_plate
+
+from pdcouple.linear import ITERATIVE_FROM
 
 NAME = "1M dofs"
 SIDE, PD_SIDE = 707, 200
@@ -47,7 +51,10 @@ def _figures(solver: str, runs: dict) -> list[Figure]:
     best = {k: min(v, key=lambda r: r["times"]["total"]) for k, v in runs.items()}
     b1, b2 = best[1], best[2]
     t1, t2 = b1["times"], b2["times"]
-    f = lambda figure, *a, **k: Figure(NAME, f"{solver}: {figure}", *a, **k)  # noqa: E731
+    # which solver LinearProblem(solver="auto") takes for this plate
+    default = SOLVERS[solver] == ("iterative" if 2 * b1["n_nodes"] >= ITERATIVE_FROM else "lu")
+    label = f"{solver} (the default here)" if default else solver
+    f = lambda figure, *a, **k: Figure(NAME, f"{label}: {figure}", *a, **k)  # noqa: E731
     its = f"; {b1['iterations']} iterations" if solver != "mumps" else ""
     out = [
         f(

@@ -22,20 +22,10 @@ from pdcouple import model as model_module
 PT = load_demo("patch_tests")
 
 STAGES = ("read", "model", "operator", "problem", "solve")
-# KSP choices: pdcouple's default (MUMPS LU) and algebraic multigrid, which uses the rigid-body
-# near-nullspace that LinearProblem attaches (pdcouple.linear.rigid_body_modes).
-SOLVERS = {
-    "mumps": None,
-    "gamg": {
-        "ksp_type": "gmres",
-        "ksp_rtol": 1e-12,
-        "ksp_gmres_restart": 100,
-        "pc_type": "gamg",
-        "pc_gamg_threshold": 0.02,
-        "mg_levels_ksp_type": "chebyshev",
-        "mg_levels_pc_type": "jacobi",
-    },
-}
+# Solvers: MUMPS LU and GMRES + algebraic multigrid (pdcouple.linear.SOLVERS; GAMG uses the
+# rigid-body near-nullspace that LinearProblem attaches). LinearProblem's default, "auto", takes
+# MUMPS below pdcouple.linear.ITERATIVE_FROM dofs and GAMG from there (the million-dof plate).
+SOLVERS = {"mumps": "lu", "gamg": "iterative"}
 
 
 def probes() -> tuple:
@@ -66,7 +56,7 @@ def solve(comm, msh: str, model: str = "coupled", solver: str = "mumps") -> tupl
         t1 = time.perf_counter()
         m = PT.make_model(domain, case)
         t2 = time.perf_counter()
-        problem = pdc.LinearProblem(m, loading.bcs, loading.loads, petsc_options=SOLVERS[solver])
+        problem = pdc.LinearProblem(m, loading.bcs, loading.loads, solver=SOLVERS[solver])
         t3 = time.perf_counter()
         u = problem.solve()
         t4 = time.perf_counter()

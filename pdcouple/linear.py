@@ -1,4 +1,10 @@
-"""Linear coupled solve through PETSc KSP (default: MUMPS LU, fine for non-symmetric A)."""
+"""Linear coupled solve through PETSc KSP.
+
+The default solver depends on the size: MUMPS LU (fine for the non-symmetric
+coupled matrix) below :data:`ITERATIVE_FROM` dofs, GMRES with algebraic
+multigrid above, where LU's fill costs twice the memory and scales poorly
+over ranks; a multigrid solve that does not converge is done again by LU.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +17,22 @@ from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_d
 
 DEFAULT_PREFIX = "pdcouple_"
 KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+# GMRES (the matrix is not symmetric) with smoothed-aggregation multigrid on the rigid-body modes.
+ITERATIVE_DEFAULTS = {
+    "ksp_type": "gmres",
+    "ksp_rtol": 1e-12,
+    "ksp_max_it": 400,
+    "ksp_gmres_restart": 100,
+    "pc_type": "gamg",
+    "pc_gamg_threshold": 0.02,
+    "mg_levels_ksp_type": "chebyshev",
+    "mg_levels_pc_type": "jacobi",
+}
+SOLVERS = {"lu": KSP_DEFAULTS, "iterative": ITERATIVE_DEFAULTS}
+# Global dofs from which solver="auto" takes the iterative solver (bench/README.md "Two ranks": at
+# a million dofs GMRES + GAMG is as fast as MUMPS on one rank, 1.3 times faster on two, in 0.4 of its
+# memory; at 0.3 M dofs MUMPS is still 20 % faster, in twice the memory).
+ITERATIVE_FROM = 500_000
 
 
 class Options:
@@ -50,11 +72,13 @@ class Options:
         self.restore()
 
 
-def make_ksp(comm, A: PETSc.Mat, prefix: str, options: dict | None) -> tuple[PETSc.KSP, Options]:
+def make_ksp(
+    comm, A: PETSc.Mat, prefix: str, options: dict | None, defaults: dict = KSP_DEFAULTS
+) -> tuple[PETSc.KSP, Options]:
     """A KSP configured under `prefix`, and its Options (to apply again around its solves)."""
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
-    opts = Options(prefix, options, KSP_DEFAULTS)
+    opts = Options(prefix, options, defaults)
     ksp.setOperators(A)
     ksp.setFromOptions()
     opts.restore()
@@ -96,18 +120,50 @@ class LinearProblem:
         model: the :class:`~pdcouple.model.CoupledModel`.
         bcs: Dirichlet conditions.
         loads: tractions, body forces, nodal forces.
-        petsc_options: KSP/PC options (without the prefix).
+        petsc_options: KSP/PC options (without the prefix); a ``ksp_type`` or
+            ``pc_type`` here or on the command line chooses the solver itself.
         prefix: PETSc options prefix.
+        solver: ``"lu"`` (MUMPS), ``"iterative"`` (GMRES + GAMG, to relative
+            residual 1e-12) or ``"auto"``: iterative from :data:`ITERATIVE_FROM`
+            global dofs, LU below, and LU again if the iterative solve fails.
+
+    Attributes:
+        solver: the solver the last solve used (``"lu"``, ``"iterative"``, or
+            ``"options"`` when the PETSc options chose it).
+        fallbacks: iterative solves that did not converge and were redone by LU.
     """
 
-    def __init__(self, model, bcs: list[Dirichlet], loads=(), *, petsc_options=None, prefix=DEFAULT_PREFIX):
+    def __init__(
+        self,
+        model,
+        bcs: list[Dirichlet],
+        loads=(),
+        *,
+        petsc_options=None,
+        prefix=DEFAULT_PREFIX,
+        solver: str = "auto",
+    ):
+        if solver not in ("auto", *SOLVERS):
+            raise ValueError(f"solver must be 'auto', 'lu' or 'iterative', not {solver!r}")
         self.model = model
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.operator = CoupledOperator(model, self.constraints.dofs)
         self._near_null = rigid_body_modes(model, self.operator.A)
         self.operator.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
-        self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options)
+        self._prefix, self._petsc_options = prefix, petsc_options
+        db = PETSc.Options()
+        chosen = any(k in (petsc_options or {}) or db.hasName(prefix + k) for k in ("ksp_type", "pc_type"))
+        if chosen:
+            self.solver = "options"
+        elif solver == "auto":
+            self.solver = "iterative" if self.operator.A.getSize()[0] >= ITERATIVE_FROM else "lu"
+        else:
+            self.solver = solver
+        self._may_fall_back = solver == "auto" and self.solver == "iterative"
+        self.fallbacks = 0
+        defaults = SOLVERS.get(self.solver, KSP_DEFAULTS)
+        self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options, defaults)
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
         self._residual = None
@@ -117,16 +173,29 @@ class LinearProblem:
         b = self.f_ext.copy()
         b.getArray()[self.constraints.dofs] = self.constraints.values
         x = dfx.function_vector(self.u)
-        self.ksp.setOperators(A)
-        with self._options:  # the factorisation (or multigrid set-up) reads its options now
-            self.ksp.solve(b, x)
-        reason = self.ksp.getConvergedReason()
+        reason = self._solve(A, b, x)
+        if reason < 0 and self._may_fall_back:
+            # GMRES stalled: the LU answer is exact, at LU's price in time and memory.
+            self.fallbacks += 1
+            self.ksp.destroy()
+            self._options.restore()
+            self.solver, self._may_fall_back = "lu", False
+            self.ksp, self._options = make_ksp(
+                self.model.comm, A, self._prefix, self._petsc_options, KSP_DEFAULTS
+            )
+            reason = self._solve(A, b, x)
         b.destroy()
         if reason < 0:
-            raise RuntimeError(f"linear solve failed: KSP converged reason {reason}")
+            raise RuntimeError(f"linear solve failed ({self.solver}): KSP converged reason {reason}")
         dfx.scatter_forward(self.u)
         self._residual = None
         return self.u
+
+    def _solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> int:
+        self.ksp.setOperators(A)
+        with self._options:  # the factorisation (or multigrid set-up) reads its options now
+            self.ksp.solve(b, x)
+        return self.ksp.getConvergedReason()
 
     def residual(self) -> np.ndarray:
         """Internal minus external force at the owned dofs of the current solution."""

@@ -183,7 +183,7 @@ def test_elastic_steps_need_no_solve():
 GAMG = {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": 1e-12, "ksp_gmres_restart": 100}
 
 
-def _patch_problem(petsc_options=None):
+def _patch_problem(petsc_options=None, **kw):
     patch = load_demo("patch_tests")
     case = patch.Case("uniaxial", "coupled", "grid-TRI-random")
     model = patch.make_model(patch.make_domain(case.load, case.mesh, comm), case)
@@ -192,7 +192,7 @@ def _patch_problem(petsc_options=None):
         patch,
         model,
         loading,
-        pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options=petsc_options),
+        pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options=petsc_options, **kw),
     )
 
 
@@ -223,6 +223,58 @@ def test_algebraic_multigrid_solves_the_coupled_patch_test():
     assert problem.ksp.getIterationNumber() <= 40
     assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
     problem.destroy()
+
+
+@pytest.mark.mpi
+def test_auto_solver_takes_multigrid_from_the_size_threshold(monkeypatch):
+    """solver="auto": LU below ITERATIVE_FROM dofs, GMRES + GAMG from there; both to round-off."""
+    from pdcouple import linear
+
+    patch, model, loading, small = _patch_problem()
+    n = small.operator.A.getSize()[0]
+    assert small.solver == "lu" and small.ksp.getPC().getType() == "lu"
+    X, U_lu = patch._owned(model, small.solve())
+    small.destroy()
+    monkeypatch.setattr(linear, "ITERATIVE_FROM", n)
+    big = pdc.LinearProblem(model, loading.bcs, loading.loads)
+    assert big.solver == "iterative"
+    X, U = patch._owned(model, big.solve())
+    assert big.ksp.getType() == "gmres" and big.ksp.getPC().getType() == "gamg"
+    assert 1 <= big.ksp.getIterationNumber() <= 40 and big.fallbacks == 0
+    assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
+    assert np.abs(U - U_lu).max() <= 1e-9 * np.abs(U_lu).max()
+    big.destroy()
+    # the user's ksp_type / pc_type choose the solver whatever the size
+    chosen = pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options={"pc_type": "lu"})
+    assert chosen.solver == "options"
+    chosen.solve()
+    assert chosen.ksp.getType() == "preonly" and chosen.ksp.getPC().getType() == "lu"
+    chosen.destroy()
+    assert not PETSc.Options().hasName("pdcouple_pc_type")
+
+
+@pytest.mark.mpi
+def test_auto_solver_falls_back_to_lu_when_multigrid_fails(monkeypatch):
+    """An iterative solve that does not converge (here: 2 GMRES iterations allowed) is redone by LU;
+    one asked for explicitly (solver="iterative") raises instead."""
+    from pdcouple import linear
+
+    monkeypatch.setattr(linear, "ITERATIVE_FROM", 0)
+    patch, model, loading, problem = _patch_problem({"ksp_max_it": 2})
+    assert problem.solver == "iterative"
+    X, U = patch._owned(model, problem.solve())
+    assert problem.fallbacks == 1 and problem.solver == "lu"
+    assert problem.ksp.getPC().getType() == "lu"
+    assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
+    problem.destroy()
+    strict = pdc.LinearProblem(
+        model, loading.bcs, loading.loads, petsc_options={"ksp_max_it": 2}, solver="iterative"
+    )
+    with pytest.raises(RuntimeError, match="iterative"):
+        strict.solve()
+    strict.destroy()
+    with pytest.raises(ValueError, match="solver"):
+        pdc.LinearProblem(model, loading.bcs, loading.loads, solver="cg")
 
 
 _ONE_RANK_UNCHANGED = """
