@@ -73,9 +73,9 @@ force of 221 N (zero in pure PD): the coupling's momentum imbalance grows
 with the damage in the strip. Studies (peak of the load-point force):
 a wider strip barely moves it (21 columns: 4607 N, 41: 4628 N; 101 columns,
 PD almost to the supports: 4785 N); m = 4 gives 4321 N coupled against
-4563 N pure PD (-5.3 %); the other partial-volume rules (``--partial-volume``)
-widen the gap: linear 4545 N against 4923 N, none 4627 N against 5014 N
-(-7.7 % both). With ``--moment-correction`` (bond stiffness with the exact
+4563 N pure PD (-5.3 %); at m = 3 the other partial-volume rules
+(``--partial-volume``) widen the gap: linear 4545 N against 4923 N, none
+4627 N against 5014 N (-7.7 % both). With ``--moment-correction`` (bond stiffness with the exact
 fourth moment, which restores overall equilibrium in bending, see
 ``demos/equilibrium.py``) the coupled load-point peak is 4680 N against
 4826 N pure PD (-3.0 %), the support-force peak 4778 N (-1.0 %); the two
@@ -288,6 +288,8 @@ def main(argv=None) -> int:
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "horizon": model.horizon,
+        "partial_volume": model.partial_volume,
+        "moment_correction": model.moment_correction,
         "geometry": g,
         "completed": run.ok,
         "failure": run.failure,

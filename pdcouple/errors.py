@@ -34,7 +34,7 @@ class BoundaryConditionError(PdcoupleError):
 
 
 class ConvergenceError(RuntimeError):
-    """The nonlinear solver did not converge after the allowed step cuts."""
+    """A solver did not converge: the nonlinear one after the allowed step cuts, or a linear solve."""
 
 
 def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:

@@ -14,25 +14,47 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
+from .errors import ConvergenceError, PdcoupleError
 
 DEFAULT_PREFIX = "pdcouple_"
 KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
-# GMRES (the matrix is not symmetric) with smoothed-aggregation multigrid on the rigid-body modes.
+# GMRES (the matrix is not symmetric), for any preconditioner other than a factorisation
+ITERATIVE_KSP = {"ksp_type": "gmres", "ksp_rtol": 1e-12, "ksp_max_it": 400, "ksp_gmres_restart": 100}
+# ... with smoothed-aggregation multigrid on the rigid-body modes
 ITERATIVE_DEFAULTS = {
-    "ksp_type": "gmres",
-    "ksp_rtol": 1e-12,
-    "ksp_max_it": 400,
-    "ksp_gmres_restart": 100,
+    **ITERATIVE_KSP,
     "pc_type": "gamg",
     "pc_gamg_threshold": 0.02,
     "mg_levels_ksp_type": "chebyshev",
     "mg_levels_pc_type": "jacobi",
 }
 SOLVERS = {"lu": KSP_DEFAULTS, "iterative": ITERATIVE_DEFAULTS}
-# Global dofs from which solver="auto" takes the iterative solver (bench/README.md "Two ranks": at
-# a million dofs GMRES + GAMG is as fast as MUMPS on one rank, 1.3 times faster on two, in 0.4 of its
-# memory; at 0.3 M dofs MUMPS is still 20 % faster, in twice the memory).
+# Global dofs from which solver="auto" takes the iterative solver (bench/README.md "Two ranks", 1 rank,
+# mesh read to solution: at 181,000 dofs MUMPS is 11 % faster and at 322,000 4 %, in twice the memory;
+# at a million both take 20 s, GMRES + GAMG in 0.4 of the memory and 1.4 times faster on two ranks).
 ITERATIVE_FROM = 500_000
+FACTOR_KEYS = ("pc_factor_", "mat_mumps_", "mat_superlu")  # options that only a factorisation reads
+FACTORISATIONS = ("lu", "cholesky", "ilu", "icc")
+
+
+def user_options(prefix: str, options: dict | None) -> dict:
+    """The options the user set for solvers under `prefix`: the command line's, then the dict's."""
+    db = PETSc.Options().getAll()
+    chosen = {k[len(prefix) :]: v for k, v in db.items() if k.startswith(prefix)}
+    chosen.update({k: str(v) for k, v in (options or {}).items()})
+    return chosen
+
+
+def ksp_defaults(prefix: str, options: dict | None) -> dict:
+    """KSP defaults when the user's options choose the preconditioner (``pc_type``) themselves.
+
+    A preconditioner that is not a factorisation needs a Krylov method around it: with
+    ``preonly`` a multigrid ``pc_type`` alone would apply one cycle and report success.
+    """
+    chosen = user_options(prefix, options)
+    if chosen.get("pc_type", "lu") not in FACTORISATIONS and "ksp_type" not in chosen:
+        return dict(ITERATIVE_KSP)
+    return dict(KSP_DEFAULTS)
 
 
 class Options:
@@ -54,6 +76,10 @@ class Options:
         # defaults the command line has not set, then the user's values (which win over both)
         self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in user}
         self.values.update(user)
+        # command-line values that the user's override while applied, put back by restore()
+        self._command_line = {
+            k: self.db.getString(prefix + k, "") for k in user if self.db.hasName(prefix + k)
+        }
         self.apply()
 
     def apply(self) -> None:
@@ -63,6 +89,8 @@ class Options:
     def restore(self) -> None:
         for key in self.values:
             self.db.delValue(self.prefix + key)
+        for key, value in self._command_line.items():
+            self.db.setValue(self.prefix + key, value)
 
     def __enter__(self) -> Options:
         self.apply()
@@ -121,15 +149,18 @@ class LinearProblem:
         bcs: Dirichlet conditions.
         loads: tractions, body forces, nodal forces.
         petsc_options: KSP/PC options (without the prefix); a ``ksp_type`` or
-            ``pc_type`` here or on the command line chooses the solver itself.
+            ``pc_type`` here or on the command line chooses the solver itself
+            (a ``pc_type`` that is not a factorisation gets GMRES around it).
         prefix: PETSc options prefix.
         solver: ``"lu"`` (MUMPS), ``"iterative"`` (GMRES + GAMG, to relative
-            residual 1e-12) or ``"auto"``: iterative from :data:`ITERATIVE_FROM`
-            global dofs, LU below, and LU again if the iterative solve fails.
+            residual 1e-12) or ``"auto"``: LU if the options only set factorisation
+            options (``pc_factor_*``, ``mat_mumps_*``), else iterative from
+            :data:`ITERATIVE_FROM` global dofs and LU below; an iterative solve
+            chosen so that does not converge is done again by LU.
 
     Attributes:
-        solver: the solver the last solve used (``"lu"``, ``"iterative"``, or
-            ``"options"`` when the PETSc options chose it).
+        solver: the solver of the next solve (``"lu"``, ``"iterative"``, or
+            ``"options"`` when the PETSc options chose it); ``"lu"`` after a fallback.
         fallbacks: iterative solves that did not converge and were redone by LU.
     """
 
@@ -144,7 +175,7 @@ class LinearProblem:
         solver: str = "auto",
     ):
         if solver not in ("auto", *SOLVERS):
-            raise ValueError(f"solver must be 'auto', 'lu' or 'iterative', not {solver!r}")
+            raise PdcoupleError(f"parameter solver = {solver!r} is not one of 'auto', 'lu', 'iterative'")
         self.model = model
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.operator = CoupledOperator(model, self.constraints.dofs)
@@ -152,21 +183,23 @@ class LinearProblem:
         self.operator.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
         self._prefix, self._petsc_options = prefix, petsc_options
-        db = PETSc.Options()
-        chosen = any(k in (petsc_options or {}) or db.hasName(prefix + k) for k in ("ksp_type", "pc_type"))
-        if chosen:
-            self.solver = "options"
-        elif solver == "auto":
-            self.solver = "iterative" if self.operator.A.getSize()[0] >= ITERATIVE_FROM else "lu"
-        else:
-            self.solver = solver
+        self.solver = self._choose(solver, user_options(prefix, petsc_options))
         self._may_fall_back = solver == "auto" and self.solver == "iterative"
         self.fallbacks = 0
-        defaults = SOLVERS.get(self.solver, KSP_DEFAULTS)
+        defaults = SOLVERS[self.solver] if self.solver in SOLVERS else ksp_defaults(prefix, petsc_options)
         self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options, defaults)
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
         self._residual = None
+
+    def _choose(self, solver: str, chosen: dict) -> str:
+        if "ksp_type" in chosen or "pc_type" in chosen:
+            return "options"
+        if solver != "auto":
+            return solver
+        if any(k.startswith(FACTOR_KEYS) for k in chosen):
+            return "lu"
+        return "iterative" if self.operator.A.getSize()[0] >= ITERATIVE_FROM else "lu"
 
     def solve(self) -> dfx.Function:
         A = self.operator.jacobian()
@@ -178,7 +211,6 @@ class LinearProblem:
             # GMRES stalled: the LU answer is exact, at LU's price in time and memory.
             self.fallbacks += 1
             self.ksp.destroy()
-            self._options.restore()
             self.solver, self._may_fall_back = "lu", False
             self.ksp, self._options = make_ksp(
                 self.model.comm, A, self._prefix, self._petsc_options, KSP_DEFAULTS
@@ -186,7 +218,7 @@ class LinearProblem:
             reason = self._solve(A, b, x)
         b.destroy()
         if reason < 0:
-            raise RuntimeError(f"linear solve failed ({self.solver}): KSP converged reason {reason}")
+            raise ConvergenceError(f"linear solve failed ({self.solver}): KSP converged reason {reason}")
         dfx.scatter_forward(self.u)
         self._residual = None
         return self.u

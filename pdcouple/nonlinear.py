@@ -24,7 +24,7 @@ from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
 from .laws import BondState, Elastic
-from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, rigid_body_modes
+from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes
 from .nodes import ghost_reduce
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
@@ -102,7 +102,9 @@ class DamageProblem:
         self.load = 0.0
         self._r = self.f_ext.duplicate()
         self._cache = None
-        self._F, self._F_of = self.f_ext.duplicate(), (None, None)  # the last residual and its (x, load)
+        self._evaluations = 0  # bond-state evaluations at a new x (cache misses)
+        self._residuals_computed = 0  # residuals computed (not copied from the last one)
+        self._F, self._F_of = self.f_ext.duplicate(), (-1, None)  # the last residual, its (evaluation, load)
         self._scale = 0.0
         self._atol = 0.0
         self._converged_residual = 0.0
@@ -122,6 +124,8 @@ class DamageProblem:
         defaults = dict(SNES_DEFAULTS)
         defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
         user_pc = "pc_type" in (options or {}) or PETSc.Options().hasName(prefix + "pc_type")
+        if user_pc:
+            defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
         opts = Options(prefix, options, defaults)
         snes.setFunction(self._residual, self._r)
         snes.setJacobian(self._jacobian, self.op.A)
@@ -154,13 +158,14 @@ class DamageProblem:
         s = self.op.stretch(U)
         phi, dphi = self.law.evaluate(s, self.state, self._frozen, self._rate)
         self._cache = (arr.copy(), U, s, phi, dphi)
+        self._evaluations += 1
         return U, s, phi, dphi
 
     def _residual(self, snes, x: PETSc.Vec, F: PETSc.Vec) -> None:
         U, _, phi, _ = self._evaluate(x)
         # SNES asks again for the residual that solve() has just computed (its start, and the
         # final state after convergence): the same x (the cache entry) at the same load.
-        if self._F_of[0] is self._cache and self._F_of[1] == self.load:
+        if self._F_of == (self._evaluations, self.load):
             self._F.copy(F)
             return
         self.op.internal_force(x, F, phi, U)
@@ -168,7 +173,8 @@ class DamageProblem:
         c = self.constraints
         F.getArray()[c.dofs] = x.getArray(readonly=True)[c.dofs] - self.load * c.values
         F.copy(self._F)
-        self._F_of = (self._cache, self.load)
+        self._F_of = (self._evaluations, self.load)
+        self._residuals_computed += 1
 
     def _jacobian(self, snes, x, J, P) -> None:
         _, s, phi, dphi = self._evaluate(x)

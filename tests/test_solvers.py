@@ -180,6 +180,42 @@ def test_elastic_steps_need_no_solve():
     problem.destroy()
 
 
+@pytest.mark.mpi
+def test_residual_is_reused_only_at_the_same_x_and_load():
+    """SNES asks again for the residual solve() computed: copied then, recomputed when x, the load
+    or the bond state changed (each checked against a fresh problem's residual)."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    problem = DamageProblem(model, PMB(1.0), bcs)
+    fresh = DamageProblem(model, PMB(1.0), bcs)
+    x, F, G = problem.f_ext.duplicate(), problem.f_ext.duplicate(), problem.f_ext.duplicate()
+    x.setArray(np.random.default_rng(3 + comm.rank).random(x.getLocalSize()) * 1e-9)
+
+    def check(load, computed):
+        before = problem._residuals_computed
+        problem.load = fresh.load = load
+        problem._residual(None, x, F)
+        fresh._cache = None
+        fresh.state = problem.state
+        fresh._residual(None, x, G)
+        G.axpy(-1.0, F)
+        assert G.norm() <= 1e-14 * max(F.norm(), 1e-300)
+        assert problem._residuals_computed - before == computed
+
+    check(1.0, 1)
+    check(1.0, 0)  # same x, same load: copied
+    check(0.5, 1)  # same x, other load
+    x.getArray()[0] += 1e-10 if comm.rank == 0 else 0.0
+    check(0.5, 1)  # x changed (on one rank: decided on all)
+    problem.state.broken[: problem.op.n_bonds // 2] = True
+    problem._cache = None  # what every change of the bond state does
+    check(0.5, 1)
+    for v in (x, F, G):
+        v.destroy()
+    problem.destroy()
+    fresh.destroy()
+
+
 GAMG = {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": 1e-12, "ksp_gmres_restart": 100}
 
 
@@ -244,6 +280,17 @@ def test_auto_solver_takes_multigrid_from_the_size_threshold(monkeypatch):
     assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
     assert np.abs(U - U_lu).max() <= 1e-9 * np.abs(U_lu).max()
     big.destroy()
+    monkeypatch.setattr(linear, "ITERATIVE_FROM", n + 1)
+    below = pdc.LinearProblem(model, loading.bcs, loading.loads)
+    assert below.solver == "lu"
+    below.destroy()
+    monkeypatch.setattr(linear, "ITERATIVE_FROM", n)
+    # options only a factorisation reads ask for LU at any size
+    mumps = pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options={"mat_mumps_icntl_14": 80})
+    assert mumps.solver == "lu"
+    mumps.solve()
+    assert mumps.ksp.getPC().getType() == "lu"
+    mumps.destroy()
     # the user's ksp_type / pc_type choose the solver whatever the size
     chosen = pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options={"pc_type": "lu"})
     assert chosen.solver == "options"
@@ -251,6 +298,39 @@ def test_auto_solver_takes_multigrid_from_the_size_threshold(monkeypatch):
     assert chosen.ksp.getType() == "preonly" and chosen.ksp.getPC().getType() == "lu"
     chosen.destroy()
     assert not PETSc.Options().hasName("pdcouple_pc_type")
+    # a multigrid pc_type alone gets GMRES around it (preonly would apply one cycle and succeed)
+    mg = pdc.LinearProblem(model, loading.bcs, loading.loads, petsc_options={"pc_type": "gamg"})
+    X, U = patch._owned(model, mg.solve())
+    assert mg.ksp.getType() == "gmres" and mg.ksp.getIterationNumber() > 1
+    assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
+    mg.destroy()
+    assert not PETSc.Options().getAll()
+
+
+@pytest.mark.mpi
+def test_solver_options_from_the_command_line(monkeypatch):
+    """A pc_type on the command line chooses the solver; a command-line value that petsc_options
+    override for a while is there again afterwards (restore() used to delete it)."""
+    from pdcouple import linear
+
+    monkeypatch.setattr(linear, "ITERATIVE_FROM", 0)
+    db = PETSc.Options()
+    db.setValue("pdcouple_pc_type", "lu")
+    db.setValue("pdcouple_ksp_rtol", "1e-8")
+    try:
+        _, model, loading, problem = _patch_problem({"ksp_rtol": 1e-11})
+        assert problem.solver == "options"
+        problem.solve()
+        assert problem.ksp.getPC().getType() == "lu"
+        assert db.getString("pdcouple_ksp_rtol") == "1e-8"
+        problem.destroy()
+        damage = DamageProblem(model, PMB(1.0), loading.bcs, petsc_options={"ksp_rtol": 1e-11})
+        assert db.getString("pdcouple_ksp_rtol") == "1e-8"
+        damage.destroy()
+    finally:
+        db.delValue("pdcouple_pc_type")
+        db.delValue("pdcouple_ksp_rtol")
+    assert not db.getAll()
 
 
 @pytest.mark.mpi
@@ -267,6 +347,7 @@ def test_auto_solver_falls_back_to_lu_when_multigrid_fails(monkeypatch):
     assert problem.ksp.getPC().getType() == "lu"
     assert patch.max_rel_error(U, loading.exact(X.T).T, comm) <= 1e-9
     problem.destroy()
+    assert not PETSc.Options().getAll()  # nothing of either solver left behind
     strict = pdc.LinearProblem(
         model, loading.bcs, loading.loads, petsc_options={"ksp_max_it": 2}, solver="iterative"
     )
