@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cantilever_runs  # noqa: E402, F401 - registers cases
 import growth  # noqa: E402, F401
 import large  # noqa: E402, F401
+import lowrank_rows  # noqa: E402, F401
 import newton  # noqa: E402, F401
 import payoff  # noqa: E402
 import plate  # noqa: E402, F401

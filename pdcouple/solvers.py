@@ -18,9 +18,13 @@ as at the kink of the bilinear law, simply gives d_b = 0).
 
 ``V^T x`` is the bond stretch of x times L, so no V matrix is stored; W is kept
 with its ghost rows (bond-family nodes of other ranks) so that V^T W needs no
-further communication. A new factorisation is made when the rank would pass
-``max_rank``, or when a node's singularity guard switches. The result is exact up to round-off: Newton
-sees its true Jacobian.
+further communication. V^T W reads W only at bond ends; where those are few
+among the nodes (a small PD zone in a large mesh) W is stored at the bond ends
+only, and W z is applied as A0^{-1} (U z), one more triangular solve.
+
+A new factorisation is made when the rank would pass ``max_rank``, or when a
+node's singularity guard switches. The result is exact up to round-off:
+Newton sees its true Jacobian.
 
 Used as a PETSc ``python`` preconditioner under KSP ``preonly``.
 """
@@ -30,6 +34,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 from petsc4py import PETSc
+
+# bytes of W (all nodes, max_rank columns, summed over ranks) from which rows="auto" keeps the
+# bond ends only: below it the extra triangular solve per application costs more than it saves
+ROWS_BUDGET = 512 * 2**20
 
 
 class LowRankLU:
@@ -41,9 +49,13 @@ class LowRankLU:
         prefix: options prefix; the inner LU solver uses ``<prefix>lu_``.
         max_rank: largest number of bond corrections before refactorising.
         chunk: columns per multi-right-hand-side solve (bounds the work memory).
+        rows: rows of W kept: ``"all"`` nodes, the ``"bond-ends"`` only, or
+            ``"auto"``: the bond ends when they are at most half of the nodes and
+            W at `max_rank` columns on all nodes would take more than
+            :data:`ROWS_BUDGET` bytes.
     """
 
-    def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64):
+    def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64, rows: str = "auto"):
         self.op = operator
         self.comm = operator.comm
         self.max_rank = int(max_rank)
@@ -66,14 +78,34 @@ class LowRankLU:
         # (allocating W again after each one fragmented the heap: the process grew by W's size at
         # every refactorisation)
         self._n_ext = operator.model.family.n_ext if operator.has_bonds else 0
+        self._row_of = self._kept_rows(rows)  # node -> row of W, or None: all nodes
+        self._n_rows = self._n_ext if self._row_of is None else int(self._row_of.max(initial=-1) + 1)
         self._pages: list[np.ndarray] = []
+        self._w = self._t = None  # work vectors of the bond-end storage
         self._reset()
+
+    def _kept_rows(self, rows: str) -> np.ndarray | None:
+        """Row of W of every local node (-1: not stored), or None when W keeps all nodes."""
+        if rows not in ("auto", "all", "bond-ends"):
+            raise ValueError(f"rows = {rows!r} is not one of 'auto', 'all', 'bond-ends'")
+        if not self.op.has_bonds or rows == "all":
+            return None
+        fam = self.op.model.family
+        ends = np.unique(np.concatenate([fam.i, fam.j]))
+        if rows == "auto":  # the same decision on every rank (apply's extra solve is collective)
+            n_ends, n_ext = self.comm.allreduce(len(ends)), self.comm.allreduce(self._n_ext)
+            if 2 * n_ends > n_ext or 16 * self.max_rank * n_ext <= ROWS_BUDGET:
+                return None
+        row_of = np.full(self._n_ext, -1, dtype=np.int64)
+        row_of[ends] = np.arange(len(ends))
+        return row_of
 
     def _reset(self) -> None:
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
         self.perm = np.zeros(0, dtype=np.int64)  # rank-major gather -> block-major columns
+        self.gcols = np.zeros(0, dtype=np.int64)  # global column of each local column
         self.C = np.zeros((0, 0))
         self.C_lu = None
         self.included = np.zeros(self.op.n_bonds, bool)
@@ -112,10 +144,27 @@ class LowRankLU:
         if not self.rank:
             return
         z = sla.lu_solve(self.C_lu, self.d * self._vt(self.op.gather(x)), check_finite=False)
+        if self._row_of is not None:
+            return self._subtract_solve(x, z)
         y, n, c0 = x.getArray(), self.op.n_owned, 0
         for page, k in self._used_pages():
             y -= page[:n].reshape(self.n_dof, -1)[:, :k] @ z[c0 : c0 + k]
             c0 += k
+
+    def _subtract_solve(self, x: PETSc.Vec, z: np.ndarray) -> None:
+        """x -= A0^{-1} (U z): W z without W's rows away from the bond ends."""
+        op, fam = self.op, self.op.model.family
+        if self._w is None:
+            self._w, self._t = x.duplicate(), x.duplicate()
+        w = self._w.getArray()
+        w[:] = 0.0
+        zl = z[self.gcols]
+        np.add.at(w.reshape(-1, 2), fam.i[self.cols], op.e[self.cols] * zl[:, None])
+        m = self.mates >= 0
+        np.add.at(w.reshape(-1, 2), fam.i[self.mates[m]], op.e[self.mates[m]] * zl[m, None])
+        w[op.constrained] = 0.0
+        self.lu.solve(self._w, self._t)
+        x.axpy(-1.0, self._t)
 
     # --- internals --------------------------------------------------------------------
     def _vt(self, X: np.ndarray) -> np.ndarray:
@@ -167,6 +216,7 @@ class LowRankLU:
                 old_new[:, c0 : c0 + X.shape[2]] = self._vt(X)
         self.cols = np.concatenate([self.cols, reps])
         self.mates = np.concatenate([self.mates, mates])
+        self.gcols = np.concatenate([self.gcols, r_old + off + np.arange(len(reps))])
         self.counts.append(counts)
         self._permutation()
         m = self.rank
@@ -217,17 +267,20 @@ class LowRankLU:
         return [(page, min(q, r - p * q)) for p, page in enumerate(self._pages[: -(-r // q)])]
 
     def _rows(self, nodes: np.ndarray) -> np.ndarray:
-        """W at the given local nodes, (len(nodes), 2, rank)."""
-        blocks = [page[nodes, :, :k] for page, k in self._used_pages()]
+        """W at the given local nodes (bond ends), (len(nodes), 2, rank)."""
+        rows = nodes if self._row_of is None else self._row_of[nodes]
+        blocks = [page[rows, :, :k] for page, k in self._used_pages()]
         return np.concatenate(blocks, axis=2) if blocks else np.zeros((len(nodes), 2, 0))
 
     def _store(self, start: int, X: np.ndarray) -> None:
         """Write columns X (n_ext, 2, k) of W from column `start` on, adding pages as needed."""
+        if self._row_of is not None:
+            X = X[self._row_of >= 0]  # the rows in order: row_of numbers the bond ends increasingly
         q, c = self.chunk, 0
         while c < X.shape[2]:
             p, slot = divmod(start + c, q)
             while p >= len(self._pages):
-                self._pages.append(np.empty((self._n_ext, 2, q)))
+                self._pages.append(np.empty((self._n_rows, 2, q)))
             k = min(q - slot, X.shape[2] - c)
             self._pages[p][:, :, slot : slot + k] = X[:, :, c : c + k]
             c += k
@@ -252,5 +305,8 @@ class LowRankLU:
 
     def destroy(self, pc=None) -> None:
         self._pages = []  # W: the problem may outlive its solver (e.g. for its fields)
+        for v in (self._w, self._t):
+            if v is not None:
+                v.destroy()
         self.lu.destroy()
         self.P.destroy()

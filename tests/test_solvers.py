@@ -22,27 +22,24 @@ ROOT = Path(__file__).resolve().parents[1]
 comm = MPI.COMM_WORLD
 
 
-def small_model(**kw):
+def small_model(length=3e-4, height=2e-4, pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4), **kw):
     domain = pdc.mesh_from_script(
-        ROOT / "meshes" / "rectangle.py",
-        comm,
-        length=3e-4,
-        height=2e-4,
-        dx=1e-5,
-        pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4),
+        ROOT / "meshes" / "rectangle.py", comm, length=length, height=height, dx=1e-5, pd_box=pd_box
     )
     return pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD", **kw)
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("chunk", [64, 3])
-def test_lowrank_equals_fresh_lu(chunk):
-    """Woodbury-corrected solves equal fresh LU solves; `chunk` 3 splits every batch of new columns."""
+@pytest.mark.parametrize("chunk, rows", [(64, "all"), (3, "all"), (64, "bond-ends"), (3, "bond-ends")])
+def test_lowrank_equals_fresh_lu(chunk, rows):
+    """Woodbury-corrected solves equal fresh LU solves; `chunk` 3 splits every batch of new columns;
+    "bond-ends" keeps W at the bond ends only and applies W z by one more solve."""
     model = small_model()
     op = CoupledOperator(model, np.arange(0, 2 * model.nodes.n_owned, 37))
     t = np.ones(op.n_bonds)
     op.jacobian(t)
-    lr = LowRankLU(op, "test_lowrank_", chunk=chunk)
+    lr = LowRankLU(op, "test_lowrank_", chunk=chunk, rows=rows)
+    n_rows = model.family.n_ext if rows == "all" else len(np.unique(np.r_[model.family.i, model.family.j]))
     lr.setUp(None)
     ref = PETSc.KSP().create(comm)
     ref.setType("preonly")
@@ -73,11 +70,42 @@ def test_lowrank_equals_fresh_lu(chunk):
         # W in pages of `chunk` columns: as many as its rank has ever needed, kept across factorisations
         most = max(most, lr.rank)
         assert lr.rank <= lr.max_rank and len(lr._pages) == -(-most // chunk)
+        assert all(page.shape[0] == n_rows for page in lr._pages)
     # a pair broken in one direction after both broke together forces one refactorisation
     assert lr.factorisations <= 2
     ref.destroy()
     lr.destroy()
     op.destroy()
+
+
+@pytest.mark.mpi
+def test_lowrank_keeps_bond_end_rows_for_a_small_zone_in_a_large_mesh(monkeypatch):
+    """rows="auto": W on all nodes unless the bond ends are at most half of them and W would be
+    big; a damage run is the same either way (to round-off)."""
+    from pdcouple import solvers
+
+    model = small_model(length=6e-4, height=4e-4, pd_box=(2.0e-4, 1.5e-4, 4.0e-4, 2.5e-4))
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=2e-6, name="pull")]
+    s0 = 1.2e-3  # the pull reaches about 3.3e-3 strain: bonds break in the zone
+    runs = {}
+    for budget in (solvers.ROWS_BUDGET, 0):
+        monkeypatch.setattr(solvers, "ROWS_BUDGET", budget)
+        problem = DamageProblem(model, PMB(s0), bcs)
+        lr = problem._lowrank
+        assert (lr._row_of is None) == (budget > 0)
+        stepper = LoadStepper(problem, StepControl(steps=4), reaction="pull")
+        stepper.run()
+        assert problem.broken > 0 and stepper.curve.records[-1].load == pytest.approx(1.0)
+        if budget == 0:
+            ends = comm.allreduce(int(np.count_nonzero(lr._row_of >= 0)))
+            assert 2 * ends <= comm.allreduce(model.family.n_ext)
+            assert all(page.shape[0] == int(np.count_nonzero(lr._row_of >= 0)) for page in lr._pages)
+        runs[budget] = (pdc._dolfinx.function_vector(problem.u).copy(), problem.broken)
+        problem.destroy()
+    (u_all, broken_all), (u_ends, broken_ends) = runs.values()
+    assert broken_all == broken_ends
+    u_ends.axpy(-1.0, u_all)
+    assert u_ends.norm() <= 1e-10 * u_all.norm()
 
 
 @pytest.mark.mpi
