@@ -336,6 +336,26 @@ def test_auto_solver_takes_multigrid_from_the_size_threshold(monkeypatch):
 
 
 @pytest.mark.mpi
+def test_damage_problem_wraps_a_multigrid_pc_type_in_gmres():
+    """DamageProblem with pc_type gamg alone: GMRES around it (not preonly: one cycle), LowRankLU
+    off, and the elastic answer equals the default LU solver's."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    answers = []
+    for options in (None, {"pc_type": "gamg"}):
+        problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options)
+        assert problem.solve(1.0).converged
+        if options:
+            ksp = problem.snes.getKSP()
+            assert problem._lowrank is None and ksp.getType() == "gmres" and ksp.getPC().getType() == "gamg"
+        answers.append(pdc._dolfinx.function_vector(problem.u).copy())
+        problem.destroy()
+    answers[1].axpy(-1.0, answers[0])
+    assert answers[1].norm() <= 1e-8 * answers[0].norm()
+    assert not PETSc.Options().getAll()
+
+
+@pytest.mark.mpi
 def test_solver_options_from_the_command_line(monkeypatch):
     """A pc_type on the command line chooses the solver; a command-line value that petsc_options
     override for a while is there again afterwards (restore() used to delete it)."""
