@@ -72,7 +72,7 @@ def lowrank_rows(ctx) -> list[Figure]:
     """Damage run, small PD zone in a large mesh: W on all nodes against W at the bond ends."""
     msh = str(rectangle_msh(f"growth_{SIDE}_{PD_SIDE}", **square_plate(SIDE, PD_SIDE)))
     runs = {"all": [], "bond-ends": []}
-    for _ in range(min(ctx.repeat, 1)):  # about 3 minutes a run, dominated by 17 factorisations
+    for _ in range(1):  # one run each: about 3 minutes a run, dominated by 17 factorisations
         for rows in runs:
             runs[rows].append(ctx.worker("lowrank_rows:damage_run", msh=msh, rows=rows))
     best = {k: min(v, key=lambda r: r["wall_s"]) for k, v in runs.items()}

@@ -35,8 +35,9 @@ import numpy as np
 import scipy.linalg as sla
 from petsc4py import PETSc
 
-# bytes of W (all nodes, max_rank columns, summed over ranks) from which rows="auto" keeps the
-# bond ends only: below it the extra triangular solve per application costs more than it saves
+# bytes of W (all nodes incl. ghosts, max_rank columns, summed over ranks) from which rows="auto"
+# keeps the bond ends only: a memory threshold (bench "lowrank rows": 0.73 of the memory, 1.01-1.11
+# of the time at 322,000 dofs); below it the memory saved is not worth one more solve per application
 ROWS_BUDGET = 512 * 2**20
 
 
@@ -57,6 +58,8 @@ class LowRankLU:
 
     def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64, rows: str = "auto"):
         self.op = operator
+        if rows not in ("auto", "all", "bond-ends"):
+            raise ValueError(f"rows = {rows!r} is not one of 'auto', 'all', 'bond-ends'")
         self.comm = operator.comm
         self.max_rank = int(max_rank)
         self.chunk = max(int(chunk), 1)
@@ -73,21 +76,21 @@ class LowRankLU:
         self.factorisations = 0
         self.reasons = {"guard": 0, "split": 0, "rank": 0}
         self.n_dof = 2 * operator.n_owned
-        # W = A0^{-1} U on every local node incl. ghosts, in pages of `chunk` columns: a batch of new
+        # W = A0^{-1} U on every local node incl. ghosts (or at the bond ends only, `_row_of`), in
+        # pages of `chunk` columns: a batch of new
         # columns is stored without copying the old ones, and the pages are kept across factorisations
         # (allocating W again after each one fragmented the heap: the process grew by W's size at
         # every refactorisation)
         self._n_ext = operator.model.family.n_ext if operator.has_bonds else 0
         self._row_of = self._kept_rows(rows)  # node -> row of W, or None: all nodes
-        self._n_rows = self._n_ext if self._row_of is None else int(self._row_of.max(initial=-1) + 1)
+        self._kept = None if self._row_of is None else np.flatnonzero(self._row_of >= 0)
+        self._n_rows = self._n_ext if self._kept is None else len(self._kept)
         self._pages: list[np.ndarray] = []
         self._w = self._t = None  # work vectors of the bond-end storage
         self._reset()
 
     def _kept_rows(self, rows: str) -> np.ndarray | None:
         """Row of W of every local node (-1: not stored), or None when W keeps all nodes."""
-        if rows not in ("auto", "all", "bond-ends"):
-            raise ValueError(f"rows = {rows!r} is not one of 'auto', 'all', 'bond-ends'")
         if not self.op.has_bonds or rows == "all":
             return None
         fam = self.op.model.family
@@ -275,7 +278,7 @@ class LowRankLU:
     def _store(self, start: int, X: np.ndarray) -> None:
         """Write columns X (n_ext, 2, k) of W from column `start` on, adding pages as needed."""
         if self._row_of is not None:
-            X = X[self._row_of >= 0]  # the rows in order: row_of numbers the bond ends increasingly
+            X = X[self._kept]  # row_of numbers the bond ends in increasing order
         q, c = self.chunk, 0
         while c < X.shape[2]:
             p, slot = divmod(start + c, q)
@@ -308,5 +311,6 @@ class LowRankLU:
         for v in (self._w, self._t):
             if v is not None:
                 v.destroy()
+        self._w = self._t = None
         self.lu.destroy()
         self.P.destroy()

@@ -85,27 +85,52 @@ def test_lowrank_keeps_bond_end_rows_for_a_small_zone_in_a_large_mesh(monkeypatc
     from pdcouple import solvers
 
     model = small_model(length=6e-4, height=4e-4, pd_box=(2.0e-4, 1.5e-4, 4.0e-4, 2.5e-4))
-    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=2e-6, name="pull")]
-    s0 = 1.2e-3  # the pull reaches about 3.3e-3 strain: bonds break in the zone
+    bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-7, name="pull")]
+    crack = [(2.5e-4, 2.05e-4), (3.5e-4, 2.05e-4)]  # opened by the pull: bonds break at its tips
     runs = {}
     for budget in (solvers.ROWS_BUDGET, 0):
         monkeypatch.setattr(solvers, "ROWS_BUDGET", budget)
-        problem = DamageProblem(model, PMB(s0), bcs)
+        problem = DamageProblem(model, PMB(1e-3), bcs, cracks=[crack])
         lr = problem._lowrank
         assert (lr._row_of is None) == (budget > 0)
-        stepper = LoadStepper(problem, StepControl(steps=4), reaction="pull")
+        stepper = LoadStepper(problem, StepControl(steps=12), reaction="pull")
         stepper.run()
-        assert problem.broken > 0 and stepper.curve.records[-1].load == pytest.approx(1.0)
+        assert problem.broken > problem.n_initially_cut and stepper.curve.records[-1].load == pytest.approx(
+            1.0
+        )
+        # the corrections were used, not only fresh factorisations
+        assert lr.factorisations < stepper.newton_total and len(lr._pages) > 0
         if budget == 0:
-            ends = comm.allreduce(int(np.count_nonzero(lr._row_of >= 0)))
+            ends = comm.allreduce(len(lr._kept))
             assert 2 * ends <= comm.allreduce(model.family.n_ext)
-            assert all(page.shape[0] == int(np.count_nonzero(lr._row_of >= 0)) for page in lr._pages)
+            assert all(page.shape[0] == len(lr._kept) for page in lr._pages)
+            assert lr._w is not None  # x -= A0^{-1} (U z) ran
         runs[budget] = (pdc._dolfinx.function_vector(problem.u).copy(), problem.broken)
         problem.destroy()
     (u_all, broken_all), (u_ends, broken_ends) = runs.values()
     assert broken_all == broken_ends
     u_ends.axpy(-1.0, u_all)
     assert u_ends.norm() <= 1e-10 * u_all.norm()
+
+
+@pytest.mark.mpi
+def test_lowrank_keeps_all_rows_when_the_bond_ends_are_most_nodes(monkeypatch):
+    """rows="auto" over the budget but with bond ends on more than half of the nodes: all rows;
+    a bad `rows` raises before anything is made."""
+    from pdcouple import solvers
+
+    monkeypatch.setattr(solvers, "ROWS_BUDGET", 0)
+    model = small_model()  # the zone and its band: most of the plate
+    op = CoupledOperator(model, np.zeros(0, dtype=np.int64))
+    fam = model.family
+    ends = comm.allreduce(len(np.unique(np.r_[fam.i, fam.j])))
+    assert 2 * ends > comm.allreduce(fam.n_ext)
+    lr = LowRankLU(op, "test_rows_")
+    assert lr._row_of is None and lr._n_rows == fam.n_ext
+    lr.destroy()
+    with pytest.raises(ValueError, match="rows"):
+        LowRankLU(op, "test_rows_", rows="some")
+    op.destroy()
 
 
 @pytest.mark.mpi
