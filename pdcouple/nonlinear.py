@@ -24,7 +24,7 @@ from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
 from .laws import BondState, Elastic
-from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes
+from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes, user_options
 from .nodes import ghost_reduce
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
@@ -123,7 +123,7 @@ class DamageProblem:
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
         defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
-        user_pc = "pc_type" in (options or {}) or PETSc.Options().hasName(prefix + "pc_type")
+        user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
         opts = Options(prefix, options, defaults)

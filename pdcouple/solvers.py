@@ -156,16 +156,13 @@ class LowRankLU:
 
     def _subtract_solve(self, x: PETSc.Vec, z: np.ndarray) -> None:
         """x -= A0^{-1} (U z): W z without W's rows away from the bond ends."""
-        op, fam = self.op, self.op.model.family
         if self._w is None:
             self._w, self._t = x.duplicate(), x.duplicate()
         w = self._w.getArray()
         w[:] = 0.0
-        zl = z[self.gcols]
-        np.add.at(w.reshape(-1, 2), fam.i[self.cols], op.e[self.cols] * zl[:, None])
-        m = self.mates >= 0
-        np.add.at(w.reshape(-1, 2), fam.i[self.mates[m]], op.e[self.mates[m]] * zl[m, None])
-        w[op.constrained] = 0.0
+        nodes, vectors, column = self._u_entries(self.cols, self.mates)
+        np.add.at(w.reshape(-1, 2), nodes, vectors * z[self.gcols[column], None])
+        w[self.op.constrained] = 0.0
         self.lu.solve(self._w, self._t)
         x.axpy(-1.0, self._t)
 
@@ -239,20 +236,18 @@ class LowRankLU:
         Yields (first column, values (n_ext, 2, k)); the values are valid until the
         next one is asked for. The dense work matrices hold rows x chunk values, not rows x n.
         """
-        op, fam = self.op, self.op.model.family
+        op = self.op
         rows, N = op.A.getLocalSize()[0], op.A.getSize()[0]
         F = self.lu.getPC().getFactorMatrix()
-        col = off + np.arange(len(reps))  # global column of each local one
-        paired = mates >= 0
+        nodes, vectors, column = self._u_entries(reps, mates)
+        col = off + column  # global column of each entry
         for c0 in range(0, n, self.chunk):
             k = min(self.chunk, n - c0)
             U = PETSc.Mat().createDense([(rows, N), (None, k)], comm=self.comm)
             U.setUp()
             a = U.getDenseArray()  # zeroed on creation
             mine = (col >= c0) & (col < c0 + k)
-            both = mine & paired
-            a[2 * fam.i[reps[mine]][:, None] + np.arange(2), col[mine, None] - c0] = op.e[reps[mine]]
-            a[2 * fam.i[mates[both]][:, None] + np.arange(2), col[both, None] - c0] = op.e[mates[both]]
+            a[2 * nodes[mine][:, None] + np.arange(2), col[mine, None] - c0] = vectors[mine]
             a[op.constrained] = 0.0
             U.assemble()
             X = U.duplicate()
@@ -263,6 +258,18 @@ class LowRankLU:
                 yield c0, np.stack([self._column_ext(X, c) for c in range(k)], axis=2)
             U.destroy()
             X.destroy()
+
+    def _u_entries(self, reps: np.ndarray, mates: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """U's columns for bonds `reps` with merged `mates`: (owned node, e, column) of each entry.
+
+        Column c is e_b at the dofs of node i of its bond b, plus e_m at node i of its
+        merged reverse bond m (another node), zero elsewhere.
+        """
+        fam, e = self.op.model.family, self.op.e
+        paired = np.flatnonzero(mates >= 0)
+        nodes = np.concatenate([fam.i[reps], fam.i[mates[paired]]])
+        vectors = np.concatenate([e[reps], e[mates[paired]]])
+        return nodes, vectors, np.concatenate([np.arange(len(reps)), paired])
 
     def _used_pages(self) -> list[tuple[np.ndarray, int]]:
         """(page, columns used in it) over the columns of W."""
