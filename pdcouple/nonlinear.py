@@ -33,6 +33,11 @@ SNES_DEFAULTS = {
     "snes_rtol": 1e-9,
     "snes_stol": 0.0,
     "snes_max_it": 20,
+    # Full Newton steps for every law. With softening bonds the residual norm often grows over a
+    # step that still leads to the solution; a backtracking search ("bt") then crept on at a tenth
+    # of the step (bilinear cantilever: 1871 Newton iterations against 384, same answer). A step
+    # that fails is handled by the secant fallback, step cutting and the damage relaxation.
+    "snes_linesearch_type": "basic",
     **KSP_DEFAULTS,
 }
 
@@ -122,7 +127,6 @@ class DamageProblem:
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
-        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say

@@ -197,6 +197,33 @@ def test_pure_pd_cantilever_coarse_peak():
 
 
 @pytest.mark.mpi
+def test_softening_newton_takes_full_steps():
+    """Bilinear cantilever at dx = 3e-5 past its peak: full Newton steps (the default) give the
+    backtracking line search's curve in a fraction of its iterations (73 against 453 serially)."""
+    demo = _cantilever()
+    import argparse
+
+    runs = {}
+    for name, options in (("default", []), ("bt", ["snes_linesearch_type=bt"])):
+        args = argparse.Namespace(
+            model="coupled", dx=3e-5, m=3.0, law="bilinear", k_r=3.0, petsc_option=options
+        )
+        _, model, problem, _ = demo.build(args, comm)
+        stepper = LoadStepper(
+            problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
+        )
+        curve = stepper.run()
+        runs[name] = (curve.peak(), stepper.newton_total, problem.broken, len(curve.records) - 1)
+        problem.destroy()
+    (peak, at), newton, broken, steps = runs["default"]
+    (peak_bt, at_bt), newton_bt, broken_bt, _ = runs["bt"]
+    assert broken > 300 and broken == broken_bt  # the crack grew, alike
+    assert abs(peak - peak_bt) <= 1e-6 * peak_bt and at == at_bt
+    assert newton <= 0.3 * newton_bt
+    assert newton <= 2 * steps
+
+
+@pytest.mark.mpi
 def test_relaxation_reaches_a_consistent_state():
     """At a load well past the elastic limit, relax() ends in equilibrium with no bond past its history."""
     model = small_model()
