@@ -33,11 +33,6 @@ SNES_DEFAULTS = {
     "snes_rtol": 1e-9,
     "snes_stol": 0.0,
     "snes_max_it": 20,
-    # Full Newton steps for every law. With softening bonds the residual norm often grows over a
-    # step that still leads to the solution; a backtracking search ("bt") then crept on at a tenth
-    # of the step (bilinear cantilever: 1871 Newton iterations against 384, same answer). A step
-    # that fails is handled by the secant fallback, step cutting and the damage relaxation.
-    "snes_linesearch_type": "basic",
     **KSP_DEFAULTS,
 }
 
@@ -127,6 +122,13 @@ class DamageProblem:
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
+        # Softening laws: a backtracking search ("bt") crept on at a tenth of the step whenever
+        # the residual norm grew over a Newton step that still led to the solution (bilinear
+        # cantilever: 1871 iterations, l2 646, full steps 384, same answer); full steps cycle
+        # instead where many bonds switch between loading and unloading, refactorising at every
+        # iteration (pure PD L-panel: 489 LU, l2 79, bt 126). The secant line search on the
+        # residual norm ("l2") sits between, and gave the shortest runs over the demos.
+        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "l2"
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say

@@ -197,9 +197,10 @@ def test_pure_pd_cantilever_coarse_peak():
 
 
 @pytest.mark.mpi
-def test_softening_newton_takes_full_steps():
-    """Bilinear cantilever at dx = 3e-5 past its peak: full Newton steps (the default) give the
-    backtracking line search's curve in a fraction of its iterations (73 against 453 serially)."""
+def test_softening_newton_does_not_creep():
+    """Bilinear cantilever at dx = 3e-5 past its peak: the default line search (l2) gives the
+    backtracking search's curve in a fraction of its iterations (123 against 453 serially; bt
+    crept on at a tenth of the step), with neither step cuts nor damage relaxations."""
     demo = _cantilever()
     import argparse
 
@@ -213,14 +214,14 @@ def test_softening_newton_takes_full_steps():
             problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
         )
         curve = stepper.run()
-        runs[name] = (curve.peak(), stepper.newton_total, problem.broken, len(curve.records) - 1)
+        runs[name] = (curve.peak(), stepper.newton_total, problem.broken, problem.relaxations)
         problem.destroy()
-    (peak, at), newton, broken, steps = runs["default"]
+    (peak, at), newton, broken, relaxations = runs["default"]
     (peak_bt, at_bt), newton_bt, broken_bt, _ = runs["bt"]
     assert broken > 300 and broken == broken_bt  # the crack grew, alike
     assert abs(peak - peak_bt) <= 1e-6 * peak_bt and at == at_bt
-    assert newton <= 0.3 * newton_bt
-    assert newton <= 2 * steps
+    assert newton <= 0.4 * newton_bt
+    assert relaxations == 0
 
 
 @pytest.mark.mpi
