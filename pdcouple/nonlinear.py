@@ -122,13 +122,10 @@ class DamageProblem:
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
-        # Softening laws: a backtracking search ("bt") crept on at a tenth of the step whenever
-        # the residual norm grew over a Newton step that still led to the solution (bilinear
-        # cantilever: 1871 iterations, l2 646, full steps 384, same answer); full steps cycle
-        # instead where many bonds switch between loading and unloading, refactorising at every
-        # iteration (pure PD L-panel: 489 LU, l2 79, bt 126). The secant line search on the
-        # residual norm ("l2") sits between, and gave the shortest runs over the demos.
-        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "l2"
+        # Softening laws backtrack. Measured against full steps ("basic") and "l2" (DEVELOPERS.md):
+        # no choice wins everywhere; "bt" gave the shortest coupled L-panel runs, full steps a
+        # bilinear cantilever 4.6 times faster and a pure PD L-panel 1.5 times slower.
+        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
