@@ -121,8 +121,13 @@ patch adds up to 14 % more (it also keeps the loaded face from rotating, a
 clamping moment that a hinged load does not apply); a point load or a 5 mm
 patch is the lower limit. The peak follows the horizon, not the grid: delta =
 70 mm gives +13.9 % at dx = 5 mm (m = 14) and +14.9 % at dx = 10 mm (m = 7).
+The second sits on the edge: with smaller load steps it gives +15.0 % (160
+steps) and +15.1 % (240 steps), where dx = 5 mm, m = 14 stays at +14.0 % (steps
+of half the size); near the peak the softening problem has more than one
+equilibrium and the path decides which is found (DEVELOPERS.md, line search).
 So the 15 % of the issue is met with delta = 70 mm (a little over a quarter of
-the leg's width) and a small patch, e.g.::
+the leg's width) and a small patch, with margin at dx = 5 mm (about 3 minutes
+on one rank: ``--dx 5e-3 --m 14 --patch 5e-3``), just at dx = 10 mm::
 
     .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --out results/lpanel_m7
 
