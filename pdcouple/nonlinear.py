@@ -122,10 +122,11 @@ class DamageProblem:
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
-        # Softening laws backtrack. Measured against full steps ("basic") and "l2" (DEVELOPERS.md):
-        # no choice wins everywhere; "bt" gave the shortest coupled L-panel runs, full steps a
-        # bilinear cantilever 4.6 times faster and a pure PD L-panel 1.5 times slower.
-        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "bt"
+        # Softening laws: the step length where the residual is orthogonal to the Newton step
+        # ("cp", a secant on F(x + l dx) . dx). Backtracking on the residual norm ("bt") crept on
+        # at a tenth of the step wherever the norm grew over a step that still led to the solution;
+        # full steps ("basic") cycled where many bonds switch state. Measured in DEVELOPERS.md.
+        defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "cp"
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say

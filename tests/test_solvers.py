@@ -197,15 +197,15 @@ def test_pure_pd_cantilever_coarse_peak():
 
 
 @pytest.mark.mpi
-def test_full_newton_steps_give_the_backtracking_curve():
-    """Bilinear cantilever at dx = 3e-5 past its peak: full Newton steps (the option DEVELOPERS.md
-    gives for steep softening) reach the default backtracking search's curve in a fraction of its
-    iterations (73 against 453 serially) and without its damage relaxations."""
+def test_softening_newton_does_not_creep():
+    """Bilinear cantilever at dx = 3e-5 past its peak: the default line search (cp) reaches the
+    backtracking search's curve in a fraction of its iterations (92 against 453 serially) and
+    without its damage relaxations (bt creeps on at a tenth of the step where the norm grows)."""
     demo = _cantilever()
     import argparse
 
     runs = {}
-    for name, options in (("bt", []), ("basic", ["snes_linesearch_type=basic"])):
+    for name, options in (("default", []), ("bt", ["snes_linesearch_type=bt"])):
         args = argparse.Namespace(
             model="coupled", dx=3e-5, m=3.0, law="bilinear", k_r=3.0, petsc_option=options
         )
@@ -216,7 +216,7 @@ def test_full_newton_steps_give_the_backtracking_curve():
         curve = stepper.run()
         runs[name] = (curve.peak(), stepper.newton_total, problem.broken, problem.relaxations)
         problem.destroy()
-    (peak, at), newton, broken, relaxations = runs["basic"]
+    (peak, at), newton, broken, relaxations = runs["default"]
     (peak_bt, at_bt), newton_bt, broken_bt, relaxations_bt = runs["bt"]
     assert broken > 300 and broken == broken_bt  # the crack grew, alike
     assert abs(peak - peak_bt) <= 1e-6 * peak_bt and at == at_bt
