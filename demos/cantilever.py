@@ -25,9 +25,8 @@ dx = 3e-5 it is 6.9e-4 x 4.5e-4 m (24 x 16 nodes). The thesis reports a peak of
 
 With PMB bonds each load level is held while over-stretched bonds break and
 the model is solved again, until no bond exceeds s0; ``--law bilinear``
-(with ``--k-r``) uses softening bonds instead, solved by Newton; with this steep
-softening ``--petsc-option snes_linesearch_type=basic`` (full Newton steps) reaches the same
-curve about 4.6 times faster than the default backtracking line search (DEVELOPERS.md).
+(with ``--k-r``) uses softening bonds instead, solved by Newton (line search cp:
+4.8 s on one rank, where backtracking took 29 s for the same curve; DEVELOPERS.md).
 
 Run::
 

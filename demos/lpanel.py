@@ -65,7 +65,7 @@ PD model that relaxation then stalls (see the report of issue 4); 1/64 gives
 the same curve (coupled: the same peak to 5 digits) in well under half the
 time (181 s against 461 s for the coupled model on a busy machine, measured
 before the low-rank solver's spurious refactorisations were removed; the
-coupled run now takes about 23 s).
+coupled run now takes about 17 s).
 
 Experimental data: ``demos/data/winkler_lpanel_series_A.csv`` (Winkler 2001,
 Fig. 7.12, test series A; peak 7219 N at 0.208 mm).
@@ -76,10 +76,10 @@ Results (1 rank, dx = 5 mm, m = 3, 20 mm patch, defaults otherwise)
                               coupled            pd                 experiment
 ============================  =================  =================  ============
 nodes (PD) / bonds            3128 (1707) / 73k  7701 (all) / 324k
-peak force                    9430 N (+30.6 %)   9399 N (+30.2 %)   7219 N
-displacement at the peak      0.157 mm           0.167 mm           0.208 mm
+peak force                    9345 N (+29.5 %)   9193 N (+27.3 %)   7219 N
+displacement at the peak      0.159 mm           0.165 mm           0.208 mm
 initial stiffness             68.0 kN/mm         64.7 kN/mm         40.4 kN/mm
-crack (damage ridge)          corner -> x = 3.5 cm, y = 0.245 .. 0.265 m
+crack (damage ridge)          corner -> x = 3 cm, y = 0.245 .. 0.265 m
 ============================  =================  =================  ============
 
 The crack starts at the corner and runs left, rising by 1.5 cm across the leg,
@@ -95,25 +95,25 @@ and barely depends on anything else. Study (coupled; every peak lies before 0.2 
 =====  ===  ======  =====  =========  ======  =======
 dx mm   m   delta   k_r    patch mm   peak N  vs test
 =====  ===  ======  =====  =========  ======  =======
- 10     2    20     16.1     20        9425   +30.6 %
- 10     3    30     10.7     20        9127   +26.4 %
+ 10     2    20     16.1     20        9439   +30.7 %
+ 10     3    30     10.7     20        9119   +26.3 %
  10     4    40      8.05    20        8930   +23.7 %
- 10     3    30     10.7     40        9905   +37.2 %
- 10     3    30     10.7     10        8813   +22.1 %
- 10     3    30     10.7      5        8722   +20.8 %
- 10     3    30     10.7      0        8774   +21.5 %
- 10     4    40      8.05     0        8580   +18.9 %
- 10     5    50      6.44     0        8460   +17.2 %
- 10     6    60      5.36     0        8348   +15.6 %
+ 10     3    30     10.7     40        9903   +37.2 %
+ 10     3    30     10.7     10        8806   +22.0 %
+ 10     3    30     10.7      5        8791   +21.8 %
+ 10     3    30     10.7      0        8693   +20.4 %
+ 10     4    40      8.05     0        8550   +18.4 %
+ 10     5    50      6.44     0        8426   +16.7 %
+ 10     6    60      5.36     0        8316   +15.2 %
  10     7    70      4.60     0        8265   +14.5 %
  10     7    70      4.60     5        8292   +14.9 %
-  5     3    15     21.5      0        8947   +23.9 %
-  5     4    20     16.1      0        8775   +21.6 %
+  5     3    15     21.5      0        8941   +23.8 %
+  5     4    20     16.1      0        8869   +22.9 %
   5    14    70      4.60     5        8226   +13.9 %
 =====  ===  ======  =====  =========  ======  =======
 
-(patch 0 = a point load on one node; the dx = 5 mm rows without a patch had a
-band of m dx.) Pure PD at
+(patch 0 = a point load on one node; every row re-run at stop 14 with the cp
+line search, to 0.3 mm in the demo's 0.01 mm steps.) Pure PD at
 dx = 10 mm, m = 7, 5 mm patch: 8014 N (+11.0 %) at 0.22 mm, 3.4 % below the
 coupled model, elastic stiffness 39.2 kN/mm (pure PD is softer near every free
 surface, and with a 70 mm horizon most of the panel is near one). The rigid
@@ -123,7 +123,8 @@ patch is the lower limit. The peak follows the horizon, not the grid: delta =
 70 mm gives +13.9 % at dx = 5 mm (m = 14) and +14.9 % at dx = 10 mm (m = 7).
 The second sits on the edge: with smaller load steps it gives +15.0 % (160
 steps) and +15.1 % (240 steps), where dx = 5 mm, m = 14 stays at +14.0 % (steps
-of half the size); near the peak the softening problem has more than one
+of half the size; measured with the bt line search, cp gives the same at 80 and
+240 steps); near the peak the softening problem has more than one
 equilibrium and the path decides which is found (DEVELOPERS.md, line search).
 So the 15 % of the issue is met with delta = 70 mm (a little over a quarter of
 the leg's width) and a small patch, with margin at dx = 5 mm (about 3 minutes
@@ -131,9 +132,9 @@ on one rank: ``--dx 5e-3 --m 14 --patch 5e-3``), just at dx = 10 mm::
 
     .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --out results/lpanel_m7
 
-(8.6 s on one rank, 47 factorisations; the crack starts at the corner and
-crosses the leg at y = 0.24 .. 0.25 m). At the issue's dx = 5 mm and m = 3 the answer is 24 %
-(point load) to 31 % (20 mm patch) high. The other way to the test would be a
+(17.6 s on one rank on a busy machine, 42 factorisations; the crack starts at
+the corner and crosses the leg at y = 0.24 .. 0.25 m). At the issue's dx = 5 mm
+and m = 3 the answer is 24 % (point load) to 30 % (20 mm patch) high. The other way to the test would be a
 critical stretch calibrated to the PD material's strength (s0 about
 f_t / (1.25 E)): a change of the material data, not made here.
 
