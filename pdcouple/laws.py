@@ -174,10 +174,21 @@ class Bilinear:
             rate: history moves only this fraction of the way to a larger stretch,
                 t = smax + rate (s - smax) (pseudo-time relaxation; 1 = the law).
         """
+        # A bond below s0 whose history never passed it is linear (phi = s, tangent 1, exactly
+        # what the formulas give): most bonds are, so the rest is evaluated on them alone.
+        phi, dphi = s.copy(), np.ones_like(s)
+        hot = np.flatnonzero(state.broken | (state.smax > self.s0) | (s > self.s0))
+        if len(hot):
+            phi[hot], dphi[hot] = self._softening(
+                s[hot], state.smax[hot], state.broken[hot], state.no_fail[hot], 0.0 if frozen else rate
+            )
+        return phi, dphi
+
+    def _softening(self, s, smax, broken, no_fail, rate: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of bonds given by their arrays (stretch, history, broken, no-fail)."""
         s0, sc = self.s0, self.sc
-        rate = 0.0 if frozen else rate
-        grows = ~state.no_fail & (s > state.smax) & (rate > 0)
-        trial = np.where(grows, s if rate == 1.0 else state.smax + rate * (s - state.smax), state.smax)
+        grows = ~no_fail & (s > smax) & (rate > 0)
+        trial = np.where(grows, s if rate == 1.0 else smax + rate * (s - smax), smax)
         d = self.damage(trial)
         phi = (1.0 - d) * s
         # d(phi)/ds = (1 - d(t)) - s d'(t) dt/ds with d'(t) = s0 sc / (t^2 (sc - s0)) between s0 and sc,
@@ -186,12 +197,12 @@ class Bilinear:
         # a new low-rank column at every Newton iteration, see pdcouple.solvers).
         # At s = smax exactly (the state a rebuilt problem starts from: the history was just committed
         # at these stretches) phi has a kink: take its loading side, as a continued loading would.
-        loading = ~state.no_fail & (s >= state.smax) & (rate > 0)
+        loading = ~no_fail & (s >= smax) & (rate > 0)
         active = loading & (trial > s0) & (trial < sc)
         with np.errstate(divide="ignore", invalid="ignore"):
-            soft = s0 / (sc - s0) * (sc * state.smax * (1.0 - rate) / trial**2 - 1.0)
+            soft = s0 / (sc - s0) * (sc * smax * (1.0 - rate) / trial**2 - 1.0)
         dphi = np.where(active, soft, 1.0 - d)
-        dead = state.broken | (grows & (trial >= sc))
+        dead = broken | (grows & (trial >= sc))
         return np.where(dead, 0.0, phi), np.where(dead, 0.0, dphi)
 
     def advance(self, s: np.ndarray, state: BondState, rate: float) -> np.ndarray:

@@ -127,6 +127,29 @@ def test_bilinear_frozen_is_the_secant_of_the_history():
     assert np.allclose(phi, (1 - d) * s) and np.allclose(dphi, 1 - d)
 
 
+@pytest.mark.parametrize("frozen, rate", [(False, 1.0), (False, 0.3), (True, 1.0)])
+def test_bilinear_linear_bonds_skipped_exactly(frozen, rate):
+    """evaluate() computes only bonds past s0 (now or in their history): the others get what the
+    formulas give them, phi = s and tangent 1, to the last bit."""
+    law = Bilinear(1e-3, 4.0)
+    rng = np.random.default_rng(7)
+    n = 4000
+    st = BondState(
+        smax=np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 5e-3, n)),
+        broken=rng.random(n) < 0.05,
+        no_fail=rng.random(n) < 0.1,
+        damage=np.zeros(n),
+    )
+    s = rng.uniform(-2e-3, 6e-3, n)
+    s[:50] = st.smax[:50]  # the kink at s = smax
+    phi, dphi = law.evaluate(s, st, frozen, rate)
+    every = law._softening(s, st.smax, st.broken, st.no_fail, 0.0 if frozen else rate)
+    assert np.array_equal(phi, every[0]) and np.array_equal(dphi, every[1])
+    cold = ~st.broken & (st.smax <= law.s0) & (s <= law.s0)
+    assert 500 < cold.sum() < n - 500  # both paths taken
+    assert np.array_equal(phi[cold], s[cold]) and np.all(dphi[cold] == 1.0)
+
+
 def test_bilinear_energy_is_k_r_times_pmb():
     law = Bilinear(S0, 4.0)
     s = np.linspace(0, law.sc, 200001)
