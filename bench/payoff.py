@@ -3,7 +3,8 @@
 Pure PD and three coupled models (``VARIANTS``: the demo's PD zone, a tighter
 one, and the zone that ``demos/lpanel_adaptive.py`` grows from the corner) run
 over the same load history, each in its own process on one rank, so that its
-wall time and peak resident memory are its own; for each coupled variant:
+wall time and peak resident memory are its own, in turn ``repeat`` times (the
+fastest run of each counts); for each coupled variant:
 
 * ``peak coupled / pd``: the peak forces, target within 5 %;
 * ``wall time coupled / pd``: the demo's ``wall_time_s`` (load stepping only,
@@ -14,11 +15,11 @@ wall time and peak resident memory are its own; for each coupled variant:
   whole and above the baseline of the imports (reported, no target);
 * and the figures of each run (wall time, memory, node and bond counts).
 
-``measure(quick)`` returns a list of ``{case, figure, value, unit, target,
-pass, note}`` for ``bench/run.py``; run standalone it prints them::
+``measure(quick, repeat)`` returns a list of ``{case, figure, value, unit, target,
+pass, note}`` for ``bench/run.py`` (``--repeat``, 3 by default); run standalone it prints them::
 
-    .venv/bin/python bench/payoff.py            # dx = 5 mm (the issue's grid): about 12 min
-    .venv/bin/python bench/payoff.py --quick    # dx = 10 mm, up to 0.25 mm: about a minute
+    .venv/bin/python bench/payoff.py --repeat 3   # dx = 5 mm (the issue's grid): about 3 min a round
+    .venv/bin/python bench/payoff.py --quick      # dx = 10 mm, up to 0.25 mm: about a minute
 
 Nothing here asserts: the machine is shared, and a wall-time ratio measured
 while other processes run is only indicative.
@@ -131,13 +132,19 @@ def run(
     return summary
 
 
-def measure(quick: bool) -> list[dict]:
-    """Run pure PD and every coupled variant; return the bench figures."""
+def measure(quick: bool, repeat: int = 1) -> list[dict]:
+    """Run pure PD and every coupled variant `repeat` times, in turn; figures of the fastest runs.
+
+    The variants alternate, so that a change of machine speed (it drifts by tens of percent here)
+    hits all of them alike; each figure is that variant's fastest run, its peak memory the least.
+    """
     dx = SETTINGS[quick][0]
-    results = {}
+    runs = {name: [] for name in VARIANTS}
     with tempfile.TemporaryDirectory(prefix="pdcouple_payoff_") as tmp:
-        for name, (demo, model, extra) in VARIANTS.items():
-            results[name] = run(model, quick, Path(tmp) / name, extra=extra, demo=demo)
+        for _ in range(max(int(repeat), 1)):
+            for name, (demo, model, extra) in VARIANTS.items():
+                runs[name].append(run(model, quick, Path(tmp) / name, extra=extra, demo=demo))
+    results = {name: _fastest(r) for name, r in runs.items()}
     case = f"{CASE} dx = {dx * 1e3:g} mm"
     out = []
     for name, r in results.items():
@@ -148,7 +155,9 @@ def measure(quick: bool) -> list[dict]:
         note = (
             f"{r['n_nodes']} nodes, {r['n_pd_nodes']} PD, {r['n_bonds']} bonds; {r['load_steps']} steps, "
             f"{r['newton_iterations']} Newton, {r['factorisations']} LU; peak {r['peak_force']:.0f} N "
-            f"at {r['displacement_at_peak'] * 1e3:.3f} mm"
+            f"at {r['displacement_at_peak'] * 1e3:.3f} mm; all runs "
+            + ", ".join(f"{w:.1f}" for w in r["walls"])
+            + " s"
         )
         out.append(
             _figure(case, f"{name}: wall time (load stepping, 1 rank)", r["wall_time_s"], "s", None, note)
@@ -168,6 +177,18 @@ def measure(quick: bool) -> list[dict]:
             continue
         out += _ratios(case, name, c, p, base)
     return out
+
+
+def _fastest(runs: list[dict]) -> dict:
+    """The run with the least wall time (peak memory: the least of all), or the first failure."""
+    ok = [r for r in runs if not (r.get("error") or r.get("failure"))]
+    if not ok:
+        return runs[0]
+    best = dict(min(ok, key=lambda r: r["wall_time_s"]))
+    rss = [r["rss_mb"] for r in ok if r["rss_mb"]]
+    best["rss_mb"] = min(rss) if rss else None
+    best["walls"] = [r["wall_time_s"] for r in ok]
+    return best
 
 
 def _ratios(case: str, name: str, c: dict, p: dict, base: float | None) -> list[dict]:
@@ -235,9 +256,10 @@ def _figure(case, figure, value, unit, target, note="", passed=None) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="dx = 10 mm instead of 5 mm")
+    p.add_argument("--repeat", type=int, default=1, help="runs of every variant, in turn; the fastest counts")
     p.add_argument("--json", type=Path, help="also write the figures to this file")
     args = p.parse_args(argv)
-    figures = measure(args.quick)
+    figures = measure(args.quick, args.repeat)
     for f in figures:
         v = "n/a" if f["value"] is None else f"{f['value']:.4g}"
         ok = {True: "PASS", False: "FAIL", None: ""}[f["pass"]]

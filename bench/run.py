@@ -41,7 +41,7 @@ _FIELDS = ("case", "figure", "value", "unit", "target", "note")
 @case("lpanel", quick=False)
 def lpanel(ctx) -> list[Figure]:
     """L-panel coupled (graded FEM) / pure PD: peak, wall time and memory ratios (issue 4)."""
-    return [Figure(**{k: f[k] for k in _FIELDS}) for f in payoff.measure(ctx.quick)]
+    return [Figure(**{k: f[k] for k in _FIELDS}) for f in payoff.measure(ctx.quick, ctx.repeat)]
 
 
 def table(figures: list[dict]) -> str:
