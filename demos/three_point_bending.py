@@ -60,7 +60,7 @@ Q4 elements (incl. hybrid)  0                   3330
 bonds cut by the notch      536                 536
 peak                        4890 N at 0.105 mm  4594 N (-6.1 %)     4742 N (-3.0 %)
 lowest after the peak       20 %                17 %                21 %
-wall time                   7.6 s               2.9 s
+wall time                   8.2 s               3.2 s
 ==========================  ==================  ==================  ==============
 
 No step needed a relaxation or a secant solve. In both models the crack

@@ -174,18 +174,23 @@ def _cantilever():
     return mod
 
 
-@pytest.mark.mpi
-def test_pure_pd_cantilever_coarse_peak():
-    """The thesis' pure PD cantilever at dx = 3e-5 (24 x 16 nodes): peak near 1650-1700 N."""
-    demo = _cantilever()
+def _cantilever_run(model: str, law: str, petsc_option=()):
+    """The demo's cantilever at dx = 3e-5 (24 x 16 nodes), 60 load steps: (problem, stepper, curve)."""
     import argparse
 
-    args = argparse.Namespace(model="pd", dx=3e-5, m=3.0, law="pmb", k_r=3.0, petsc_option=[])
-    _, model, problem, _ = demo.build(args, comm)
+    demo = _cantilever()
+    args = argparse.Namespace(model=model, dx=3e-5, m=3.0, law=law, k_r=3.0, petsc_option=list(petsc_option))
+    _, _, problem, _ = demo.build(args, comm)
     stepper = LoadStepper(
         problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
     )
-    curve = stepper.run()
+    return problem, stepper, stepper.run()
+
+
+@pytest.mark.mpi
+def test_pure_pd_cantilever_coarse_peak():
+    """The thesis' pure PD cantilever at dx = 3e-5 (24 x 16 nodes): peak near 1650-1700 N."""
+    problem, _, curve = _cantilever_run("pd", "pmb")
     peak, at = curve.peak()
     assert abs(peak - 1700.0) <= 0.10 * 1700.0
     assert 4.5e-7 <= at <= 7.5e-7
@@ -201,19 +206,9 @@ def test_softening_newton_does_not_creep():
     """Bilinear cantilever at dx = 3e-5 past its peak: the default line search (cp) reaches the
     backtracking search's curve in a fraction of its iterations (92 against 453 serially) and
     without its damage relaxations (bt creeps on at a tenth of the step where the norm grows)."""
-    demo = _cantilever()
-    import argparse
-
     runs = {}
     for name, options in (("default", []), ("bt", ["snes_linesearch_type=bt"])):
-        args = argparse.Namespace(
-            model="coupled", dx=3e-5, m=3.0, law="bilinear", k_r=3.0, petsc_option=options
-        )
-        _, model, problem, _ = demo.build(args, comm)
-        stepper = LoadStepper(
-            problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
-        )
-        curve = stepper.run()
+        problem, stepper, curve = _cantilever_run("coupled", "bilinear", options)
         runs[name] = (curve.peak(), stepper.newton_total, problem.broken, problem.relaxations)
         problem.destroy()
     (peak, at), newton, broken, relaxations = runs["default"]
