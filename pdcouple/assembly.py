@@ -99,6 +99,8 @@ class CoupledOperator:
         # `has_bonds` is the same on every rank (a PD zone exists); a rank may own no bond.
         self.has_bonds = fam is not None
         self.n_bonds = fam.n_bonds if fam is not None else 0
+        self._written = None  # tangent last written into A
+        self._at_off = self._at_diag = None
         if not self.has_bonds:
             return
         self.k = model.bond_stiffness()
@@ -160,19 +162,53 @@ class CoupledOperator:
 
     # --- operators ------------------------------------------------------------------
     def jacobian(self, tangent: np.ndarray | None = None) -> PETSc.Mat:
-        """Refresh the PD rows of A with bond tangents ``k dphi/ds`` (1 = elastic)."""
+        """Refresh the PD rows of A with bond tangents ``k dphi/ds`` (1 = elastic).
+
+        Only the entries of bonds whose tangent changed since the last call, and
+        the diagonal blocks of their nodes, are written (a few dozen bonds in a
+        Newton iteration of a softening run); each diagonal block is summed
+        afresh over all bonds of its node, so A is the same, to the last bit, as
+        when written whole.
+        """
         if self.has_bonds:
-            self.tangent = np.ones(self.n_bonds) if tangent is None else np.asarray(tangent, dtype=float)
-            kt = self._kee * self.tangent[:, None]
-            diag = np.zeros((len(self.pd_nodes), 4))
-            if self.n_bonds:
-                diag[self._with_bonds] = np.add.reduceat(kt, self._first, axis=0)
-            self.guarded = self._guard(diag)
-            np.negative(kt, out=kt)
-            self._A.write(self._off, kt.reshape(-1))
-            self._A.write(self._diag, diag.reshape(-1))
+            t = np.ones(self.n_bonds) if tangent is None else np.asarray(tangent, dtype=float)
+            changed = None if self._written is None else np.flatnonzero(t != self._written)
+            if changed is None or 4 * len(changed) > self.n_bonds:
+                self._write_all(t)
+            elif len(changed):
+                self._write_changed(t, changed)
+            self.tangent = t
         self._A.changed()
         return self.A
+
+    def _write_all(self, t: np.ndarray) -> None:
+        kt = self._kee * t[:, None]
+        diag = np.zeros((len(self.pd_nodes), 4))
+        if self.n_bonds:
+            diag[self._with_bonds] = np.add.reduceat(kt, self._first, axis=0)
+        self._diag_sum = diag.copy()
+        self.guarded = self._guard(diag)
+        np.negative(kt, out=kt)
+        self._A.write(self._off, kt.reshape(-1))
+        self._A.write(self._diag, diag.reshape(-1))
+        self._written = t.copy()
+
+    def _write_changed(self, t: np.ndarray, changed: np.ndarray) -> None:
+        if self._at_off is None:  # value -> CSR position maps, built when first needed
+            self._at_off, self._at_diag = self._off.position_of_value(), self._diag.position_of_value()
+        nodes = np.unique(self._owner[changed])
+        k = np.searchsorted(self._with_bonds, nodes)
+        start, stop = self._first[k], np.append(self._first, self.n_bonds)[k + 1]
+        n = stop - start
+        bonds = np.repeat(start - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+        self._diag_sum[nodes] = np.add.reduceat(self._kee[bonds] * t[bonds, None], np.cumsum(n) - n, axis=0)
+        diag = self._diag_sum.copy()
+        self.guarded = self._guard(diag)  # a block's guard changes only with its own bonds
+        four = np.arange(4)
+        self._A.write_some(self._at_diag, (4 * nodes[:, None] + four).ravel(), diag[nodes].ravel())
+        kt = -(self._kee[changed] * t[changed, None])
+        self._A.write_some(self._at_off, (4 * changed[:, None] + four).ravel(), kt.ravel())
+        self._written[changed] = t[changed]
 
     def _guard(self, diag: np.ndarray) -> np.ndarray:
         """Keep the diagonal block of a PD node invertible when its bonds are broken.

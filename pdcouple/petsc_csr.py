@@ -84,6 +84,15 @@ class Slots:
         if len(self.sel) == 1 and self.n_values is not None and _is_range(self.sel[0], self.n_values):
             self.sel = [None]
 
+    def position_of_value(self) -> list[np.ndarray]:
+        """Per part, the position of every value (-1: not in that part), for writing a few values."""
+        out = []
+        for sel, pos in zip(self.sel, self.pos):
+            at = np.full(self.n_values if sel is not None else len(pos), -1, dtype=np.int32)
+            at[slice(None) if sel is None else sel] = pos
+            out.append(at)
+        return out
+
 
 class CSRView:
     """Value arrays and CSR structure of the local rows of an assembled AIJ matrix.
@@ -187,6 +196,13 @@ class CSRView:
     def write(self, slots: Slots, values: np.ndarray) -> None:
         for vals, s, p in zip(self.vals, slots.sel, slots.pos):
             vals[p] = values if s is None else values[s]
+
+    def write_some(self, positions: list[np.ndarray], which: np.ndarray, values: np.ndarray) -> None:
+        """Write values[k] as value ``which[k]`` of the slots whose `positions` these are."""
+        for vals, at in zip(self.vals, positions):
+            p = at[which]
+            keep = p >= 0
+            vals[p[keep]] = values[keep]
 
     def zero_rows(self, rows: np.ndarray) -> None:
         for vals, pos in zip(self.vals, self.row_slots(rows)):

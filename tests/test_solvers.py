@@ -79,6 +79,41 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi
+def test_jacobian_written_in_part_equals_written_whole():
+    """Writing only the changed bonds (and their nodes' diagonal blocks) gives A to the last bit:
+    a few bonds, a node detached (its guard on) and attached again, half of all bonds, and back."""
+    model = small_model()
+    constrained = np.arange(0, 2 * model.nodes.n_owned, 37)
+    op, fresh = CoupledOperator(model, constrained), CoupledOperator(model, constrained)
+    rng = np.random.default_rng(3 + comm.rank)
+    t = np.ones(op.n_bonds)
+    op.jacobian(t)
+    lone = op._owner == (op._owner[0] if op.n_bonds else -1)  # the bonds of one PD node
+    for rnd in range(6):
+        t = t.copy()
+        if rnd in (0, 3):
+            t[rng.random(op.n_bonds) < 0.01] = rng.choice([0.0, -0.05, 0.4])
+        elif rnd == 1:
+            t[lone] = 0.0
+        elif rnd == 2:
+            t[lone] = 1.0
+        elif rnd == 4:
+            t[rng.random(op.n_bonds) < 0.5] = 0.2
+        else:
+            t = None
+        op.jacobian(t)
+        fresh._written = None  # forget what it wrote: the whole matrix again
+        fresh.jacobian(t)
+        assert np.array_equal(op.guarded, fresh.guarded)
+        if rnd == 1 and op.n_bonds:
+            assert op.guarded.any()
+        for a, b in zip(op.A.getValuesCSR(), fresh.A.getValuesCSR()):
+            assert np.array_equal(a, b)
+    op.destroy()
+    fresh.destroy()
+
+
 def test_lowrank_keeps_bond_end_rows_for_a_small_zone_in_a_large_mesh(monkeypatch):
     """rows="auto": W on all nodes unless the bond ends are at most half of them and W would be
     big; a damage run is the same either way (to round-off)."""
