@@ -3,7 +3,7 @@
 A *case* is one function ``f(ctx) -> list[Figure]`` registered with :func:`case`.
 It runs in the orchestrator (``bench/run.py``) and does its measuring in worker
 processes (:meth:`Context.worker`): a fresh process per measurement keeps peak
-memory figures honest (``ru_maxrss`` is a per-process high-water mark) and
+memory figures honest (the high-water mark is per process, :func:`peak_rss_mb`) and
 lets a case run under ``mpirun``. A worker task is a function
 ``task(comm, **params) -> dict`` in a module of this directory, called as
 ``bench/worker.py module:task '{json params}'``.
@@ -184,7 +184,20 @@ class Probe:
 
 
 def peak_rss_mb() -> float:
-    """High-water mark of this process's resident memory (MB)."""
+    """High-water mark of this process's resident memory (MB).
+
+    VmHWM where Linux has it: ``ru_maxrss`` of a child also holds the resident
+    size its parent had when it forked (Linux keeps the larger of the old and
+    the new address space at exec), so a small worker of a large orchestrator
+    would report the orchestrator's size.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

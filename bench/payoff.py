@@ -56,8 +56,23 @@ VARIANTS = {
 }
 
 
-# The child runs the demo and records its own maximum resident set size and CPU time on the way out.
-_CHILD = """
+# The child runs the demo and records its own peak resident memory and CPU time on the way out.
+# VmHWM, not ru_maxrss: a child's ru_maxrss also holds the resident size of its parent at the
+# fork (Linux keeps the larger of the two address spaces at exec), which raised the import-only
+# baseline from 153 to 189 MB when bench/run.py had grown past it in earlier cases.
+_PEAK = """
+def peak_kb():
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        import resource
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+"""
+
+_CHILD = (
+    _PEAK
+    + """
 import json, resource, runpy, sys
 demo, usage_file = sys.argv[1], sys.argv[2]
 sys.argv = [demo] + sys.argv[3:]
@@ -66,16 +81,20 @@ try:
 finally:
     r = resource.getrusage(resource.RUSAGE_SELF)
     with open(usage_file, "w") as f:
-        json.dump({"max_rss_kb": r.ru_maxrss, "cpu_s": r.ru_utime + r.ru_stime}, f)
+        json.dump({"max_rss_kb": peak_kb(), "cpu_s": r.ru_utime + r.ru_stime}, f)
 """
+)
 
 
 # What every run holds before it builds anything: Python, dolfinx, PETSc, MPI, pdcouple and the demo.
-_BASELINE = """
-import resource, runpy, sys
+_BASELINE = (
+    _PEAK
+    + """
+import runpy, sys
 runpy.run_path(sys.argv[1])  # imports only: the demo's main() runs under __main__ alone
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(peak_kb())
 """
+)
 
 
 def baseline_rss() -> float | None:

@@ -7,15 +7,19 @@ the figure is mesh read to solution in one process after a warm-up run
 (form-compilation cache warm, imports done), best of N, with its stages, and
 two rates:
 
-* bond injection: ``CoupledOperator.jacobian(tangent)`` (the Jacobian refresh
-  of every Newton iteration: tangents into PETSc's CSR values, diagonal blocks,
-  singularity guard), bonds per second per core;
+* bond injection: ``CoupledOperator.jacobian(tangent)`` (the Jacobian refresh:
+  tangents into PETSc's CSR values, diagonal blocks, singularity guard) with
+  every bond's tangent changed, so the whole matrix is written, bonds per
+  second per core; and the refresh when 0.1 % of the bonds changed (a Newton
+  iteration of a softening run writes only those);
 * family search + partial volumes: ``build_family`` (template and partial
   volumes, candidate search, completeness check, visibility through the body,
   extended index map), family members (directed bonds) per second.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 from harness import Figure, best_of, case, rectangle_msh
@@ -38,9 +42,20 @@ def rates(comm, msh: str, repeat: int) -> dict:
     r, problem = solve(comm, msh, "coupled")
     model, op = problem.operator.model, problem.operator
     rng = np.random.default_rng(0)
+    # two tangents that differ on every bond: each refresh writes the whole matrix
+    tangents = itertools.cycle([rng.uniform(0.5, 1.0, op.n_bonds), rng.uniform(0.5, 1.0, op.n_bonds)])
+    op.jacobian(next(tangents))
+    t_inject, all_inject = best_of(max(10, 3 * repeat), lambda: op.jacobian(next(tangents)))
+    # a Newton iteration of a softening run: a few bonds change (0.1 %), only they are written
     tangent = rng.uniform(0.5, 1.0, op.n_bonds)
     op.jacobian(tangent)
-    t_inject, all_inject = best_of(max(10, 3 * repeat), lambda: op.jacobian(tangent))
+    few = max(op.n_bonds // 1000, 1)
+
+    def some():
+        tangent[rng.choice(op.n_bonds, few, replace=False)] = rng.uniform(0.5, 1.0, few)
+        op.jacobian(tangent)
+
+    t_some, _ = best_of(max(10, 3 * repeat), some)
 
     def search():
         return family_module.build_family(
@@ -54,6 +69,8 @@ def rates(comm, msh: str, repeat: int) -> dict:
         "n_bonds": r["n_bonds"],
         "inject_s": t_inject,
         "inject_all": all_inject,
+        "inject_few": few,
+        "inject_some_s": t_some,
         "family_s": t_family,
         "family_all": all_family,
     }
@@ -95,6 +112,12 @@ def plate(ctx) -> list[Figure]:
             note=f"CoupledOperator.jacobian(tangent), {nb} bonds, best of {len(q['inject_all'])}",
         ),
         f("bond injection rate per core", nb / q["inject_s"] / 1e6, "M bonds/s", ">= 20"),
+        f(
+            "Jacobian refresh, 0.1 % of the bonds changed",
+            q["inject_some_s"] * 1e3,
+            "ms",
+            note=f"{q['inject_few']} bonds changed: only they and their nodes' diagonal blocks are written",
+        ),
         f(
             "family search + partial volumes rate",
             nb / q["family_s"] / 1e6,
