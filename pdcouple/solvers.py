@@ -107,6 +107,7 @@ class LowRankLU:
         self.cols = np.zeros(0, dtype=np.int64)  # local bond of each local column
         self.mates = np.zeros(0, dtype=np.int64)  # reverse bond merged into the column, or -1
         self.counts: list[np.ndarray] = []  # per block: columns on every rank
+        self._rank = 0  # their sum
         self.perm = np.zeros(0, dtype=np.int64)  # rank-major gather -> block-major columns
         self.gcols = np.zeros(0, dtype=np.int64)  # global column of each local column
         self.C = np.zeros((0, 0))
@@ -115,7 +116,8 @@ class LowRankLU:
 
     @property
     def rank(self) -> int:
-        return int(sum(c.sum() for c in self.counts))
+        """Number of columns (corrections) since the last factorisation."""
+        return self._rank
 
     # --- PETSc python PC interface ----------------------------------------------------
     def setUp(self, pc) -> None:
@@ -218,6 +220,7 @@ class LowRankLU:
         self.mates = np.concatenate([self.mates, mates])
         self.gcols = np.concatenate([self.gcols, r_old + off + np.arange(len(reps))])
         self.counts.append(counts)
+        self._rank += n
         self._permutation()
         m = self.rank
         d = self._rows(fam.i[reps]) - self._rows(fam.j[reps])
