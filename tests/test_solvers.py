@@ -33,9 +33,12 @@ def small_model(length=3e-4, height=2e-4, pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4
 @pytest.mark.parametrize("chunk, rows", [(64, "all"), (3, "all"), (64, "bond-ends"), (3, "bond-ends")])
 def test_lowrank_equals_fresh_lu(chunk, rows):
     """Woodbury-corrected solves equal fresh LU solves; `chunk` 3 splits every batch of new columns;
-    "bond-ends" keeps W at the bond ends only and applies W z by one more solve."""
+    "bond-ends" keeps W at the bond ends only and applies W z by one more solve. One PD node is
+    clamped (both dofs): its bonds' columns of U are empty (its rows are identity rows)."""
     model = small_model()
-    op = CoupledOperator(model, np.arange(0, 2 * model.nodes.n_owned, 37))
+    clamped = model.family.i[:1]  # a PD node with bonds, if this rank holds any
+    clamp = (2 * clamped[:, None] + np.arange(2)).ravel()
+    op = CoupledOperator(model, np.union1d(np.arange(0, 2 * model.nodes.n_owned, 37), clamp))
     t = np.ones(op.n_bonds)
     op.jacobian(t)
     lr = LowRankLU(op, "test_lowrank_", chunk=chunk, rows=rows)
@@ -55,6 +58,10 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
         pick = rng.random(op.n_bonds) < 0.004
         mates = op.partner[pick]
         pick[mates[(mates >= 0) & (rng.random(len(mates)) < 0.5)]] = True
+        if rnd == 0:  # the clamped node's bonds alone, not their reverse bonds: empty columns
+            own = np.isin(model.family.i, clamped)
+            pick[op.partner[own][op.partner[own] >= 0]] = False
+            pick |= own
         t[pick] = 0.0 if rnd % 2 == 0 else 0.37
         op.jacobian(t)
         lr.setUp(None)
