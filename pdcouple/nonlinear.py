@@ -23,6 +23,7 @@ from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
+from .errors import PdcoupleError
 from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes, user_options
 from .nodes import ghost_reduce
@@ -81,6 +82,7 @@ class DamageProblem:
         secant_fallback: bool = False,
     ):
         self.model, self.comm = model, model.comm
+        self._lowrank_options = lowrank_options(prefix, petsc_options)
         self.law = law if law is not None else Elastic()
         self.cracks = crack_polylines(cracks)
         check_crack_path(model, self.cracks)
@@ -139,7 +141,7 @@ class DamageProblem:
         if reuse and not user_pc and self.op.has_bonds:
             from .solvers import LowRankLU
 
-            self._lowrank = LowRankLU(self.op, prefix)
+            self._lowrank = LowRankLU(self.op, prefix, **self._lowrank_options)
             ksp.setType("preonly")
             pc = ksp.getPC()
             pc.setType("python")
@@ -370,3 +372,39 @@ class DamageProblem:
         if self._lowrank is not None:
             self._lowrank.destroy()
         self.op.destroy()
+
+
+# LowRankLU's settings as PETSc options under the problem's prefix (its defaults where not set)
+LOWRANK_OPTIONS = {"lowrank_max_rank": "max_rank", "lowrank_chunk": "chunk", "lowrank_rows": "rows"}
+
+
+def lowrank_options(prefix: str, options: dict | None) -> dict:
+    """:class:`~pdcouple.solvers.LowRankLU` keywords from ``<prefix>lowrank_*`` (command line or dict).
+
+    ``lowrank_max_rank`` (columns before a refactorisation, >= 0: fewer columns,
+    less memory, more factorisations), ``lowrank_chunk`` (columns per solve,
+    >= 1) and ``lowrank_rows`` (``auto``, ``all``, ``bond-ends``). Read from the
+    options database too, so that PETSc counts a command-line value as used.
+    Options are the same on every rank, so a bad value raises on all of them.
+    """
+    from .solvers import ROWS
+
+    chosen = user_options(prefix, options)
+    db = PETSc.Options(prefix)
+    out = {}
+    for key, name in LOWRANK_OPTIONS.items():
+        if key not in chosen:
+            continue
+        if db.hasName(key):
+            db.getString(key)  # marks the command-line value used
+        value = str(chosen[key]).strip()
+        if name == "rows":
+            if value not in ROWS:
+                raise PdcoupleError(f"PETSc option {prefix}{key} = {value!r} is not one of {', '.join(ROWS)}")
+            out[name] = value
+            continue
+        low = 0 if name == "max_rank" else 1
+        if not (value.isdigit() and int(value) >= low):
+            raise PdcoupleError(f"PETSc option {prefix}{key} = {value!r}: expected an integer >= {low}")
+        out[name] = int(value)
+    return out

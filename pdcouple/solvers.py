@@ -39,6 +39,7 @@ from petsc4py import PETSc
 # keeps the bond ends only: a memory threshold (bench "lowrank rows": 0.73 of the memory, 1.01-1.11
 # of the time at 322,000 dofs); below it the memory saved is not worth one more solve per application
 ROWS_BUDGET = 512 * 2**20
+ROWS = ("auto", "all", "bond-ends")  # the choices of LowRankLU's `rows`
 
 
 class LowRankLU:
@@ -58,7 +59,7 @@ class LowRankLU:
 
     def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64, rows: str = "auto"):
         self.op = operator
-        if rows not in ("auto", "all", "bond-ends"):
+        if rows not in ROWS:
             raise ValueError(f"rows = {rows!r} is not one of 'auto', 'all', 'bond-ends'")
         self.comm = operator.comm
         self.max_rank = int(max_rank)

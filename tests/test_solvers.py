@@ -262,6 +262,43 @@ def test_softening_newton_does_not_creep():
 
 
 @pytest.mark.mpi
+def test_lowrank_settings_from_petsc_options():
+    """lowrank_max_rank / lowrank_chunk / lowrank_rows under the prefix reach LowRankLU: a small
+    max_rank refactorises more often for the same curve (bilinear cantilever, dx = 3e-5); bad
+    values are refused by name; nothing is left in the options database."""
+    runs = {}
+    for name, options in (
+        ("default", []),
+        ("small", ["lowrank_max_rank=8", "lowrank_chunk=3", "lowrank_rows=all"]),
+    ):
+        problem, stepper, curve = _cantilever_run("coupled", "bilinear", options)
+        lr = problem._lowrank
+        runs[name] = (curve.peak(), problem.broken, lr.factorisations, (lr.max_rank, lr.chunk, lr._row_of))
+        problem.destroy()
+    (peak, at), broken, lu, settings = runs["small"]
+    assert settings == (8, 3, None)
+    assert runs["default"][3][:2] == (400, 64)
+    assert broken == runs["default"][1] and abs(peak - runs["default"][0][0]) <= 1e-6 * peak
+    assert lu > 2 * runs["default"][2]
+    for bad, what in (
+        ("lowrank_max_rank=many", "lowrank_max_rank = 'many'"),
+        ("lowrank_chunk=0", "lowrank_chunk"),
+        ("lowrank_rows=some", "lowrank_rows = 'some' is not one of"),
+    ):
+        with pytest.raises(pdc.PdcoupleError, match=what):
+            _cantilever_run("coupled", "bilinear", [bad])
+    assert not [k for k in PETSc.Options().getAll() if "lowrank" in k]
+    # from the command line (the options database) too
+    PETSc.Options()["pdcouple_lowrank_max_rank"] = "5"
+    try:
+        problem = DamageProblem(small_model(), PMB(1.0), [pdc.Dirichlet("left", ux=0.0, uy=0.0)])
+        assert problem._lowrank.max_rank == 5
+        problem.destroy()
+    finally:
+        PETSc.Options().delValue("pdcouple_lowrank_max_rank")
+
+
+@pytest.mark.mpi
 def test_relaxation_reaches_a_consistent_state():
     """At a load well past the elastic limit, relax() ends in equilibrium with no bond past its history."""
     model = small_model()
