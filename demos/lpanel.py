@@ -65,7 +65,7 @@ PD model that relaxation then stalls (see the report of issue 4); 1/64 gives
 the same curve (coupled: the same peak to 5 digits) in well under half the
 time (181 s against 461 s for the coupled model on a busy machine, measured
 before the low-rank solver's spurious refactorisations were removed; the
-coupled run now takes 15 to 18 s).
+coupled run now takes 11 to 18 s).
 
 Experimental data: ``demos/data/winkler_lpanel_series_A.csv`` (Winkler 2001,
 Fig. 7.12, test series A; peak 7219 N at 0.208 mm).

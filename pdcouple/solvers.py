@@ -60,7 +60,7 @@ class LowRankLU:
     def __init__(self, operator, prefix: str, max_rank: int = 400, chunk: int = 64, rows: str = "auto"):
         self.op = operator
         if rows not in ROWS:
-            raise ValueError(f"rows = {rows!r} is not one of 'auto', 'all', 'bond-ends'")
+            raise ValueError(f"rows = {rows!r} is not one of {', '.join(ROWS)}")
         self.comm = operator.comm
         self.max_rank = int(max_rank)
         self.chunk = max(int(chunk), 1)
