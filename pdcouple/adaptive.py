@@ -115,7 +115,8 @@ class AdaptiveProblem(DamageProblem):
     Args:
         model: an :class:`~pdcouple.zone.AdaptiveModel`.
         law, bcs, loads, cracks, no_fail, petsc_options, prefix,
-            reuse_factorisation: as for :class:`~pdcouple.nonlinear.DamageProblem`.
+            reuse_factorisation, secant_fallback: as for
+            :class:`~pdcouple.nonlinear.DamageProblem`.
         growth: the :class:`~pdcouple.growth.Growth` criterion.
 
     Attributes:
@@ -136,6 +137,7 @@ class AdaptiveProblem(DamageProblem):
         petsc_options: dict | None = None,
         prefix: str = DEFAULT_PREFIX,
         reuse_factorisation: bool = True,
+        secant_fallback: bool = False,
     ):
         if not isinstance(model, AdaptiveModel):
             raise PdcoupleError("an AdaptiveProblem needs an AdaptiveModel (pdcouple.zone.AdaptiveModel)")
@@ -150,6 +152,7 @@ class AdaptiveProblem(DamageProblem):
                 "petsc_options": petsc_options,
                 "prefix": prefix,
                 "reuse_factorisation": reuse_factorisation,
+                "secant_fallback": secant_fallback,
             },
         )
         self._before = {"relaxations": 0, "secant_solves": 0, "factorisations": 0}

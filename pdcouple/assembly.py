@@ -111,10 +111,11 @@ class CoupledOperator:
         self._kee = self.k[:, None] * self._ee
         self._off = self._slots(fam.i, fam.global_index[fam.j])
         self.pd_nodes = model.nodes.pd_owned
-        # PD nodes with both dofs constrained have identity rows: never singular, never guarded
+        # PD nodes with a constrained dof have an identity row there: the block's pivot is the
+        # other dof's diagonal entry (both constrained: never singular, never guarded)
         fixed = np.zeros(2 * self.n_owned, dtype=bool)
         fixed[self.constrained] = True
-        self._clamped = fixed[2 * self.pd_nodes] & fixed[2 * self.pd_nodes + 1]
+        self._fixed_x, self._fixed_y = fixed[2 * self.pd_nodes], fixed[2 * self.pd_nodes + 1]
         self._owner = np.searchsorted(self.pd_nodes, fam.i)
         # Bonds are sorted by node: the diagonal blocks are sums over runs of bonds.
         self._with_bonds, self._first = np.unique(self._owner, return_index=True)
@@ -227,7 +228,9 @@ class CoupledOperator:
         mean, radius = 0.5 * (a + d), np.sqrt(0.25 * (a - d) ** 2 + b * b)
         # the eigenvalue nearest zero: a block can be negative one way and detached the other
         smallest = np.minimum(np.abs(mean - radius), np.abs(mean + radius))
-        weak = (smallest < 1e-8 * self._k_ref) & ~self._clamped
+        fx, fy = self._fixed_x, self._fixed_y
+        smallest = np.where(fx, np.abs(d), np.where(fy, np.abs(a), smallest))
+        weak = (smallest < 1e-8 * self._k_ref) & ~(fx & fy)
         if np.any(weak):
             reg = 1e-6 * self._k_ref[weak]
             diag[weak, 0] += reg

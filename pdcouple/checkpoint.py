@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
@@ -63,7 +64,8 @@ class Checkpoint:
         # The keys change only when the bonds do (an adaptive PD zone replaces the family).
         fam = p.model.family
         depends = (p.model, fam, None if fam is None else fam.i)
-        if self._saved is None or any(a is not b for a, b in zip(self._saved[0], depends)):
+        stale = self._saved is None or any(a is not b for a, b in zip(self._saved[0], depends))
+        if comm.allreduce(int(stale), op=MPI.MAX):  # the gathers below are collective
             node_key, bond_key = self._keys(p)
             keys = _gather(comm, node_key[:n_own], bond_key)
             order = (np.argsort(keys[0]), np.argsort(keys[1])) if comm.rank == 0 else None
@@ -77,8 +79,8 @@ class Checkpoint:
         if comm.rank == 0:
             try:
                 self._write(stepper, keys, order, nodes, bonds)
-            except OSError as err:
-                message = f"cannot write checkpoint {self.path}: {err}"
+            except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
+                message = f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
 
     def _write(self, stepper, keys, order, nodes, bonds) -> None:
@@ -120,8 +122,8 @@ class Checkpoint:
                     data = {k: z[k] for k in z.files}
                 meta = json.loads(str(data["meta"]))
                 message = self._compare(meta["fingerprint"])
-            except (OSError, KeyError, ValueError) as err:
-                message = f"cannot read checkpoint {self.path}: {err}"
+            except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
+                message = f"cannot read checkpoint {self.path}: {type(err).__name__}: {err}"
         message = comm.bcast(message, root=0)
         raise_on_all(comm, message, PdcoupleError)
         data = comm.bcast(data, root=0)

@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import MaterialError, check_positive, is_finite_number
+from .errors import MaterialError, check_positive, choose, is_finite_number
+from .material import PLANES
 
 
 @dataclass
@@ -244,6 +245,8 @@ class Bilinear:
 def pmb_fracture_energy(s0: float, E: float, horizon: float, plane: str) -> float:
     """G0 that gives critical stretch s0 (inverse of :func:`pdcouple.critical_stretch`)."""
     check_positive("s0 (critical stretch)", s0)
-    if plane == "stress":
+    check_positive("E", E)
+    check_positive("horizon", horizon)
+    if choose("plane", plane, PLANES) == "stress":
         return 9.0 * E * horizon * s0**2 / (4.0 * math.pi)
     return 12.0 * E * horizon * s0**2 / (5.0 * math.pi)

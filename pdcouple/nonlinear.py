@@ -23,7 +23,7 @@ from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
-from .errors import PdcoupleError
+from .errors import PdcoupleError, raise_on_all
 from .laws import BondState, Elastic
 from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes, user_options
 from .nodes import ghost_reduce
@@ -82,7 +82,7 @@ class DamageProblem:
         secant_fallback: bool = False,
     ):
         self.model, self.comm = model, model.comm
-        self._lowrank_options = lowrank_options(prefix, petsc_options)
+        self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
         self.law = law if law is not None else Elastic()
         self.cracks = crack_polylines(cracks)
         check_crack_path(model, self.cracks)
@@ -142,7 +142,8 @@ class DamageProblem:
             from .solvers import LowRankLU
 
             self._lowrank = LowRankLU(self.op, prefix, **self._lowrank_options)
-            ksp.setType("preonly")
+            _mark_used(prefix)
+            # the KSP around it stays the options' (preonly by default; a user's ksp_type kept)
             pc = ksp.getPC()
             pc.setType("python")
             pc.setPythonContext(self._lowrank)
@@ -217,6 +218,19 @@ class DamageProblem:
         rtol, _, stol, maxit = self.snes.getTolerances()
         self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=max_it or maxit)
         start = x.copy()
+        try:
+            reason, its = self._newton(x, start, fallback, rtol, atol, stol, maxit)
+        finally:  # also when a callback raised inside SNES
+            self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
+            start.destroy()
+        dfx.scatter_forward(self.u)
+        self._residual(None, x, self._r)
+        r = self._r.norm()
+        self._converged_residual = r
+        return SolveResult(reason > 0, its, r, reason)
+
+    def _newton(self, x, start, fallback: bool, rtol, atol, stol, maxit) -> tuple[int, int]:
+        """SNES from x; where Newton fails on a softening law, the secant iteration from `start`."""
         with self._options:
             self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
@@ -233,17 +247,10 @@ class DamageProblem:
                     self.snes.solve(None, x)
             finally:
                 self._secant, self._cache = False, None
-                self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
             self.secant_solves += 1
             reason = self.snes.getConvergedReason()
             its += self.snes.getIterationNumber()
-        self.snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=maxit)
-        start.destroy()
-        dfx.scatter_forward(self.u)
-        self._residual(None, x, self._r)
-        r = self._r.norm()
-        self._converged_residual = r
-        return SolveResult(reason > 0, its, r, reason)
+        return reason, its
 
     def relax(self, load: float, max_rounds: int = 400) -> SolveResult:
         """Equilibrium at a fixed load when the damaged state must jump (pseudo-time continuation).
@@ -378,33 +385,46 @@ class DamageProblem:
 LOWRANK_OPTIONS = {"lowrank_max_rank": "max_rank", "lowrank_chunk": "chunk", "lowrank_rows": "rows"}
 
 
-def lowrank_options(prefix: str, options: dict | None) -> dict:
+def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
     """:class:`~pdcouple.solvers.LowRankLU` keywords from ``<prefix>lowrank_*`` (command line or dict).
 
     ``lowrank_max_rank`` (columns before a refactorisation, >= 0: fewer columns,
     less memory, more factorisations), ``lowrank_chunk`` (columns per solve,
-    >= 1) and ``lowrank_rows`` (``auto``, ``all``, ``bond-ends``). Read from the
-    options database too, so that PETSc counts a command-line value as used.
-    Options are the same on every rank, so a bad value raises on all of them.
+    >= 1) and ``lowrank_rows`` (``auto``, ``all``, ``bond-ends``). A bad value,
+    or values that differ between ranks (a per-rank dict), raise on every rank
+    (collective).
     """
     from .solvers import ROWS
 
     chosen = user_options(prefix, options)
-    db = PETSc.Options(prefix)
-    out = {}
+    out, message = {}, None
     for key, name in LOWRANK_OPTIONS.items():
         if key not in chosen:
             continue
-        if db.hasName(key):
-            db.getString(key)  # marks the command-line value used
         value = str(chosen[key]).strip()
         if name == "rows":
             if value not in ROWS:
-                raise PdcoupleError(f"PETSc option {prefix}{key} = {value!r} is not one of {', '.join(ROWS)}")
+                message = f"PETSc option {prefix}{key} = {value!r} is not one of {', '.join(ROWS)}"
+                break
             out[name] = value
             continue
         low = 0 if name == "max_rank" else 1
-        if not (value.isdigit() and int(value) >= low):
-            raise PdcoupleError(f"PETSc option {prefix}{key} = {value!r}: expected an integer >= {low}")
+        if not (value.isascii() and value.isdecimal() and int(value) >= low):
+            message = f"PETSc option {prefix}{key} = {value!r}: expected an integer >= {low}"
+            break
         out[name] = int(value)
+    raise_on_all(comm, message, PdcoupleError)
+    if comm.size > 1:
+        everyone = comm.allgather(out)
+        if any(o != out for o in everyone):  # the same list on every rank: all raise
+            given = "; ".join(f"rank {r}: {o}" for r, o in enumerate(everyone))
+            raise PdcoupleError(f"PETSc options {prefix}lowrank_* differ between ranks ({given})")
     return out
+
+
+def _mark_used(prefix: str) -> None:
+    """Read the lowrank_* options of the database, so that PETSc counts them as used."""
+    db = PETSc.Options(prefix)
+    for key in LOWRANK_OPTIONS:
+        if db.hasName(key):
+            db.getString(key)

@@ -88,7 +88,9 @@ class Slots:
         """Per part, the position of every value (-1: not in that part), for writing a few values."""
         out = []
         for sel, pos in zip(self.sel, self.pos):
-            at = np.full(self.n_values if sel is not None else len(pos), -1, dtype=np.int32)
+            small = len(pos) == 0 or int(pos.max()) < 2**31 - 1  # int32 halves the maps' memory
+            n = self.n_values if sel is not None else len(pos)
+            at = np.full(n, -1, dtype=np.int32 if small else np.int64)
             at[slice(None) if sel is None else sel] = pos
             out.append(at)
         return out

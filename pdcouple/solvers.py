@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from mpi4py import MPI
 from petsc4py import PETSc
 
 # bytes of W (all nodes incl. ghosts, max_rank columns, summed over ranks) from which rows="auto"
@@ -63,7 +64,7 @@ class LowRankLU:
             raise ValueError(f"rows = {rows!r} is not one of {', '.join(ROWS)}")
         self.comm = operator.comm
         self.max_rank = int(max_rank)
-        self.chunk = max(int(chunk), 1)
+        self.chunk = max(min(int(chunk), self.max_rank), 1)  # a page holds `chunk` columns
         self.P = operator.A.duplicate(copy=False)
         self.lu = PETSc.KSP().create(self.comm)
         self.lu.setOptionsPrefix(prefix + "lu_")
@@ -131,9 +132,9 @@ class LowRankLU:
         split = np.any(dt[self.cols[m]] != dt[self.mates[m]])
         n_new = self.comm.allreduce(len(new))
         guard = not np.array_equal(op.guarded, self.guard_ref)
-        bad = self.comm.allreduce(int(guard or split))
-        if bad or self.rank + n_new > self.max_rank:
-            self.reasons[("guard" if guard else "split") if bad else "rank"] += 1
+        why = self.comm.allreduce(int(guard) | 2 * int(split), op=MPI.BOR)  # the same on every rank
+        if why or self.rank + n_new > self.max_rank:
+            self.reasons["guard" if why & 1 else "split" if why else "rank"] += 1
             return self._refactor()
         if n_new:
             self._add(new)
@@ -258,13 +259,15 @@ class LowRankLU:
             B, Bt = _sparse_rhs(self.comm, N, k, gcol[mine] - c0, gdofs[mine], values[mine])
             X = PETSc.Mat().createDense([(rows, N), (None, k)], comm=self.comm)
             X.setUp()
-            F.matSolve(B, X)
-            if self.comm.size == 1:  # no ghosts: the rows are all the nodes
-                yield c0, X.getDenseArray().reshape(-1, 2, k)
-            else:
-                yield c0, np.stack([self._column_ext(X, c) for c in range(k)], axis=2)
-            for obj in (B, Bt, X):
-                obj.destroy()
+            try:
+                F.matSolve(B, X)
+                if self.comm.size == 1:  # no ghosts: the rows are all the nodes
+                    yield c0, X.getDenseArray().reshape(-1, 2, k)
+                else:
+                    yield c0, np.stack([self._column_ext(X, c) for c in range(k)], axis=2)
+            finally:  # also when the consumer fails or stops early
+                for obj in (B, Bt, X):
+                    obj.destroy()
 
     def _u_entries(self, reps: np.ndarray, mates: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """U's columns for bonds `reps` with merged `mates`: (owned node, e, column) of each entry.

@@ -275,6 +275,16 @@ def test_bond_history_survives_growth():
     problem.destroy()
 
 
+def test_solver_settings_survive_growth():
+    """secant_fallback and the low-rank options reach the problem rebuilt at every growth."""
+    problem = problem_for(plate(), secant_fallback=True, petsc_options={"lowrank_max_rank": 7})
+    assert problem.secant_fallback and problem._lowrank.max_rank == 7
+    _grow_box(problem, (0.024, 0.008, 0.030, 0.016))
+    assert problem.model.generation > 0
+    assert problem.secant_fallback and problem._lowrank.max_rank == 7
+    problem.destroy()
+
+
 def test_patch_test_holds_after_growth():
     """A linear field imposed on the boundary is reproduced to round-off by the grown model."""
     A = np.array([[1e-4, 3e-5], [-2e-5, 5e-5]])

@@ -167,6 +167,22 @@ def test_fracture_energy_roundtrip(plane):
     assert np.isclose(law.k_r, 65.0 / G0)
 
 
+@pytest.mark.parametrize(
+    "args, what",
+    [
+        ((1e-4, 25.85e9, 0.015, "plane stress"), "plane = 'plane stress' is not one of 'stress', 'strain'"),
+        ((1e-4, -1.0, 0.015, "stress"), "E"),
+        ((1e-4, 25.85e9, 0.0, "strain"), "horizon"),
+    ],
+)
+def test_fracture_energy_names_a_bad_argument(args, what):
+    """A misspelt plane once gave the plane-strain energy silently (k_r 21.9 instead of 23.4)."""
+    with pytest.raises(ValueError, match=what):
+        pmb_fracture_energy(*args)
+    with pytest.raises(ValueError, match=what):
+        Bilinear.from_fracture_energy(args[0], 65.0, *args[1:])
+
+
 def test_bilinear_rejects_bad_parameters():
     with pytest.raises(ValueError, match="k_r"):
         Bilinear(S0, 1.0)

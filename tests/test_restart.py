@@ -224,6 +224,25 @@ def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
     problem.destroy()
 
 
+def test_corrupt_checkpoint_is_refused_on_every_rank(shared_tmp):
+    """A checkpoint cut short (a disk filled up, a copy stopped): np.load raises BadZipFile on
+    rank 0, which must reach every rank as a PdcoupleError naming the file (else the others
+    wait in the broadcast forever)."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    problem = small_problem(0.02)
+    assert run_steps(problem, StepControl(steps=2), shared_tmp, **kw).ok
+    path = shared_tmp / "checkpoint.npz"
+    if COMM.rank == 0:
+        path.write_bytes(path.read_bytes()[:200])
+    COMM.barrier()
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(problem, StepControl(steps=2), shared_tmp, restart=True, **kw),
+        f"cannot read checkpoint {path}: BadZipFile",
+    )
+    problem.destroy()
+
+
 # --- the write is atomic -------------------------------------------------------------------------
 def _fake_stepper(k: int) -> SimpleNamespace:
     """What Checkpoint._write reads from a stepper, tagged with the write number k."""

@@ -209,6 +209,49 @@ def test_singularity_guard_only_for_detached_directions():
     op.destroy()
 
 
+@pytest.mark.mpi
+def test_singularity_guard_of_a_node_on_a_roller():
+    """With one dof constrained (an identity row), a node's pivot is its free dof's diagonal entry:
+    x fixed and only vertical bonds left is not singular (the whole block's smallest eigenvalue is
+    zero: guarding it forced a refactorisation for nothing); x fixed and only horizontal bonds left
+    detaches y: guarded; y fixed and only horizontal bonds left: not guarded."""
+    model = small_model()
+    probe = CoupledOperator(model, np.zeros(0, dtype=np.int64))
+    owner, e = probe._owner, probe.e
+    have = np.flatnonzero(np.bincount(owner, minlength=len(probe.pd_nodes)))
+    probe.destroy()
+    picks = (have[0], have[len(have) // 2], have[-1]) if len(have) >= 3 else ()
+    dofs = [2 * probe.pd_nodes[n] + k for n, k in zip(picks, (0, 0, 1))]  # x, x, y fixed
+    op = CoupledOperator(model, np.array(dofs, dtype=np.int64))
+    t = np.ones(op.n_bonds)
+    vertical, horizontal = np.abs(e[:, 0]) < 1e-12, np.abs(e[:, 1]) < 1e-12
+    for n, alive in zip(picks, (vertical, horizontal, horizontal)):
+        t[(owner == n) & ~alive] = 0.0
+    op.jacobian(t)
+    expect = np.zeros(len(op.pd_nodes), bool)
+    if picks:
+        expect[picks[1]] = True
+    assert np.array_equal(op.guarded, expect)
+    assert comm.allreduce(len(picks)) >= 3
+    # the matrix is regular: LU solves it (backward stable: residual at round-off of |A| |x|)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setType("preonly")
+    ksp.getPC().setType("lu")
+    ksp.getPC().setFactorSolverType("mumps")
+    ksp.setOperators(op.A)
+    b = op.A.createVecLeft()
+    b.set(1.0)
+    x = b.duplicate()
+    ksp.solve(b, x)
+    r = b.duplicate()
+    op.A.mult(x, r)
+    r.axpy(-1.0, b)
+    assert ksp.getConvergedReason() > 0 and r.norm() <= 1e-12 * op.A.norm(PETSc.NormType.INFINITY) * x.norm()
+    for obj in (ksp, b, x, r):
+        obj.destroy()
+    op.destroy()
+
+
 def _cantilever():
     spec = importlib.util.spec_from_file_location("cantilever_demo", ROOT / "demos" / "cantilever.py")
     mod = importlib.util.module_from_spec(spec)
@@ -283,6 +326,7 @@ def test_lowrank_settings_from_petsc_options():
     for bad, what in (
         ("lowrank_max_rank=many", "lowrank_max_rank = 'many'"),
         ("lowrank_chunk=0", "lowrank_chunk"),
+        ("lowrank_chunk=\u00b2", "lowrank_chunk = '\u00b2': expected an integer"),  # isdigit() took it
         ("lowrank_rows=some", "lowrank_rows = 'some' is not one of"),
     ):
         with pytest.raises(pdc.PdcoupleError, match=what):
@@ -296,6 +340,41 @@ def test_lowrank_settings_from_petsc_options():
         problem.destroy()
     finally:
         PETSc.Options().delValue("pdcouple_lowrank_max_rank")
+
+
+@pytest.mark.mpi
+def test_lowrank_settings_that_differ_between_ranks_are_refused():
+    """A per-rank petsc_options dict with another max_rank on one rank would make the ranks decide
+    differently when to refactorise (a hang later): refused on every rank, naming the option."""
+    if comm.size == 1:
+        pytest.skip("needs two ranks")
+    model = small_model()
+    options = {"lowrank_max_rank": 100 if comm.rank == 0 else 200}
+    with pytest.raises(pdc.PdcoupleError, match="lowrank_\\* differ between ranks"):
+        DamageProblem(model, PMB(1.0), [pdc.Dirichlet("left", ux=0.0, uy=0.0)], petsc_options=options)
+    # a bad value on one rank only is raised on all of them
+    options = {"lowrank_chunk": "0" if comm.rank == 1 else "8"}
+    with pytest.raises(pdc.PdcoupleError, match="lowrank_chunk = '0'"):
+        DamageProblem(model, PMB(1.0), [pdc.Dirichlet("left", ux=0.0, uy=0.0)], petsc_options=options)
+
+
+@pytest.mark.mpi
+def test_damage_problem_keeps_a_user_ksp_type_around_the_lowrank_lu():
+    """ksp_type without pc_type: the user's Krylov method around the low-rank-corrected LU (it was
+    replaced by preonly without a word); the same answer as the default."""
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    model, answers = small_model(), []  # one model: two meshes may be partitioned differently
+    for options in (None, {"ksp_type": "gmres", "ksp_rtol": 1e-12}):
+        problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options)
+        assert problem.solve(1.0).converged
+        ksp = problem.snes.getKSP()
+        assert ksp.getType() == ("gmres" if options else "preonly") and ksp.getPC().getType() == "python"
+        assert problem._lowrank is not None
+        answers.append(pdc._dolfinx.function_vector(problem.u).copy())
+        problem.destroy()
+    answers[1].axpy(-1.0, answers[0])
+    assert answers[1].norm() <= 1e-10 * answers[0].norm()
+    assert not PETSc.Options().getAll()
 
 
 @pytest.mark.mpi
