@@ -3,8 +3,9 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 # libopenblas0-serial: MUMPS (and numpy) link the generic libblas.so.3, which Debian points at the
-# reference BLAS unless an optimised one is installed; OpenBLAS makes the LU factorisation 3.4 times
-# faster (bench/README.md). The serial build: MPI ranks already use every core.
+# reference BLAS unless an optimised one is installed; with OpenBLAS the plate's MUMPS factorisation
+# took 0.30 s instead of 1.02 s (3.4 times faster; bench/README.md). The serial build: MPI ranks
+# already use every core.
 APT_PACKAGES := python3-dolfinx python3-gmsh python3-scipy python3-pytest python3-venv openmpi-bin \
 	libopenblas0-serial
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
