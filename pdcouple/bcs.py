@@ -43,10 +43,11 @@ class Dirichlet:
     value: Callable[[np.ndarray], np.ndarray] | None = None
     name: str | None = None
 
-    def label(self) -> str:
+    def label(self, k: int = 0) -> str:
+        """The reactions' key: the name, else the group, else ``dirichlet_k`` (k: its position)."""
         if self.name:
             return self.name
-        return self.where if isinstance(self.where, str) else f"dirichlet_{id(self) % 10000}"
+        return self.where if isinstance(self.where, str) else f"dirichlet_{k}"
 
 
 @dataclass
@@ -88,6 +89,19 @@ def select_nodes(model, where: Where) -> np.ndarray:
     return np.unique(vertex_to_node(mesh, nodes.cells)[f2v[facets]])
 
 
+def _components(bc: Dirichlet, x: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(component, values at the nodes x) of the components `bc` constrains."""
+    if bc.value is not None:
+        both = np.asarray(bc.value(x.T), dtype=float)
+        column = both[:, None] if both.shape == (2,) else both  # the same pair at every node
+        if column.ndim != 2 or column.shape[0] != 2 or column.shape[1] not in (1, len(x)):
+            raise ValueError(f"value(x) gave shape {both.shape} for {len(x)} nodes, expected (2, {len(x)})")
+        both = np.broadcast_to(column, (2, len(x)))
+        return [(0, both[0].copy()), (1, both[1].copy())]
+    specs = [(c, spec) for c, spec in ((0, bc.ux), (1, bc.uy)) if spec is not None]
+    return [(c, spec if isinstance(spec, np.ndarray) else _values(spec, x)) for c, spec in specs]
+
+
 def _values(spec: Value, x: np.ndarray) -> np.ndarray:
     if callable(spec):
         return np.broadcast_to(np.asarray(spec(x.T), dtype=float), (len(x),)).copy()
@@ -117,19 +131,17 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
     for k, bc in enumerate(bcs):
         sel = select_nodes(model, bc.where)
         sel = sel[sel < nodes.n_owned]
-        labels.append(bc.label())
+        label = bc.label(k)
+        labels.append(label)
         if comm.allreduce(len(sel)) == 0 and message is None:
-            message = f"Dirichlet condition {bc.label()!r} selects no node"
-        x = nodes.x[sel]
-        comps = [(0, bc.ux), (1, bc.uy)]
-        if bc.value is not None:
-            both = np.asarray(bc.value(x.T), dtype=float).reshape(2, -1)
-            comps = [(0, both[0]), (1, both[1])]
-        for c, spec in comps:
-            if spec is None:
-                continue
-            v = spec if isinstance(spec, np.ndarray) else _values(spec, x)
-            message = message or _non_finite(v, sel, f"Dirichlet condition {bc.label()!r} u{'xy'[c]}", nodes)
+            message = f"Dirichlet condition {label!r} selects no node"
+        try:  # a user function that fails (or gives the wrong shape) on this rank only must not hang
+            comps = _components(bc, nodes.x[sel])
+        except Exception as err:  # noqa: BLE001 - raised on every rank below
+            message = message or f"Dirichlet condition {label!r}: its values: {type(err).__name__}: {err}"
+            continue
+        for c, v in comps:
+            message = message or _non_finite(v, sel, f"Dirichlet condition {label!r} u{'xy'[c]}", nodes)
             dofs.append(2 * sel + c)
             vals.append(v)
             owner.append(np.full(len(sel), k))
@@ -224,7 +236,8 @@ def reactions(cons: Constraints, residual: np.ndarray, comm) -> dict[str, list[f
         sel = cons.owner == k
         r = np.zeros(2)
         np.add.at(r, cons.dofs[sel] % 2, residual[cons.dofs[sel]])
-        out[label] = [float(v) for v in comm.allreduce(r)]
+        total = [float(v) for v in comm.allreduce(r)]  # conditions sharing a label add up
+        out[label] = [a + b for a, b in zip(out.get(label, (0.0, 0.0)), total)]
     return out
 
 

@@ -68,13 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None, comm=None) -> int:
-    """Run the command line; returns the exit status (the same on every rank)."""
+def main(argv: Sequence[str] | None, comm) -> int:
+    """Run the command line on `comm`; returns the exit status (the same on every rank)."""
     args = build_parser().parse_args(argv)
-    if comm is None:
-        from mpi4py import MPI
-
-        comm = MPI.COMM_WORLD
     if args.command != "inspect":
         if comm.rank == 0:
             build_parser().print_help()

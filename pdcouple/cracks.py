@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .errors import PdcoupleError, raise_on_all
+from .errors import PdcoupleError, check_positive, raise_on_all
 from .family import _gather
 from .geometry import cross2, separates
 from .nodes import _fmt
@@ -176,6 +176,9 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
     """
     from .bcs import select_nodes
 
+    check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather
+    if isinstance(where, (str, int)) or callable(where):  # one selector, not a sequence of them
+        where = [where]
     fam, nodes = model.family, model.nodes
     picked = [select_nodes(model, w) for w in where]
     own = np.unique(np.concatenate(picked)) if picked else np.zeros(0, int)

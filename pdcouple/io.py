@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
+from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
@@ -374,9 +375,8 @@ class FieldWriter:
         self.model = model
         self.comm = model.comm
         self.path = Path(path).with_suffix(".xdmf")
-        if self.comm.rank == 0:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.comm.barrier()
+        where = self.path.parent
+        run_on_root(self.comm, lambda: where.mkdir(parents=True, exist_ok=True), f"cannot create {where}")
         mesh = model.domain.mesh
         self._file = dfx.xdmf_file(self.comm, self.path, "w")
         dfx.xdmf_write_mesh(self._file, mesh)
@@ -508,7 +508,8 @@ class FieldWriter:
             node = self._scalar_node
             have = node < len(values)
             arr[have] = values[node[have]]
-        if len(values) < nodes.n_local:
+        # collective: decided on every rank alike (a rank without ghosts has n_owned = n_local)
+        if self.comm.allreduce(int(len(values) < nodes.n_local), op=MPI.MAX):
             dfx.scatter_forward(f)
 
 

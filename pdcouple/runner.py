@@ -26,7 +26,7 @@ import numpy as np
 
 from .checkpoint import Checkpoint
 from .errors import ConvergenceError, PdcoupleError
-from .io import CsvLog, FieldWriter, Progress
+from .io import CsvLog, FieldWriter, Progress, run_on_root
 from .stepping import Curve, LoadStepper, StepControl
 
 
@@ -99,8 +99,8 @@ def run_steps(
     if restart and stepper.resume():
         resumed = stepper.curve.records[-1].step
         progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
-    elif checkpoint.exists(comm) and comm.rank == 0:
-        checkpoint.path.unlink()
+    elif checkpoint.exists(comm):
+        run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
     progress.restart(displacement(problem.load))
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
@@ -147,9 +147,7 @@ def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, f
     if isinstance(fields_every, bool) or not isinstance(fields_every, (int, np.integer)) or fields_every < 1:
         raise PdcoupleError(f"parameter fields_every = {fields_every!r} must be an integer >= 1")
     out = Path(out)
-    if comm.rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    comm.barrier()
+    run_on_root(comm, lambda: out.mkdir(parents=True, exist_ok=True), f"cannot create output directory {out}")
     return out, comm, time.perf_counter()
 
 

@@ -57,7 +57,16 @@ class StepControl:
             raise PdcoupleError(f"parameter steps = {self.steps!r} (load steps) must be an integer > 0")
         check_positive("max_load", self.max_load)
         check_positive("min_fraction", self.min_fraction)
+        if self.min_fraction > 1.0:
+            raise PdcoupleError(f"parameter min_fraction = {self.min_fraction!r} must be <= 1")
         check_positive("relax_overshoot", self.relax_overshoot)
+        for name, low in (("easy_iterations", 0), ("max_rounds", 1), ("max_broken", 0)):
+            value = getattr(self, name)
+            if name == "max_broken" and value is None:
+                continue
+            integer = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+            if not (integer and value >= low):
+                raise PdcoupleError(f"parameter {name} = {value!r} must be an integer >= {low}")
         if not (is_finite_number(self.growth) and self.growth >= 1.0):
             raise PdcoupleError(f"parameter growth = {self.growth!r} must be a finite number >= 1")
 
@@ -163,6 +172,8 @@ class LoadStepper:
             raise PdcoupleError(
                 f"reaction {reaction!r} is not a Dirichlet condition; labels: {problem.constraints.labels}"
             )
+        if isinstance(component, bool) or component not in (0, 1):
+            raise PdcoupleError(f"parameter component = {component!r} must be 0 (x) or 1 (y)")
         self.reaction, self.component = reaction, component
         self.displacement = displacement or (lambda lam: lam)
         self.on_step, self.progress, self.checkpoint = on_step, progress, checkpoint
@@ -212,14 +223,15 @@ class LoadStepper:
         breaking = getattr(p.law, "name", "") == "pmb"
         for _ in range(c.max_rounds):
             if not breaking:
-                return True, p.commit(), newton, solves, res.residual
+                new = p.commit()
+                return not self._too_many(new), new, newton, solves, res.residual
             # Sequential: only the globally most stretched bond (pair) breaks per solve.
             worst = p.worst_excess() if c.sequential else 1.0
             n = p.commit(min_ratio=worst) if worst > 0 else p.commit(min_ratio=np.inf)
             new += n
             if n == 0:
                 return True, new, newton, solves, res.residual
-            if c.max_broken is not None and new > c.max_broken and self.increment > self._min_step:
+            if self._too_many(new):
                 return False, new, newton, solves, res.residual
             res = p.solve(target)
             newton, solves = newton + res.iterations, solves + 1
@@ -234,6 +246,12 @@ class LoadStepper:
     def _min_step(self) -> float:
         return self.nominal * self.control.min_fraction
 
+    def _too_many(self, new: int) -> bool:
+        """More bonds broke than `max_broken` allows, and the step can still be cut."""
+        limit = self.control.max_broken
+        can_cut = self.increment * 0.5 >= self._min_step * (1 - 1e-12)
+        return limit is not None and new > limit and can_cut
+
     def run(self) -> Curve:
         """Step to the final load; raises ConvergenceError (after on_step of the last good step)."""
         p, c = self.problem, self.control
@@ -244,7 +262,9 @@ class LoadStepper:
         while p.load < c.max_load * (1 - 1e-12):
             cuts = 0
             while True:
-                target = min(p.load + self.increment, c.max_load)
+                # the last step lands on max_load exactly (not a round-off short of it)
+                target = p.load + self.increment
+                target = c.max_load if target >= c.max_load * (1 - 1e-9) else target
                 snap = p.snapshot()
                 try:
                     ok, new, newton, solves, residual = self._hold(target)

@@ -184,6 +184,50 @@ def test_enough_dirichlet_is_accepted(model):
     problem.destroy()
 
 
+def test_dirichlet_value_function_failing_on_some_ranks(model):
+    """ux(x) that fails where a rank holds none of the selected nodes (x[1].max() of nothing): every
+    rank raises, naming the condition (the others waited in a collective call before)."""
+    corner = pdc.Dirichlet(lambda x: np.isclose(x[0], 0.02) & np.isclose(x[1], 0.0), name="corner", ux=1e-6)
+    corner.ux = lambda x: x[1] / x[1].max() + 1e-6
+    n = pdc.bcs.select_nodes(model, corner.where)
+    some_without = COMM.allreduce(int(np.count_nonzero(n < model.nodes.n_owned) == 0), op=MPI.MAX)
+    make = lambda: pdc.LinearProblem(model, FIXED + [corner])  # noqa: E731
+    if some_without:
+        expect_error(
+            errors.BoundaryConditionError, make, "Dirichlet condition 'corner': its values", "ValueError"
+        )
+    else:
+        make().destroy()
+
+
+def test_dirichlet_value_of_the_wrong_shape(model):
+    bad = pdc.Dirichlet("right", value=lambda x: np.zeros((3, x.shape[1])))
+    expect_error(
+        errors.BoundaryConditionError, lambda: pdc.LinearProblem(model, FIXED + [bad]), "expected (2,"
+    )
+    # one pair for every node is accepted
+    same = pdc.Dirichlet("right", value=lambda x: np.array([1e-6, 0.0]))
+    pdc.LinearProblem(model, FIXED + [same]).destroy()
+
+
+def test_unnamed_conditions_are_labelled_by_position(model):
+    """Labels of predicate conditions are the same on every rank (id() was not), and conditions
+    sharing a label add their reactions."""
+    bcs = [
+        pdc.Dirichlet("left", ux=0.0),
+        pdc.Dirichlet("left", uy=0.0),
+        pdc.Dirichlet(lambda x: np.isclose(x[0], 0.02), ux=1e-5),
+    ]
+    fem = pdc.CoupledModel(model.domain, STEEL, pd_zone=None)  # conservative: reactions balance
+    problem = pdc.LinearProblem(fem, bcs)
+    problem.solve()
+    assert problem.constraints.labels == ["left", "left", "dirichlet_2"]
+    assert COMM.allgather(problem.constraints.labels) == [problem.constraints.labels] * COMM.size
+    R = problem.reactions()
+    assert R["left"][0] == pytest.approx(-R["dirichlet_2"][0], rel=1e-9) and R["left"][0] != 0.0
+    problem.destroy()
+
+
 @pytest.mark.parametrize("value", [np.nan, np.inf])
 def test_non_finite_dirichlet_value(model, value):
     msg = expect_error(

@@ -20,10 +20,10 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple.errors import MaterialError, PdcoupleError
-from pdcouple.laws import PMB, Bilinear
+from pdcouple.laws import PMB, Bilinear, Elastic
 from pdcouple.nonlinear import DamageProblem, SolveResult
 from pdcouple.runner import run_steps
-from pdcouple.stepping import StepControl
+from pdcouple.stepping import LoadStepper, StepControl
 
 pytestmark = pytest.mark.mpi  # every rank must raise: also run on 3 ranks
 
@@ -277,6 +277,76 @@ def test_failure_keeps_every_completed_step(model, out_dir):
     assert int(saved["broken"].sum()) == COMM.allreduce(int(failing.state.broken.sum()))
     failing.destroy()
     reference.destroy()
+
+
+@pytest.mark.parametrize(
+    "kw, needle",
+    [
+        ({"min_fraction": 2.0}, "parameter min_fraction = 2.0 must be <= 1"),
+        ({"max_rounds": 0}, "parameter max_rounds = 0 must be an integer >= 1"),
+        ({"max_broken": -1}, "parameter max_broken = -1 must be an integer >= 0"),
+        ({"easy_iterations": 2.5}, "parameter easy_iterations = 2.5 must be an integer >= 0"),
+    ],
+)
+def test_step_control_names_a_bad_parameter(kw, needle):
+    expect_error(PdcoupleError, lambda: StepControl(**kw), needle)
+
+
+def test_stepper_refuses_a_bad_reaction_component(model):
+    problem = damage_problem(model)
+    expect_error(PdcoupleError, lambda: LoadStepper(problem, reaction="right", component=2), "component = 2")
+    problem.destroy()
+
+
+def test_last_step_lands_on_the_final_load(model):
+    """2.5 in 100 steps of 0.025: the sum of the increments falls 5e-15 short of 2.5, and the run
+    used to end there."""
+    problem = DamageProblem(model, Elastic(), BCS)
+    stepper = LoadStepper(problem, StepControl(steps=100, max_load=2.5), reaction="right", component=0)
+    stepper.run()
+    assert problem.load == 2.5 and stepper.curve.records[-1].step == 100
+    problem.destroy()
+
+
+@pytest.mark.parametrize("law", ["pmb", "bilinear"])
+def test_max_broken_cuts_steps_for_every_law(model, law):
+    """max_broken = 0: every step that breaks a bond is cut, down to the smallest increment, where
+    it is accepted (it ended the run as "no convergence" once the increment had grown and halved
+    past the minimum, and the bilinear law ignored the limit)."""
+    s0 = model.critical_stretch(100.0)
+    bond_law = PMB(s0) if law == "pmb" else Bilinear(s0, 4.0)
+    runs = {}
+    for limit in (None, 0):
+        problem = damage_problem(model, law=bond_law)
+        control = StepControl(steps=10, max_broken=limit, min_fraction=1 / 8)
+        stepper = LoadStepper(problem, control, reaction="right", component=0)
+        stepper.run()
+        records = stepper.curve.records
+        runs[limit] = (len(records), max(r.new_broken for r in records), problem.load)
+        problem.destroy()
+    (n_free, most_free, load_free), (n_cut, _, load_cut) = runs[None], runs[0]
+    assert load_free == load_cut == 1.0 and most_free > 0
+    assert n_cut > n_free  # cut steps: more, smaller ones
+
+
+@pytest.mark.parametrize("distance", [None, "1e-3", -1.0, np.nan])
+def test_no_fail_distance_is_checked_on_every_rank(model, distance):
+    """Ranks without bonds skipped the distance, the others failed on it: a hang."""
+    expect_error(
+        MaterialError, lambda: damage_problem(model, no_fail=(["left"], distance)), "no_fail distance"
+    )
+
+
+def test_no_fail_takes_one_group_name(model):
+    """("right", d): the group, not its letters."""
+    one, listed = (
+        damage_problem(model, no_fail=("right", 8e-3)),
+        damage_problem(model, no_fail=(["right"], 8e-3)),
+    )
+    count = lambda p: COMM.allreduce(int(p.state.no_fail.sum()))  # noqa: E731
+    assert count(one) == count(listed) > 0
+    one.destroy()
+    listed.destroy()
 
 
 def test_break_and_solve_rounds_exhausted(model, out_dir):
