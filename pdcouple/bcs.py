@@ -74,7 +74,13 @@ class NodalForce:
 
 
 def select_nodes(model, where: Where) -> np.ndarray:
-    """Local nodes (owned and ghost) picked by a curve group or a predicate."""
+    """Local nodes (owned and ghost) picked by a curve group or a predicate.
+
+    A group's nodes come from the tagged facets a rank holds, and a rank can
+    own a vertex of such a facet without holding the facet (a triangle touching
+    the boundary at one vertex): the pick is shared by a ghost update, so every
+    rank sees every node of the group that it holds (collective for groups).
+    """
     nodes = model.nodes
     if callable(where):
         mask = np.asarray(where(nodes.x.T), dtype=bool)
@@ -82,11 +88,14 @@ def select_nodes(model, where: Where) -> np.ndarray:
             raise BoundaryConditionError("a node predicate must return one bool per node")
         return np.flatnonzero(mask)
     from .model import vertex_to_node
+    from .nodes import ghost_reduce
 
     mesh = model.domain.mesh
     facets = model.domain.facets_of(where)
     f2v = dfx.connectivity(mesh, 1, 0)
-    return np.unique(vertex_to_node(mesh, nodes.cells)[f2v[facets]])
+    flag = np.zeros(nodes.n_local)
+    flag[vertex_to_node(mesh, nodes.cells)[f2v[facets]]] = 1.0
+    return np.flatnonzero(ghost_reduce(nodes.imap, flag, "max") > 0.5)
 
 
 def _components(bc: Dirichlet, x: np.ndarray) -> list[tuple[int, np.ndarray]]:

@@ -146,3 +146,30 @@ def test_every_rank_count_agrees(model_kind, mesh):
         assert dist.max() <= 1e-12 and len(np.unique(match)) == len(x1) == len(x)
         assert np.abs(U[match] - U1).max() / np.abs(U1).max() <= 1e-10
         assert max(np.abs(np.subtract(r[key], r1[key])).max() for key in r1) / scale <= 1e-10
+
+
+def test_group_nodes_do_not_depend_on_the_partition():
+    """Every node of a curve group is selected on any partition: a rank can own a vertex of a
+    tagged facet that it does not hold (a triangle touching the edge at one vertex); the L-panel's
+    triangles on 3 ranks lost one node of 'ledge', on 4 ranks one of 'inner', before the pick was
+    shared between the ranks holding a node."""
+    lpanel = RECTANGLE.parent / "lpanel.py"
+    kw = dict(
+        dx=10e-3, pd_box=(0.0, 0.2, 0.28, 0.35), band=5 * 10e-3, cell="tri", coarse=25e-3, patch=(0.47, 0.02)
+    )
+    models = {}
+    for name, comm in (("distributed", COMM), ("serial", MPI.COMM_SELF)):
+        domain = pdc.mesh_from_script(lpanel, comm, **kw)
+        models[name] = pdc.CoupledModel(domain, pdc.Material(25e9, 0.18), band_poisson=True)
+    groups = sorted(models["serial"].domain.facet_groups)
+    assert len(groups) >= 5
+    for group in groups:
+        picked = {}
+        for name, model in models.items():
+            nodes = model.nodes
+            sel = pdc.bcs.select_nodes(model, group)
+            (x,) = _gather(nodes.x[sel[sel < nodes.n_owned]]) if name == "distributed" else (nodes.x[sel],)
+            r = np.round(x, 9)  # coordinates equal to round-off sort alike
+            picked[name] = x[np.lexsort((r[:, 1], r[:, 0]))]
+        assert picked["distributed"].shape == picked["serial"].shape, group
+        assert np.allclose(picked["distributed"], picked["serial"], rtol=0, atol=1e-12), group
