@@ -14,6 +14,7 @@ from .errors import (
     MaterialError,
     MeshError,
     PdcoupleError,
+    PdcoupleWarning,
 )
 from .laws import PMB, Bilinear, Elastic
 from .linear import LinearProblem
@@ -43,6 +44,7 @@ __all__ = [
     "MeshError",
     "NodalForce",
     "PdcoupleError",
+    "PdcoupleWarning",
     "Traction",
     "critical_stretch",
     "mesh_from_script",

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .errors import PdcoupleError, check_positive, raise_on_all
+from .errors import PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
 from .family import _gather
 from .geometry import cross2, separates
 from .nodes import _fmt
@@ -67,6 +68,28 @@ def check_crack_path(model, polylines: Sequence) -> None:
     elif len(segs) and model.comm.allreduce(int(np.any(model.fem_cells))):
         message = _leaves_pd_zone(model, segs, owner)
     raise_on_all(model.comm, message, PdcoupleError)
+    if len(segs):
+        notes = [n for n in model.comm.allgather(_through_a_node(model, segs, owner)) if n]
+        if notes and model.comm.rank == 0:
+            warnings.warn(notes[0], PdcoupleWarning, stacklevel=3)
+
+
+def _through_a_node(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
+    """A crack through a node of this rank: it stays bonded across (a bond ending on a crack is not cut)."""
+    nodes = model.nodes
+    x = nodes.x[: nodes.n_owned]
+    tol = 1e-6 * model.grid.dx
+    for (a, b), k in zip(segs, owner):
+        d = b - a
+        t = np.clip((x - a) @ d / max(float(d @ d), 1e-300), 0.0, 1.0)
+        on = np.flatnonzero(np.linalg.norm(x - (a + t[:, None] * d), axis=1) <= tol)
+        if len(on):
+            return (
+                f"initial crack {k} passes through the node at {_fmt(x[on[0]])}: bonds that end on a "
+                "crack are not cut, so the crack is bridged at such nodes; draw it between node rows "
+                "(for instance dx / 2 off the grid lines) for a clean cut"
+            )
+    return None
 
 
 def _leaves_pd_zone(model, segs: np.ndarray, owner: np.ndarray) -> str | None:

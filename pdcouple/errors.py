@@ -33,6 +33,10 @@ class BoundaryConditionError(PdcoupleError):
     """Dirichlet or load data select nothing or leave the problem singular."""
 
 
+class PdcoupleWarning(UserWarning):
+    """Input that runs but probably does not do what was meant (issued on rank 0)."""
+
+
 class ConvergenceError(RuntimeError):
     """A solver did not converge: the nonlinear one after the allowed step cuts, or a linear solve."""
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +137,7 @@ def test_crack_leaving_pd_zone_tri():
     )
 
 
+@pytest.mark.filterwarnings("ignore::pdcouple.errors.PdcoupleWarning")  # through nodes: tested below
 def test_crack_inside_pd_zone_is_accepted(model):
     """Counterparts: across the whole zone, along its border, diagonally corner to corner."""
     cracks = [
@@ -148,6 +150,32 @@ def test_crack_inside_pd_zone_is_accepted(model):
         cut = problem.n_initially_cut
         problem.destroy()
         assert cut > 0
+
+
+@pytest.mark.parametrize(
+    "crack, node",
+    [
+        ([(0.008, 0.008), (0.012, 0.008)], "(0.008, 0.008)"),
+        ([(0.007, 0.004), (0.013, 0.008)], "(0.007, 0.004)"),
+    ],
+    ids=["grid-line", "diagonal"],
+)
+def test_crack_through_nodes_warns(model, crack, node):
+    """A crack through nodes cuts none of their bonds (bridged there): rank 0 warns, naming a node;
+    between node rows nothing is said."""
+    for line, warned in ((crack, True), (INSIDE, False)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            damage_problem(model, cracks=[line]).destroy()
+        mine = [w for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+        expected = warned and COMM.rank == 0
+        assert len(mine) == int(expected)
+        if expected:
+            assert "initial crack 0 passes through the node at" in str(mine[0].message)
+    # which node is named depends on the rank that owns the first one; serially the first on the line
+    if COMM.size == 1:
+        with pytest.warns(pdc.PdcoupleWarning, match=re.escape(node)):
+            damage_problem(model, cracks=[crack]).destroy()
 
 
 @pytest.mark.parametrize(
