@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
 from .family import _gather
-from .geometry import cross2, separates
+from .geometry import Boundary, cross2, separates
 from .nodes import _fmt
 
 
@@ -78,11 +78,8 @@ def _through_a_node(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     """A crack through a node of this rank: it stays bonded across (a bond ending on a crack is not cut)."""
     nodes = model.nodes
     x = nodes.x[: nodes.n_owned]
-    tol = 1e-6 * model.grid.dx
-    for (a, b), k in zip(segs, owner):
-        d = b - a
-        t = np.clip((x - a) @ d / max(float(d @ d), 1e-300), 0.0, 1.0)
-        on = np.flatnonzero(np.linalg.norm(x - (a + t[:, None] * d), axis=1) <= tol)
+    for k in np.unique(owner):
+        on = np.flatnonzero(Boundary(segs[owner == k], 1e-6 * model.grid.dx).on_boundary(x))
         if len(on):
             return (
                 f"initial crack {k} passes through the node at {_fmt(x[on[0]])}: bonds that end on a "

@@ -73,6 +73,13 @@ def check_positive(name: str, value: float, *, strict: bool = True) -> None:
         raise MaterialError(f"parameter {name} = {value!r} must be a finite number {bound}")
 
 
+def check_integer(name: str, value, low: int) -> None:
+    """Raise if `value` is not an integer (Python or numpy, not a bool) >= `low`."""
+    integer = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if not (integer and value >= low):
+        raise PdcoupleError(f"parameter {name} = {value!r} must be an integer >= {low}")
+
+
 def check_range(name: str, value: float, low: float, high: float) -> None:
     """Raise if `value` is not finite and strictly inside (low, high)."""
     ok = is_finite_number(value) and low < value < high

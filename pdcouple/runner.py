@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import Checkpoint
-from .errors import ConvergenceError, PdcoupleError
+from .errors import ConvergenceError, check_integer
 from .io import CsvLog, FieldWriter, Progress, run_on_root
 from .stepping import Curve, LoadStepper, StepControl
 
@@ -144,8 +144,7 @@ def computed_arguments(args, *more_output: str) -> dict:
 
 def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, float]:
     """Check the output options, create the output directory (rank 0, then everyone waits); the start time."""
-    if isinstance(fields_every, bool) or not isinstance(fields_every, (int, np.integer)) or fields_every < 1:
-        raise PdcoupleError(f"parameter fields_every = {fields_every!r} must be an integer >= 1")
+    check_integer("fields_every", fields_every, 1)
     out = Path(out)
     run_on_root(comm, lambda: out.mkdir(parents=True, exist_ok=True), f"cannot create output directory {out}")
     return out, comm, time.perf_counter()

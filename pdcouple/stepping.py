@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ConvergenceError, PdcoupleError, check_positive, is_finite_number
+from .errors import ConvergenceError, PdcoupleError, check_integer, check_positive, is_finite_number
 
 
 @dataclass
@@ -60,13 +60,10 @@ class StepControl:
         if self.min_fraction > 1.0:
             raise PdcoupleError(f"parameter min_fraction = {self.min_fraction!r} must be <= 1")
         check_positive("relax_overshoot", self.relax_overshoot)
-        for name, low in (("easy_iterations", 0), ("max_rounds", 1), ("max_broken", 0)):
-            value = getattr(self, name)
-            if name == "max_broken" and value is None:
-                continue
-            integer = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-            if not (integer and value >= low):
-                raise PdcoupleError(f"parameter {name} = {value!r} must be an integer >= {low}")
+        check_integer("easy_iterations", self.easy_iterations, 0)
+        check_integer("max_rounds", self.max_rounds, 1)
+        if self.max_broken is not None:
+            check_integer("max_broken", self.max_broken, 0)
         if not (is_finite_number(self.growth) and self.growth >= 1.0):
             raise PdcoupleError(f"parameter growth = {self.growth!r} must be a finite number >= 1")
 
