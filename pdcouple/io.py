@@ -361,6 +361,15 @@ class FieldWriter:
     is dolfinx's own layout with the step number as time; closing writes the
     real times.
 
+    HDF5 keeps a file's index in memory until the file is closed: a process
+    killed with the file open leaves an ``.h5`` that no reader opens, every
+    step lost. With `durable` (the default) the file is closed after every
+    step and opened again to append (about 1 ms a step on one rank, 5 ms on
+    two), so a killed run leaves every step written before the one in progress,
+    and the steps' times are kept beside it (``<name>.steps.jsonl``):
+    :func:`finish_fields` turns such a file into the time series that
+    :meth:`close` writes (a resumed :func:`~pdcouple.runner.run_steps` does it).
+
     Example:
         >>> with FieldWriter(model, "out/fields.xdmf") as out:
         ...     for step, t in enumerate(loads):
@@ -369,9 +378,10 @@ class FieldWriter:
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
         path: the ``.xdmf`` file (the data go to the ``.h5`` beside it).
+        durable: close the file after every step (and append to it at the next).
     """
 
-    def __init__(self, model, path: str | os.PathLike):
+    def __init__(self, model, path: str | os.PathLike, durable: bool = True):
         self.model = model
         self.comm = model.comm
         self.path = Path(path).with_suffix(".xdmf")
@@ -389,6 +399,9 @@ class FieldWriter:
         kind = self._function("element_kind", self._Q)
         dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
         self._closed = False
+        self.durable = bool(durable)
+        if self.durable:
+            self._index(lambda: steps_path(self.path).write_text(json.dumps({"file": self.path.name}) + "\n"))
 
     def __enter__(self) -> FieldWriter:
         return self
@@ -433,6 +446,14 @@ class FieldWriter:
             if name in fresh:
                 dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
         self._steps.append((float(t), names, fresh))
+        if self.durable:  # the HDF5 index on disk, so that a killed run keeps this step
+            self._file.close()
+            self._file = dfx.xdmf_file(self.comm, self.path, "a")
+            line = json.dumps([float(t), names, sorted(fresh)]) + "\n"
+            self._index(lambda: _append(steps_path(self.path), line))
+
+    def _index(self, work: Callable[[], None]) -> None:
+        run_on_root(self.comm, work, f"cannot write {steps_path(self.path)}")
 
     def relabel(self, model) -> None:
         """Take the node labels and element kinds of `model` from the next step on.
@@ -454,7 +475,12 @@ class FieldWriter:
         self._file.close()
         self.comm.barrier()
         steps = self._steps
-        run_on_root(self.comm, lambda: merge_time_series(self.path, steps), f"cannot finish {self.path}")
+
+        def finish():
+            merge_time_series(self.path, steps)
+            steps_path(self.path).unlink(missing_ok=True)
+
+        run_on_root(self.comm, finish, f"cannot finish {self.path}")
 
     # --- helpers ---------------------------------------------------------------------
     def _check(self, t, fields) -> str | None:
@@ -511,6 +537,58 @@ class FieldWriter:
         # collective: decided on every rank alike (a rank without ghosts has n_owned = n_local)
         if self.comm.allreduce(int(len(values) < nodes.n_local), op=MPI.MAX):
             dfx.scatter_forward(f)
+
+
+def steps_path(path: str | os.PathLike) -> Path:
+    """Where a durable :class:`FieldWriter` keeps the times and fields of its steps until closed.
+
+    JSON lines: ``{"file": name}``, then ``[t, names, fresh]`` per step, appended
+    once the step is on disk.
+    """
+    return Path(path).with_suffix(".steps.jsonl")
+
+
+def _append(path: Path, line: str) -> None:
+    with open(path, "a") as f:
+        f.write(line)
+
+
+def read_steps(index: Path) -> tuple[str, list]:
+    """The file name and the complete step lines of an index (a killed append leaves half a line)."""
+    lines = index.read_text().splitlines()
+    steps = []
+    for line in lines[1:]:
+        try:
+            steps.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return json.loads(lines[0])["file"], steps
+
+
+def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
+    """Finish the XDMF files a killed run left open in `directory` (collective).
+
+    A durable :class:`FieldWriter` keeps its steps' index beside the file until
+    it closes; a file with such an index was not closed. It is rewritten as the
+    time series :meth:`FieldWriter.close` writes, with the steps of the index
+    (all that reached the disk), and the index is removed.
+
+    Returns:
+        The finished files.
+    """
+    finished: list[Path] = []
+
+    def work():
+        for index in sorted(Path(directory).glob("*.steps.jsonl")):
+            name, steps = read_steps(index)
+            path = index.parent / name
+            if path.exists():
+                merge_time_series(path, steps)
+                finished.append(path)
+            index.unlink()
+
+    run_on_root(comm, work, f"cannot finish the fields files in {directory}")
+    return comm.bcast(finished, root=0) if comm is not None and comm.size > 1 else finished
 
 
 def merge_time_series(

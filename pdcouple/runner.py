@@ -6,7 +6,10 @@
 * writes a checkpoint after every accepted step and resumes from it with
   ``restart=True`` (same model and parameters only);
 * writes displacement, node damage and node label as one XDMF time series
-  (``fields.xdmf``; a resumed run continues in ``fields_from_step<N>.xdmf``);
+  (``fields.xdmf``; a resumed run continues in ``fields_from_step<N>.xdmf``,
+  from the resumed step N on, and first finishes the file the stopped run
+  left open, every step that reached the disk, see
+  :class:`~pdcouple.io.FieldWriter`);
 * prints one progress line per step on rank 0;
 * writes ``curve.csv`` after every step, so a killed or failed run keeps
   its curve;
@@ -25,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import Checkpoint
-from .errors import ConvergenceError, check_integer
-from .io import CsvLog, FieldWriter, Progress, run_on_root
+from .errors import ConvergenceError, PdcoupleError, check_integer
+from .io import CsvLog, FieldWriter, Progress, finish_fields, run_on_root
 from .stepping import Curve, LoadStepper, StepControl
 
 
@@ -104,8 +107,11 @@ def run_steps(
     progress.restart(displacement(problem.load))
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
+        _finish_killed_fields(out, comm, progress)
     rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every)
     rec.header = _header(load_unit)
+    if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
+        rec.write_fields(stepper.curve.records[-1])
     stepper.on_step = rec.on_step
     failure = None
     try:
@@ -140,6 +146,15 @@ def computed_arguments(args, *more_output: str) -> dict:
     """The parsed arguments without the output options (and `more_output`): for a run's fingerprint."""
     skip = OUTPUT_OPTIONS + more_output
     return {k: v for k, v in vars(args).items() if k not in skip}
+
+
+def _finish_killed_fields(out: Path, comm, progress) -> None:
+    """The fields files of the killed run (or runs) as time series; a damaged one is reported, not fatal."""
+    try:
+        for path in finish_fields(out, comm):
+            progress.note(f"finished {path} (left open by the run that stopped)")
+    except PdcoupleError as err:
+        progress.note(f"{err}; the run goes on")
 
 
 def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, float]:

@@ -200,3 +200,36 @@ def small_plate(comm, cell: str = "tri", **mesh):
         **mesh,
     )
     return pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD", check_poisson=False)
+
+
+# --- XDMF as ParaView reads it ------------------------------------------------------------
+def read_xdmf(path):
+    """Every step of the file as VTK (ParaView's reader) sees it: times, then arrays per step.
+
+    An ``.h5`` that HDF5 cannot open fails here (VTK's reader would crash the process).
+    """
+    from pdcouple import _dolfinx as dfx
+    from pdcouple.figure import vtk_loading
+
+    try:
+        dfx.xdmf_file(MPI.COMM_SELF, path, "r").close()
+    except RuntimeError as err:
+        raise AssertionError(f"{path}: {err}") from err
+    with vtk_loading():
+        import pyvista as pv
+
+        reader = pv.get_reader(str(path))
+        steps = []
+        for k in range(reader.number_time_points):
+            reader.set_active_time_point(k)
+            grid = reader.read()
+            if not isinstance(grid, pv.UnstructuredGrid):
+                raise AssertionError(f"step {k}: one dataset expected, got {type(grid).__name__}")
+            steps.append(
+                {
+                    "points": np.asarray(grid.points[:, :2]),
+                    "point": {n: np.asarray(grid.point_data[n]) for n in grid.point_data.keys()},
+                    "cell": {n: np.asarray(grid.cell_data[n]) for n in grid.cell_data.keys()},
+                }
+            )
+        return list(reader.time_values), steps

@@ -6,18 +6,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import small_plate
+from _support import PYTHON, ROOT, mpirun, read_xdmf, run, serial_only, small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
-from pdcouple.figure import vtk_loading
 from pdcouple.io import (
     CsvLog,
     FieldWriter,
     Progress,
     atomic_write,
     element_kinds,
+    finish_fields,
     gather_bonds,
     gather_mesh,
     gather_nodes,
@@ -50,28 +50,6 @@ def on_root(fn):
 
 def displacement(x, k):
     return np.column_stack([1e-4 * (k + 1) * x[:, 0] + 2e-5 * x[:, 1], -3e-5 * x[:, 0] + 5e-5 * k * x[:, 1]])
-
-
-def read_xdmf(path):
-    """Every step of the file as VTK (ParaView's reader) sees it: times, then arrays per step."""
-    with vtk_loading():
-        import pyvista as pv
-
-        reader = pv.get_reader(str(path))
-        steps = []
-        for k in range(reader.number_time_points):
-            reader.set_active_time_point(k)
-            grid = reader.read()
-            if not isinstance(grid, pv.UnstructuredGrid):
-                raise AssertionError(f"step {k}: one dataset expected, got {type(grid).__name__}")
-            steps.append(
-                {
-                    "points": np.asarray(grid.points[:, :2]),
-                    "point": {n: np.asarray(grid.point_data[n]) for n in grid.point_data.keys()},
-                    "cell": {n: np.asarray(grid.cell_data[n]) for n in grid.cell_data.keys()},
-                }
-            )
-        return list(reader.time_values), steps
 
 
 @pytest.mark.mpi
@@ -120,6 +98,62 @@ def test_xdmf_time_series_reads_back(model, shared_tmp):
     assert r["n_pd"] == model.n_pd
     assert r["kinds"] == kinds.tolist()
     assert r["fields"] == ["damage", "displacement", "is_pd", "twice_x"]
+
+
+# A process writing 3 steps of the small plate's fields, then killed (SIGKILL) with the file open.
+KILLED_WRITER = """
+import os, signal, sys
+import numpy as np
+from mpi4py import MPI
+sys.path.insert(0, {tests!r})
+from _support import small_plate
+from pdcouple.io import FieldWriter
+model = small_plate(MPI.COMM_WORLD, "tri")
+out = FieldWriter(model, {path!r}, durable={durable})
+for k in range(3):
+    x = model.nodes.x
+    u = np.column_stack([x[:, 0] * (k + 1), -x[:, 1]])
+    out.write(0.5 * k + 0.25, u=u, fields={{"damage": x[:, 0] + k}})
+MPI.COMM_WORLD.barrier()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+@serial_only
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks):
+    script = tmp_path / "writer.py"
+    path = tmp_path / "fields.xdmf"
+    script.write_text(KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(path), durable=True))
+    cmd = [PYTHON, str(script)] if ranks == 1 else mpirun(ranks, str(script))
+    proc = run(cmd)
+    assert proc.returncode != 0 and (tmp_path / "fields.steps.jsonl").exists(), proc.stderr[-2000:]
+    assert finish_fields(tmp_path) == [path]
+    assert not (tmp_path / "fields.steps.jsonl").exists()
+    times, steps = read_xdmf(path)
+    assert times == [0.25, 0.75, 1.25]
+    for k, step in enumerate(steps):
+        x = step["points"]
+        assert (
+            np.abs(
+                step["point"]["displacement"][:, :2] - np.column_stack([x[:, 0] * (k + 1), -x[:, 1]])
+            ).max()
+            < 1e-15
+        )
+        assert np.abs(step["point"]["damage"] - (x[:, 0] + k)).max() < 1e-15
+    assert finish_fields(tmp_path) == []  # nothing left to finish
+
+
+@serial_only
+def test_fields_of_a_killed_writer_are_lost_without_durable(tmp_path):
+    """Why the writer closes the file after every step: HDF5 writes its index only on closing."""
+    script = tmp_path / "writer.py"
+    script.write_text(
+        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(tmp_path / "f.xdmf"), durable=False)
+    )
+    assert run([PYTHON, str(script)]).returncode != 0
+    with pytest.raises(AssertionError, match="Failed to open HDF5 file"):
+        read_xdmf(tmp_path / "f.xdmf")
 
 
 @pytest.mark.mpi

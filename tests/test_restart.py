@@ -32,6 +32,8 @@ from _support import (
     kill_session,
     load_demo,
     read_checkpoint,
+    read_curve,
+    read_xdmf,
     run,
     serial_only,
 )
@@ -122,6 +124,41 @@ def test_killed_run_resumes_to_the_same_answer(
         ref = json.loads((reference / "summary.json").read_text())
         assert summary["bonds_broken"] == ref["bonds_broken"]
         assert abs(summary["peak_force"] - ref["peak_force"]) <= RESTART_TOL * abs(ref["peak_force"])
+    check_fields_of_killed_run(out, stopped, cantilever_runs("pd", killed_ranks))
+
+
+def by_position(step: dict) -> np.ndarray:
+    """A step's displacement in the order of its points' coordinates (partition independent)."""
+    x = step["points"]
+    return step["point"]["displacement"][np.lexsort((x[:, 1], x[:, 0])), :2]
+
+
+def check_fields_of_killed_run(out: Path, stopped: int, reference: Path) -> None:
+    """The killed run's fields.xdmf, finished by the restart, and the resumed file hold every step.
+
+    Before the fields were written durably the killed run's .h5 could not be
+    opened at all (HDF5 keeps its index in memory until the file is closed).
+    """
+    assert not list(out.glob("*.steps.jsonl")), "the restart left a step index behind"
+    U = read_curve(out)["displacement"]
+    t_old, old = read_xdmf(out / "fields.xdmf")
+    t_new, new = read_xdmf(out / f"fields_from_step{stopped}.xdmf")
+    # the killed file: steps 0, 1, ... in order, up to the checkpoint's (or one before: killed between
+    # the checkpoint and the fields); the resumed one from the checkpoint's step to the end
+    assert stopped - 1 <= len(t_old) - 1 <= stopped + 1, (len(t_old), stopped)
+    assert np.array_equal(t_old, U[: len(t_old)])
+    assert np.array_equal(t_new, U[stopped:])
+    t_ref, ref = read_xdmf(reference / "fields.xdmf")
+    assert np.array_equal(t_ref, U)
+    for k in (1, len(old) - 1):
+        assert (
+            np.abs(by_position(old[k]) - by_position(ref[k])).max()
+            <= RESTART_TOL * np.abs(by_position(ref[k])).max()
+        )
+    assert (
+        np.abs(by_position(new[-1]) - by_position(ref[-1])).max()
+        <= RESTART_TOL * np.abs(by_position(ref[-1])).max()
+    )
 
 
 # --- refusing a checkpoint of another run (in-process, every rank raises) ----------------------
