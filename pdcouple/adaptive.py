@@ -399,7 +399,15 @@ def run_adaptive(
     progress = Progress(
         comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
     )
-    rec = Recorder(problem, out / "fields.xdmf", out / "curve.csv", progress, control.max_load, fields_every)
+    rec = Recorder(
+        problem,
+        out / "fields.xdmf",
+        out / "curve.csv",
+        progress,
+        control.max_load,
+        fields_every,
+        displacement,
+    )
     rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
     stepper = AdaptiveStepper(
         problem,

@@ -108,7 +108,7 @@ def run_steps(
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
         _finish_killed_fields(out, comm, progress)
-    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every)
+    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
     rec.header = _header(load_unit)
     if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
         rec.write_fields(stepper.curve.records[-1])
@@ -181,16 +181,29 @@ class Recorder:
         progress: the run's :class:`~pdcouple.io.Progress`.
         max_load: load factor of the last step (its fields are always written).
         fields_every: write fields every n steps.
+        displacement: the run's load-point displacement at a load factor. The
+            fields' time axis (which must increase) is the displacement where
+            it increases with the load factor over the run, else the load factor.
 
     ``columns(stepper)`` and ``header`` give curve.csv's content (attributes, so
     a variant of the run can replace them).
     """
 
     def __init__(
-        self, problem, xdmf: Path, curve_csv: Path, progress, max_load: float, fields_every: int = 1
+        self,
+        problem,
+        xdmf: Path,
+        curve_csv: Path,
+        progress,
+        max_load: float,
+        fields_every: int = 1,
+        displacement=None,
     ):
         self.problem, self.curve_csv, self.progress = problem, curve_csv, progress
         self.max_load, self.fields_every = max_load, fields_every
+        self.time_is_displacement = displacement is None or increasing(displacement, max_load)
+        if not self.time_is_displacement:
+            progress.note("fields: time = load factor (the displacement does not increase with it)")
         self.writer = FieldWriter(problem.model, xdmf)
         self.columns = lambda stepper: curve_columns(stepper.curve)
         self.header = _header("m")
@@ -207,7 +220,8 @@ class Recorder:
 
     def write_fields(self, rec) -> None:
         p = self.problem
-        self.writer.write(rec.displacement, u=p.u, fields={"damage": p.node_damage()})
+        t = rec.displacement if self.time_is_displacement else rec.load
+        self.writer.write(t, u=p.u, fields={"damage": p.node_damage()})
         self.written = rec.step
 
     def on_step(self, stepper, rec) -> None:
@@ -226,6 +240,12 @@ class Recorder:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def increasing(displacement, max_load: float, samples: int = 201) -> bool:
+    """Whether ``displacement(lam)`` increases strictly over 0 <= lam <= max_load (sampled)."""
+    d = np.array([float(displacement(lam)) for lam in np.linspace(0.0, max_load, samples)])
+    return bool(np.all(np.diff(d) > 0))
 
 
 def _header(unit: str) -> list[str]:

@@ -240,6 +240,27 @@ def test_runner_refuses_a_checkpoint_of_another_mesh(shared_tmp):
     other.destroy()
 
 
+@pytest.mark.parametrize(
+    "displacement, time_is", [(lambda lam: 2e-5 * lam, "displacement"), (lambda lam: -2e-5 * lam, "load")]
+)
+def test_fields_time_axis_increases_for_any_displacement_map(shared_tmp, displacement, time_is):
+    """The XDMF time is the displacement where it increases with the load, else the load factor.
+
+    A decreasing map (a displacement imposed in the negative direction) was written as the time
+    and refused at step 1 (the time must increase), which ended the run.
+    """
+    problem = small_problem(0.02)
+    kw = dict(reaction="right", component=0, quiet=True, displacement=displacement)
+    run = run_steps(problem, StepControl(steps=3), shared_tmp, **kw)
+    problem.destroy()
+    assert run.ok, run.failure
+    records = run.curve.records
+    expected = [r.displacement if time_is == "displacement" else r.load for r in records]
+    times = COMM.bcast(read_xdmf(shared_tmp / "fields.xdmf")[0] if COMM.rank == 0 else None, root=0)
+    assert times == pytest.approx(expected, rel=1e-15, abs=0.0)
+    assert len(times) == 4 and (time_is == "load") == (times[-1] == 1.0)
+
+
 def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
     """Same fingerprint, but the stored node keys are not this mesh's: refused on every rank, no hang."""
     kw = dict(reaction="right", component=0, quiet=True)
