@@ -580,14 +580,17 @@ def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
 
     def work():
         for index in sorted(Path(directory).glob("*.steps.jsonl")):
-            name, steps = read_steps(index)
-            path = index.parent / name
-            if path.exists():
-                merge_time_series(path, steps)
-                finished.append(path)
+            try:
+                name, steps = read_steps(index)
+                path = index.parent / name
+                if path.exists():
+                    merge_time_series(path, steps)
+                    finished.append(path)
+            except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank
+                raise PdcoupleError(f"{index}: {type(err).__name__}: {err}") from err
             index.unlink()
 
-    run_on_root(comm, work, f"cannot finish the fields files in {directory}")
+    run_on_root(comm, work, "cannot finish a fields file")
     return comm.bcast(finished, root=0) if comm is not None and comm.size > 1 else finished
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import PYTHON, ROOT, mpirun, read_xdmf, run, serial_only, small_plate
+from _support import PYTHON, ROOT, expect_error, mpirun, read_xdmf, run, serial_only, small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -142,6 +142,25 @@ def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks):
         )
         assert np.abs(step["point"]["damage"] - (x[:, 0] + k)).max() < 1e-15
     assert finish_fields(tmp_path) == []  # nothing left to finish
+
+
+@pytest.mark.mpi
+def test_finishing_a_damaged_fields_file_names_it_on_every_rank(model, shared_tmp):
+    with FieldWriter(model, shared_tmp / "cut.xdmf") as out:
+        out.write(1.0, u=model.nodes.x)
+    if COMM.rank == 0:  # an index left by a killed run, and its XDMF cut short (killed while written)
+        text = (shared_tmp / "cut.xdmf").read_text()
+        (shared_tmp / "cut.xdmf").write_text(text[: len(text) // 2])
+        step = json.dumps([1.0, ["displacement", "is_pd", "element_kind"], ["displacement"]])
+        (shared_tmp / "cut.steps.jsonl").write_text(f'{{"file": "cut.xdmf"}}\n{step}\n')
+    COMM.barrier()
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: finish_fields(shared_tmp, COMM),
+        "cannot finish a fields file",
+        str(shared_tmp / "cut.steps.jsonl"),
+        "ParseError",
+    )
 
 
 @serial_only
