@@ -147,6 +147,8 @@ class Bilinear:
         check_positive("s0 (critical stretch)", self.s0)
         if not (is_finite_number(self.k_r) and self.k_r > 1.0):
             raise MaterialError(f"parameter k_r = {self.k_r!r} must be a finite number > 1 (sc = k_r s0)")
+        if not math.isfinite(self.k_r * self.s0):
+            raise MaterialError(f"sc = k_r s0 = {self.k_r!r} * {self.s0!r} is not a finite number")
 
     @classmethod
     def from_fracture_energy(cls, s0: float, G_F: float, E: float, horizon: float, plane: str) -> Bilinear:

@@ -6,8 +6,10 @@ Residual at load factor lambda::
     r_c  = u_c - lambda g_c                  (constrained dofs, identity rows)
 
 with the exact Jacobian: the continuum part is linear and fixed, each bond
-contributes its law's tangent (zero when broken). The bond history is frozen
-during a solve and committed after convergence (:meth:`DamageProblem.commit`).
+contributes its law's tangent (zero when broken). Within a solve a bond's damage
+follows the largest of its stored history and its current stretch; the stored
+history changes only when a converged state is committed
+(:meth:`DamageProblem.commit`).
 """
 
 from __future__ import annotations
@@ -113,7 +115,6 @@ class DamageProblem:
         self._lowrank = None
         self._secant = False
         self.secant_fallback = bool(secant_fallback)
-        self._frozen = False
         self._rate = 1.0
         self.secant_solves = 0
         self.relaxations = 0
@@ -163,7 +164,7 @@ class DamageProblem:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)
-        phi, dphi = self.law.evaluate(s, self.state, self._frozen, self._rate)
+        phi, dphi = self.law.evaluate(s, self.state, rate=self._rate)
         self._cache = (arr.copy(), U, s, phi, dphi)
         self._evaluations += 1
         return U, s, phi, dphi
@@ -235,7 +236,7 @@ class DamageProblem:
             self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
-        if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth and not self._frozen:
+        if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth:
             # Where bonds soften together the exact tangent can be indefinite and
             # Newton stalls; the secant (Picard) iteration from the same start is
             # slower but keeps the matrix positive along the softening branch.

@@ -190,3 +190,5 @@ def test_bilinear_rejects_bad_parameters():
         Bilinear(-1.0, 3.0)
     with pytest.raises(ValueError, match="G_F"):
         Bilinear.from_fracture_energy(S0, 0.0, 1e9, 0.01, "stress")
+    with pytest.raises(ValueError, match=r"sc = k_r s0 = 1e\+308 \* 10.0 is not a finite number"):
+        Bilinear(10.0, 1e308)  # each finite, the final stretch not (damage NaN before)
