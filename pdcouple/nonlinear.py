@@ -236,6 +236,7 @@ class DamageProblem:
             self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
+        self._after_failure(reason)
         if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth:
             # Where bonds soften together the exact tangent can be indefinite and
             # Newton stalls; the secant (Picard) iteration from the same start is
@@ -251,7 +252,19 @@ class DamageProblem:
             self.secant_solves += 1
             reason = self.snes.getConvergedReason()
             its += self.snes.getIterationNumber()
+            self._after_failure(reason)
         return reason, its
+
+    def _after_failure(self, reason: int) -> None:
+        """After a failed solve, the next one sets the linear solver up afresh.
+
+        MUMPS does not recover from a failed factorisation (a singular Jacobian,
+        say a piece of the body come loose): every later factorisation through the
+        same PC raised PETSc error 76, so a cut step could never be solved.
+        (:class:`~pdcouple.solvers.LowRankLU` resets its own LU.)
+        """
+        if reason <= 0 and self._lowrank is None:
+            self.snes.getKSP().reset()
 
     def relax(self, load: float, max_rounds: int = 400) -> SolveResult:
         """Equilibrium at a fixed load when the damaged state must jump (pseudo-time continuation).

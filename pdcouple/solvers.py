@@ -75,6 +75,8 @@ class LowRankLU:
         self.lu.setFromOptions()
         self.t_ref = None
         self.guard_ref = None
+        self._failed = False  # the last factorisation failed (singular matrix): redo it from scratch
+        self.failed_factorisations = 0
         self.factorisations = 0
         self.reasons = {"guard": 0, "split": 0, "rank": 0}
         self.n_dof = 2 * operator.n_owned
@@ -124,7 +126,7 @@ class LowRankLU:
     # --- PETSc python PC interface ----------------------------------------------------
     def setUp(self, pc) -> None:
         op = self.op
-        if self.t_ref is None or not op.has_bonds:
+        if self.t_ref is None or not op.has_bonds or self._failed:
             return self._refactor()
         dt = op.tangent - self.t_ref
         new = np.flatnonzero((dt != 0.0) & ~self.included)
@@ -148,6 +150,13 @@ class LowRankLU:
 
     def apply(self, pc, b: PETSc.Vec, x: PETSc.Vec) -> None:
         self.lu.solve(b, x)
+        if self.lu.getConvergedReason() < 0:  # the factorisation failed (the same on every rank)
+            # MUMPS does not recover from a failed factorisation: the next one starts afresh.
+            # A NaN step makes SNES report the failure (a Python PC cannot set its failed reason).
+            self._failed = True
+            self.failed_factorisations += 1
+            x.set(np.nan)
+            return
         if not self.rank:
             return
         z = sla.lu_solve(self.C_lu, self.d * self._vt(self.op.gather(x)), check_finite=False)
@@ -182,6 +191,9 @@ class LowRankLU:
         return np.concatenate(self.comm.allgather(local))[self.perm]
 
     def _refactor(self) -> None:
+        if self._failed:
+            self.lu.reset()
+            self._failed = False
         self.op.A.copy(self.P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
         self.lu.setOperators(self.P)
         self.lu.setUp()

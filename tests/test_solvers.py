@@ -12,6 +12,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
 from pdcouple.assembly import CoupledOperator
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.nonlinear import DamageProblem
@@ -22,11 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 comm = MPI.COMM_WORLD
 
 
-def small_model(length=3e-4, height=2e-4, pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4), **kw):
+def small_model(length=3e-4, height=2e-4, pd_box=(0.5e-4, 0.5e-4, 2.5e-4, 1.5e-4), pd_zone="PD", **kw):
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "rectangle.py", comm, length=length, height=height, dx=1e-5, pd_box=pd_box
     )
-    return pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD", **kw)
+    return pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone=pd_zone, **kw)
 
 
 @pytest.mark.mpi
@@ -86,6 +87,42 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("reuse", [True, False], ids=["lowrank", "plain-lu"])
+def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse):
+    """A singular Jacobian fails MUMPS' factorisation; the cut steps after it must still solve.
+
+    MUMPS does not recover through the same PC: before, the low-rank solver hid the failure (an
+    infinite step) and kept the failed factor as its reference, and the next solve on either
+    path raised PETSc error 76 (not a convergence failure the stepper can cut).
+    """
+    model = small_model(pd_zone="all")
+    bcs = [
+        pdc.Dirichlet("left", ux=0.0, uy=0.0, name="clamp"),
+        pdc.Dirichlet("bottom", uy=0.0, name="roll"),
+        pdc.Dirichlet("right", ux=5e-7, name="pull"),
+    ]
+    loads = [pdc.Traction("top", (1e6, -3e6)), pdc.NodalForce("right", (5.0, 11.0))]
+    law = Bilinear(model.critical_stretch(5.0), 3.0)
+    p = DamageProblem(model, law, bcs, loads, prefix="failed_lu_", reuse_factorisation=reuse)
+    try:
+        assert p.solve(0.5).converged
+        p.commit()
+        snap = p.snapshot()
+        outcome = []
+        for load in (0.7, 0.6, 0.55):  # as the stepper cuts a step: back to the last state, a smaller load
+            r = p.solve(load)
+            outcome.append(r.converged)
+            if r.converged:
+                break
+            p.restore(snap)
+        assert outcome == [False, False, True]
+        if reuse:  # the first cut failed on a singular factorisation (the case this test is about)
+            assert p._lowrank.failed_factorisations >= 1
+        assert np.all(np.isfinite(dfx.function_array(p.u)))
+    finally:
+        p.destroy()
+
+
 @pytest.mark.mpi
 def test_jacobian_written_in_part_equals_written_whole():
     """Writing only the changed bonds (and their nodes' diagonal blocks) gives A to the last bit:
