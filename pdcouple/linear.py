@@ -45,6 +45,26 @@ def user_options(prefix: str, options: dict | None) -> dict:
     return chosen
 
 
+def same_options(comm, prefix: str, options: dict | None) -> dict:
+    """:func:`user_options`, checked to be the same on every rank (collective).
+
+    The options choose collective set-ups (a low-rank LU or a multigrid): a
+    per-rank dict that differs would leave the ranks in different calls, and
+    mpirun would hang. Raises on every rank, naming the options that differ.
+    """
+    chosen = user_options(prefix, options)
+    if comm.size > 1:
+        everyone = comm.allgather(chosen)
+        keys = sorted({k for o in everyone for k in o if any(other.get(k) != o[k] for other in everyone)})
+        if keys:
+            given = "; ".join(
+                f"{prefix}{k}: " + ", ".join(f"rank {r} {o.get(k)!r}" for r, o in enumerate(everyone))
+                for k in keys
+            )
+            raise PdcoupleError(f"PETSc options differ between ranks ({given})")
+    return chosen
+
+
 def ksp_defaults(prefix: str, options: dict | None) -> dict:
     """KSP defaults when the user's options choose the preconditioner (``pc_type``) themselves.
 
@@ -107,9 +127,14 @@ def make_ksp(
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     opts = Options(prefix, options, defaults)
-    ksp.setOperators(A)
-    ksp.setFromOptions()
-    opts.restore()
+    try:
+        ksp.setOperators(A)
+        ksp.setFromOptions()
+    except BaseException:  # a bad value (unknown ksp_type, say): nothing left behind
+        ksp.destroy()
+        raise
+    finally:  # the database as it was: a value left behind would look like the command line's
+        opts.restore()
     return ksp, opts
 
 
@@ -183,7 +208,7 @@ class LinearProblem:
         self.operator.A.setNearNullSpace(self._near_null)
         self.f_ext = external_force(model, list(loads))
         self._prefix, self._petsc_options = prefix, petsc_options
-        self.solver = self._choose(solver, user_options(prefix, petsc_options))
+        self.solver = self._choose(solver, same_options(model.comm, prefix, petsc_options))
         self._may_fall_back = solver == "auto" and self.solver == "iterative"
         self.fallbacks = 0
         defaults = SOLVERS[self.solver] if self.solver in SOLVERS else ksp_defaults(prefix, petsc_options)

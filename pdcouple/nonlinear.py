@@ -27,7 +27,15 @@ from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_d
 from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
 from .errors import PdcoupleError, raise_on_all
 from .laws import BondState, Elastic
-from .linear import DEFAULT_PREFIX, KSP_DEFAULTS, Options, ksp_defaults, rigid_body_modes, user_options
+from .linear import (
+    DEFAULT_PREFIX,
+    KSP_DEFAULTS,
+    Options,
+    ksp_defaults,
+    rigid_body_modes,
+    same_options,
+    user_options,
+)
 from .nodes import ghost_reduce
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
@@ -85,6 +93,7 @@ class DamageProblem:
     ):
         self.model, self.comm = model, model.comm
         self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
+        same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
         self.law = law if law is not None else Elastic()
         self.cracks = crack_polylines(cracks)
         check_crack_path(model, self.cracks)
@@ -134,21 +143,26 @@ class DamageProblem:
         if user_pc:
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
         opts = Options(prefix, options, defaults)
-        snes.setFunction(self._residual, self._r)
-        snes.setJacobian(self._jacobian, self.op.A)
-        snes.setFromOptions()
-        ksp = snes.getKSP()
-        ksp.setFromOptions()
-        if reuse and not user_pc and self.op.has_bonds:
-            from .solvers import LowRankLU
+        try:
+            snes.setFunction(self._residual, self._r)
+            snes.setJacobian(self._jacobian, self.op.A)
+            snes.setFromOptions()
+            ksp = snes.getKSP()
+            ksp.setFromOptions()
+            if reuse and not user_pc and self.op.has_bonds:
+                from .solvers import LowRankLU
 
-            self._lowrank = LowRankLU(self.op, prefix, **self._lowrank_options)
-            _mark_used(prefix)
-            # the KSP around it stays the options' (preonly by default; a user's ksp_type kept)
-            pc = ksp.getPC()
-            pc.setType("python")
-            pc.setPythonContext(self._lowrank)
-        opts.restore()
+                self._lowrank = LowRankLU(self.op, prefix, **self._lowrank_options)
+                _mark_used(prefix)
+                # the KSP around it stays the options' (preonly by default; a user's ksp_type kept)
+                pc = ksp.getPC()
+                pc.setType("python")
+                pc.setPythonContext(self._lowrank)
+        except BaseException:  # a bad value (unknown snes_type, say): nothing left behind
+            snes.destroy()
+            raise
+        finally:  # the database as it was (see linear.make_ksp)
+            opts.restore()
         self._options = opts  # applied again around every SNES solve (see linear.Options)
         return snes
 
@@ -404,9 +418,8 @@ def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
 
     ``lowrank_max_rank`` (columns before a refactorisation, >= 0: fewer columns,
     less memory, more factorisations), ``lowrank_chunk`` (columns per solve,
-    >= 1) and ``lowrank_rows`` (``auto``, ``all``, ``bond-ends``). A bad value,
-    or values that differ between ranks (a per-rank dict), raise on every rank
-    (collective).
+    >= 1) and ``lowrank_rows`` (``auto``, ``all``, ``bond-ends``). A bad value
+    on any rank raises on every rank (collective).
     """
     from .solvers import ROWS
 
@@ -428,12 +441,7 @@ def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
             break
         out[name] = int(value)
     raise_on_all(comm, message, PdcoupleError)
-    if comm.size > 1:
-        everyone = comm.allgather(out)
-        if any(o != out for o in everyone):  # the same list on every rank: all raise
-            given = "; ".join(f"rank {r}: {o}" for r, o in enumerate(everyone))
-            raise PdcoupleError(f"PETSc options {prefix}lowrank_* differ between ranks ({given})")
-    return out
+    return out  # values that differ between ranks: refused by linear.same_options
 
 
 def _mark_used(prefix: str) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import load_demo, mpirun, run, serial_only
+from _support import expect_error, load_demo, mpirun, run, serial_only
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -387,12 +387,58 @@ def test_lowrank_settings_that_differ_between_ranks_are_refused():
         pytest.skip("needs two ranks")
     model = small_model()
     options = {"lowrank_max_rank": 100 if comm.rank == 0 else 200}
-    with pytest.raises(pdc.PdcoupleError, match="lowrank_\\* differ between ranks"):
+    expected = r"PETSc options differ between ranks \(pdcouple_lowrank_max_rank: rank 0 '100', rank 1 '200'"
+    with pytest.raises(pdc.PdcoupleError, match=expected):
         DamageProblem(model, PMB(1.0), [pdc.Dirichlet("left", ux=0.0, uy=0.0)], petsc_options=options)
     # a bad value on one rank only is raised on all of them
     options = {"lowrank_chunk": "0" if comm.rank == 1 else "8"}
     with pytest.raises(pdc.PdcoupleError, match="lowrank_chunk = '0'"):
         DamageProblem(model, PMB(1.0), [pdc.Dirichlet("left", ux=0.0, uy=0.0)], petsc_options=options)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("kind", ["linear", "damage"])
+def test_options_that_differ_between_ranks_are_refused_on_every_rank(kind):
+    """A per-rank dict choosing another solver on one rank left the ranks in different set-ups
+    (mpirun hung: rank 0 built no low-rank LU, rank 1 waited in its collectives)."""
+    if comm.size == 1:
+        pytest.skip("needs two ranks")
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8)]
+    options = {"pc_type": "jacobi"} if comm.rank == 0 else None
+    make = {
+        "linear": lambda: pdc.LinearProblem(model, bcs, petsc_options=options, prefix="perrank_"),
+        "damage": lambda: DamageProblem(model, PMB(1.0), bcs, petsc_options=options, prefix="perrank_"),
+    }[kind]
+    expect_error(
+        pdc.PdcoupleError,
+        make,
+        "PETSc options differ between ranks (perrank_pc_type: rank 0 'jacobi', rank 1 None",
+    )
+
+
+@pytest.mark.parametrize("kind", ["linear", "damage"])
+def test_a_bad_option_value_leaves_the_options_database_as_it_was(kind):
+    """The options set for a solver are removed also when its set-up fails (they stayed, and every
+    later solver under the prefix failed on them as if they came from the command line)."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    bad = {"linear": {"ksp_type": "no_such_ksp"}, "damage": {"snes_type": "no_such_snes", "snes_max_it": 3}}[
+        kind
+    ]
+    make = {
+        "linear": lambda o: pdc.LinearProblem(model, bcs, petsc_options=o, prefix="badvalue_"),
+        "damage": lambda o: DamageProblem(model, PMB(1.0), bcs, petsc_options=o, prefix="badvalue_"),
+    }[kind]
+    before = PETSc.Options().getAll()
+    with pytest.raises(PETSc.Error):
+        make(bad)
+    assert PETSc.Options().getAll() == before
+    problem = make(None)  # the same prefix works again
+    try:
+        problem.solve() if kind == "linear" else problem.solve(1.0)
+    finally:
+        problem.destroy()
 
 
 @pytest.mark.mpi
