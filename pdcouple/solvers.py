@@ -132,14 +132,15 @@ class LowRankLU:
         new = np.flatnonzero((dt != 0.0) & ~self.included)
         m = self.mates >= 0
         split = np.any(dt[self.cols[m]] != dt[self.mates[m]])
-        n_new = self.comm.allreduce(len(new))
+        reps, mates = self._pair(new, dt)
+        n_new = self.comm.allreduce(len(reps))  # columns: a pair changing alike takes one
         guard = not np.array_equal(op.guarded, self.guard_ref)
         why = self.comm.allreduce(int(guard) | 2 * int(split), op=MPI.BOR)  # the same on every rank
         if why or self.rank + n_new > self.max_rank:
             self.reasons["guard" if why & 1 else "split" if why else "rank"] += 1
             return self._refactor()
         if n_new:
-            self._add(new)
+            self._add(new, reps, mates)
         if self.rank:
             d = (op.k * dt)[self.cols]
             self.d = np.concatenate(self.comm.allgather(d))[self.perm] if self.comm.size > 1 else d
@@ -217,10 +218,10 @@ class LowRankLU:
         keep = ~ok | (bonds < mate)
         return bonds[keep], np.where(ok, mate, -1)[keep]
 
-    def _add(self, bonds: np.ndarray) -> None:
-        """Append the columns of newly changed bonds: W, and the capacitance blocks."""
+    def _add(self, bonds: np.ndarray, reps: np.ndarray, mates: np.ndarray) -> None:
+        """Append the columns of newly changed bonds (`reps`, with merged `mates`, see
+        :meth:`_pair`): W, and the capacitance blocks."""
         op, fam, comm = self.op, self.op.model.family, self.comm
-        reps, mates = self._pair(bonds, op.tangent - self.t_ref)
         counts = np.array(comm.allgather(len(reps)))
         n, off = int(counts.sum()), int(counts[: comm.rank].sum())
         r_old = self.rank

@@ -86,6 +86,37 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
     op.destroy()
 
 
+def test_max_rank_counts_columns_not_bonds():
+    """A PD-PD pair broken together is one column: 10 pairs fill max_rank = 10 without a new
+    factorisation (the pairs counted twice and forced one, here and wherever a batch was large)."""
+    model = small_model()
+    p = DamageProblem(
+        model,
+        PMB(1.0),
+        [pdc.Dirichlet("left", ux=0.0, uy=0.0)],
+        prefix="maxrank_",
+        petsc_options={"lowrank_max_rank": 10},
+    )
+    try:
+        op, lr, ksp = p.op, p._lowrank, p.snes.getKSP()
+        b = op.A.createVecLeft()
+        b.set(1.0)
+        x = b.duplicate()
+        t = np.ones(op.n_bonds)
+        for step in range(2):
+            if step:
+                pairs = np.flatnonzero(op.partner > np.arange(op.n_bonds))[:10]
+                t[pairs] = t[op.partner[pairs]] = 0.0
+            op.jacobian(t)
+            ksp.setOperators(op.A, op.A)
+            ksp.solve(b, x)
+        assert (lr.rank, lr.factorisations) == (10, 1)
+        b.destroy()
+        x.destroy()
+    finally:
+        p.destroy()
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("reuse", [True, False], ids=["lowrank", "plain-lu"])
 def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse):
