@@ -86,6 +86,7 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
     op.destroy()
 
 
+@pytest.mark.mpi
 def test_max_rank_counts_columns_not_bonds():
     """A PD-PD pair broken together is one column: 10 pairs fill max_rank = 10 without a new
     factorisation (the pairs counted twice and forced one, here and wherever a batch was large)."""
@@ -105,7 +106,7 @@ def test_max_rank_counts_columns_not_bonds():
         t = np.ones(op.n_bonds)
         for step in range(2):
             if step:
-                pairs = np.flatnonzero(op.partner > np.arange(op.n_bonds))[:10]
+                pairs = np.flatnonzero(op.partner > np.arange(op.n_bonds))[: 10 if comm.rank == 0 else 0]
                 t[pairs] = t[op.partner[pairs]] = 0.0
             op.jacobian(t)
             ksp.setOperators(op.A, op.A)
