@@ -221,14 +221,18 @@ def build_family(
     dist, near = cKDTree(x_pd_all).query(nodes.x[:n_own], distance_upper_bound=reach)
     cand = np.flatnonzero(np.isfinite(dist))
     off = cand[grid.off_grid(nodes.x[cand])]
+    owner = _family_cell_owner(grid, tmpl, x_pd_all, nodes.x[off])
     message = None
-    if len(off):
-        k = off[0]
+    if np.any(owner >= 0):
+        first = np.flatnonzero(owner >= 0)[0]
+        k, x_i = off[first], x_pd_all[owner[first]]
+        distance = np.linalg.norm(nodes.x[k] - x_i) / dx
         message = (
-            f"node {nodes.global_index[k]} at {_fmt(nodes.x[k])} lies within the horizon of PD node at "
-            f"{_fmt(x_pd_all[near[k]])} but is not on the PD grid (dx = {dx:.6g}, origin "
+            f"node {nodes.global_index[k]} at {_fmt(nodes.x[k])} lies in a family cell of PD node at "
+            f"{_fmt(x_i)} ({distance:.3f} dx from it) but is not on the PD grid (dx = {dx:.6g}, origin "
             f"{_fmt(grid.origin)}): the mesh must be a regular grid over the PD zone and a band "
-            f"of at least one horizon ({horizon_factor:g} dx) around it"
+            f"of at least one horizon ({horizon_factor:g} dx) around it, to the farthest family cell "
+            f"({tmpl.reach:.3f} dx)"
         )
     raise_on_all(comm, message, FamilyError)
 
@@ -277,6 +281,25 @@ def _visible(
     if len(test):
         ok[test] = boundary.visible(x_pd[bi[test]], xb[test])
     return ok
+
+
+def _family_cell_owner(grid, tmpl: Template, x_pd: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """For each point x, a PD node (index into x_pd) in one of whose family cells it lies, or -1.
+
+    A point lies in the cell (dx square) of its nearest grid position; that cell
+    belongs to PD node i's family when the offset from i is a template offset.
+    An off-grid node there means the mesh is not the regular grid the family
+    needs; off-grid nodes beyond every family cell are fine (a coarser mesh).
+    """
+    out = np.full(len(x), -1, dtype=np.int64)
+    if len(x) == 0 or len(x_pd) == 0:
+        return out
+    near = cKDTree(x_pd).query_ball_point(x, (tmpl.reach + 0.75) * grid.dx)
+    k = np.repeat(np.arange(len(x)), [len(n) for n in near])
+    i = np.fromiter((j for n in near for j in n), dtype=np.int64, count=len(k))
+    member = np.isin(_keys(grid.index(x[k]) - grid.index(x_pd[i])), _keys(tmpl.offsets))
+    out[k[member][::-1]] = i[member][::-1]  # the first PD node found for each point
+    return out
 
 
 def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | None:

@@ -278,13 +278,31 @@ def test_band_narrower_than_horizon(cell):
     msg = expect_error(
         errors.FamilyError,
         lambda: pdc.CoupledModel(domain, STEEL),
-        "lies within the horizon of PD node",
+        "lies in a family cell of PD node",
         "is not on the PD grid",
-        "at least one horizon (3 dx)",
+        "at least one horizon (3 dx) around it, to the farthest family cell (3.606 dx)",
     )
     node = numbers_in(msg.split(" at ", 1)[1])[:2]
-    pd = numbers_in(msg.split("PD node at", 1)[1])[:2]
-    assert 0 < np.hypot(node[0] - pd[0], node[1] - pd[1]) <= 3 * DX * np.sqrt(2) + 1e-9
+    pd = numbers_in(msg.split("PD node at", 1)[1])[:3]
+    distance = np.hypot(node[0] - pd[0], node[1] - pd[1])
+    assert 0 < distance <= (np.sqrt(13) + 0.5 * np.sqrt(2)) * DX + 1e-9  # within a family cell
+    assert distance / DX == pytest.approx(pd[2], abs=1e-3)  # the distance the message gives
+
+
+@pytest.mark.mpi
+def test_off_grid_nodes_beyond_every_family_cell_are_accepted():
+    """A band of exactly one horizon (3 dx) with fine triangles beyond it: gmsh may put a node 3.59 dx
+    from a PD node, inside the template's reach (3.606 dx) but in no family cell. Refused before
+    ('lies within the horizon'), depending on where gmsh put its nodes; the families are those of
+    a mesh coarsened differently (the same 5324 bonds)."""
+    plate = dict(length=0.06, height=0.04, dx=2e-3, pd_box=(0.02, 0.01, 0.04, 0.03), band=0.006, cell="tri")
+    counts = []
+    for coarse in (0.001, 0.0015):
+        model = pdc.CoupledModel(
+            rectangle(**plate, coarse=coarse), pdc.Material(1.0, 1 / 3), check_poisson=False
+        )
+        counts.append(model.n_bonds)
+    assert counts == [5324, 5324]
 
 
 def test_family_incomplete_inside_body():
