@@ -170,7 +170,7 @@ def _first_gap(a: float, b: float, union: list[tuple[float, float]], eps: float)
 def crack_cuts(model, polylines: Sequence) -> np.ndarray:
     """Bonds (local) whose end points an initial crack separates."""
     fam = model.family
-    segs, _ = _segments(polylines)
+    segs, owner = _segments(polylines)
     cut = np.zeros(fam.n_bonds, bool)
     if fam.n_bonds == 0 or len(segs) == 0:
         return cut
@@ -181,9 +181,39 @@ def crack_cuts(model, polylines: Sequence) -> np.ndarray:
         segs.mean(axis=1),
         0.5 * np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1),
     )
-    sep = separates(xa[ib], xb[ib], segs[js, 0], segs[js, 1], 1e-6 * model.grid.dx)
-    cut[ib[sep]] = True
+    tol = 1e-6 * model.grid.dx
+    sep = separates(xa[ib], xb[ib], segs[js, 0], segs[js, 1], tol)
+    ib, js = ib[sep], js[sep]
+    keep = ~_kink_touch(xa[ib], xb[ib], segs, owner, js, tol)
+    cut[ib[keep]] = True
     return cut
+
+
+def _kink_touch(p, q, segs, owner, js, tol: float) -> np.ndarray:
+    """Bond pq touched by crack segment js at a polyline vertex that does not cross it.
+
+    A crack end touching a bond's interior cuts it (a tip, a mouth on an edge);
+    an interior vertex of a polyline on the bond cuts it only where the polyline
+    passes to the other side there, not at a kink whose two arms stay on one side.
+    """
+    d = q - p
+    ld = tol * np.linalg.norm(d, axis=-1)
+
+    def side(x, k):  # -1, 0 (on the line) or 1: where x lies from the line of bonds k
+        o = cross2(d[k], x - p[k])
+        return np.where(np.abs(o) <= ld[k], 0, np.sign(o))
+
+    out = np.zeros(len(js), bool)
+    every = np.arange(len(js))
+    for end, step in ((0, -1), (1, 1)):  # the segment's start (neighbour before), its end (after)
+        nb = js + step
+        interior = (nb >= 0) & (nb < len(segs))
+        interior[interior] = owner[nb[interior]] == owner[js[interior]]
+        k = np.flatnonzero(interior & (side(segs[js, end], every) == 0))
+        far_own = segs[js[k], 1 - end]  # this segment's other end
+        far_next = segs[nb[k], end]  # the neighbour's other end
+        out[k] |= side(far_own, k) * side(far_next, k) >= 0  # both on one side (or on the line)
+    return out
 
 
 def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:

@@ -152,6 +152,35 @@ def test_crack_inside_pd_zone_is_accepted(model):
         assert cut > 0
 
 
+def cut_bonds(model, crack) -> set:
+    """The bonds an initial crack cuts, as ((xi, yi), (xj, yj)) in mm, gathered from every rank."""
+    from pdcouple.cracks import crack_cuts
+
+    fam = model.family
+    cut = crack_cuts(model, [crack])
+    mine = {
+        (tuple(np.round(a * 1e3, 6)), tuple(np.round(b * 1e3, 6)))
+        for a, b in zip(fam.x[fam.i[cut]], fam.x[fam.j[cut]])
+    }
+    return set().union(*COMM.allgather(mine))
+
+
+@pytest.mark.mpi
+def test_crack_kink_touching_a_bond_cuts_it_only_where_the_crack_crosses(model):
+    """A polyline vertex on a bond's interior: the bond is cut where the crack passes to its other
+    side there, not at a kink whose arms both stay on one side (cut before, like a crack tip)."""
+    kink = [(0.0075, 0.0065), (0.0095, 0.0065), (0.0095, 0.0075)]  # right, then up, at the cell centre
+    straight = [(0.0075, 0.0065), (0.0095, 0.0065), (0.0115, 0.0065)]  # a vertex at the same point
+    along = ((9.0, 6.0), (10.0, 7.0))  # the diagonal y = x - 3 mm through the vertex: both arms above it
+    across = ((9.0, 7.0), (10.0, 6.0))  # the other diagonal: the arms on either side
+    kinked, through = cut_bonds(model, kink), cut_bonds(model, straight)
+    assert along not in kinked and along[::-1] not in kinked
+    assert ((9.0, 6.0), (11.0, 8.0)) not in kinked  # a longer bond on the same line
+    assert ((9.0, 6.0), (11.0, 8.0)) in through
+    assert across in kinked and across[::-1] in kinked
+    assert along in through and along[::-1] in through
+
+
 @pytest.mark.parametrize(
     "crack, node",
     [
