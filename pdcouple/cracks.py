@@ -6,6 +6,7 @@ import warnings
 from collections.abc import Sequence
 
 import numpy as np
+from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
@@ -37,8 +38,10 @@ def _segments(polylines: Sequence) -> tuple[np.ndarray, np.ndarray]:
             raise PdcoupleError(f"crack {k} must be a polyline of at least two (x, y) points")
         if not np.all(np.isfinite(pts)):
             raise PdcoupleError(f"crack {k} has non-finite coordinates")
-        segs.append(np.stack([pts[:-1], pts[1:]], axis=1))
-        owner.append(np.full(len(pts) - 1, k))
+        pair = np.stack([pts[:-1], pts[1:]], axis=1)
+        pair = pair[np.any(pair[:, 0] != pair[:, 1], axis=1)]  # a repeated point is no segment
+        segs.append(pair)
+        owner.append(np.full(len(pair), k))
     if not segs:
         return np.zeros((0, 2, 2)), np.zeros(0, int)
     return np.concatenate(segs), np.concatenate(owner)
@@ -167,12 +170,19 @@ def _first_gap(a: float, b: float, union: list[tuple[float, float]], eps: float)
     return cursor if b - cursor > eps else None
 
 
-def crack_cuts(model, polylines: Sequence) -> np.ndarray:
-    """Bonds (local) whose end points an initial crack separates."""
+def crack_cuts(model, polylines: Sequence, check: bool = False) -> np.ndarray:
+    """Bonds (local) whose end points an initial crack separates.
+
+    Args:
+        check: refuse (on every rank: collective) a crack that cuts no bond at
+            all, say drawn outside the body or in other units than the mesh.
+    """
     fam = model.family
     segs, owner = _segments(polylines)
     cut = np.zeros(fam.n_bonds, bool)
     if fam.n_bonds == 0 or len(segs) == 0:
+        if check:
+            _check_each_cuts(model, polylines, np.zeros(len(polylines), np.int64))
         return cut
     xa, xb = fam.x[fam.i], fam.x[fam.j]
     ib, js = _pairs(
@@ -186,7 +196,29 @@ def crack_cuts(model, polylines: Sequence) -> np.ndarray:
     ib, js = ib[sep], js[sep]
     keep = ~_kink_touch(xa[ib], xb[ib], segs, owner, js, tol)
     cut[ib[keep]] = True
+    if check:
+        _check_each_cuts(model, polylines, np.bincount(owner[js[keep]], minlength=len(polylines)))
     return cut
+
+
+def _check_each_cuts(model, polylines: Sequence, counts: np.ndarray) -> None:
+    """Refuse, on every rank, a crack that cuts no bond (`counts`: this rank's cuts per crack)."""
+    comm = model.comm
+    counts = comm.allreduce(np.asarray(counts, dtype=np.int64))
+    message = None
+    if np.any(counts == 0):  # the same on every rank (global counts)
+        x = model.nodes.x[: model.nodes.n_owned]
+        lo = np.array([comm.allreduce(float(v), op=MPI.MIN) for v in x.min(axis=0, initial=np.inf)])
+        hi = np.array([comm.allreduce(float(v), op=MPI.MAX) for v in x.max(axis=0, initial=-np.inf)])
+        lo, hi = (np.where(np.abs(v) < 1e-9 * np.abs(hi - lo).max(), 0.0, v) for v in (lo, hi))  # -5e-20: 0
+        k = int(np.flatnonzero(counts == 0)[0])
+        line = np.asarray(polylines[k], dtype=float)
+        message = (
+            f"initial crack {k} (from {_fmt(line[0])} to {_fmt(line[-1])}) cuts no bond: it lies outside "
+            f"the body (nodes from {_fmt(lo)} to {_fmt(hi)}; coordinates in the mesh's units?) or away "
+            "from every bond"
+        )
+    raise_on_all(model.comm, message, PdcoupleError)
 
 
 def _kink_touch(p, q, segs, owner, js, tol: float) -> np.ndarray:

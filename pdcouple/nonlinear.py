@@ -105,7 +105,7 @@ class DamageProblem:
         n = self.op.n_bonds
         self.state = BondState.intact(n)
         if model.family is not None:
-            self.state.broken |= crack_cuts(model, self.cracks)
+            self.state.broken |= crack_cuts(model, self.cracks, check=True)
             if no_fail is not None:
                 self.state.no_fail |= no_fail_bonds(model, no_fail[0], no_fail[1])
             self.state.damage[:] = self.state.broken

@@ -152,6 +152,31 @@ def test_crack_inside_pd_zone_is_accepted(model):
         assert cut > 0
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    "crack",
+    [[(7.0, 6.5), (13.0, 6.5)], [(-0.01, -0.01), (-0.005, -0.01)], [(0.009, 0.0065), (0.009, 0.0065)]],
+    ids=["millimetres", "outside", "one-point-twice"],
+)
+def test_crack_that_cuts_no_bond_is_refused(model, crack):
+    """A crack in other units than the mesh, or drawn outside the body, was accepted and cut nothing."""
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: damage_problem(model, cracks=[INSIDE, crack]),
+        "initial crack 1 (from ",
+        "cuts no bond: it lies outside the body (nodes from (0, 0) to (0.02, 0.012); coordinates in the "
+        "mesh's units?)",
+    )
+
+
+def test_crack_with_a_repeated_point_cuts_as_without_it(model):
+    """A zero-length segment is no segment (it gave divide-by-zero warnings)."""
+    a, b = INSIDE
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert cut_bonds(model, [a, a, b, b]) == cut_bonds(model, [a, b])
+
+
 def cut_bonds(model, crack) -> set:
     """The bonds an initial crack cuts, as ((xi, yi), (xj, yj)) in mm, gathered from every rank."""
     from pdcouple.cracks import crack_cuts
