@@ -218,7 +218,7 @@ def build_family(
     (x_pd_all,) = _gather(comm, nodes.x[pd_own])
 
     # Family candidates: owned nodes within reach of some PD node.
-    dist, near = cKDTree(x_pd_all).query(nodes.x[:n_own], distance_upper_bound=reach)
+    dist, _ = cKDTree(x_pd_all).query(nodes.x[:n_own], distance_upper_bound=reach)
     cand = np.flatnonzero(np.isfinite(dist))
     off = cand[grid.off_grid(nodes.x[cand])]
     owner = _family_cell_owner(grid, tmpl, x_pd_all, nodes.x[off])

@@ -364,8 +364,9 @@ class FieldWriter:
     HDF5 keeps a file's index in memory until the file is closed: a process
     killed with the file open leaves an ``.h5`` that no reader opens, every
     step lost. With `durable` (the default) the file is closed after every
-    step and opened again to append (about 1 ms a step on one rank, 5 ms on
-    two), so a killed run leaves every step written before the one in progress,
+    step and opened again to append (about 1 ms a step on one or two ranks;
+    0.05 s over the cantilever demo's 61 steps), so a killed run leaves every
+    step written before the one in progress,
     and the steps' times are kept beside it (``<name>.steps.jsonl``):
     :func:`finish_fields` turns such a file into the time series that
     :meth:`close` writes (a resumed :func:`~pdcouple.runner.run_steps` does it).
