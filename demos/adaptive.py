@@ -233,4 +233,4 @@ def pdc_norm(problem) -> float:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(pdc.run_program(main, MPI.COMM_WORLD))

@@ -224,4 +224,4 @@ def dfx_norm(problem) -> float:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(pdc.run_program(main, MPI.COMM_WORLD))

@@ -454,4 +454,4 @@ def pictures(out, model, problem, run, experiment, args) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(pdc.run_program(main, MPI.COMM_WORLD))

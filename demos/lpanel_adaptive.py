@@ -247,4 +247,4 @@ def pictures(out, problem, run, phi, args) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(pdc.run_program(main, MPI.COMM_WORLD))

@@ -15,6 +15,7 @@ from .errors import (
     MeshError,
     PdcoupleError,
     PdcoupleWarning,
+    run_program,
 )
 from .laws import PMB, Bilinear, Elastic
 from .linear import LinearProblem
@@ -44,6 +45,7 @@ __all__ = [
     "MeshError",
     "NodalForce",
     "PdcoupleError",
+    "run_program",
     "PdcoupleWarning",
     "Traction",
     "critical_stretch",

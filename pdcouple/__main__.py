@@ -3,5 +3,6 @@
 from mpi4py import MPI
 
 from .cli import main
+from .errors import run_program
 
-raise SystemExit(main(None, MPI.COMM_WORLD))
+raise SystemExit(run_program(lambda: main(None, MPI.COMM_WORLD), MPI.COMM_WORLD))

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Iterable
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable
 
 
 class PdcoupleError(ValueError):
@@ -93,3 +96,32 @@ def choose(name: str, value: str, allowed: Iterable[str]) -> str:
     if value not in allowed:
         raise MaterialError(f"{name} = {value!r} is not one of {', '.join(map(repr, allowed))}")
     return value
+
+
+def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int | None:
+    """Run a program's ``main()`` so that an error on some ranks ends the MPI job.
+
+    pdcouple raises its errors on every rank, but an unexpected one (a bug, a
+    full disk on one rank) leaves the other ranks waiting in their next
+    collective call and mpirun hangs. Here an exception is printed on its rank
+    and, under MPI, the job is aborted `grace` seconds later (meanwhile the
+    other ranks that raised print theirs). Serially it is simply raised.
+    ``SystemExit`` (argparse, an exit status) passes through.
+
+    Example:
+        >>> if __name__ == "__main__":
+        ...     sys.exit(run_program(main, MPI.COMM_WORLD))
+    """
+    try:
+        return main()
+    except SystemExit:
+        raise
+    except BaseException:
+        if comm.size == 1:
+            raise
+        traceback.print_exc()
+        sys.stderr.flush()
+        sys.stdout.flush()
+        time.sleep(grace)
+        comm.Abort(1)
+        raise  # not reached

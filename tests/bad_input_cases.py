@@ -60,11 +60,31 @@ def crack_leaves_pd_zone():
     DamageProblem(model, PMB(1e-3), bcs, cracks=[[(0.008, 0.0065), (0.016, 0.0065)]])
 
 
+def error_on_one_rank():
+    """Not a pdcouple check: an unexpected error on the last rank while the others wait."""
+    if COMM.rank == COMM.size - 1:
+        raise RuntimeError(f"unexpected failure on rank {COMM.rank} alone")
+    COMM.barrier()
+
+
 CASES = {
     f.__name__: f
-    for f in (missing_pd_group, incomplete_family, young_modulus, no_groups, rigid_free, crack_leaves_pd_zone)
+    for f in (
+        missing_pd_group,
+        incomplete_family,
+        young_modulus,
+        no_groups,
+        rigid_free,
+        crack_leaves_pd_zone,
+        error_on_one_rank,
+    )
 }
 
-if __name__ == "__main__":
+
+def main() -> None:
     CASES[sys.argv[1]]()
     print(f"rank {COMM.rank}: {sys.argv[1]} raised no error", flush=True)
+
+
+if __name__ == "__main__":
+    pdc.run_program(main, COMM)  # as the demos run: an error on some ranks ends the job

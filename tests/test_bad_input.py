@@ -413,3 +413,14 @@ def test_bad_input_exits_under_mpirun(case):
     streams = rank_streams(err)
     for rank in (0, 1):
         assert HANG_CASES[case] in streams.get(rank, ""), f"rank {rank} error missing:\n{err[-3000:]}"
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_an_unexpected_error_on_one_rank_ends_the_job(ranks):
+    """An error that is not raised on every rank (a bug, a full disk) left the others in a barrier and
+    mpirun hung; pdcouple.run_program, which the demos run under, aborts the job after printing it."""
+    proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "error_on_one_rank", tag=True), timeout=60)
+    assert proc.returncode != 0 and "raised no error" not in proc.stdout
+    streams = rank_streams(proc.stderr)
+    assert f"RuntimeError: unexpected failure on rank {ranks - 1} alone" in streams.get(ranks - 1, "")
