@@ -235,6 +235,7 @@ def build_family(
             f"({tmpl.reach:.3f} dx)"
         )
     raise_on_all(comm, message, FamilyError)
+    cand = cand[~grid.off_grid(nodes.x[cand])]  # the rest lie in no family cell: never a member
 
     g_c, x_c, pd_c = _gather(comm, nodes.global_index[cand], nodes.x[cand], nodes.is_pd[cand])
     keys = _keys(grid.index(x_c))

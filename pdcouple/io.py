@@ -364,8 +364,9 @@ class FieldWriter:
     HDF5 keeps a file's index in memory until the file is closed: a process
     killed with the file open leaves an ``.h5`` that no reader opens, every
     step lost. With `durable` (the default) the file is closed after every
-    step and opened again to append (about 1 ms a step on one or two ranks;
-    0.05 s over the cantilever demo's 61 steps), so a killed run leaves every
+    step and opened again to append (about 1 ms a step on one rank, 0.05 s
+    over the cantilever demo's 61 steps; 1 to 3 ms or more on two ranks sharing
+    two cores), so a killed run leaves every
     step written before the one in progress,
     and the steps' times are kept beside it (``<name>.steps.jsonl``):
     :func:`finish_fields` turns such a file into the time series that
@@ -391,6 +392,9 @@ class FieldWriter:
         mesh = model.domain.mesh
         self._file = dfx.xdmf_file(self.comm, self.path, "w")
         dfx.xdmf_write_mesh(self._file, mesh)
+        if durable:  # the mesh on disk: a run killed before its first step leaves a readable file
+            self._file.close()
+            self._file = dfx.xdmf_file(self.comm, self.path, "a")
         self._S, self._scalar_node = dfx.scalar_node_map(model.V)
         self._Q = dfx.cell_space(mesh)
         self._functions: dict[str, dfx.Function] = {}
@@ -572,27 +576,42 @@ def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
     A durable :class:`FieldWriter` keeps its steps' index beside the file until
     it closes; a file with such an index was not closed. It is rewritten as the
     time series :meth:`FieldWriter.close` writes, with the steps of the index
-    (all that reached the disk), and the index is removed.
+    (all that reached the disk), and the index is removed. A file already in
+    that form (killed between its rewrite and the index's removal) keeps it.
+    A file that cannot be finished (its XDMF cut short, say) does not stop the
+    others: its index is renamed ``*.steps.jsonl.unfinished`` and, once all are
+    done, an error names it.
 
     Returns:
         The finished files.
     """
     finished: list[Path] = []
+    failed: list[str] = []
 
     def work():
         for index in sorted(Path(directory).glob("*.steps.jsonl")):
             try:
                 name, steps = read_steps(index)
                 path = index.parent / name
-                if path.exists():
+                if path.exists() and not _merged(path):
                     merge_time_series(path, steps)
-                    finished.append(path)
-            except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank
-                raise PdcoupleError(f"{index}: {type(err).__name__}: {err}") from err
-            index.unlink()
+                finished.extend([path] if path.exists() else [])
+                index.unlink()
+            except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank below
+                failed.append(f"{index}: {type(err).__name__}: {err}")
+                index.rename(index.with_name(index.name + ".unfinished"))
+        if failed:
+            raise PdcoupleError("; ".join(failed))
 
     run_on_root(comm, work, "cannot finish a fields file")
     return comm.bcast(finished, root=0) if comm is not None and comm.size > 1 else finished
+
+
+def _merged(path: Path) -> bool:
+    """Whether an XDMF file already holds the one time series of :func:`merge_time_series`."""
+    domain = ET.parse(path).getroot().find("Domain")
+    grids = [] if domain is None else domain.findall("Grid")
+    return len(grids) == 1 and grids[0].get("Name") == "fields"
 
 
 def merge_time_series(
@@ -611,6 +630,8 @@ def merge_time_series(
     floats) are declared as the 8-byte floats dolfinx stores.
     """
     path = Path(path)
+    if not steps:  # the mesh alone, as dolfinx wrote it (an empty collection crashed VTK's reader)
+        return
     ET.register_namespace("xi", _XI)
     tree = ET.parse(path)
     domain = tree.getroot().find("Domain")

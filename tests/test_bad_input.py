@@ -297,12 +297,14 @@ def test_off_grid_nodes_beyond_every_family_cell_are_accepted():
     a mesh coarsened differently (the same 5324 bonds)."""
     plate = dict(length=0.06, height=0.04, dx=2e-3, pd_box=(0.02, 0.01, 0.04, 0.03), band=0.006, cell="tri")
     counts = []
-    for coarse in (0.001, 0.0015):
+    # 0.25 mm: two such nodes round to one grid position, refused as duplicates until they left the
+    # candidates (a node in no family cell is never a member)
+    for coarse in (0.001, 0.00025, 0.0015):
         model = pdc.CoupledModel(
             rectangle(**plate, coarse=coarse), pdc.Material(1.0, 1 / 3), check_poisson=False
         )
         counts.append(model.n_bonds)
-    assert counts == [5324, 5324]
+    assert counts == [5324, 5324, 5324]
 
 
 def test_family_incomplete_inside_body():

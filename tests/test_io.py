@@ -110,7 +110,7 @@ from _support import small_plate
 from pdcouple.io import FieldWriter
 model = small_plate(MPI.COMM_WORLD, "tri")
 out = FieldWriter(model, {path!r}, durable={durable})
-for k in range(3):
+for k in range({steps}):
     x = model.nodes.x
     u = np.column_stack([x[:, 0] * (k + 1), -x[:, 1]])
     out.write(0.5 * k + 0.25, u=u, fields={{"damage": x[:, 0] + k}})
@@ -120,19 +120,24 @@ os.kill(os.getpid(), signal.SIGKILL)
 
 
 @serial_only
-@pytest.mark.parametrize("ranks", [1, 2])
-def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks):
+@pytest.mark.parametrize("ranks, steps", [(1, 3), (2, 3), (1, 0)], ids=["1-rank", "2-ranks", "before-step-1"])
+def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks, steps):
     script = tmp_path / "writer.py"
     path = tmp_path / "fields.xdmf"
-    script.write_text(KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(path), durable=True))
+    script.write_text(
+        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(path), durable=True, steps=steps)
+    )
     cmd = [PYTHON, str(script)] if ranks == 1 else mpirun(ranks, str(script))
     proc = run(cmd)
     assert proc.returncode != 0 and (tmp_path / "fields.steps.jsonl").exists(), proc.stderr[-2000:]
     assert finish_fields(tmp_path) == [path]
     assert not (tmp_path / "fields.steps.jsonl").exists()
-    times, steps = read_xdmf(path)
+    if steps == 0:  # killed before its first step: the mesh, in an .h5 that opens (it did not)
+        dfx.xdmf_file(MPI.COMM_SELF, path, "r").close()
+        return
+    times, written = read_xdmf(path)
     assert times == [0.25, 0.75, 1.25]
-    for k, step in enumerate(steps):
+    for k, step in enumerate(written):
         x = step["points"]
         assert (
             np.abs(
@@ -163,12 +168,36 @@ def test_finishing_a_damaged_fields_file_names_it_on_every_rank(model, shared_tm
     )
 
 
+@pytest.mark.mpi
+def test_finishing_goes_on_past_a_damaged_file_and_a_finished_one(model, shared_tmp):
+    """Two indexes: a damaged file (first in order) is named, its index kept as .unfinished, and does
+    not stop the other; a file already finished (killed before its index was removed) is left as it
+    is. Before, the first failure stopped the loop, on every restart, and a finished file failed to
+    merge again."""
+    for name in ("a_cut", "b_done"):
+        with FieldWriter(model, shared_tmp / f"{name}.xdmf") as out:
+            out.write(1.0, u=model.nodes.x)
+            out.write(2.0, u=model.nodes.x)
+    if COMM.rank == 0:
+        step = json.dumps([1.0, ["displacement", "is_pd", "element_kind"], ["displacement"]])
+        for name in ("a_cut", "b_done"):
+            (shared_tmp / f"{name}.steps.jsonl").write_text(f'{{"file": "{name}.xdmf"}}\n{step}\n')
+        text = (shared_tmp / "a_cut.xdmf").read_text()
+        (shared_tmp / "a_cut.xdmf").write_text(text[: len(text) // 2])
+    COMM.barrier()
+    expect_error(pdc.PdcoupleError, lambda: finish_fields(shared_tmp, COMM), "a_cut.steps.jsonl: ParseError")
+    names = COMM.bcast(sorted(p.name for p in shared_tmp.glob("*.steps.jsonl*")) if COMM.rank == 0 else None)
+    assert names == ["a_cut.steps.jsonl.unfinished"]
+    times = COMM.bcast(read_xdmf(shared_tmp / "b_done.xdmf")[0] if COMM.rank == 0 else None)
+    assert times == [1.0, 2.0]  # both steps, as closed (not merged again from the one-step index)
+
+
 @serial_only
 def test_fields_of_a_killed_writer_are_lost_without_durable(tmp_path):
     """Why the writer closes the file after every step: HDF5 writes its index only on closing."""
     script = tmp_path / "writer.py"
     script.write_text(
-        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(tmp_path / "f.xdmf"), durable=False)
+        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(tmp_path / "f.xdmf"), durable=False, steps=3)
     )
     assert run([PYTHON, str(script)]).returncode != 0
     with pytest.raises(AssertionError, match="Failed to open HDF5 file"):
