@@ -365,8 +365,8 @@ class FieldWriter:
     killed with the file open leaves an ``.h5`` that no reader opens, every
     step lost. With `durable` (the default) the file is closed after every
     step and opened again to append (about 1 ms a step on one rank, 0.05 s
-    over the cantilever demo's 61 steps; 1 to 3 ms or more on two ranks sharing
-    two cores), so a killed run leaves every
+    over the cantilever demo's 61 steps; about 5 ms a step on two ranks, where
+    the open is collective: 0.3 s of the demo's 4.6 s), so a killed run leaves every
     step written before the one in progress,
     and the steps' times are kept beside it (``<name>.steps.jsonl``):
     :func:`finish_fields` turns such a file into the time series that
