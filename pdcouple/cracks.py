@@ -6,13 +6,12 @@ import warnings
 from collections.abc import Sequence
 
 import numpy as np
-from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
 from .family import _gather
-from .geometry import Boundary, cross2, separates
+from .geometry import Boundary, cross2, separates, side
 from .nodes import _fmt
 
 
@@ -203,13 +202,11 @@ def crack_cuts(model, polylines: Sequence, check: bool = False) -> np.ndarray:
 
 def _check_each_cuts(model, polylines: Sequence, counts: np.ndarray) -> None:
     """Refuse, on every rank, a crack that cuts no bond (`counts`: this rank's cuts per crack)."""
-    comm = model.comm
-    counts = comm.allreduce(np.asarray(counts, dtype=np.int64))
+    counts = model.comm.allreduce(np.asarray(counts, dtype=np.int64))
     message = None
     if np.any(counts == 0):  # the same on every rank (global counts)
-        x = model.nodes.x[: model.nodes.n_owned]
-        lo = np.array([comm.allreduce(float(v), op=MPI.MIN) for v in x.min(axis=0, initial=np.inf)])
-        hi = np.array([comm.allreduce(float(v), op=MPI.MAX) for v in x.max(axis=0, initial=-np.inf)])
+        outline = model.boundary.segments.reshape(-1, 2)  # the whole body's, on every rank
+        lo, hi = outline.min(axis=0), outline.max(axis=0)
         lo, hi = (np.where(np.abs(v) < 1e-9 * np.abs(hi - lo).max(), 0.0, v) for v in (lo, hi))  # -5e-20: 0
         k = int(np.flatnonzero(counts == 0)[0])
         line = np.asarray(polylines[k], dtype=float)
@@ -228,23 +225,15 @@ def _kink_touch(p, q, segs, owner, js, tol: float) -> np.ndarray:
     an interior vertex of a polyline on the bond cuts it only where the polyline
     passes to the other side there, not at a kink whose two arms stay on one side.
     """
-    d = q - p
-    ld = tol * np.linalg.norm(d, axis=-1)
-
-    def side(x, k):  # -1, 0 (on the line) or 1: where x lies from the line of bonds k
-        o = cross2(d[k], x - p[k])
-        return np.where(np.abs(o) <= ld[k], 0, np.sign(o))
-
     out = np.zeros(len(js), bool)
-    every = np.arange(len(js))
     for end, step in ((0, -1), (1, 1)):  # the segment's start (neighbour before), its end (after)
         nb = js + step
         interior = (nb >= 0) & (nb < len(segs))
         interior[interior] = owner[nb[interior]] == owner[js[interior]]
-        k = np.flatnonzero(interior & (side(segs[js, end], every) == 0))
-        far_own = segs[js[k], 1 - end]  # this segment's other end
-        far_next = segs[nb[k], end]  # the neighbour's other end
-        out[k] |= side(far_own, k) * side(far_next, k) >= 0  # both on one side (or on the line)
+        k = np.flatnonzero(interior & (side(p, q, segs[js, end], tol) == 0))
+        far_own = side(p[k], q[k], segs[js[k], 1 - end], tol)  # this segment's other end
+        far_next = side(p[k], q[k], segs[nb[k], end], tol)  # the neighbour's other end
+        out[k] |= far_own * far_next >= 0  # both on one side (or on the line)
     return out
 
 

@@ -182,6 +182,13 @@ class _Strips:
         return res
 
 
+def side(p, q, x, tol: float) -> np.ndarray:
+    """-1, 0 or 1: the side of line pq that x lies on (0: within `tol` of the line)."""
+    d = q - p
+    o = cross2(d, x - p)
+    return np.where(np.abs(o) <= tol * np.linalg.norm(d, axis=-1), 0, np.sign(o))
+
+
 def separates(p, q, a, b, tol: float) -> np.ndarray:
     """True where segment ab separates the end points of pq.
 
@@ -190,12 +197,9 @@ def separates(p, q, a, b, tol: float) -> np.ndarray:
     end point lies on a crack is therefore not cut; one whose interior the
     crack touches (at its tip) is.
     """
-    d, e = q - p, b - a
-    ld = tol * np.linalg.norm(d, axis=-1)
+    e = b - a
     le = tol * np.linalg.norm(e, axis=-1)
-    o1, o2 = cross2(d, a - p), cross2(d, b - p)
     o3, o4 = cross2(e, p - a), cross2(e, q - a)
-    s1 = np.where(np.abs(o1) <= ld, 0, np.sign(o1))
-    s2 = np.where(np.abs(o2) <= ld, 0, np.sign(o2))
+    s1, s2 = side(p, q, a, tol), side(p, q, b, tol)
     strict = (np.abs(o3) > le) & (np.abs(o4) > le) & (np.sign(o3) != np.sign(o4))
     return strict & (s1 * s2 <= 0)

@@ -390,11 +390,11 @@ class FieldWriter:
         where = self.path.parent
         run_on_root(self.comm, lambda: where.mkdir(parents=True, exist_ok=True), f"cannot create {where}")
         mesh = model.domain.mesh
+        self.durable = bool(durable)
         self._file = dfx.xdmf_file(self.comm, self.path, "w")
         dfx.xdmf_write_mesh(self._file, mesh)
-        if durable:  # the mesh on disk: a run killed before its first step leaves a readable file
-            self._file.close()
-            self._file = dfx.xdmf_file(self.comm, self.path, "a")
+        if self.durable:  # the mesh on disk: a run killed before its first step leaves a readable file
+            self._sync(lambda: steps_path(self.path).write_text(json.dumps({"file": self.path.name}) + "\n"))
         self._S, self._scalar_node = dfx.scalar_node_map(model.V)
         self._Q = dfx.cell_space(mesh)
         self._functions: dict[str, dfx.Function] = {}
@@ -404,9 +404,6 @@ class FieldWriter:
         kind = self._function("element_kind", self._Q)
         dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
         self._closed = False
-        self.durable = bool(durable)
-        if self.durable:
-            self._index(lambda: steps_path(self.path).write_text(json.dumps({"file": self.path.name}) + "\n"))
 
     def __enter__(self) -> FieldWriter:
         return self
@@ -452,13 +449,14 @@ class FieldWriter:
                 dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
         self._steps.append((float(t), names, fresh))
         if self.durable:  # the HDF5 index on disk, so that a killed run keeps this step
-            self._file.close()
-            self._file = dfx.xdmf_file(self.comm, self.path, "a")
             line = json.dumps([float(t), names, sorted(fresh)]) + "\n"
-            self._index(lambda: _append(steps_path(self.path), line))
+            self._sync(lambda: _append(steps_path(self.path), line))
 
-    def _index(self, work: Callable[[], None]) -> None:
-        run_on_root(self.comm, work, f"cannot write {steps_path(self.path)}")
+    def _sync(self, index: Callable[[], None]) -> None:
+        """Close the file (HDF5 writes its index), open it to append; then `index` on rank 0."""
+        self._file.close()
+        self._file = dfx.xdmf_file(self.comm, self.path, "a")
+        run_on_root(self.comm, index, f"cannot write {steps_path(self.path)}")
 
     def relabel(self, model) -> None:
         """Take the node labels and element kinds of `model` from the next step on.
@@ -593,9 +591,9 @@ def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
             try:
                 name, steps = read_steps(index)
                 path = index.parent / name
-                if path.exists() and not _merged(path):
+                if path.exists():
                     merge_time_series(path, steps)
-                finished.extend([path] if path.exists() else [])
+                    finished.append(path)
                 index.unlink()
             except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank below
                 failed.append(f"{index}: {type(err).__name__}: {err}")
@@ -627,10 +625,11 @@ def merge_time_series(
     the others (the node labels between relabellings) refer to their last
     written data. ``(t, names)`` means all were written. Data items without a
     number type (dolfinx 0.5 leaves them out: readers then assume 4-byte
-    floats) are declared as the 8-byte floats dolfinx stores.
+    floats) are declared as the 8-byte floats dolfinx stores. A file already
+    rewritten so is left as it is (a writer killed before removing its index).
     """
     path = Path(path)
-    if not steps:  # the mesh alone, as dolfinx wrote it (an empty collection crashed VTK's reader)
+    if not steps or _merged(path):  # the mesh alone (an empty collection crashed VTK's reader), or done
         return
     ET.register_namespace("xi", _XI)
     tree = ET.parse(path)

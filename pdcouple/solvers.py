@@ -132,7 +132,7 @@ class LowRankLU:
         new = np.flatnonzero((dt != 0.0) & ~self.included)
         m = self.mates >= 0
         split = np.any(dt[self.cols[m]] != dt[self.mates[m]])
-        reps, mates = self._pair(new, dt)
+        reps, mates = self._pair(new, dt) if len(new) else (new, new)
         n_new = self.comm.allreduce(len(reps))  # columns: a pair changing alike takes one
         guard = not np.array_equal(op.guarded, self.guard_ref)
         why = self.comm.allreduce(int(guard) | 2 * int(split), op=MPI.BOR)  # the same on every rank
