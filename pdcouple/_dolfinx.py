@@ -212,9 +212,33 @@ def xdmf_file(comm, path: str, mode: str = "w"):
     return dolfinx.io.XDMFFile(comm, str(path), mode)
 
 
+def geometry_dofmap(mesh, n_cells: int) -> np.ndarray:
+    """(n_cells, nodes per cell) geometry nodes of the local cells; column k is vertex k."""
+    return mesh.geometry.dofmap.array.reshape(n_cells, -1)  # 0.9+: mesh.geometry.dofmap (2D)
+
+
+def geometry_x(mesh) -> np.ndarray:
+    """(n, 2) coordinates of the local geometry nodes, owned first."""
+    return mesh.geometry.x[:, :2]
+
+
+def geometry_range(mesh) -> tuple[int, int, int]:
+    """(first, end, total) of this rank's owned geometry nodes in the order write_mesh stores them."""
+    imap = mesh.geometry.index_map()
+    first, end = imap.local_range
+    return int(first), int(end), int(imap.size_global)
+
+
+def cell_range(mesh) -> tuple[int, int, int]:
+    """(first, end, total) of this rank's owned cells in the order write_mesh stores them."""
+    imap = mesh.topology.index_map(mesh.topology.dim)
+    first, end = imap.local_range
+    return int(first), int(end), int(imap.size_global)
+
+
 def input_node_index(mesh, cells: np.ndarray) -> np.ndarray:
     """Index of every local node in the mesh file (independent of the partition)."""
-    geo = mesh.geometry.dofmap.array.reshape(len(cells), -1)  # 0.9+: mesh.geometry.dofmap (2D)
+    geo = geometry_dofmap(mesh, len(cells))
     original = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
     out = np.empty(int(cells.max()) + 1 if cells.size else 0, dtype=np.int64)
     out[cells.ravel()] = original[geo.ravel()]
@@ -223,11 +247,6 @@ def input_node_index(mesh, cells: np.ndarray) -> np.ndarray:
 
 def xdmf_write_mesh(file, mesh: Mesh) -> None:
     file.write_mesh(mesh)
-
-
-def xdmf_write_function(file, u: Function, t: float) -> None:
-    """Append `u` at time `t`; P1/Q1 (node) and DG0 (cell) functions."""
-    file.write_function(u, float(t))
 
 
 def named_function(V: FunctionSpace, name: str) -> Function:

@@ -1,10 +1,7 @@
 """Results on disk and on screen: XDMF time series, JSON and CSV tables, gathers, progress.
 
-* :class:`FieldWriter` writes node fields (displacement, damage, the PD/FEM
-  label, ...) per load step with dolfinx's XDMF writer: one ``.xdmf`` + ``.h5``
-  pair per run, also under MPI. On closing, the XDMF index is rearranged into a
-  single time series whose every step carries all fields, so ParaView shows
-  them as arrays of one dataset (warp by displacement, colour by damage).
+* :class:`~pdcouple.fields.FieldWriter` (in :mod:`pdcouple.fields`) writes the
+  node fields per load step as an XDMF time series for ParaView.
 * :func:`write_json` and :func:`write_csv` write on rank 0 only and atomically
   (temporary file in the same directory, then ``os.replace``): a reader never
   sees half a file, a crash never leaves one.
@@ -15,7 +12,6 @@
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 import math
@@ -23,7 +19,6 @@ import os
 import sys
 import tempfile
 import time
-import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from io import StringIO
@@ -31,7 +26,6 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
@@ -39,9 +33,6 @@ from .errors import PdcoupleError, raise_on_all
 # element kinds written with every step and used by the pictures
 FEM, HYBRID, PD_CELL = 0, 1, 2
 ELEMENT_KINDS = {FEM: "FEM element", HYBRID: "hybrid element (FEM touching PD nodes)", PD_CELL: "PD cell"}
-_RESERVED = ("displacement", "is_pd", "element_kind")
-_LABELS = ("is_pd", "element_kind")  # written again only after relabel()
-_XI = "http://www.w3.org/2001/XInclude"
 
 
 # --- atomic files ---------------------------------------------------------------------
@@ -351,322 +342,6 @@ def gather_bonds(model, intact=None, root: int = 0) -> BondData | None:
 
 
 # --- XDMF time series -----------------------------------------------------------------
-class FieldWriter:
-    """XDMF time series of node (and element-kind) fields, one file per run.
-
-    Every :meth:`write` appends one time step with the displacement (if
-    given), the node label ``is_pd`` (1 PD, 0 FEM), the cell field
-    ``element_kind`` (0 FEM, 1 hybrid, 2 PD cell) and the given node fields.
-    Collective: every rank calls every method. Until :meth:`close` the file
-    is dolfinx's own layout with the step number as time; closing writes the
-    real times.
-
-    HDF5 keeps a file's index in memory until the file is closed: a process
-    killed with the file open leaves an ``.h5`` that no reader opens, every
-    step lost. With `durable` (the default) the file is closed after every
-    step and opened again to append (about 1 ms a step on one rank, 0.05 s
-    over the cantilever demo's 61 steps; about 5 ms a step on two ranks, where
-    the open is collective: 0.3 s of the demo's 4.6 s), so a killed run leaves every
-    step written before the one in progress,
-    and the steps' times are kept beside it (``<name>.steps.jsonl``):
-    :func:`finish_fields` turns such a file into the time series that
-    :meth:`close` writes (a resumed :func:`~pdcouple.runner.run_steps` does it).
-
-    Example:
-        >>> with FieldWriter(model, "out/fields.xdmf") as out:
-        ...     for step, t in enumerate(loads):
-        ...         out.write(t, u=u, fields={"damage": phi})
-
-    Args:
-        model: the :class:`~pdcouple.model.CoupledModel`.
-        path: the ``.xdmf`` file (the data go to the ``.h5`` beside it).
-        durable: close the file after every step (and append to it at the next).
-    """
-
-    def __init__(self, model, path: str | os.PathLike, durable: bool = True):
-        self.model = model
-        self.comm = model.comm
-        self.path = Path(path).with_suffix(".xdmf")
-        where = self.path.parent
-        run_on_root(self.comm, lambda: where.mkdir(parents=True, exist_ok=True), f"cannot create {where}")
-        mesh = model.domain.mesh
-        self.durable = bool(durable)
-        self._file = dfx.xdmf_file(self.comm, self.path, "w")
-        dfx.xdmf_write_mesh(self._file, mesh)
-        if self.durable:  # the mesh on disk: a run killed before its first step leaves a readable file
-            self._sync(lambda: steps_path(self.path).write_text(json.dumps({"file": self.path.name}) + "\n"))
-        self._S, self._scalar_node = dfx.scalar_node_map(model.V)
-        self._Q = dfx.cell_space(mesh)
-        self._functions: dict[str, dfx.Function] = {}
-        self._steps: list[tuple[float, list[str], set[str]]] = []
-        self._is_pd = model.nodes.is_pd.astype(float)
-        self._labels_new = True
-        kind = self._function("element_kind", self._Q)
-        dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
-        self._closed = False
-
-    def __enter__(self) -> FieldWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    @property
-    def n_steps(self) -> int:
-        return len(self._steps)
-
-    def write(self, t: float, u=None, fields: Mapping[str, np.ndarray] | None = None) -> None:
-        """Append one time step.
-
-        Args:
-            t: time or load parameter of the step (ParaView's time axis),
-                increasing from step to step.
-            u: displacement, a dolfinx Function (on ``model.V`` or interpolable
-                into it) or an (n, 2) node array; written as ``displacement``.
-            fields: name -> node values over the local nodes (``n_local`` entries,
-                owned first then ghosts, or ``n_owned``), shape (n,) or (n, 2).
-        """
-        fields = dict(fields or {})
-        raise_on_all(self.comm, self._check(t, fields))
-        names = []
-        if u is not None:
-            self._set_displacement(u)
-            names.append("displacement")
-        fresh = set(names)
-        if self._labels_new:  # the labels are stored when they change, steps refer to them
-            self._set_node("is_pd", self._is_pd)
-            fresh.update(_LABELS)
-            self._labels_new = False
-        names += list(_LABELS)
-        for name, values in fields.items():
-            self._set_node(name, np.asarray(values, dtype=float))
-            names.append(name)
-            fresh.add(name)
-        # dolfinx names the HDF5 datasets after the time as printed with 6 digits:
-        # the step number keeps them unique; the exact time goes into the index on closing.
-        for name in names:
-            if name in fresh:
-                dfx.xdmf_write_function(self._file, self._functions[name], len(self._steps))
-        self._steps.append((float(t), names, fresh))
-        if self.durable:  # the HDF5 index on disk, so that a killed run keeps this step
-            line = json.dumps([float(t), names, sorted(fresh)]) + "\n"
-            self._sync(lambda: _append(steps_path(self.path), line))
-
-    def _sync(self, index: Callable[[], None]) -> None:
-        """Close the file (HDF5 writes its index), open it to append; then `index` on rank 0."""
-        self._file.close()
-        self._file = dfx.xdmf_file(self.comm, self.path, "a")
-        run_on_root(self.comm, index, f"cannot write {steps_path(self.path)}")
-
-    def relabel(self, model) -> None:
-        """Take the node labels and element kinds of `model` from the next step on.
-
-        For a PD zone that grows on the same mesh (:mod:`pdcouple.adaptive`):
-        `model` has the same mesh and node numbering as the one given first.
-        """
-        self.model = model
-        self._is_pd = model.nodes.is_pd.astype(float)
-        self._labels_new = True
-        kind = self._functions["element_kind"]
-        dfx.function_array(kind)[dfx.cell_dofs(self._Q)[:, 0]] = element_kinds(model)
-
-    def close(self) -> None:
-        """Close the file and rearrange its index into one time series (collective)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._file.close()
-        self.comm.barrier()
-        steps = self._steps
-
-        def finish():
-            merge_time_series(self.path, steps)
-            steps_path(self.path).unlink(missing_ok=True)
-
-        run_on_root(self.comm, finish, f"cannot finish {self.path}")
-
-    # --- helpers ---------------------------------------------------------------------
-    def _check(self, t, fields) -> str | None:
-        if self._closed:
-            return f"{self.path} is closed"
-        if not (isinstance(t, (int, float, np.number)) and math.isfinite(t)):
-            return f"time t = {t!r} must be a finite number"
-        if self._steps and not t > self._steps[-1][0]:
-            return (
-                f"time t = {t!r} of step {len(self._steps)} does not exceed the previous one "
-                f"({self._steps[-1][0]!r}); XDMF readers merge steps of equal time: write once per load "
-                "level or pass the step number as t"
-            )
-        nodes = self.model.nodes
-        for name, values in fields.items():
-            if not isinstance(name, str) or not name or "/" in name or name in _RESERVED:
-                return f"field name {name!r} must be a non-empty string without '/', not one of {_RESERVED}"
-            v = np.asarray(values)
-            if v.ndim not in (1, 2) or len(v) not in (nodes.n_local, nodes.n_owned):
-                return (
-                    f"field {name!r} has shape {v.shape}; node fields need shape (n,) or (n, 2) with "
-                    f"n = {nodes.n_local} local nodes (owned first, then ghosts) or {nodes.n_owned} owned"
-                )
-            if v.ndim == 2 and v.shape[1] != 2:
-                return f"field {name!r} has shape {v.shape}; vector node fields have 2 components"
-        return None
-
-    def _function(self, name: str, V) -> dfx.Function:
-        if name not in self._functions:
-            self._functions[name] = dfx.named_function(V, name)
-        return self._functions[name]
-
-    def _set_displacement(self, u) -> None:
-        target = self._function("displacement", self.model.V)
-        if isinstance(u, dfx.Function):
-            if dfx.same_space(u, self.model.V):
-                dfx.function_array(target)[:] = dfx.function_array(u)
-            else:
-                dfx.interpolate(target, u)
-            return
-        self._set_node("displacement", np.asarray(u, dtype=float))
-
-    def _set_node(self, name: str, values: np.ndarray) -> None:
-        nodes = self.model.nodes
-        vector = values.ndim == 2
-        f = self._function(name, self.model.V if vector else self._S)
-        arr = dfx.function_array(f)
-        if vector:
-            arr.reshape(-1, 2)[: len(values)] = values
-        else:
-            node = self._scalar_node
-            have = node < len(values)
-            arr[have] = values[node[have]]
-        # collective: decided on every rank alike (a rank without ghosts has n_owned = n_local)
-        if self.comm.allreduce(int(len(values) < nodes.n_local), op=MPI.MAX):
-            dfx.scatter_forward(f)
-
-
-def steps_path(path: str | os.PathLike) -> Path:
-    """Where a durable :class:`FieldWriter` keeps the times and fields of its steps until closed.
-
-    JSON lines: ``{"file": name}``, then ``[t, names, fresh]`` per step, appended
-    once the step is on disk.
-    """
-    return Path(path).with_suffix(".steps.jsonl")
-
-
-def _append(path: Path, line: str) -> None:
-    with open(path, "a") as f:
-        f.write(line)
-
-
-def read_steps(index: Path) -> tuple[str, list]:
-    """The file name and the complete step lines of an index (a killed append leaves half a line)."""
-    lines = index.read_text().splitlines()
-    steps = []
-    for line in lines[1:]:
-        try:
-            steps.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return json.loads(lines[0])["file"], steps
-
-
-def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
-    """Finish the XDMF files a killed run left open in `directory` (collective).
-
-    A durable :class:`FieldWriter` keeps its steps' index beside the file until
-    it closes; a file with such an index was not closed. It is rewritten as the
-    time series :meth:`FieldWriter.close` writes, with the steps of the index
-    (all that reached the disk), and the index is removed. A file already in
-    that form (killed between its rewrite and the index's removal) keeps it.
-    A file that cannot be finished (its XDMF cut short, say) does not stop the
-    others: its index is renamed ``*.steps.jsonl.unfinished`` and, once all are
-    done, an error names it.
-
-    Returns:
-        The finished files.
-    """
-    finished: list[Path] = []
-    failed: list[str] = []
-
-    def work():
-        for index in sorted(Path(directory).glob("*.steps.jsonl")):
-            try:
-                name, steps = read_steps(index)
-                path = index.parent / name
-                if path.exists():
-                    merge_time_series(path, steps)
-                    finished.append(path)
-                index.unlink()
-            except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank below
-                failed.append(f"{index}: {type(err).__name__}: {err}")
-                index.rename(index.with_name(index.name + ".unfinished"))
-        if failed:
-            raise PdcoupleError("; ".join(failed))
-
-    run_on_root(comm, work, "cannot finish a fields file")
-    return comm.bcast(finished, root=0) if comm is not None and comm.size > 1 else finished
-
-
-def _merged(path: Path) -> bool:
-    """Whether an XDMF file already holds the one time series of :func:`merge_time_series`."""
-    domain = ET.parse(path).getroot().find("Domain")
-    grids = [] if domain is None else domain.findall("Grid")
-    return len(grids) == 1 and grids[0].get("Name") == "fields"
-
-
-def merge_time_series(
-    path: str | os.PathLike, steps: Sequence[tuple[float, Sequence[str]] | tuple[float, Sequence[str], set]]
-) -> None:
-    """Rewrite a dolfinx XDMF file as one temporal collection of all fields.
-
-    dolfinx writes the mesh and one temporal collection per function, which
-    ParaView shows as separate blocks. Here the file holds one collection: step
-    k is one grid (the mesh's topology and geometry, the exact time value) with
-    the attributes of every function listed for step k. A step given as
-    ``(t, names, fresh)`` lists in `fresh` the functions written at that step;
-    the others (the node labels between relabellings) refer to their last
-    written data. ``(t, names)`` means all were written. Data items without a
-    number type (dolfinx 0.5 leaves them out: readers then assume 4-byte
-    floats) are declared as the 8-byte floats dolfinx stores. A file already
-    rewritten so is left as it is (a writer killed before removing its index).
-    """
-    path = Path(path)
-    if not steps or _merged(path):  # the mesh alone (an empty collection crashed VTK's reader), or done
-        return
-    ET.register_namespace("xi", _XI)
-    tree = ET.parse(path)
-    domain = tree.getroot().find("Domain")
-    series, mesh = {}, None
-    for grid in list(domain.findall("Grid")):
-        if grid.get("GridType") == "Collection":
-            series[grid.get("Name")] = list(grid.findall("Grid"))
-        elif mesh is None:
-            mesh = grid
-        domain.remove(grid)
-    shape = [mesh.find("Topology"), mesh.find("Geometry")]
-    collection = ET.SubElement(
-        domain, "Grid", Name="fields", GridType="Collection", CollectionType="Temporal"
-    )
-    last = {name: -1 for name in series}
-    for k, (t, names, *rest) in enumerate(steps):
-        fresh = set(rest[0]) if rest else set(names)
-        step = ET.SubElement(collection, "Grid", Name=f"step {k}", GridType="Uniform")
-        step.extend(copy.deepcopy(shape))
-        ET.SubElement(step, "Time", Value=repr(float(t)))
-        for name in names:
-            if name in fresh:
-                last[name] += 1
-            attributes = series[name][last[name]].findall("Attribute")
-            step.extend(attributes if name in fresh else copy.deepcopy(attributes))
-    for item in domain.iter("DataItem"):
-        if "NumberType" not in item.attrib:
-            item.set("NumberType", "Float")
-            item.set("Precision", "8")
-    ET.indent(tree, space="  ")
-    text = '<?xml version="1.0"?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n' + ET.tostring(
-        tree.getroot(), encoding="unicode"
-    )
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text + "\n"))
-
-
 # --- progress -------------------------------------------------------------------------
 class Progress:
     """One line per load step on rank 0: load, reaction, bonds broken, Newton iterations, times.

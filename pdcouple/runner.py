@@ -9,7 +9,7 @@
   (``fields.xdmf``; a resumed run continues in ``fields_from_step<N>.xdmf``,
   from the resumed step N on, and first finishes the file the stopped run
   left open, every step that reached the disk, see
-  :class:`~pdcouple.io.FieldWriter`);
+  :class:`~pdcouple.fields.FieldWriter`);
 * prints one progress line per step on rank 0;
 * writes ``curve.csv`` after every step, so a killed or failed run keeps
   its curve;
@@ -29,7 +29,8 @@ import numpy as np
 
 from .checkpoint import Checkpoint
 from .errors import ConvergenceError, PdcoupleError, check_integer
-from .io import CsvLog, FieldWriter, Progress, finish_fields, run_on_root
+from .fields import FieldWriter, finish_fields
+from .io import CsvLog, Progress, run_on_root
 from .stepping import Curve, LoadStepper, StepControl
 
 

@@ -389,7 +389,7 @@ def test_field_file_follows_the_growing_zone(tmp_path_factory):
     """The node labels in fields.xdmf are those of each step's zone (rewritten only after a growth)."""
     from test_io import on_root, read_xdmf
 
-    from pdcouple.io import FieldWriter
+    from pdcouple.fields import FieldWriter
 
     out = Path(COMM.bcast(str(tmp_path_factory.mktemp("zone")) if COMM.rank == 0 else None))
     problem = problem_for(plate())

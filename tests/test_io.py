@@ -11,13 +11,12 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
+from pdcouple.fields import FieldWriter, finish_fields, steps_path
 from pdcouple.io import (
     CsvLog,
-    FieldWriter,
     Progress,
     atomic_write,
     element_kinds,
-    finish_fields,
     gather_bonds,
     gather_mesh,
     gather_nodes,
@@ -91,7 +90,7 @@ def test_xdmf_time_series_reads_back(model, shared_tmp):
         }
 
     r = on_root(check)
-    assert r["files"] == ["fields.h5", "fields.xdmf"]  # one file pair per run, also under MPI
+    assert r["files"] == ["fields.bin", "fields.h5", "fields.xdmf"]  # one set per run, also under MPI
     assert r["times"] == pytest.approx(times, rel=1e-15)
     assert r["n_points"] == model.n_nodes
     assert r["error"] < 1e-12
@@ -107,9 +106,9 @@ import numpy as np
 from mpi4py import MPI
 sys.path.insert(0, {tests!r})
 from _support import small_plate
-from pdcouple.io import FieldWriter
+from pdcouple.fields import FieldWriter
 model = small_plate(MPI.COMM_WORLD, "tri")
-out = FieldWriter(model, {path!r}, durable={durable})
+out = FieldWriter(model, {path!r})
 for k in range({steps}):
     x = model.nodes.x
     u = np.column_stack([x[:, 0] * (k + 1), -x[:, 1]])
@@ -124,9 +123,7 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks, steps):
     script = tmp_path / "writer.py"
     path = tmp_path / "fields.xdmf"
-    script.write_text(
-        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(path), durable=True, steps=steps)
-    )
+    script.write_text(KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(path), steps=steps))
     cmd = [PYTHON, str(script)] if ranks == 1 else mpirun(ranks, str(script))
     proc = run(cmd)
     assert proc.returncode != 0 and (tmp_path / "fields.steps.jsonl").exists(), proc.stderr[-2000:]
@@ -134,6 +131,7 @@ def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks, steps)
     assert not (tmp_path / "fields.steps.jsonl").exists()
     if steps == 0:  # killed before its first step: the mesh, in an .h5 that opens (it did not)
         dfx.xdmf_file(MPI.COMM_SELF, path, "r").close()
+        assert "Collection" not in path.read_text()  # the mesh alone: VTK's reader crashed on an empty one
         return
     times, written = read_xdmf(path)
     assert times == [0.25, 0.75, 1.25]
@@ -149,59 +147,71 @@ def test_fields_of_a_killed_writer_are_kept_and_finished(tmp_path, ranks, steps)
     assert finish_fields(tmp_path) == []  # nothing left to finish
 
 
+def _write_and_keep_index(model, path, times):
+    """Write the steps; a copy of the index the writer removes on closing (as a killed run leaves it)."""
+    with FieldWriter(model, path) as out:
+        for t in times:
+            out.write(t, u=model.nodes.x)
+        kept = steps_path(path).read_text() if COMM.rank == 0 else None
+    return kept
+
+
 @pytest.mark.mpi
 def test_finishing_a_damaged_fields_file_names_it_on_every_rank(model, shared_tmp):
-    with FieldWriter(model, shared_tmp / "cut.xdmf") as out:
-        out.write(1.0, u=model.nodes.x)
-    if COMM.rank == 0:  # an index left by a killed run, and its XDMF cut short (killed while written)
-        text = (shared_tmp / "cut.xdmf").read_text()
-        (shared_tmp / "cut.xdmf").write_text(text[: len(text) // 2])
-        step = json.dumps([1.0, ["displacement", "is_pd", "element_kind"], ["displacement"]])
-        (shared_tmp / "cut.steps.jsonl").write_text(f'{{"file": "cut.xdmf"}}\n{step}\n')
+    index = _write_and_keep_index(model, shared_tmp / "cut.xdmf", [1.0, 2.0])
+    if COMM.rank == 0:  # the index of a killed run, and its data cut short (disk full, say)
+        steps_path(shared_tmp / "cut.xdmf").write_text(index)
+        data = shared_tmp / "cut.bin"
+        data.write_bytes(data.read_bytes()[:-8])
     COMM.barrier()
     expect_error(
         pdc.PdcoupleError,
         lambda: finish_fields(shared_tmp, COMM),
         "cannot finish a fields file",
         str(shared_tmp / "cut.steps.jsonl"),
-        "ParseError",
+        "cut.bin holds",
     )
 
 
 @pytest.mark.mpi
 def test_finishing_goes_on_past_a_damaged_file_and_a_finished_one(model, shared_tmp):
-    """Two indexes: a damaged file (first in order) is named, its index kept as .unfinished, and does
-    not stop the other; a file already finished (killed before its index was removed) is left as it
-    is. Before, the first failure stopped the loop, on every restart, and a finished file failed to
-    merge again."""
-    for name in ("a_cut", "b_done"):
-        with FieldWriter(model, shared_tmp / f"{name}.xdmf") as out:
-            out.write(1.0, u=model.nodes.x)
-            out.write(2.0, u=model.nodes.x)
+    """Three indexes: a damaged file (first in order) is named, its index kept as .unfinished, and
+    does not stop the others; a file already finished (killed before its index was removed) is
+    finished again to the same steps; an index of the older layout (dolfinx's functions) is named.
+    Before, the first failure stopped the loop, on every restart."""
+    kept = {
+        n: _write_and_keep_index(model, shared_tmp / f"{n}.xdmf", [1.0, 2.0]) for n in ("a_cut", "b_done")
+    }
     if COMM.rank == 0:
+        for name, index in kept.items():
+            steps_path(shared_tmp / f"{name}.xdmf").write_text(index)
+        (shared_tmp / "a_cut.bin").write_bytes(b"")
         step = json.dumps([1.0, ["displacement", "is_pd", "element_kind"], ["displacement"]])
-        for name in ("a_cut", "b_done"):
-            (shared_tmp / f"{name}.steps.jsonl").write_text(f'{{"file": "{name}.xdmf"}}\n{step}\n')
-        text = (shared_tmp / "a_cut.xdmf").read_text()
-        (shared_tmp / "a_cut.xdmf").write_text(text[: len(text) // 2])
+        (shared_tmp / "c_old.steps.jsonl").write_text(f'{{"file": "c_old.xdmf"}}\n{step}\n')
     COMM.barrier()
-    expect_error(pdc.PdcoupleError, lambda: finish_fields(shared_tmp, COMM), "a_cut.steps.jsonl: ParseError")
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: finish_fields(shared_tmp, COMM),
+        "a_cut.steps.jsonl: PdcoupleError",
+        "c_old.steps.jsonl: PdcoupleError: index of format 1, not 2",
+    )
     names = COMM.bcast(sorted(p.name for p in shared_tmp.glob("*.steps.jsonl*")) if COMM.rank == 0 else None)
-    assert names == ["a_cut.steps.jsonl.unfinished"]
+    assert names == ["a_cut.steps.jsonl.unfinished", "c_old.steps.jsonl.unfinished"]
     times = COMM.bcast(read_xdmf(shared_tmp / "b_done.xdmf")[0] if COMM.rank == 0 else None)
-    assert times == [1.0, 2.0]  # both steps, as closed (not merged again from the one-step index)
+    assert times == [1.0, 2.0]
 
 
 @serial_only
-def test_fields_of_a_killed_writer_are_lost_without_durable(tmp_path):
-    """Why the writer closes the file after every step: HDF5 writes its index only on closing."""
+def test_fields_of_a_running_writer_open_in_paraview(tmp_path):
+    """The .xdmf is brought up to date after every step: a killed run's file opens with every step
+    even before finish_fields (dolfinx's HDF5 file opened only once closed)."""
     script = tmp_path / "writer.py"
-    script.write_text(
-        KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(tmp_path / "f.xdmf"), durable=False, steps=3)
-    )
+    script.write_text(KILLED_WRITER.format(tests=str(ROOT / "tests"), path=str(tmp_path / "f.xdmf"), steps=3))
     assert run([PYTHON, str(script)]).returncode != 0
-    with pytest.raises(AssertionError, match="Failed to open HDF5 file"):
-        read_xdmf(tmp_path / "f.xdmf")
+    times, written = read_xdmf(tmp_path / "f.xdmf")
+    assert times == [0.25, 0.75, 1.25]
+    x = written[2]["points"]
+    assert np.abs(written[2]["point"]["damage"] - (x[:, 0] + 2)).max() < 1e-15
 
 
 @pytest.mark.mpi
