@@ -122,6 +122,7 @@ class DamageProblem:
         self._atol = 0.0
         self._converged_residual = 0.0
         self._lowrank = None
+        self._destroyed = False
         self._secant = False
         self.secant_fallback = bool(secant_fallback)
         self._rate = 1.0
@@ -166,7 +167,13 @@ class DamageProblem:
         self._options = opts  # applied again around every SNES solve (see linear.Options)
         return snes
 
+    def _alive(self, what: str) -> None:
+        # the PETSc objects are gone: using them would crash the process, not raise
+        if self._destroyed:
+            raise PdcoupleError(f"DamageProblem.{what}: the problem was destroyed (destroy() was called)")
+
     def _evaluate(self, x: PETSc.Vec):
+        self._alive("evaluate")
         arr = x.getArray(readonly=True)
         hit = self._cache is not None and np.array_equal(self._cache[0], arr)
         if self.comm.size > 1:
@@ -214,6 +221,7 @@ class DamageProblem:
         the predictor ``u * load / load_old`` is then already converged and no
         Newton iteration is spent (all elastic and PMB steps without new breaks).
         """
+        self._alive("solve")
         x = dfx.function_vector(self.u)
         c = self.constraints
         old, self.load = self.load, float(load)
@@ -294,6 +302,7 @@ class DamageProblem:
         is committed, an equilibrium with a consistent history. Damage only
         grows on the way, as in the break-and-solve rounds of PMB.
         """
+        self._alive("relax")
         law = self.law
         its, rate, ceiling = 0, 0.05, 1.0
         self.relaxations += 1
@@ -370,6 +379,7 @@ class DamageProblem:
     # --- results --------------------------------------------------------------------
     def residual_force(self) -> np.ndarray:
         """Internal minus external force at the owned dofs (reactions at constrained ones)."""
+        self._alive("residual_force")
         r = self.f_ext.duplicate()
         U, _, phi, _ = self._evaluate(dfx.function_vector(self.u))
         self.op.internal_force(dfx.function_vector(self.u), r, phi, U)
@@ -385,6 +395,7 @@ class DamageProblem:
 
         See :func:`pdcouple.bcs.out_of_balance`.
         """
+        self._alive("out_of_balance")
         applied = self.load * self.f_ext.getArray(readonly=True)
         return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
 
@@ -402,6 +413,10 @@ class DamageProblem:
         return ghost_reduce(nodes.imap, phi)
 
     def destroy(self) -> None:
+        """Destroy the PETSc objects (collective); the state arrays stay readable, solving raises."""
+        if self._destroyed:
+            return
+        self._destroyed = True
         for obj in (self.snes, self._r, self._F, self.f_ext, self._near_null):
             obj.destroy()
         if self._lowrank is not None:

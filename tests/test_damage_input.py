@@ -493,3 +493,18 @@ def test_crack_error_under_mpirun():
     streams = rank_streams(proc.stderr)
     for rank in (0, 1):
         assert "PdcoupleError: initial crack 0 leaves the PD zone at (0.013, 0.0065)" in streams.get(rank, "")
+
+
+def test_a_destroyed_problem_refuses_to_solve(model):
+    """After destroy() the PETSc objects are gone: solving or asking for reactions raises (it
+    crashed the process), a second destroy() does nothing and the damage stays readable."""
+    problem = DamageProblem(model, Elastic(), BCS)
+    problem.solve(0.5)
+    problem.destroy()
+    problem.destroy()
+    for call, name in ((lambda: problem.solve(1.0), "solve"), (problem.reactions, "residual_force")):
+        with pytest.raises(pdc.PdcoupleError, match=f"DamageProblem.{name}: the problem was destroyed"):
+            call()
+    with pytest.raises(pdc.PdcoupleError, match="out_of_balance"):
+        problem.out_of_balance()
+    assert np.all(problem.node_damage() == 0.0)
