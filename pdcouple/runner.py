@@ -123,6 +123,7 @@ def run_steps(
         rec.write_last(stepper)
     finally:
         rec.close()
+    checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
 

@@ -261,6 +261,33 @@ def test_fields_time_axis_increases_for_any_displacement_map(shared_tmp, displac
     assert len(times) == 4 and (time_is == "load") == (times[-1] == 1.0)
 
 
+def test_a_failed_checkpoint_write_stops_the_run_on_every_rank(shared_tmp, monkeypatch):
+    """The checkpoint is written by a thread on rank 0 while the next step runs: its failure
+    (a full disk, here at the second write) is raised on every rank at the next save."""
+    from pdcouple.checkpoint import Checkpoint
+
+    calls = []
+    write = Checkpoint._write_file
+
+    def failing(self, *args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError("No space left on device")
+        write(self, *args)
+
+    if COMM.rank == 0:
+        monkeypatch.setattr(Checkpoint, "_write_file", failing)
+    problem = small_problem(0.02)
+    kw = dict(reaction="right", component=0, quiet=True)
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(problem, StepControl(steps=4), shared_tmp, **kw),
+        f"cannot write checkpoint {shared_tmp / 'checkpoint.npz'}: OSError: No space left on device",
+    )
+    problem.destroy()
+    assert COMM.bcast(len(calls)) == 2  # no write after the failed one
+
+
 def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
     """Same fingerprint, but the stored node keys are not this mesh's: refused on every rank, no hang."""
     kw = dict(reaction="right", component=0, quiet=True)
