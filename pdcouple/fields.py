@@ -5,7 +5,9 @@ A run's ``<name>.xdmf`` comes with two data files:
 * ``<name>.h5``: the mesh, written once by dolfinx and closed at once;
 * ``<name>.bin``: the fields, raw little-endian 8-byte floats, one block per
   field and step appended with MPI-IO (each rank writes the slice of its owned
-  nodes, in the node order of the mesh in ``<name>.h5``).
+  nodes, in the node order of the mesh in ``<name>.h5``); past 2 GiB the steps
+  go on in ``<name>.1.bin``, ``<name>.2.bin``, ... (ParaView's Xdmf3 readers
+  take offsets as 32-bit integers).
 
 The ``.xdmf`` index is pdcouple's: one temporal collection whose every step
 holds all fields (ParaView shows them as arrays of one dataset), with the
@@ -28,6 +30,7 @@ import os
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from pathlib import Path
+from xml.sax.saxutils import escape, quoteattr
 
 import numpy as np
 from mpi4py import MPI
@@ -40,7 +43,8 @@ _RESERVED = ("displacement", "is_pd", "element_kind")
 _LABELS = ("is_pd", "element_kind")  # written again only after relabel()
 _HEAD = '<?xml version="1.0"?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n<Xdmf Version="3.0">\n  <Domain>\n'
 _TAIL = "    </Grid>\n  </Domain>\n</Xdmf>\n"
-FORMAT = 2  # of the steps index; 1 was dolfinx's layout (before the raw data file)
+FORMAT = 2  # of the steps index; 1 was dolfinx's layout (before the raw data files)
+SEEK_LIMIT = 2**31 - 1  # largest offset in a data file (Xdmf3 reads it as a 32-bit int)
 
 
 def steps_path(path: str | os.PathLike) -> Path:
@@ -76,7 +80,7 @@ class FieldWriter:
         self.model = model
         self.comm = comm = model.comm
         self.path = Path(path).with_suffix(".xdmf")
-        self.data = self.path.with_suffix(".bin")
+        self.data = data_path(self.path, 0)
         where = self.path.parent
         run_on_root(comm, lambda: where.mkdir(parents=True, exist_ok=True), f"cannot create {where}")
         mesh = model.domain.mesh
@@ -88,10 +92,15 @@ class FieldWriter:
         self._labels_new = True
         self._closed = False
         self._end = 0  # bytes in the data file (the same on every rank)
+        self._files = 0  # data files opened so far
         self._xml = None  # rank 0: the open .xdmf and where its closing tags start
         self._mesh_xml = ""
-        self._open_data()
-        run_on_root(comm, self._start_index, f"cannot write {steps_path(self.path)}")
+        self._fh = self._open_data(self.data)
+        try:
+            run_on_root(comm, self._start_index, f"cannot write {steps_path(self.path)}")
+        except PdcoupleError:
+            self._fh.Close()
+            raise
 
     def __enter__(self) -> FieldWriter:
         return self
@@ -122,10 +131,10 @@ class FieldWriter:
         if self._labels_new:  # the labels are stored when they change, steps refer to them
             blocks["is_pd"] = (self._is_pd, "Node")
             blocks["element_kind"] = (self._kinds, "Cell")
-            self._labels_new = False
         for name, values in fields.items():
             blocks[name] = (np.asarray(values, dtype=float), "Node")
-        written = self._write_blocks(blocks)
+        written = self._write_blocks(blocks)  # the state changes only once every rank wrote them
+        self._labels_new = False
         last = {a[0]: a for a in self._steps[-1][1]} if self._steps else {}
         attributes = [
             written.get(n) or last[n] for n in ([*written] + [n for n in _LABELS if n not in written])
@@ -158,7 +167,7 @@ class FieldWriter:
         def finish():
             if self._xml is not None:
                 self._xml[0].close()
-            write_xdmf(self.path, self._mesh_xml, self._steps)
+            write_xdmf(self.path, self._mesh_xml, self._steps, self._sizes())
             steps_path(self.path).unlink(missing_ok=True)
 
         run_on_root(self.comm, finish, f"cannot finish {self.path}")
@@ -190,14 +199,26 @@ class FieldWriter:
         )
         self.relabel(model)
 
-    def _open_data(self) -> None:
-        message = None
+    def _open_data(self, path: Path):
+        """Create (or empty) a data file for writing (collective)."""
+        fh, message = None, None
         try:
-            self._fh = MPI.File.Open(self.comm, str(self.data), MPI.MODE_WRONLY | MPI.MODE_CREATE)
-            self._fh.Set_size(0)
+            fh = MPI.File.Open(self.comm, str(path), MPI.MODE_WRONLY | MPI.MODE_CREATE)
+            fh.Set_size(0)
         except MPI.Exception as err:
-            message = f"cannot open {self.data}: {err}"
+            message = f"cannot open {path}: {err}"
         raise_on_all(self.comm, message)
+        self._files += 1
+        return fh
+
+    def _next_data_file(self, size: int) -> None:
+        """Go on in a new data file if `size` more bytes would pass the offset limit (collective)."""
+        if self._end == 0 or self._end + size <= SEEK_LIMIT:
+            return
+        path = data_path(self.path, self._files)
+        fh = self._open_data(path)
+        self._fh.Close()
+        self._fh, self.data, self._end = fh, path, 0
 
     def _start_index(self) -> None:
         mesh = ET.parse(self.path).getroot().find("Domain/Grid")
@@ -212,7 +233,6 @@ class FieldWriter:
         header = {
             "format": FORMAT,
             "file": self.path.name,
-            "data": self.data.name,
             "mesh": self._mesh_xml,
             "nodes": self._n_nodes,
             "cells": self._n_cells,
@@ -222,20 +242,27 @@ class FieldWriter:
 
     # --- a step ----------------------------------------------------------------------
     def _write_blocks(self, blocks: Mapping[str, tuple[np.ndarray, str]]) -> dict[str, list]:
-        """Append the blocks to the data file (collective); their attributes, by name."""
-        out, message = {}, None
+        """Append the blocks to the data file (collective); their attributes, by name.
+
+        The file's end moves only once every rank has written: a failed step
+        leaves the writer as it was.
+        """
+        width = {name: 3 if v.ndim == 2 else 1 for name, (v, _) in blocks.items()}  # vectors padded
+        size = {name: 8 * width[name] * self._sizes()[c] for name, (_, c) in blocks.items()}
+        self._next_data_file(sum(size.values()))
+        out, message, end = {}, None, self._end
         for name, (values, center) in blocks.items():
             local = self._owned_values(values, center)
-            width = local.shape[1] if local.ndim == 2 else 1
-            total = self._n_nodes if center == "Node" else self._n_cells
-            at = self._end + 8 * width * self._offsets[center]
             try:
-                self._fh.Write_at_all(at, np.ascontiguousarray(local, dtype="<f8"))
+                self._fh.Write_at_all(
+                    end + 8 * width[name] * self._offsets[center], np.ascontiguousarray(local, "<f8")
+                )
             except MPI.Exception as err:
                 message = message or f"cannot write {name} to {self.data}: {err}"
-            out[name] = [name, self._end, center, width]
-            self._end += 8 * width * total
+            out[name] = [name, self.data.name, end, center, width[name]]
+            end += size[name]
         raise_on_all(self.comm, message)  # also: every rank's data are written before rank 0 indexes them
+        self._end = end
         return out
 
     def _owned_values(self, values: np.ndarray, center: str) -> np.ndarray:
@@ -287,7 +314,7 @@ class FieldWriter:
     def _index(self, step: list) -> None:
         with open(steps_path(self.path), "a") as f:
             f.write(json.dumps(step) + "\n")
-        text = _step_xml(len(self._steps) - 1, step, self._mesh_xml, self.data.name, self._sizes())
+        text = _step_xml(len(self._steps) - 1, step, self._mesh_xml, self._sizes())
         if self._xml is None:  # the first step replaces the mesh alone by the collection
             f = open(self.path, "r+b")
             head = (
@@ -323,8 +350,13 @@ class FieldWriter:
         if u is not None and not isinstance(u, dfx.Function):
             named["displacement"] = u
         for name, values in named.items():
-            if name in fields and (not isinstance(name, str) or not name or "/" in name or name in _RESERVED):
-                return f"field name {name!r} must be a non-empty string without '/', not one of {_RESERVED}"
+            if name in fields and (
+                not isinstance(name, str) or not name.isprintable() or "/" in name or name in _RESERVED
+            ):
+                return (
+                    f"field name {name!r} must be a non-empty printable string without '/', "
+                    f"not one of {_RESERVED}"
+                )
             v = np.asarray(values)
             if v.ndim not in (1, 2) or len(v) not in (nodes.n_local, nodes.n_owned):
                 return (
@@ -337,43 +369,40 @@ class FieldWriter:
 
 
 # --- the index -----------------------------------------------------------------------
-def _step_xml(k: int, step: list, mesh_xml: str, data: str, sizes: Mapping[str, int]) -> str:
+def data_path(path: str | os.PathLike, k: int) -> Path:
+    """The k-th data file of a fields file: ``<name>.bin``, then ``<name>.1.bin``, ..."""
+    path = Path(path)
+    return path.with_suffix(".bin") if k == 0 else path.with_suffix(f".{k}.bin")
+
+
+def _step_xml(k: int, step: list, mesh_xml: str, sizes: Mapping[str, int]) -> str:
     t, attributes = step
     lines = [f'      <Grid Name="step {k}" GridType="Uniform">\n', mesh_xml.replace("\n      ", "\n        ")]
     lines[1] = "  " + lines[1]
     lines.append(f'        <Time Value="{float(t)!r}" />\n')
-    for name, seek, center, width in attributes:
+    for name, data, seek, center, width in attributes:
         kind, dims = ("Vector", f"{sizes[center]} {width}") if width > 1 else ("Scalar", f"{sizes[center]}")
         lines.append(
-            f'        <Attribute Name="{name}" AttributeType="{kind}" Center="{center}">\n'
+            f'        <Attribute Name={quoteattr(name)} AttributeType="{kind}" Center="{center}">\n'
             f'          <DataItem Dimensions="{dims}" NumberType="Float" Precision="8" Format="Binary" '
-            f'Endian="Little" Seek="{seek}">{data}</DataItem>\n'
+            f'Endian="Little" Seek="{seek}">{escape(data)}</DataItem>\n'
             "        </Attribute>\n"
         )
     lines.append("      </Grid>\n")
     return "".join(lines)
 
 
-def write_xdmf(path: Path, mesh_xml: str, steps: list, data: str | None = None, sizes=None) -> None:
+def write_xdmf(path: Path, mesh_xml: str, steps: list, sizes: Mapping[str, int] | None = None) -> None:
     """Write the whole index of a fields file: the mesh alone if there is no step."""
     if not steps:
-        text = (
-            _HEAD
-            + '    <Grid Name="mesh" GridType="Uniform">\n'
-            + mesh_xml
-            + "    </Grid>\n  </Domain>\n</Xdmf>\n"
+        grids = (
+            '    <Grid Name="mesh" GridType="Uniform">\n' + mesh_xml + "    </Grid>\n  </Domain>\n</Xdmf>\n"
         )
     else:
-        data = data or path.with_suffix(".bin").name
         sizes = sizes or _sizes_of(mesh_xml)
-        body = "".join(_step_xml(k, s, mesh_xml, data, sizes) for k, s in enumerate(steps))
-        text = (
-            _HEAD
-            + '    <Grid Name="fields" GridType="Collection" CollectionType="Temporal">\n'
-            + body
-            + _TAIL
-        )
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+        body = "".join(_step_xml(k, s, mesh_xml, sizes) for k, s in enumerate(steps))
+        grids = '    <Grid Name="fields" GridType="Collection" CollectionType="Temporal">\n' + body + _TAIL
+    atomic_write(path, lambda tmp: Path(tmp).write_text(_HEAD + grids, encoding="utf-8"))
 
 
 def _sizes_of(mesh_xml: str) -> dict[str, int]:
@@ -436,13 +465,17 @@ def _finish(index: Path) -> Path | None:
         raise PdcoupleError(
             f"index of format {header.get('format', 1)}, not {FORMAT} (an older pdcouple wrote it)"
         )
-    path, data = index.parent / header["file"], index.parent / header["data"]
+    path = index.parent / header["file"]
     if not path.with_suffix(".h5").exists():
         return None
     sizes = {"Node": header["nodes"], "Cell": header["cells"]}
-    need = max((seek + 8 * width * sizes[c] for _, a in steps for _, seek, c, width in a), default=0)
-    have = data.stat().st_size if data.exists() else 0
-    if have < need:
-        raise PdcoupleError(f"{data} holds {have} bytes, its steps need {need}")
-    write_xdmf(path, header["mesh"], steps, header["data"], sizes)
+    need: dict[str, int] = {}
+    for _, attributes in steps:
+        for _, data, seek, center, width in attributes:
+            need[data] = max(need.get(data, 0), seek + 8 * width * sizes[center])
+    for data, n in sorted(need.items()):
+        have = (index.parent / data).stat().st_size if (index.parent / data).exists() else 0
+        if have < n:
+            raise PdcoupleError(f"{index.parent / data} holds {have} bytes, its steps need {n}")
+    write_xdmf(path, header["mesh"], steps, sizes)
     return path

@@ -371,3 +371,84 @@ def test_progress_lines_and_time_left(monkeypatch):
     quiet = stdio.StringIO()
     Progress(COMM, 1.0, quiet=True, stream=quiet).step(1, 0.5, [1.0, 2.0])
     assert quiet.getvalue() == ""
+
+
+@pytest.mark.mpi
+def test_fields_go_on_in_new_data_files_past_the_offset_limit(model, shared_tmp, monkeypatch):
+    """ParaView's Xdmf3 readers take offsets as 32-bit integers: past the limit (here made small)
+    the steps go on in fields.1.bin, fields.2.bin, ...; every step reads back, also once finished
+    from the index of a killed run."""
+    from pdcouple import fields
+
+    N, C = model.n_nodes, dfx.cell_range(model.domain.mesh)[2]
+    # two steps a file: the first (u, damage, the labels) and one more (u, damage)
+    monkeypatch.setattr(fields, "SEEK_LIMIT", 8 * (5 * N + C) + 8 * 4 * N)
+    nodes = model.nodes
+    with FieldWriter(model, shared_tmp / "fields.xdmf") as out:
+        for k in range(5):
+            out.write(float(k), u=displacement(nodes.x, k), fields={"damage": nodes.x[:, 0] + k})
+        index = steps_path(shared_tmp / "fields.xdmf").read_text() if COMM.rank == 0 else None
+
+    def check():
+        times, steps = read_xdmf(shared_tmp / "fields.xdmf")
+        errors = [
+            max(
+                np.abs(s["point"]["displacement"][:, :2] - displacement(s["points"], k)).max(),
+                np.abs(s["point"]["damage"] - s["points"][:, 0] - k).max(),
+            )
+            for k, s in enumerate(steps)
+        ]
+        return sorted(p.name for p in shared_tmp.glob("*.bin")), times, max(errors)
+
+    r = on_root(check)
+    assert r[0] == ["fields.1.bin", "fields.2.bin", "fields.bin"] and r[1] == [0, 1, 2, 3, 4] and r[2] < 1e-12
+    if COMM.rank == 0:  # the same from the index of a killed run
+        steps_path(shared_tmp / "fields.xdmf").write_text(index)
+        (shared_tmp / "fields.xdmf").write_text("<cut")
+    COMM.barrier()
+    assert finish_fields(shared_tmp, COMM) == [shared_tmp / "fields.xdmf"]
+    assert on_root(check)[1:] == r[1:]
+
+
+@pytest.mark.mpi
+def test_field_names_are_escaped_in_the_index(model, shared_tmp):
+    name = 'K&C <"x">'
+    with FieldWriter(model, shared_tmp / "fields.xdmf") as out:
+        out.write(0.0, fields={name: model.nodes.x[:, 0]})
+        with pytest.raises(pdc.PdcoupleError, match="printable"):
+            out.write(1.0, fields={"a\nb": model.nodes.x[:, 0]})
+    fields = on_root(lambda: sorted(read_xdmf(shared_tmp / "fields.xdmf")[1][0]["point"]))
+    assert fields == sorted([name, "is_pd"])
+
+
+class _FailingFile:
+    """An MPI file whose first collective write fails (a full disk) on every rank."""
+
+    def __init__(self, fh):
+        self.fh, self.failed = fh, False
+
+    def Write_at_all(self, *args):  # noqa: N802 - MPI.File's name
+        if not self.failed:
+            self.failed = True
+            raise MPI.Exception(MPI.ERR_IO)
+        self.fh.Write_at_all(*args)
+
+    def Close(self):  # noqa: N802 - MPI.File's name
+        self.fh.Close()
+
+
+@pytest.mark.mpi
+def test_a_failed_step_leaves_the_writer_as_it_was(model, shared_tmp):
+    """The labels are written again and the file's end does not move: the next step is whole
+    (it failed with KeyError 'is_pd')."""
+    with FieldWriter(model, shared_tmp / "fields.xdmf") as out:
+        out._fh = _FailingFile(out._fh)
+        with pytest.raises(pdc.PdcoupleError, match="cannot write displacement to .*fields.bin"):
+            out.write(0.0, u=model.nodes.x)
+        out.write(1.0, u=model.nodes.x)
+        assert out.n_steps == 1
+    times, steps = on_root(lambda: read_xdmf(shared_tmp / "fields.xdmf"))
+    assert (
+        times == [1.0] and np.abs(steps[0]["point"]["displacement"][:, :2] - steps[0]["points"]).max() < 1e-15
+    )
+    assert sorted(steps[0]["point"]) == ["displacement", "is_pd"] and "element_kind" in steps[0]["cell"]
