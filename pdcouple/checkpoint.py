@@ -96,6 +96,10 @@ class Checkpoint:
         message = self._finished() if comm.rank == 0 else None
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
 
+    def close(self) -> str | None:
+        """Join the write in progress on this rank (not collective: for error paths); what went wrong."""
+        return self._finished()
+
     def _finished(self) -> str | None:
         """Join the write in progress (rank 0); what went wrong with it, if anything."""
         pending, self._pending = self._pending, None
@@ -185,8 +189,9 @@ class Checkpoint:
 class _Background:
     """``work(*args)`` in a thread of its own; :meth:`join` returns the exception it raised, or None.
 
-    Not a daemon: the interpreter waits for it on the way out, so a run that stops
-    on an error still leaves its last checkpoint whole.
+    Not a daemon: the interpreter waits for it on the way out. ``run_steps`` joins
+    it on every exit, also before an error reaches :func:`~pdcouple.run_program`,
+    whose abort would not wait.
     """
 
     def __init__(self, work, *args):

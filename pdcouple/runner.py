@@ -116,14 +116,27 @@ def run_steps(
     stepper.on_step = rec.on_step
     failure = None
     try:
-        stepper.run()
-    except ConvergenceError as err:
-        failure = str(err)
-        progress.note(f"stopped: {failure}")
-        rec.write_last(stepper)
-    finally:
-        rec.close()
-    checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
+        try:
+            stepper.run()
+        except ConvergenceError as err:
+            failure = str(err)
+            progress.note(f"stopped: {failure}")
+            rec.write_last(stepper)
+        finally:
+            rec.close()
+    except BaseException as err:
+        # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
+        # joined on rank 0 alone: the other ranks may not be here
+        lost = checkpoint.close()
+        if lost:
+            err.add_note(lost)
+        raise
+    try:
+        checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
+    except PdcoupleError as err:
+        if failure is None:
+            raise
+        failure = f"{failure}; then {err}"  # the run's result and both reasons
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
 

@@ -16,6 +16,7 @@ import os
 import shutil
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -261,31 +262,78 @@ def test_fields_time_axis_increases_for_any_displacement_map(shared_tmp, displac
     assert len(times) == 4 and (time_is == "load") == (times[-1] == 1.0)
 
 
-def test_a_failed_checkpoint_write_stops_the_run_on_every_rank(shared_tmp, monkeypatch):
-    """The checkpoint is written by a thread on rank 0 while the next step runs: its failure
-    (a full disk, here at the second write) is raised on every rank at the next save."""
-    from pdcouple.checkpoint import Checkpoint
-
+def _failing_second_write(monkeypatch, delay: float = 0.0) -> list:
+    """On rank 0, the second checkpoint write (of step 1: step 0 is the first) fails (a full disk)
+    after `delay` seconds; the calls."""
     calls = []
     write = Checkpoint._write_file
 
     def failing(self, *args):
         calls.append(1)
         if len(calls) == 2:
+            time.sleep(delay)
             raise OSError("No space left on device")
         write(self, *args)
 
     if COMM.rank == 0:
         monkeypatch.setattr(Checkpoint, "_write_file", failing)
+    return calls
+
+
+def _failing_solve(problem, error: Exception, at_load: float) -> None:
+    """problem.solve raises `error` from load factor `at_load` on (every rank)."""
+    solve = problem.solve
+
+    def failing(load, *args, **kw):
+        if load > at_load:
+            raise error
+        return solve(load, *args, **kw)
+
+    problem.solve = failing
+
+
+KW = dict(reaction="right", component=0, quiet=True)
+
+
+def test_a_failed_checkpoint_write_stops_the_run_on_every_rank(shared_tmp, monkeypatch):
+    """The checkpoint is written by a thread on rank 0 while the next step runs: its failure
+    (a full disk, here at the second write) is raised on every rank at the next save."""
+    calls = _failing_second_write(monkeypatch)
     problem = small_problem(0.02)
-    kw = dict(reaction="right", component=0, quiet=True)
     expect_error(
         PdcoupleError,
-        lambda: run_steps(problem, StepControl(steps=4), shared_tmp, **kw),
+        lambda: run_steps(problem, StepControl(steps=4), shared_tmp, **KW),
         f"cannot write checkpoint {shared_tmp / 'checkpoint.npz'}: OSError: No space left on device",
     )
     problem.destroy()
     assert COMM.bcast(len(calls)) == 2  # no write after the failed one
+
+
+def test_an_error_mid_run_waits_for_the_checkpoint_and_names_a_failed_write(shared_tmp, monkeypatch):
+    """Another error while a write is in progress: run_steps joins the write before the error goes
+    on (run_program aborts the job 2 s later, and a thread left running could put an old checkpoint
+    back), and the write's own failure comes with the error as a note."""
+    _failing_second_write(monkeypatch, delay=0.5)
+    problem = small_problem(0.02)
+    _failing_solve(problem, RuntimeError("solver exploded"), at_load=0.3)
+    with pytest.raises(RuntimeError, match="solver exploded") as info:
+        run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
+    problem.destroy()
+    assert not [t for t in threading.enumerate() if t.name == "pdcouple-checkpoint"]
+    notes = COMM.bcast(getattr(info.value, "__notes__", []))
+    assert any("cannot write checkpoint" in n and "No space left" in n for n in notes), notes
+
+
+def test_a_failed_last_write_keeps_the_run_result(shared_tmp, monkeypatch):
+    """A run that stops on a convergence failure returns its result; a failed last checkpoint write
+    is added to the failure (it replaced the result with its own error)."""
+    _failing_second_write(monkeypatch)
+    problem = small_problem(0.02)
+    _failing_solve(problem, pdc.ConvergenceError("no convergence at 0.5"), at_load=0.3)
+    run = run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
+    problem.destroy()
+    assert not run.ok and len(run.curve.records) == 2  # steps 0 and 1
+    assert "no convergence at 0.5" in run.failure and "cannot write checkpoint" in run.failure
 
 
 def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
