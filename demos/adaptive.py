@@ -25,7 +25,8 @@ Run::
 
 Writes ``summary.json``, ``curve.csv`` (with the PD node count of every
 step), ``fields.xdmf`` (displacement, damage, node label per step),
-``zone.png`` (final PD zone) and ``damage.png``, ``curve.png``.
+``zone.png`` (final PD zone) and ``damage.png``, ``curve.png``; ``--restart``
+resumes a killed run from its checkpoint, with its grown zone.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive,
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
-from pdcouple.runner import add_output_arguments
+from pdcouple.runner import add_output_arguments, computed_arguments
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--reference", help="summary.json of a fixed-zone run of demos/cantilever.py to compare with"
     )
-    add_output_arguments(p, "results/adaptive", restart=False)
+    add_output_arguments(p, "results/adaptive")
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
@@ -152,6 +153,8 @@ def main(argv=None) -> int:
         out,
         reaction="top",
         displacement=lambda lam: lam * U,
+        fingerprint={"demo": "adaptive", "args": computed_arguments(args, "reference")},
+        restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,
     )

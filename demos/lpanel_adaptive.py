@@ -24,7 +24,8 @@ Run::
 
 Writes ``summary.json`` (with ``reference`` when given), ``curve.csv`` (with the
 PD node count of every step), ``fields.xdmf`` (node labels per step: the zone
-growing), ``curve.png``, ``zone.png`` (the final PD zone) and ``damage.png``.
+growing), ``curve.png``, ``zone.png`` (the final PD zone) and ``damage.png``;
+``--restart`` resumes a killed run from its checkpoint, with its grown zone.
 
 Result (1 rank, dx = 5 mm, m = 3, 20 mm patch, to 0.8 mm): see the README of
 the repository and the closing note of issue 8.
@@ -47,7 +48,7 @@ from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive,
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
-from pdcouple.runner import add_output_arguments
+from pdcouple.runner import add_output_arguments, computed_arguments
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -137,7 +138,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     add_growth_arguments(p)
     p.add_argument("--reference", help="directory of a fixed-zone run of demos/lpanel.py to compare with")
-    add_output_arguments(p, "results/lpanel_adaptive", restart=False)
+    add_output_arguments(p, "results/lpanel_adaptive")
     return p
 
 
@@ -153,6 +154,8 @@ def main(argv=None) -> int:
         out,
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
+        fingerprint={"demo": "lpanel_adaptive", "args": computed_arguments(args, "reference")},
+        restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,
     )

@@ -36,11 +36,11 @@ from . import _dolfinx as dfx
 from .cracks import crack_cuts
 from .errors import ConvergenceError, MaterialError, PdcoupleError, raise_on_all
 from .growth import Decision, Growth, decide
-from .io import Progress
+from .io import to_builtin
 from .laws import BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import Recorder, RunResult, curve_columns, start, wall_time
+from .runner import Run, RunResult, curve_columns
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -91,6 +91,15 @@ def carry_history(
     mask = np.zeros(len(keys), bool)
     mask[todo[hit2]] = True
     _copy(state, mask, got, src2)
+
+
+def _rows_in(rows: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """Mask of the rows of `rows` (n, k) that are rows of `pool` (m, k), integer arrays."""
+    if len(pool) == 0 or len(rows) == 0:
+        return np.zeros(len(rows), bool)
+    k = rows.shape[1]
+    as_one = lambda a: np.ascontiguousarray(a, dtype=np.int64).view(np.dtype((np.void, 8 * k))).ravel()  # noqa: E731
+    return np.isin(as_one(rows), as_one(pool))
 
 
 def _match(keys: np.ndarray, pool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -180,10 +189,29 @@ class AdaptiveProblem(DamageProblem):
 
     def grow(self, decision: Decision) -> dict:
         """Turn the decided cells PD, rebuild, carry the state over (collective); returns the event."""
+        n_before = self.model.n_pd
+        self._grow_to(decision.cells)
+        new_model = self.model
+        event = {
+            "load": self.load,
+            "generation": new_model.generation,
+            "cells_added": decision.n_cells,
+            "nodes_added": new_model.n_pd - n_before,
+            "n_pd_nodes": new_model.n_pd,
+            "n_bonds": new_model.n_bonds,
+            "asking_nodes": len(decision.asking),
+            "by_strain": decision.by_strain,
+            "by_damage": decision.by_damage,
+            "max_strain_ratio": decision.max_strain_ratio,
+        }
+        self.events.append(event)
+        return event
+
+    def _grow_to(self, cells: np.ndarray) -> None:
+        """Turn the local `cells` PD, rebuild, carry the state over (collective)."""
         t0 = time.perf_counter()
         old = self.model
-        n_before = old.n_pd
-        new_model = old.grow(decision.cells)
+        new_model = old.grow(cells)
         raise_on_all(
             self.comm,
             None
@@ -206,20 +234,48 @@ class AdaptiveProblem(DamageProblem):
         carry_history(new_model, self._keys, self.state, keys, state, pd_old)
         self._cache = None
         self.rebuild_time += time.perf_counter() - t0
-        event = {
-            "load": self.load,
-            "generation": new_model.generation,
-            "cells_added": decision.n_cells,
-            "nodes_added": new_model.n_pd - n_before,
-            "n_pd_nodes": new_model.n_pd,
-            "n_bonds": new_model.n_bonds,
-            "asking_nodes": len(decision.asking),
-            "by_strain": decision.by_strain,
-            "by_damage": decision.by_damage,
-            "max_strain_ratio": decision.max_strain_ratio,
+
+    # --- checkpoints ----------------------------------------------------------------
+    def _cell_keys(self) -> np.ndarray:
+        """Per local cell, the sorted mesh-file indices of its nodes: a key independent of the partition."""
+        nodes = self.model.nodes
+        key = dfx.input_node_index(self.model.domain.mesh, nodes.cells)
+        return np.sort(key[nodes.cells], axis=1)
+
+    def checkpoint_arrays(self) -> dict[str, np.ndarray]:
+        """What a checkpoint keeps of the zone: the keys of this rank's owned PD cells."""
+        n = dfx.num_owned(self.model.domain.mesh, 2)
+        return {"pd_cells": self._cell_keys()[:n][self.model.pd_cell[:n]]}
+
+    def restore_checkpoint_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
+        """Grow the zone to the PD cells of a checkpoint (collective; before its bond history is read)."""
+        keys = self._cell_keys()
+        cells = np.flatnonzero(_rows_in(keys, arrays["pd_cells"]) & ~self.model.pd_cell)
+        if self.comm.allreduce(len(cells)):
+            self._grow_to(cells)
+
+    def state_dict(self) -> dict:
+        """:meth:`DamageProblem.state_dict` and the zone's history (growths, counts)."""
+        zone = {
+            "events": self.events,
+            "generation": self.model.generation,
+            "rebuild_time": self.rebuild_time,
+            "factorisations": self.factorisations,
+            "relaxations": self.relaxations,
+            "secant_solves": self.secant_solves,
         }
-        self.events.append(event)
-        return event
+        return {**super().state_dict(), "adaptive": to_builtin(zone)}
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        zone = d["adaptive"]
+        self.events = list(zone["events"])
+        self.model.generation = zone["generation"]
+        self.rebuild_time = zone["rebuild_time"]
+        self._before["factorisations"] = zone["factorisations"] - (
+            self._lowrank.factorisations if self._lowrank else 0
+        )
+        self.relaxations, self.secant_solves = zone["relaxations"], zone["secant_solves"]
 
     @property
     def factorisations(self) -> int:
@@ -295,6 +351,21 @@ class AdaptiveStepper(LoadStepper):
         rec = super()._record(*args)
         self.pd_nodes.append(self.problem.model.n_pd)
         return rec
+
+    def state_dict(self) -> dict:
+        more = {"pd_nodes": self.pd_nodes, "outside": self.outside, "stop": self._stop}
+        return {**super().state_dict(), **to_builtin(more), "seen_outside": self._seen_outside.tolist()}
+
+    def load_state_dict(self, d: dict, curve: list[dict]) -> None:
+        super().load_state_dict(d, curve)
+        self.pd_nodes = [int(n) for n in d["pd_nodes"]]
+        self.outside, self._stop = list(d["outside"]), d["stop"]
+        self._seen_outside = np.array(d["seen_outside"], dtype=float).reshape(-1, 2)
+
+    def run(self):
+        if self._stop is not None:  # resumed from the step where the run stopped at the region edge
+            raise OutsideRegionError(self._stop)
+        return super().run()
 
     def _hold(self, target: float):
         p = self.problem
@@ -381,6 +452,8 @@ def run_adaptive(
     reaction: str,
     component: int = 1,
     displacement=None,
+    fingerprint: dict | None = None,
+    restart: bool = False,
     quiet: bool = False,
     fields_every: int = 1,
     load_name: str = "U",
@@ -388,50 +461,40 @@ def run_adaptive(
 ) -> RunResult:
     """Run the load history of an adaptive problem, writing results under `out`.
 
-    Writes ``fields.xdmf`` (displacement, damage, node label per step),
-    ``curve.csv`` (with the PD node count of every step) and one progress line
-    per step; growth and region-edge messages go to the progress stream. A
-    convergence failure or a stop at the region edge ends the run after
-    everything so far is written (``RunResult.failure`` says why). No restart.
+    As :func:`~pdcouple.runner.run_steps` (checkpoint after every step,
+    ``restart``, ``fields.xdmf``), with the PD node count of every step in
+    ``curve.csv`` and the growth and region-edge messages in the progress
+    stream. A convergence failure or a stop at the region edge ends the run
+    after everything so far is written (``RunResult.failure`` says why). To
+    resume, build the problem as for the first run (the initial zone): it grows
+    to the checkpoint's zone before the bond history is read.
     """
-    out, comm, t0 = start(out, problem.comm, fields_every)
-    displacement = displacement or (lambda lam: lam)
-    progress = Progress(
-        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
-    )
-    rec = Recorder(
-        problem,
-        out / "fields.xdmf",
-        out / "curve.csv",
-        progress,
-        control.max_load,
-        fields_every,
-        displacement,
-    )
-    rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
-    stepper = AdaptiveStepper(
-        problem,
-        control,
+
+    def configure(stepper: AdaptiveStepper, rec, progress) -> None:
+        rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
+        stepper.notify = progress.note
+        stepper.on_grow = lambda st, ev: rec.writer.relabel(problem.model)
+
+    run = Run(
+        AdaptiveStepper,
         reaction=reaction,
         component=component,
         displacement=displacement,
-        on_step=rec.on_step,
-        notify=progress.note,
-        on_grow=lambda st, ev: rec.writer.relabel(problem.model),
+        configure=configure,
+        stops=(ConvergenceError, OutsideRegionError),
+        announced=(OutsideRegionError,),
     )
-    progress.restart(displacement(problem.load))
-    failure = None
-    try:
-        stepper.run()
-    except (ConvergenceError, OutsideRegionError) as err:
-        failure = str(err)
-        if not isinstance(err, OutsideRegionError):
-            progress.note(f"stopped: {failure}")
-        rec.write_last(stepper)
-    finally:
-        rec.close()
-    files = {"fields": str(out / "fields.xdmf"), "curve": str(rec.curve_csv)}
-    return RunResult(stepper.curve, stepper, wall_time(comm, t0), None, failure, files)
+    return run.execute(
+        problem,
+        control,
+        out,
+        fingerprint={"growth": problem.growth.parameters(), **(fingerprint or {})},
+        restart=restart,
+        quiet=quiet,
+        fields_every=fields_every,
+        load_name=load_name,
+        load_unit=load_unit,
+    )
 
 
 _HEADER = (
@@ -485,6 +548,7 @@ def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
         "horizon": problem.model.horizon,
         "completed": run.ok,
         "failure": run.failure,
+        "resumed_from_step": run.resumed_from,
         "files": run.files,
         "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }

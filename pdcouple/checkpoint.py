@@ -1,7 +1,8 @@
 """Checkpoints of load-stepping runs: written atomically after every step, resumable.
 
 A checkpoint holds the displacement, the bond history (largest stretch,
-broken, damage), the load-stepping state and the curve so far. Nodes are keyed
+broken, damage), the load-stepping state and the curve so far (and what the
+problem adds: an adaptive PD zone keeps its cells, :mod:`pdcouple.adaptive`). Nodes are keyed
 by their index in the mesh file and bonds by (node, family offset), so a run
 may resume on another number of ranks. The file is written to a temporary
 name and renamed, so a run killed at any moment leaves the previous complete
@@ -26,6 +27,15 @@ from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
 
 FILE = "checkpoint.npz"
+EXTRA = "extra_"  # prefix of the problem's own arrays in the file (checkpoint_arrays)
+
+
+def _extra(comm, problem) -> dict | None:
+    """The problem's own arrays (``checkpoint_arrays()``: name -> local rows), gathered on rank 0."""
+    arrays = problem.checkpoint_arrays() if hasattr(problem, "checkpoint_arrays") else {}
+    names = sorted(arrays)
+    gathered = _gather(comm, *(arrays[k] for k in names)) if names else ()
+    return dict(zip(names, gathered)) if comm.rank == 0 else None
 
 
 def _gather(comm, *arrays):
@@ -80,13 +90,14 @@ class Checkpoint:
         st = p.state
         nodes = _gather(comm, U)
         bonds = _gather(comm, st.smax, st.broken, st.damage)
+        extra = _extra(comm, p)
         message = None
         if comm.rank == 0:
             message = self._finished()
             try:  # the state is read now: the thread only writes
                 text = self._meta(stepper)
                 if message is None:
-                    self._pending = _Background(self._write_file, text, keys, order, nodes, bonds)
+                    self._pending = _Background(self._write_file, text, keys, order, nodes, bonds, extra)
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
                 message = message or f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
@@ -106,9 +117,9 @@ class Checkpoint:
         err = pending.join() if pending is not None else None
         return None if err is None else f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
 
-    def _write(self, stepper, keys, order, nodes, bonds) -> None:
+    def _write(self, stepper, keys, order, nodes, bonds, extra=None) -> None:
         """Write the checkpoint now (in this thread)."""
-        self._write_file(self._meta(stepper), keys, order, nodes, bonds)
+        self._write_file(self._meta(stepper), keys, order, nodes, bonds, extra)
 
     def _meta(self, stepper) -> str:
         meta = {
@@ -119,7 +130,7 @@ class Checkpoint:
         # The curve grows by one record per step: its JSON comes encoded record by record.
         return json.dumps(meta, default=float)[:-1] + ', "curve": ' + stepper.curve.to_json() + "}"
 
-    def _write_file(self, text: str, keys, order, nodes, bonds) -> None:
+    def _write_file(self, text: str, keys, order, nodes, bonds, extra=None) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
         o, b = order
         tmp = self.directory / f".{FILE}.tmp"
@@ -133,6 +144,7 @@ class Checkpoint:
                 broken=bonds[1][b],
                 damage=bonds[2][b],
                 meta=np.array(text),
+                **{EXTRA + k: v for k, v in (extra or {}).items()},
             )
             f.flush()
             os.fsync(f.fileno())
@@ -159,6 +171,8 @@ class Checkpoint:
         raise_on_all(comm, message, PdcoupleError)
         data = comm.bcast(data, root=0)
         meta = json.loads(str(data["meta"]))
+        if hasattr(p, "restore_checkpoint_arrays"):  # e.g. the adaptive zone, before its bonds are matched
+            p.restore_checkpoint_arrays({k[len(EXTRA) :]: v for k, v in data.items() if k.startswith(EXTRA)})
         node_key, bond_key = self._keys(p)
         n_own = p.model.nodes.n_owned
         node_pos, message = _find(data["node_key"], node_key[:n_own], "node", self.path)

@@ -79,66 +79,129 @@ def run_steps(
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
     """
-    out, comm, t0 = start(out, problem.comm, fields_every)
-    displacement = displacement or (lambda lam: lam)
-    progress = Progress(
-        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
-    )
-    # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
-    model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
-    fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
-    fp.update(fingerprint or {})
-    checkpoint = Checkpoint(out, fp)
-    xdmf = out / "fields.xdmf"
-    curve_csv = out / "curve.csv"
-    resumed = None
-    stepper = LoadStepper(
+    run = Run(LoadStepper, reaction=reaction, component=component, displacement=displacement)
+    return run.execute(
         problem,
         control,
-        reaction=reaction,
-        component=component,
-        displacement=displacement,
-        checkpoint=checkpoint,
+        out,
+        fingerprint=fingerprint,
+        restart=restart,
+        quiet=quiet,
+        fields_every=fields_every,
+        load_name=load_name,
+        load_unit=load_unit,
     )
-    if restart and stepper.resume():
-        resumed = stepper.curve.records[-1].step
-        progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
-    elif checkpoint.exists(comm):
-        run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
-    progress.restart(displacement(problem.load))
-    if resumed is not None:
-        xdmf = out / f"fields_from_step{resumed}.xdmf"
-        _finish_killed_fields(out, comm, progress)
-    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
-    rec.header = _header(load_unit)
-    if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
-        rec.write_fields(stepper.curve.records[-1])
-    stepper.on_step = rec.on_step
-    failure = None
-    try:
+
+
+@dataclass
+class Run:
+    """How a load-stepping run is driven: the stepper and what its recorder writes.
+
+    :func:`run_steps` uses it with a plain :class:`~pdcouple.stepping.LoadStepper`;
+    :func:`pdcouple.adaptive.run_adaptive` with its own stepper, curve columns and stops.
+
+    Attributes:
+        stepper: the stepper class, called as ``stepper(problem, control, reaction=...,
+            component=..., displacement=..., checkpoint=..., **options)``.
+        options: more keyword arguments of the stepper.
+        configure: ``f(stepper, recorder, progress)`` once both exist (before the run).
+        stops: exceptions that end the run with a failure, not an error (``RunResult.failure``).
+        announced: those of `stops` that the stepper already reported (no "stopped:" line).
+    """
+
+    stepper: type
+    reaction: str = ""
+    component: int = 1
+    displacement: object = None
+    options: dict = field(default_factory=dict)
+    configure: object = None
+    stops: tuple = (ConvergenceError,)
+    announced: tuple = ()
+
+    def execute(
+        self,
+        problem,
+        control: StepControl,
+        out: str | Path,
+        *,
+        fingerprint: dict | None = None,
+        restart: bool = False,
+        quiet: bool = False,
+        fields_every: int = 1,
+        load_name: str = "U",
+        load_unit: str = "m",
+    ) -> RunResult:
+        """The run (collective); see :func:`run_steps` for the arguments."""
+        out, comm, t0 = start(out, problem.comm, fields_every)
+        displacement = self.displacement or (lambda lam: lam)
+        progress = Progress(
+            comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
+        )
+        # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
+        model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
+        fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
+        fp.update(fingerprint or {})
+        checkpoint = Checkpoint(out, fp)
+        xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
+        stepper = self.stepper(
+            problem,
+            control,
+            reaction=self.reaction,
+            component=self.component,
+            displacement=displacement,
+            checkpoint=checkpoint,
+            **self.options,
+        )
+        resumed = None
+        if restart and stepper.resume():
+            resumed = stepper.curve.records[-1].step
+            progress.note(
+                f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})"
+            )
+        elif checkpoint.exists(comm):
+            run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
+        progress.restart(displacement(problem.load))
+        if resumed is not None:
+            xdmf = out / f"fields_from_step{resumed}.xdmf"
+            _finish_killed_fields(out, comm, progress)
+        rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
+        rec.header = _header(load_unit)
+        if self.configure is not None:
+            self.configure(stepper, rec, progress)
+        if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
+            rec.write_fields(stepper.curve.records[-1])
+        stepper.on_step = rec.on_step
+        failure = self._steps(stepper, rec, progress, checkpoint)
         try:
-            stepper.run()
-        except ConvergenceError as err:
-            failure = str(err)
-            progress.note(f"stopped: {failure}")
-            rec.write_last(stepper)
-        finally:
-            rec.close()
-    except BaseException as err:
-        # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
-        # joined on rank 0 alone: the other ranks may not be here
-        lost = checkpoint.close()
-        if lost:
-            err.add_note(lost)
-        raise
-    try:
-        checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
-    except PdcoupleError as err:
-        if failure is None:
+            checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
+        except PdcoupleError as err:
+            if failure is None:
+                raise
+            failure = f"{failure}; then {err}"  # the run's result and both reasons
+        files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
+        return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
+
+    def _steps(self, stepper, rec, progress, checkpoint) -> str | None:
+        """Step to the end; the reason if one of `stops` ended it early."""
+        failure = None
+        try:
+            try:
+                stepper.run()
+            except self.stops as err:
+                failure = str(err)
+                if not isinstance(err, self.announced):
+                    progress.note(f"stopped: {failure}")
+                rec.write_last(stepper)
+            finally:
+                rec.close()
+        except BaseException as err:
+            # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
+            # joined on rank 0 alone: the other ranks may not be here
+            lost = checkpoint.close()
+            if lost:
+                err.add_note(lost)
             raise
-        failure = f"{failure}; then {err}"  # the run's result and both reasons
-    files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
-    return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
+        return failure
 
 
 # Demo options that say where and how results are written, not what is computed: they stay out of

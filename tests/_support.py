@@ -139,9 +139,9 @@ COARSE_CASES = {
 }
 
 
-def demo_command(ranks: int, out: Path, *options) -> list[str]:
-    """The cantilever demo writing to `out`: plain python on 1 rank, else under mpirun."""
-    args = [CANTILEVER, *options, "--no-pictures", "--quiet", "--out", out]
+def demo_command(ranks: int, out: Path, *options, script: Path = CANTILEVER) -> list[str]:
+    """The cantilever demo (or `script`) writing to `out`: plain python on 1 rank, else under mpirun."""
+    args = [script, *options, "--no-pictures", "--quiet", "--out", out]
     return [PYTHON, *map(str, args)] if ranks == 1 else mpirun(ranks, *args)
 
 

@@ -11,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import read_checkpoint
 from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
-from pdcouple.adaptive import AdaptiveProblem, AdaptiveStepper, OutsideRegionError, bond_keys
+from pdcouple.adaptive import AdaptiveProblem, AdaptiveStepper, OutsideRegionError, bond_keys, run_adaptive
 from pdcouple.growth import Decision, Growth
 from pdcouple.laws import PMB, Elastic
 from pdcouple.model import CoupledModel
@@ -307,8 +308,7 @@ def test_patch_test_holds_after_growth():
 
 
 # --- a crack run on 1 and on all ranks ---------------------------------------------------
-def crack_run(comm) -> dict:
-    """Notched plate opened at the top: the zone follows the crack from a box at its tip."""
+def _crack_problem(comm):
     crack_y = 0.011
     model = plate(
         comm,
@@ -317,9 +317,12 @@ def crack_run(comm) -> dict:
     )
     growth = Growth(strain_fraction=0.7, damage_distance=model.horizon, margin=0.5 * model.horizon)
     bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-5, name="top")]
-    problem = AdaptiveProblem(
-        model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, crack_y), (0.012, crack_y)]]
-    )
+    return AdaptiveProblem(model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, crack_y), (0.012, crack_y)]])
+
+
+def crack_run(comm) -> dict:
+    """Notched plate opened at the top: the zone follows the crack from a box at its tip."""
+    problem = _crack_problem(comm)
     stepper = AdaptiveStepper(problem, StepControl(steps=8), reaction="top", notify=lambda text: None)
     curve = stepper.run()
     out = {
@@ -341,6 +344,60 @@ def test_crack_run_is_the_same_on_one_and_on_all_ranks():
     np.testing.assert_array_equal(here["broken"], alone["broken"])
     np.testing.assert_allclose(here["reaction"], alone["reaction"], rtol=1e-8, atol=1e-12)
     assert here["zone"] == alone["zone"]
+
+
+# --- restart: the zone comes back from the checkpoint ----------------------------------------
+class _StopError(Exception):
+    """Raised after a chosen step, as a kill would end the run there (the checkpoint is on disk)."""
+
+
+def _adaptive_run(out, restart=False, stop_after=None):
+    problem = _crack_problem(COMM)
+    after = AdaptiveStepper._after
+
+    def stopping(self, rec):
+        after(self, rec)
+        if rec.step == stop_after:
+            raise _StopError(f"after step {rec.step}")
+
+    AdaptiveStepper._after = stopping
+    try:
+        run = run_adaptive(problem, StepControl(steps=8), out, reaction="top", quiet=True, restart=restart)
+    finally:
+        AdaptiveStepper._after = after
+    result = {
+        "run": run,
+        "zone": pd_set(problem.model),
+        "events": len(problem.events),
+        "generation": problem.model.generation,
+        "factorisations": problem.factorisations,
+        "summary": problem.summary(),
+    }
+    problem.destroy()
+    return result
+
+
+def test_an_adaptive_run_resumes_with_its_zone_to_the_same_answer(tmp_path_factory):
+    """Stopped after step 6 (the zone has grown once), resumed from the checkpoint with a problem built
+    with the initial zone: it grows to the checkpoint's zone, and the run ends as the
+    uninterrupted one, to round-off (1-3 ranks). Adaptive runs had no restart."""
+    base = Path(COMM.bcast(str(tmp_path_factory.mktemp("adaptive_restart")) if COMM.rank == 0 else None))
+    whole = _adaptive_run(base / "whole")
+    with pytest.raises(_StopError):
+        _adaptive_run(base / "stopped", stop_after=6)
+    stored = COMM.bcast(read_checkpoint(base / "stopped")["meta"] if COMM.rank == 0 else None)
+    assert stored["curve"][-1]["step"] == 6 and stored["problem"]["adaptive"]["generation"] >= 1
+    resumed = _adaptive_run(base / "stopped", restart=True)
+    a, b = resumed["run"], whole["run"]
+    assert a.resumed_from == 6 and a.ok and b.ok
+    cols_a, cols_b = a.curve.columns(), b.curve.columns()
+    np.testing.assert_array_equal(cols_a["broken"], cols_b["broken"])
+    np.testing.assert_allclose(cols_a["reaction"], cols_b["reaction"], rtol=1e-10, atol=1e-12)
+    assert a.stepper.pd_nodes == b.stepper.pd_nodes and resumed["zone"] == whole["zone"]
+    assert whole["generation"] > stored["problem"]["adaptive"]["generation"]  # it grew after the stop too
+    for k in ("events", "generation"):
+        assert resumed[k] == whole[k], k
+    assert resumed["summary"]["growths"] == whole["summary"]["growths"]
 
 
 # --- the L-panel: the zone follows the crack from the re-entrant corner --------------------

@@ -107,7 +107,8 @@ def test_killed_run_resumes_to_the_same_answer(
     out = tmp_path / "out"
     shutil.copytree(killed(killed_ranks), out)
     stopped = read_checkpoint(out)["meta"]["curve"][-1]["step"]
-    assert KILL_AT <= stopped < 30, f"the kill was not mid-way (checkpoint after step {stopped})"
+    # the checkpoint may be a step behind the curve (its thread was still writing at the kill)
+    assert KILL_AT - 1 <= stopped < 30, f"the kill was not mid-way (checkpoint after step {stopped})"
     proc = run(demo_command(restart_ranks, out, *COARSE_CASES["pd"], "--restart"), timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -126,6 +127,40 @@ def test_killed_run_resumes_to_the_same_answer(
         assert summary["bonds_broken"] == ref["bonds_broken"]
         assert abs(summary["peak_force"] - ref["peak_force"]) <= RESTART_TOL * abs(ref["peak_force"])
     check_fields_of_killed_run(out, stopped, cantilever_runs("pd", killed_ranks))
+
+
+ADAPTIVE = ROOT / "demos" / "adaptive.py"
+
+
+@serial_only
+@pytest.mark.slow
+@pytest.mark.parametrize("killed_ranks, restart_ranks", [(1, 1), (2, 1)], ids=["1-1", "2-1"])
+def test_killed_adaptive_run_resumes_with_its_zone(tmp_path, killed_ranks, restart_ranks):
+    """The adaptive cantilever (the zone grows at steps 33, 37, 42, 46, 51 and 57 of 60) killed
+    after step 44 resumes with its grown zone and ends as the uninterrupted run: same zone, same
+    growths, curve and bond state to round-off. Adaptive runs had no restart."""
+    reference = tmp_path / "whole"
+    proc = run(demo_command(1, reference, script=ADAPTIVE), timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "out"
+    kill_after(demo_command(killed_ranks, out, script=ADAPTIVE), out, 44)
+    stored = read_checkpoint(out)
+    stopped = stored["meta"]["curve"][-1]["step"]
+    # after the growth of step 42 (the checkpoint may be a step behind the curve), before the last
+    assert 43 <= stopped < 57, f"the kill was not between two growths (checkpoint after step {stopped})"
+    zone_then = stored["meta"]["problem"]["adaptive"]["generation"]
+    proc = run(demo_command(restart_ranks, out, "--restart", script=ADAPTIVE), timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    ref = json.loads((reference / "summary.json").read_text())
+    assert summary["completed"] and summary["resumed_from_step"] == stopped
+    assert summary["generations"] == ref["generations"] > zone_then  # it grew after the restart too
+    for key in ("n_pd_nodes", "growths", "n_bonds", "bonds_broken"):
+        assert summary[key] == ref[key], key
+    assert np.array_equal(read_curve(out)["n_pd"], read_curve(reference)["n_pd"])
+    diff = compare_runs(out, reference)
+    assert diff.pop("broken bonds differing") == 0
+    assert max(diff.values()) <= RESTART_TOL, diff
 
 
 def by_position(step: dict) -> np.ndarray:
