@@ -41,7 +41,7 @@ from _support import (
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple.checkpoint import Checkpoint
+from pdcouple.checkpoint import Checkpoint, _Background
 from pdcouple.errors import PdcoupleError
 from pdcouple.laws import PMB
 from pdcouple.nonlinear import DamageProblem
@@ -422,12 +422,14 @@ def _fake_stepper(k: int) -> SimpleNamespace:
 
 
 @serial_only
-def test_checkpoint_file_is_never_partial(tmp_path):
+@pytest.mark.parametrize("threaded", [False, True], ids=["here", "in-thread"])
+def test_checkpoint_file_is_never_partial(tmp_path, threaded):
     """Kill a process writing checkpoints in a loop at random moments, 40 times.
 
     The file always loads whole and self-consistent (write k holds k
     everywhere), also when the kill landed inside a write (the temporary file
-    is then left behind).
+    is then left behind); also when the write is made by the thread that
+    ``save`` starts.
     """
     checkpoint = Checkpoint(tmp_path, {"case": "atomic"})
     n = 300_000  # about 12 MB per file, written with fsync: a kill often lands mid-write
@@ -438,7 +440,10 @@ def test_checkpoint_file_is_never_partial(tmp_path):
         full = np.full(n, float(k))
         order = (np.arange(n), np.arange(n))
         nodes, bonds = (np.column_stack([full, -full]),), (full, full >= 0, full)
-        checkpoint._write(_fake_stepper(k), (keys, keys), order, nodes, bonds)
+        if not threaded:
+            return checkpoint._write(_fake_stepper(k), (keys, keys), order, nodes, bonds)
+        text = checkpoint._meta(_fake_stepper(k))
+        assert _Background(checkpoint._write_file, text, (keys, keys), order, nodes, bonds).join() is None
 
     write(0)  # a complete checkpoint exists before the first kill
     mid_write = 0
