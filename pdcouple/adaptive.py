@@ -25,6 +25,7 @@ that can grow its zone in place (the same object, so a
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections.abc import Mapping
@@ -242,6 +243,24 @@ class AdaptiveProblem(DamageProblem):
         key = dfx.input_node_index(self.model.domain.mesh, nodes.cells)
         return np.sort(key[nodes.cells], axis=1)
 
+    def zone_fingerprint(self) -> dict:
+        """The candidate region and the current zone, independent of the partition (collective).
+
+        Counts and a digest of the sorted cell keys of each: the model's counts
+        do not tell two regions (or two zones) of the same size apart.
+        """
+        n = dfx.num_owned(self.model.domain.mesh, 2)
+        keys = self._cell_keys()[:n]
+        out = {"candidate": list(self.model.candidate)}
+        for name, mask in (("region", self.model.region[:n]), ("zone", self.model.pd_cell[:n])):
+            cells = np.concatenate(self.comm.allgather(keys[mask])).reshape(-1, keys.shape[1])
+            cells = cells[np.lexsort(cells.T[::-1])]
+            out[name] = {
+                "cells": len(cells),
+                "sha256": hashlib.sha256(cells.astype("<i8").tobytes()).hexdigest(),
+            }
+        return out
+
     def checkpoint_arrays(self) -> dict[str, np.ndarray]:
         """What a checkpoint keeps of the zone: the keys of this rank's owned PD cells."""
         n = dfx.num_owned(self.model.domain.mesh, 2)
@@ -364,6 +383,7 @@ class AdaptiveStepper(LoadStepper):
 
     def run(self):
         if self._stop is not None:  # resumed from the step where the run stopped at the region edge
+            self.notify(f"the run stopped at the region edge before the restart: {self._stop}")
             raise OutsideRegionError(self._stop)
         return super().run()
 
@@ -488,7 +508,11 @@ def run_adaptive(
         problem,
         control,
         out,
-        fingerprint={"growth": problem.growth.parameters(), **(fingerprint or {})},
+        fingerprint={
+            "growth": problem.growth.parameters(),
+            "zone": problem.zone_fingerprint(),
+            **(fingerprint or {}),
+        },
         restart=restart,
         quiet=quiet,
         fields_every=fields_every,

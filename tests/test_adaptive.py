@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import read_checkpoint
+from _support import expect_error, read_checkpoint
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -308,13 +308,13 @@ def test_patch_test_holds_after_growth():
 
 
 # --- a crack run on 1 and on all ranks ---------------------------------------------------
-def _crack_problem(comm):
+CRACK_ZONE = ((0.0, 0.010, 0.012, 0.012), (0.008, 0.006, 0.016, 0.016))
+CRACK_REGION = (0.0, 0.004, 0.036, 0.018)
+
+
+def _crack_problem(comm, zone=CRACK_ZONE, region=CRACK_REGION):
     crack_y = 0.011
-    model = plate(
-        comm,
-        pd=((0.0, 0.010, 0.012, 0.012), (0.008, 0.006, 0.016, 0.016)),
-        candidate=((0.0, 0.004, 0.036, 0.018),),
-    )
+    model = plate(comm, pd=zone, candidate=(region,))
     growth = Growth(strain_fraction=0.7, damage_distance=model.horizon, margin=0.5 * model.horizon)
     bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-5, name="top")]
     return AdaptiveProblem(model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, crack_y), (0.012, crack_y)]])
@@ -351,8 +351,8 @@ class _StopError(Exception):
     """Raised after a chosen step, as a kill would end the run there (the checkpoint is on disk)."""
 
 
-def _adaptive_run(out, restart=False, stop_after=None):
-    problem = _crack_problem(COMM)
+def _adaptive_run(out, restart=False, stop_after=None, **setup):
+    problem = _crack_problem(COMM, **setup)
     after = AdaptiveStepper._after
 
     def stopping(self, rec):
@@ -398,6 +398,31 @@ def test_an_adaptive_run_resumes_with_its_zone_to_the_same_answer(tmp_path_facto
     for k in ("events", "generation"):
         assert resumed[k] == whole[k], k
     assert resumed["summary"]["growths"] == whole["summary"]["growths"]
+
+
+@pytest.mark.parametrize(
+    "setup",
+    [
+        {"region": (0.0, 0.004, 0.030, 0.018)},  # a smaller candidate region
+        {"zone": ((0.0, 0.010, 0.012, 0.012), (0.008, 0.008, 0.016, 0.018))},  # one box a cell higher
+    ],
+    ids=["other-region", "moved-zone"],
+)
+def test_an_adaptive_checkpoint_of_another_region_or_zone_is_refused(shared_tmp, setup):
+    """Same counts of nodes, PD nodes and bonds, another candidate region or initial zone: the
+    restart is refused naming the zone (it was accepted, and the zone grew elsewhere)."""
+    with pytest.raises(_StopError):
+        _adaptive_run(shared_tmp, stop_after=2)
+    problem = _crack_problem(COMM, **setup)
+    assert problem.model.summary() == _crack_problem(COMM).model.summary()  # the counts match
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: run_adaptive(
+            problem, StepControl(steps=8), shared_tmp, reaction="top", quiet=True, restart=True
+        ),
+        "belongs to another model or parameter set: zone.",
+    )
+    problem.destroy()
 
 
 # --- the L-panel: the zone follows the crack from the re-entrant corner --------------------
