@@ -1,16 +1,16 @@
 """Checkpoints of load-stepping runs: written atomically after every step, resumable.
 
 A checkpoint holds the displacement, the bond history (largest stretch,
-broken, damage), the load-stepping state and the curve so far (and what the
-problem adds: an adaptive PD zone keeps its cells, :mod:`pdcouple.adaptive`). Nodes are keyed
-by their index in the mesh file and bonds by (node, family offset), so a run
-may resume on another number of ranks. The file is written to a temporary
-name and renamed, so a run killed at any moment leaves the previous complete
-checkpoint. A thread on rank 0 writes it (and syncs it to the disk) while the
-next step is computed: its cost (8 ms a step on the cantilever, most of it the
-fsync) is hidden, and a kill in that time loses one more step. A fingerprint
-of the model and parameters is stored and checked: a checkpoint of another
-mesh or parameter set is refused.
+broken, damage), the load-stepping state and the curve so far, and what the
+problem adds (an adaptive PD zone keeps its cells, :mod:`pdcouple.adaptive`).
+Nodes are keyed by their index in the mesh file and bonds by (node, family
+offset), so a run may resume on another number of ranks. The file is written
+to a temporary name and renamed, so a run killed at any moment leaves the
+previous complete checkpoint. A thread on rank 0 writes it (and syncs it to
+the disk) while the next step is computed: its cost (8 ms a step on the
+cantilever, most of it the fsync) is hidden, and a kill in that time loses one
+more step. A fingerprint of the model and parameters is stored and checked: a
+checkpoint of another mesh or parameter set is refused.
 """
 
 from __future__ import annotations

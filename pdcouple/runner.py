@@ -102,8 +102,7 @@ class Run:
 
     Attributes:
         stepper: the stepper class, called as ``stepper(problem, control, reaction=...,
-            component=..., displacement=..., checkpoint=..., **options)``.
-        options: more keyword arguments of the stepper.
+            component=..., displacement=..., checkpoint=...)``.
         configure: ``f(stepper, recorder, progress)`` once both exist (before the run).
         stops: exceptions that end the run with a failure, not an error (``RunResult.failure``).
         announced: those of `stops` that the stepper already reported (no "stopped:" line).
@@ -113,7 +112,6 @@ class Run:
     reaction: str = ""
     component: int = 1
     displacement: object = None
-    options: dict = field(default_factory=dict)
     configure: object = None
     stops: tuple = (ConvergenceError,)
     announced: tuple = ()
@@ -150,7 +148,6 @@ class Run:
             component=self.component,
             displacement=displacement,
             checkpoint=checkpoint,
-            **self.options,
         )
         resumed = None
         if restart and stepper.resume():
