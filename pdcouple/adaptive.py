@@ -280,8 +280,6 @@ class AdaptiveProblem(DamageProblem):
             "generation": self.model.generation,
             "rebuild_time": self.rebuild_time,
             "factorisations": self.factorisations,
-            "relaxations": self.relaxations,
-            "secant_solves": self.secant_solves,
         }
         return {**super().state_dict(), "adaptive": to_builtin(zone)}
 
@@ -294,7 +292,6 @@ class AdaptiveProblem(DamageProblem):
         self._before["factorisations"] = zone["factorisations"] - (
             self._lowrank.factorisations if self._lowrank else 0
         )
-        self.relaxations, self.secant_solves = zone["relaxations"], zone["secant_solves"]
 
     @property
     def factorisations(self) -> int:

@@ -369,11 +369,19 @@ class DamageProblem:
         self._cache = None
 
     def state_dict(self) -> dict:
-        """Scalars of the solver state (arrays are checkpointed separately)."""
-        return {"load": self.load, "converged_residual": self._converged_residual, "scale": self._scale}
+        """Scalars of the solver state and its counts (arrays are checkpointed separately)."""
+        return {
+            "load": self.load,
+            "converged_residual": self._converged_residual,
+            "scale": self._scale,
+            "relaxations": self.relaxations,
+            "secant_solves": self.secant_solves,
+        }
 
     def load_state_dict(self, d: dict) -> None:
         self.load, self._converged_residual, self._scale = d["load"], d["converged_residual"], d["scale"]
+        # a resumed run reports the counts of the whole run (checkpoints before stop 18 lack them)
+        self.relaxations, self.secant_solves = d.get("relaxations", 0), d.get("secant_solves", 0)
         self._cache = None
 
     # --- results --------------------------------------------------------------------

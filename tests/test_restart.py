@@ -371,6 +371,20 @@ def test_a_failed_last_write_keeps_the_run_result(shared_tmp, monkeypatch):
     assert "no convergence at 0.5" in run.failure and "cannot write checkpoint" in run.failure
 
 
+def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp):
+    """Relaxations and secant solves of the steps before the checkpoint are counted after a restart
+    (they started again from 0, so summary.json of a resumed run said fewer than happened)."""
+    problem = small_problem(0.02)
+    assert run_steps(problem, StepControl(steps=2), shared_tmp, **KW).ok
+    problem.relaxations, problem.secant_solves = 3, 2  # as if the run had needed them
+    state = problem.state_dict()
+    problem.destroy()
+    other = small_problem(0.02)
+    other.load_state_dict(state)
+    assert (other.relaxations, other.secant_solves, other.load) == (3, 2, problem.load)
+    other.destroy()
+
+
 def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
     """Same fingerprint, but the stored node keys are not this mesh's: refused on every rank, no hang."""
     kw = dict(reaction="right", component=0, quiet=True)
