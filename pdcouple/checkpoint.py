@@ -203,9 +203,9 @@ class Checkpoint:
 class _Background:
     """``work(*args)`` in a thread of its own; :meth:`join` returns the exception it raised, or None.
 
-    Not a daemon: the interpreter waits for it on the way out. ``run_steps`` joins
-    it on every exit, also before an error reaches :func:`~pdcouple.run_program`,
-    whose abort would not wait.
+    Not a daemon: the interpreter waits for it on the way out. The run driver
+    (:class:`~pdcouple.runner.Run`) joins it on every exit, also before an error
+    reaches :func:`~pdcouple.run_program`, whose abort would not wait.
     """
 
     def __init__(self, work, *args):

@@ -38,10 +38,12 @@ from mpi4py import MPI
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, raise_on_all
 from .io import atomic_write, element_kinds, run_on_root
+from .nodes import owner_values
 
 _RESERVED = ("displacement", "is_pd", "element_kind")
 _LABELS = ("is_pd", "element_kind")  # written again only after relabel()
 _HEAD = '<?xml version="1.0"?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n<Xdmf Version="3.0">\n  <Domain>\n'
+_COLLECTION = '    <Grid Name="fields" GridType="Collection" CollectionType="Temporal">\n'
 _TAIL = "    </Grid>\n  </Domain>\n</Xdmf>\n"
 FORMAT = 2  # of the steps index; 1 was dolfinx's layout (before the raw data files)
 SEEK_LIMIT = 2**31 - 1  # largest offset in a data file (Xdmf3 reads it as a 32-bit int)
@@ -154,8 +156,7 @@ class FieldWriter:
         self._is_pd = model.nodes.is_pd.astype(float)
         self._kinds = element_kinds(model).astype(float)
         self._labels_new = True
-        self._work: dict[str, dfx.Function] = {}  # on the model's spaces, for ghost values
-        self._scalar = None
+        self._target = None  # a displacement on model.V, for one given on another space
 
     def close(self) -> None:
         """Close the data file and write the final index (collective)."""
@@ -238,7 +239,7 @@ class FieldWriter:
             "cells": self._n_cells,
         }
         steps_path(self.path).write_text(json.dumps(header) + "\n")
-        write_xdmf(self.path, self._mesh_xml, [])
+        write_xdmf(self.path, self._mesh_xml, [], self._sizes())
 
     # --- a step ----------------------------------------------------------------------
     def _write_blocks(self, blocks: Mapping[str, tuple[np.ndarray, str]]) -> dict[str, list]:
@@ -275,41 +276,23 @@ class FieldWriter:
         v = values[self._node]
         return np.column_stack([v, np.zeros(len(v))]) if v.ndim == 2 else v
 
-    def _function(self, name: str, V) -> dfx.Function:
-        if name not in self._work:
-            self._work[name] = dfx.named_function(V, name)
-        return self._work[name]
-
     def _displacement(self, u) -> np.ndarray:
         """(n_local, 2) node values of a Function (interpolated into model.V if on another space) or array."""
         if not isinstance(u, dfx.Function):
             return np.asarray(u, dtype=float)
         if not dfx.same_space(u, self.model.V):
-            target = self._function("displacement", self.model.V)
-            dfx.interpolate(target, u)
-            u = target
+            if self._target is None:
+                self._target = dfx.named_function(self.model.V, "displacement")
+            dfx.interpolate(self._target, u)
+            u = self._target
         return dfx.function_array(u).reshape(-1, 2)
 
     def _ghosted(self, values: np.ndarray) -> np.ndarray:
         """Node values on every local node from those given (the owned ones at least; collective)."""
-        n = self.model.nodes.n_local
-        if values.ndim == 2:
-            f = self._function("vector", self.model.V)
-            arr = dfx.function_array(f).reshape(-1, 2)
-            arr[: len(values)] = values
-            dfx.scatter_forward(f)
-            return arr[:n].copy()
-        if self._scalar is None:
-            self._scalar = dfx.scalar_node_map(self.model.V)
-        S, node = self._scalar  # the node of every scalar dof
-        f = self._function("scalar", S)
-        arr = dfx.function_array(f)
-        have = node < len(values)
-        arr[have] = values[node[have]]
-        dfx.scatter_forward(f)
-        out = np.empty(n)
-        out[node] = arr
-        return out
+        nodes = self.model.nodes
+        full = np.zeros((nodes.n_local, *values.shape[1:]))
+        full[: len(values)] = values
+        return owner_values(nodes.imap, full)
 
     def _index(self, step: list) -> None:
         with open(steps_path(self.path), "a") as f:
@@ -317,9 +300,7 @@ class FieldWriter:
         text = _step_xml(len(self._steps) - 1, step, self._mesh_xml, self._sizes())
         if self._xml is None:  # the first step replaces the mesh alone by the collection
             f = open(self.path, "r+b")
-            head = (
-                _HEAD + '    <Grid Name="fields" GridType="Collection" CollectionType="Temporal">\n'
-            ).encode()
+            head = (_HEAD + _COLLECTION).encode()
             f.seek(0)
             f.write(head)
             self._xml = [f, len(head)]
@@ -392,25 +373,16 @@ def _step_xml(k: int, step: list, mesh_xml: str, sizes: Mapping[str, int]) -> st
     return "".join(lines)
 
 
-def write_xdmf(path: Path, mesh_xml: str, steps: list, sizes: Mapping[str, int] | None = None) -> None:
+def write_xdmf(path: Path, mesh_xml: str, steps: list, sizes: Mapping[str, int]) -> None:
     """Write the whole index of a fields file: the mesh alone if there is no step."""
     if not steps:
         grids = (
             '    <Grid Name="mesh" GridType="Uniform">\n' + mesh_xml + "    </Grid>\n  </Domain>\n</Xdmf>\n"
         )
     else:
-        sizes = sizes or _sizes_of(mesh_xml)
         body = "".join(_step_xml(k, s, mesh_xml, sizes) for k, s in enumerate(steps))
-        grids = '    <Grid Name="fields" GridType="Collection" CollectionType="Temporal">\n' + body + _TAIL
+        grids = _COLLECTION + body + _TAIL
     atomic_write(path, lambda tmp: Path(tmp).write_text(_HEAD + grids, encoding="utf-8"))
-
-
-def _sizes_of(mesh_xml: str) -> dict[str, int]:
-    """Numbers of nodes and cells from the mesh's XDMF elements."""
-    root = ET.fromstring(f"<m>{mesh_xml}</m>")
-    cells = int(root.find("Topology").get("NumberOfElements"))
-    nodes = int(root.find("Geometry/DataItem").get("Dimensions").split()[0])
-    return {"Node": nodes, "Cell": cells}
 
 
 def read_steps(index: Path) -> tuple[dict, list]:

@@ -1,7 +1,7 @@
-"""Results on disk and on screen: XDMF time series, JSON and CSV tables, gathers, progress.
+"""Results on disk and on screen: JSON and CSV tables, gathers, progress.
 
-* :class:`~pdcouple.fields.FieldWriter` (in :mod:`pdcouple.fields`) writes the
-  node fields per load step as an XDMF time series for ParaView.
+(The XDMF fields of a run are :mod:`pdcouple.fields`.)
+
 * :func:`write_json` and :func:`write_csv` write on rank 0 only and atomically
   (temporary file in the same directory, then ``os.replace``): a reader never
   sees half a file, a crash never leaves one.
@@ -341,7 +341,6 @@ def gather_bonds(model, intact=None, root: int = 0) -> BondData | None:
     return BondData(*(np.concatenate([p[k] for p in parts]) for k in range(3)))
 
 
-# --- XDMF time series -----------------------------------------------------------------
 # --- progress -------------------------------------------------------------------------
 class Progress:
     """One line per load step on rank 0: load, reaction, bonds broken, Newton iterations, times.

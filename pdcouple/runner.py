@@ -206,12 +206,11 @@ class Run:
 OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every")
 
 
-def add_output_arguments(parser, out: str, restart: bool = True) -> None:
+def add_output_arguments(parser, out: str) -> None:
     """The output options of a damage demo's argparse front (``OUTPUT_OPTIONS``); `out` is the default."""
     a = parser.add_argument
     a("--out", default=out)
-    if restart:
-        a("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
+    a("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
     a("--quiet", action="store_true")
     a("--no-pictures", action="store_true")
     a("--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)")

@@ -206,7 +206,7 @@ def small_plate(comm, cell: str = "tri", **mesh):
 def read_xdmf(path):
     """Every step of the file as VTK (ParaView's reader) sees it: times, then arrays per step.
 
-    An ``.h5`` that HDF5 cannot open fails here (VTK's reader would crash the process).
+    A mesh ``.h5`` that HDF5 cannot open fails here (VTK's reader would crash the process).
     """
     from pdcouple import _dolfinx as dfx
     from pdcouple.figure import vtk_loading

@@ -397,13 +397,14 @@ def test_an_adaptive_run_resumes_with_its_zone_to_the_same_answer(tmp_path_facto
     assert whole["generation"] > stored["problem"]["adaptive"]["generation"]  # it grew after the stop too
     for k in ("events", "generation"):
         assert resumed[k] == whole[k], k
+    assert resumed["factorisations"] == whole["factorisations"] + 1  # the resumed run factorises afresh
     assert resumed["summary"]["growths"] == whole["summary"]["growths"]
 
 
 @pytest.mark.parametrize(
     "setup",
     [
-        {"region": (0.0, 0.004, 0.030, 0.018)},  # a smaller candidate region
+        {"region": (0.0, 0.006, 0.036, 0.020)},  # the region a cell higher: as many cells
         {"zone": ((0.0, 0.010, 0.012, 0.012), (0.008, 0.008, 0.016, 0.018))},  # one box a cell higher
     ],
     ids=["other-region", "moved-zone"],

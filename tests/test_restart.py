@@ -41,7 +41,7 @@ from _support import (
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple.checkpoint import Checkpoint, _Background
+from pdcouple.checkpoint import Checkpoint
 from pdcouple.errors import PdcoupleError
 from pdcouple.laws import PMB
 from pdcouple.nonlinear import DamageProblem
@@ -172,8 +172,8 @@ def by_position(step: dict) -> np.ndarray:
 def check_fields_of_killed_run(out: Path, stopped: int, reference: Path) -> None:
     """The killed run's fields.xdmf, finished by the restart, and the resumed file hold every step.
 
-    Before the fields were written durably the killed run's .h5 could not be
-    opened at all (HDF5 keeps its index in memory until the file is closed).
+    Before stop 17 (fields closed after every step, since stop 18 raw blocks) the killed run's
+    .h5 could not be opened at all (HDF5 keeps its index in memory until the file is closed).
     """
     assert not list(out.glob("*.steps.jsonl")), "the restart left a step index behind"
     U = read_curve(out)["displacement"]
@@ -371,18 +371,28 @@ def test_a_failed_last_write_keeps_the_run_result(shared_tmp, monkeypatch):
     assert "no convergence at 0.5" in run.failure and "cannot write checkpoint" in run.failure
 
 
-def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp):
+def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp, monkeypatch):
     """Relaxations and secant solves of the steps before the checkpoint are counted after a restart
     (they started again from 0, so summary.json of a resumed run said fewer than happened)."""
     problem = small_problem(0.02)
-    assert run_steps(problem, StepControl(steps=2), shared_tmp, **KW).ok
-    problem.relaxations, problem.secant_solves = 3, 2  # as if the run had needed them
-    state = problem.state_dict()
+    solve = problem.solve
+
+    def counting(load, *args, **kw):  # as if every solve had needed a relaxation and a secant solve
+        problem.relaxations += 1
+        problem.secant_solves += 2
+        return solve(load, *args, **kw)
+
+    problem.solve = counting
+    _failing_solve(problem, RuntimeError("killed"), at_load=0.6)  # stops in step 3 of 4
+    with pytest.raises(RuntimeError, match="killed"):
+        run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
+    before = (problem.relaxations, problem.secant_solves)
     problem.destroy()
-    other = small_problem(0.02)
-    other.load_state_dict(state)
-    assert (other.relaxations, other.secant_solves, other.load) == (3, 2, problem.load)
-    other.destroy()
+    resumed = small_problem(0.02)
+    run = run_steps(resumed, StepControl(steps=4), shared_tmp, restart=True, **KW)
+    assert run.ok and run.resumed_from == 2
+    assert before[0] >= 2 and (resumed.relaxations, resumed.secant_solves) == before
+    resumed.destroy()
 
 
 def test_checkpoint_without_this_meshs_nodes_is_refused(shared_tmp):
@@ -436,14 +446,12 @@ def _fake_stepper(k: int) -> SimpleNamespace:
 
 
 @serial_only
-@pytest.mark.parametrize("threaded", [False, True], ids=["here", "in-thread"])
-def test_checkpoint_file_is_never_partial(tmp_path, threaded):
+def test_checkpoint_file_is_never_partial(tmp_path):
     """Kill a process writing checkpoints in a loop at random moments, 40 times.
 
     The file always loads whole and self-consistent (write k holds k
     everywhere), also when the kill landed inside a write (the temporary file
-    is then left behind); also when the write is made by the thread that
-    ``save`` starts.
+    is then left behind).
     """
     checkpoint = Checkpoint(tmp_path, {"case": "atomic"})
     n = 300_000  # about 12 MB per file, written with fsync: a kill often lands mid-write
@@ -454,10 +462,7 @@ def test_checkpoint_file_is_never_partial(tmp_path, threaded):
         full = np.full(n, float(k))
         order = (np.arange(n), np.arange(n))
         nodes, bonds = (np.column_stack([full, -full]),), (full, full >= 0, full)
-        if not threaded:
-            return checkpoint._write(_fake_stepper(k), (keys, keys), order, nodes, bonds)
-        text = checkpoint._meta(_fake_stepper(k))
-        assert _Background(checkpoint._write_file, text, (keys, keys), order, nodes, bonds).join() is None
+        checkpoint._write(_fake_stepper(k), (keys, keys), order, nodes, bonds)
 
     write(0)  # a complete checkpoint exists before the first kill
     mid_write = 0
