@@ -41,7 +41,7 @@ from .io import to_builtin
 from .laws import BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import Run, RunResult, curve_columns
+from .runner import Run, RunResult, curve_columns, run_steps
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -466,56 +466,35 @@ def run_adaptive(
     control,
     out: str | Path,
     *,
-    reaction: str,
-    component: int = 1,
-    displacement=None,
     fingerprint: dict | None = None,
-    restart: bool = False,
-    quiet: bool = False,
-    fields_every: int = 1,
-    load_name: str = "U",
     load_unit: str = "m",
+    **options,
 ) -> RunResult:
     """Run the load history of an adaptive problem, writing results under `out`.
 
-    As :func:`~pdcouple.runner.run_steps` (checkpoint after every step,
-    ``restart``, ``fields.xdmf``), with the PD node count of every step in
-    ``curve.csv`` and the growth and region-edge messages in the progress
-    stream. A convergence failure or a stop at the region edge ends the run
-    after everything so far is written (``RunResult.failure`` says why). To
-    resume, build the problem as for the first run (the initial zone): it grows
-    to the checkpoint's zone before the bond history is read.
+    As :func:`~pdcouple.runner.run_steps`, whose keyword arguments it takes
+    (checkpoint after every step, ``restart``, ``fields.xdmf``), with the PD
+    node count of every step in ``curve.csv`` and the growth and region-edge
+    messages in the progress stream. A convergence failure or a stop at the
+    region edge ends the run after everything so far is written
+    (``RunResult.failure`` says why). To resume, build the problem as for the
+    first run (the initial zone): it grows to the checkpoint's zone before the
+    bond history is read.
     """
 
     def configure(stepper: AdaptiveStepper, rec, progress) -> None:
         rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
         stepper.notify = progress.note
-        stepper.on_grow = lambda st, ev: rec.writer.relabel(problem.model)
+        stepper.on_grow = lambda *_: rec.writer.relabel(problem.model)
 
-    run = Run(
+    driver = Run(
         AdaptiveStepper,
-        reaction=reaction,
-        component=component,
-        displacement=displacement,
         configure=configure,
         stops=(ConvergenceError, OutsideRegionError),
         announced=(OutsideRegionError,),
     )
-    return run.execute(
-        problem,
-        control,
-        out,
-        fingerprint={
-            "growth": problem.growth.parameters(),
-            "zone": problem.zone_fingerprint(),
-            **(fingerprint or {}),
-        },
-        restart=restart,
-        quiet=quiet,
-        fields_every=fields_every,
-        load_name=load_name,
-        load_unit=load_unit,
-    )
+    fp = {"growth": problem.growth.parameters(), "zone": problem.zone_fingerprint(), **(fingerprint or {})}
+    return run_steps(problem, control, out, fingerprint=fp, load_unit=load_unit, driver=driver, **options)
 
 
 _HEADER = (

@@ -50,6 +50,24 @@ class RunResult:
         return self.failure is None
 
 
+@dataclass(frozen=True)
+class Run:
+    """What differs between kinds of load-stepping run (``run_steps(..., driver=...)``).
+
+    Attributes:
+        stepper: the stepper class, called as ``stepper(problem, control, reaction=...,
+            component=..., displacement=..., checkpoint=...)``.
+        configure: ``f(stepper, recorder, progress)`` once both exist (before the run).
+        stops: exceptions that end the run with a failure, not an error (``RunResult.failure``).
+        announced: those of `stops` that the stepper already reported (no "stopped:" line).
+    """
+
+    stepper: type = LoadStepper
+    configure: object = None
+    stops: tuple = (ConvergenceError,)
+    announced: tuple = ()
+
+
 def run_steps(
     problem,
     control: StepControl,
@@ -64,8 +82,9 @@ def run_steps(
     fields_every: int = 1,
     load_name: str = "U",
     load_unit: str = "m",
+    driver: Run = Run(),
 ) -> RunResult:
-    """Run the load history of `problem`, writing results under `out`.
+    """Run the load history of `problem`, writing results under `out` (collective).
 
     Args:
         problem: the damage problem.
@@ -78,127 +97,76 @@ def run_steps(
         restart: resume from ``out/checkpoint.npz`` if present.
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
+        driver: the kind of run (:class:`Run`; :func:`pdcouple.adaptive.run_adaptive` passes its own).
     """
-    run = Run(LoadStepper, reaction=reaction, component=component, displacement=displacement)
-    return run.execute(
+    out, comm, t0 = start(out, problem.comm, fields_every)
+    displacement = displacement or (lambda lam: lam)
+    progress = Progress(
+        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
+    )
+    # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
+    model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
+    fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
+    fp.update(fingerprint or {})
+    checkpoint = Checkpoint(out, fp)
+    xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
+    stepper = driver.stepper(
         problem,
         control,
-        out,
-        fingerprint=fingerprint,
-        restart=restart,
-        quiet=quiet,
-        fields_every=fields_every,
-        load_name=load_name,
-        load_unit=load_unit,
+        reaction=reaction,
+        component=component,
+        displacement=displacement,
+        checkpoint=checkpoint,
     )
-
-
-@dataclass
-class Run:
-    """How a load-stepping run is driven: the stepper and what its recorder writes.
-
-    :func:`run_steps` uses it with a plain :class:`~pdcouple.stepping.LoadStepper`;
-    :func:`pdcouple.adaptive.run_adaptive` with its own stepper, curve columns and stops.
-
-    Attributes:
-        stepper: the stepper class, called as ``stepper(problem, control, reaction=...,
-            component=..., displacement=..., checkpoint=...)``.
-        configure: ``f(stepper, recorder, progress)`` once both exist (before the run).
-        stops: exceptions that end the run with a failure, not an error (``RunResult.failure``).
-        announced: those of `stops` that the stepper already reported (no "stopped:" line).
-    """
-
-    stepper: type
-    reaction: str = ""
-    component: int = 1
-    displacement: object = None
-    configure: object = None
-    stops: tuple = (ConvergenceError,)
-    announced: tuple = ()
-
-    def execute(
-        self,
-        problem,
-        control: StepControl,
-        out: str | Path,
-        *,
-        fingerprint: dict | None = None,
-        restart: bool = False,
-        quiet: bool = False,
-        fields_every: int = 1,
-        load_name: str = "U",
-        load_unit: str = "m",
-    ) -> RunResult:
-        """The run (collective); see :func:`run_steps` for the arguments."""
-        out, comm, t0 = start(out, problem.comm, fields_every)
-        displacement = self.displacement or (lambda lam: lam)
-        progress = Progress(
-            comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
-        )
-        # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
-        model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
-        fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
-        fp.update(fingerprint or {})
-        checkpoint = Checkpoint(out, fp)
-        xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
-        stepper = self.stepper(
-            problem,
-            control,
-            reaction=self.reaction,
-            component=self.component,
-            displacement=displacement,
-            checkpoint=checkpoint,
-        )
-        resumed = None
-        if restart and stepper.resume():
-            resumed = stepper.curve.records[-1].step
-            progress.note(
-                f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})"
-            )
-        elif checkpoint.exists(comm):
-            run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
-        progress.restart(displacement(problem.load))
-        if resumed is not None:
-            xdmf = out / f"fields_from_step{resumed}.xdmf"
-            _finish_killed_fields(out, comm, progress)
-        rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
-        rec.header = _header(load_unit)
-        if self.configure is not None:
-            self.configure(stepper, rec, progress)
-        if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
-            rec.write_fields(stepper.curve.records[-1])
-        stepper.on_step = rec.on_step
-        failure = self._steps(stepper, rec, progress, checkpoint)
-        try:
-            checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
-        except PdcoupleError as err:
-            if failure is None:
-                raise
-            failure = f"{failure}; then {err}"  # the run's result and both reasons
-        files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
-        return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
-
-    def _steps(self, stepper, rec, progress, checkpoint) -> str | None:
-        """Step to the end; the reason if one of `stops` ended it early."""
-        failure = None
-        try:
-            try:
-                stepper.run()
-            except self.stops as err:
-                failure = str(err)
-                if not isinstance(err, self.announced):
-                    progress.note(f"stopped: {failure}")
-                rec.write_last(stepper)
-            finally:
-                rec.close()
-        except BaseException as err:
-            # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
-            # joined on rank 0 alone: the other ranks may not be here
-            lost = checkpoint.close()
-            if lost:
-                err.add_note(lost)
+    resumed = None
+    if restart and stepper.resume():
+        resumed = stepper.curve.records[-1].step
+        progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
+    elif checkpoint.exists(comm):
+        run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
+    progress.restart(displacement(problem.load))
+    if resumed is not None:
+        xdmf = out / f"fields_from_step{resumed}.xdmf"
+        _finish_killed_fields(out, comm, progress)
+    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
+    rec.header = _header(load_unit)
+    if driver.configure is not None:
+        driver.configure(stepper, rec, progress)
+    if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
+        rec.write_fields(stepper.curve.records[-1])
+    stepper.on_step = rec.on_step
+    failure = _step_to_end(driver, stepper, rec, progress, checkpoint)
+    try:
+        checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
+    except PdcoupleError as err:
+        if failure is None:
             raise
-        return failure
+        failure = f"{failure}; then {err}"  # the run's result and both reasons
+    files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
+    return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
+
+
+def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
+    """Step to the end; the reason if one of the driver's stops ended it early."""
+    failure = None
+    try:
+        try:
+            stepper.run()
+        except driver.stops as err:
+            failure = str(err)
+            if not isinstance(err, driver.announced):
+                progress.note(f"stopped: {failure}")
+            rec.write_last(stepper)
+        finally:
+            rec.close()
+    except BaseException as err:
+        # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
+        # joined on rank 0 alone: the other ranks may not be here
+        lost = checkpoint.close()
+        if lost:
+            err.add_note(lost)
+        raise
+    return failure
 
 
 # Demo options that say where and how results are written, not what is computed: they stay out of
