@@ -130,7 +130,7 @@ class AdaptiveProblem(DamageProblem):
         growth: the :class:`~pdcouple.growth.Growth` criterion.
 
     Attributes:
-        initial_cut: per local bond, cut by an initial crack.
+        initial_cut: per local bond of the current zone, cut by an initial crack.
         events: one dict per growth (load, nodes and cells added, PD nodes after).
     """
 
@@ -178,8 +178,6 @@ class AdaptiveProblem(DamageProblem):
     def _start(self, model: AdaptiveModel) -> None:
         law, bcs, loads, kw = self._setup
         DamageProblem.__init__(self, model, law, bcs, loads, **kw)
-        fam = model.family
-        self.initial_cut = crack_cuts(model, self.cracks) if fam is not None else np.zeros(0, bool)
         self._keys = bond_keys(model)
         self._pd_global = model.pd_nodes_global
 

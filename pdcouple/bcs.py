@@ -73,19 +73,28 @@ class NodalForce:
     value: tuple[float, float]
 
 
-def select_nodes(model, where: Where) -> np.ndarray:
-    """Local nodes (owned and ghost) picked by a curve group or a predicate.
+def select_nodes(model, where: Where, what: str = "a node selector") -> np.ndarray:
+    """Local nodes (owned and ghost) picked by a curve group or a predicate (collective).
 
     A group's nodes come from the tagged facets a rank holds, and a rank can
     own a vertex of such a facet without holding the facet (a triangle touching
     the boundary at one vertex): the pick is shared by a ghost update, so every
-    rank sees every node of the group that it holds (collective for groups).
+    rank sees every node of the group that it holds. A predicate that fails or
+    gives the wrong shape on one rank is reported on every rank, naming `what`.
     """
     nodes = model.nodes
     if callable(where):
-        mask = np.asarray(where(nodes.x.T), dtype=bool)
-        if mask.shape != (nodes.n_local,):
-            raise BoundaryConditionError("a node predicate must return one bool per node")
+        mask, message = None, None
+        try:  # a user function failing on one rank only must not leave the others in a collective
+            mask = np.asarray(where(nodes.x.T), dtype=bool)
+            if mask.shape != (nodes.n_local,):
+                message = (
+                    f"{what}: its predicate returned shape {mask.shape} for {nodes.n_local} nodes; "
+                    "it must return one bool per node (x is (2, n_nodes))"
+                )
+        except Exception as err:  # noqa: BLE001 - raised on every rank below
+            message = f"{what}: its predicate failed: {type(err).__name__}: {err}"
+        raise_on_all(model.comm, message, BoundaryConditionError)
         return np.flatnonzero(mask)
     from .model import vertex_to_node
     from .nodes import ghost_reduce
@@ -138,9 +147,9 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
     if not bcs:
         message = "no Dirichlet condition: the stiffness is singular (rigid-body motions are free)"
     for k, bc in enumerate(bcs):
-        sel = select_nodes(model, bc.where)
-        sel = sel[sel < nodes.n_owned]
         label = bc.label(k)
+        sel = select_nodes(model, bc.where, f"Dirichlet condition {label!r}")
+        sel = sel[sel < nodes.n_owned]
         labels.append(label)
         if comm.allreduce(len(sel)) == 0 and message is None:
             message = f"Dirichlet condition {label!r} selects no node"
@@ -226,7 +235,7 @@ def external_force(model, loads: list) -> PETSc.Vec:
     F = f.getArray().reshape(-1, 2)
     for load in loads:
         if isinstance(load, NodalForce):
-            sel = select_nodes(model, load.where)
+            sel = select_nodes(model, load.where, f"nodal force at {load.where!r}")
             sel = sel[sel < model.nodes.n_owned]
             n = model.comm.allreduce(len(sel))
             raise_on_all(

@@ -9,8 +9,10 @@ to a temporary name and renamed, so a run killed at any moment leaves the
 previous complete checkpoint. A thread on rank 0 writes it (and syncs it to
 the disk) while the next step is computed: its cost (8 ms a step on the
 cantilever, most of it the fsync) is hidden, and a kill in that time loses one
-more step. A fingerprint of the model and parameters is stored and checked: a
-checkpoint of another mesh or parameter set is refused.
+more step. A fingerprint of the model, the problem (digests of its bonds,
+cracks, conditions, loads and continuum: :func:`problem_fingerprint`) and the
+parameters is stored and checked: a checkpoint of another mesh, crack,
+condition, load, material or parameter set is refused.
 """
 
 from __future__ import annotations
@@ -38,6 +40,72 @@ def _extra(comm, problem) -> dict | None:
     return dict(zip(names, gathered)) if comm.rank == 0 else None
 
 
+def _weights(keys: np.ndarray, salt: int) -> np.ndarray:
+    """A pseudo-random weight in [0.5, 1.5) for every integer key (splitmix64 of key and salt)."""
+    h = keys.astype(np.uint64) * np.uint64(8) + np.uint64(salt)
+    h = h + np.uint64(0x9E3779B97F4A7C15)
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> np.uint64(31))
+    return 0.5 + (h >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
+def _sums(comm, keys: np.ndarray, values: np.ndarray, salt: int) -> list[float]:
+    """Two sums that identify `values` (keyed) up to round-off: w1 |v| and w2 max(v, 0).
+
+    Both sums are of non-negative terms, so the 1e-9 relative comparison of
+    fingerprints holds whatever the partition (the order of summation); weights
+    drawn from the keys make a change at any single key show.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    w1, w2 = _weights(keys, salt), _weights(keys, salt + 1)
+    local = np.array([np.sum(w1 * np.abs(v)), np.sum(w2 * np.maximum(v, 0))])
+    return [float(x) for x in comm.allreduce(local)]
+
+
+def _mask(comm, keys: np.ndarray, mask: np.ndarray, salt: int) -> dict:
+    """Count and weighted sum of the keys where `mask` holds."""
+    chosen = keys[np.asarray(mask, dtype=bool)]
+    return {
+        "count": int(comm.allreduce(len(chosen))),
+        "sum": float(comm.allreduce(float(np.sum(_weights(chosen, salt))))),
+    }
+
+
+def problem_fingerprint(problem) -> dict:
+    """What defines a damage problem beyond its mesh counts, independent of the partition (collective).
+
+    Bond stiffness (material, thickness, partial volumes, moment correction), the
+    bonds cut by the initial cracks and the no-fail bonds, the Dirichlet dofs and
+    values, the external loads and the continuum stiffness (applied to a
+    pseudo-random field of the node keys): a checkpoint of the same mesh with
+    another crack, condition, load or material is refused by name. Floats agree
+    to round-off between partitions (see :func:`_sums`).
+    """
+    comm, op = problem.comm, problem.op
+    node_key, bond_key = Checkpoint._keys(problem)
+    n_own = problem.model.nodes.n_owned
+    dof_key = (2 * node_key[:n_own, None] + np.arange(2)).ravel()
+    cons = problem.constraints
+    probe = op.K.createVecRight()
+    probe.getArray()[:] = _weights(dof_key, 11)
+    y = op.K.createVecLeft()
+    op.K.mult(probe, y)
+    out = {
+        "Dirichlet dofs": _mask(comm, dof_key, np.isin(np.arange(len(dof_key)), cons.dofs), 1),
+        "Dirichlet values": _sums(comm, dof_key[cons.dofs], cons.values, 3),
+        "loads": _sums(comm, dof_key, problem.f_ext.getArray(readonly=True), 5),
+        "continuum stiffness": _sums(comm, dof_key, y.getArray(readonly=True), 7),
+    }
+    for vec in (probe, y):
+        vec.destroy()
+    if op.has_bonds:
+        out["bond stiffness"] = _sums(comm, bond_key, op.k, 13)
+        out["bonds cut by the initial cracks"] = _mask(comm, bond_key, problem.initial_cut, 15)
+        out["no-fail bonds"] = _mask(comm, bond_key, problem.state.no_fail, 17)
+    return out
+
+
 def _gather(comm, *arrays):
     parts = comm.gather(arrays, root=0)
     if comm.rank != 0:
@@ -61,7 +129,9 @@ class Checkpoint:
         self._saved = None  # (what the keys depend on, gathered keys, sort orders)
         self._pending: _Background | None = None  # rank 0: the write in progress
 
-    def _keys(self, problem):
+    @staticmethod
+    def _keys(problem):
+        """Keys of the local nodes and bonds, independent of the partition."""
         model = problem.model
         nodes = model.nodes
         node_key = dfx.input_node_index(model.domain.mesh, nodes.cells)
@@ -226,6 +296,7 @@ class _Background:
 
 _MISSING = "(missing)"
 _FIRST = ("args", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
+_LAST = ("problem",)  # the digests (problem_fingerprint): other entries name a cause better
 
 
 def _same(a, b) -> bool:
@@ -245,14 +316,15 @@ def _same(a, b) -> bool:
 def _first_difference(a, b, path: str = "") -> tuple[str, object, object] | None:
     """Dotted path and values of the first entry where nested dicts `a` and `b` differ.
 
-    The user's arguments, then the mesh counts are compared first: they name
-    the cause best when several entries differ.
+    The user's arguments, then the mesh counts are compared first and the
+    problem's digests last: that order names the cause best when several
+    entries differ.
     """
     if _same(a, b):
         return None
     if isinstance(a, dict) and isinstance(b, dict):
-        rank = {k: n for n, k in enumerate(_FIRST)}
-        keys = sorted(set(a) | set(b), key=lambda k: (rank.get(k, len(rank)), k))
+        rank = {k: n for n, k in enumerate(_FIRST)} | {k: len(_FIRST) + 1 for k in _LAST}
+        keys = sorted(set(a) | set(b), key=lambda k: (rank.get(k, len(_FIRST)), k))
         for k in keys:
             d = _first_difference(a.get(k, _MISSING), b.get(k, _MISSING), f"{path}.{k}" if path else k)
             if d is not None:

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .errors import PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
+from .errors import BoundaryConditionError, PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
 from .family import _gather
 from .geometry import Boundary, cross2, separates, side
 from .nodes import _fmt
@@ -251,12 +251,18 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
     if isinstance(where, (str, int)) or callable(where):  # one selector, not a sequence of them
         where = [where]
     fam, nodes = model.family, model.nodes
-    picked = [select_nodes(model, w) for w in where]
+    picked = [select_nodes(model, w, f"no-fail zone {w!r}") for w in where]
     own = np.unique(np.concatenate(picked)) if picked else np.zeros(0, int)
     own = own[own < nodes.n_owned]
     (x,) = _gather(model.comm, nodes.x[own])
+    empty = [w for w, p in zip(where, picked) if model.comm.allreduce(int(np.sum(p < nodes.n_owned))) == 0]
+    raise_on_all(  # a mistyped selector would silently let bonds fail next to a clamp
+        model.comm,
+        f"no-fail zone {empty[0]!r} selects no node" if empty else None,
+        BoundaryConditionError,
+    )
     mask = np.zeros(fam.n_bonds, bool)
-    if len(x) == 0 or fam.n_bonds == 0:
+    if fam.n_bonds == 0:
         return mask
     tree = cKDTree(x)
     r = distance * (1 + 1e-9)

@@ -75,6 +75,9 @@ class DamageProblem:
             choose another preconditioner.
         secant_fallback: softening laws: when Newton fails, retry the solve
             with the secant stiffness (Picard) before the step is cut.
+
+    Attributes:
+        initial_cut: per local bond, cut by an initial crack.
     """
 
     def __init__(
@@ -109,6 +112,7 @@ class DamageProblem:
             if no_fail is not None:
                 self.state.no_fail |= no_fail_bonds(model, no_fail[0], no_fail[1])
             self.state.damage[:] = self.state.broken
+        self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
         self.n_initially_cut = self.count(self.state.broken)
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checkpoint import Checkpoint
+from .checkpoint import Checkpoint, problem_fingerprint
 from .errors import ConvergenceError, PdcoupleError, check_integer
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
@@ -106,7 +106,12 @@ def run_steps(
     )
     # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
     model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
-    fp = {"model": model_fp, "law": problem.law.parameters(), "control": vars(control)}
+    fp = {
+        "model": model_fp,
+        "problem": problem_fingerprint(problem),
+        "law": problem.law.parameters(),
+        "control": vars(control),
+    }
     fp.update(fingerprint or {})
     checkpoint = Checkpoint(out, fp)
     xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"

@@ -17,6 +17,8 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import errors
+from pdcouple.laws import PMB
+from pdcouple.nonlinear import DamageProblem
 
 pytestmark = pytest.mark.mpi  # every rank must raise: also run on 3 ranks
 
@@ -144,6 +146,47 @@ def test_empty_dirichlet_set(model):
         errors.BoundaryConditionError,
         lambda: pdc.LinearProblem(model, FIXED + [nowhere]),
         "'beyond the plate' selects no node",
+    )
+
+
+def _fails_on_rank_0(x):
+    """A node predicate that works on every rank but rank 0 (raises there)."""
+    if COMM.rank == 0:
+        raise IndexError("index 7 is out of bounds")
+    return np.isclose(x[0], 0.0)
+
+
+def _scalar_on_rank_0(x):
+    """A predicate returning one bool, not one per node, on rank 0 only."""
+    return False if COMM.rank == 0 else np.isclose(x[0], 0.0)
+
+
+@pytest.mark.parametrize(
+    "predicate, said", [(_fails_on_rank_0, "IndexError"), (_scalar_on_rank_0, "shape ()")]
+)
+@pytest.mark.parametrize("where", ["Dirichlet", "NodalForce", "no-fail"])
+def test_a_node_predicate_failing_on_one_rank_is_raised_on_every_rank(model, predicate, said, where):
+    """It hung: the other ranks went on into the next collective (1-3 ranks)."""
+    if where == "Dirichlet":
+        make = lambda: pdc.LinearProblem(model, FIXED + [pdc.Dirichlet(predicate, ux=0.0, name="edge")])  # noqa: E731
+        names = "Dirichlet condition 'edge'"
+    elif where == "NodalForce":
+        load = pdc.NodalForce(predicate, (1.0, 0.0))
+        make = lambda: pdc.LinearProblem(model, FIXED, loads=[load])  # noqa: E731
+        names = "nodal force at"
+    else:
+        make = lambda: DamageProblem(model, PMB(1e-3), FIXED, no_fail=([predicate], 3 * DX))  # noqa: E731
+        names = "no-fail zone"
+    expect_error(errors.BoundaryConditionError, make, names, said)
+
+
+def test_a_no_fail_zone_selecting_nothing_is_refused(model):
+    """It was accepted: no bond held next to the clamp it was meant for, and nothing said so."""
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: DamageProblem(model, PMB(1e-3), FIXED, no_fail=(["left", lambda x: x[0] > 1.0], 3 * DX)),
+        "no-fail zone",
+        "selects no node",
     )
 
 

@@ -44,6 +44,7 @@ import pdcouple as pdc
 from pdcouple.checkpoint import Checkpoint
 from pdcouple.errors import PdcoupleError
 from pdcouple.laws import PMB
+from pdcouple.material import critical_stretch
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.runner import run_steps
 from pdcouple.stepping import Curve, StepControl, StepRecord
@@ -245,7 +246,19 @@ def test_restart_with_other_output_options_is_accepted(short_run):
     assert summary["resumed_from_step"] == 3
 
 
-def small_problem(length: float) -> DamageProblem:
+SMALL = {
+    "E": 2e11,
+    "nu": 1 / 3,
+    "thickness": 1.0,
+    "crack": [(0.007, 0.0065), (0.0095, 0.0065)],
+    "pull": 2e-5,
+    "no_fail": None,
+    "loads": (),
+}
+
+
+def small_problem(length: float, **change) -> DamageProblem:
+    c = {**SMALL, **change}
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "rectangle.py",
         COMM,
@@ -254,11 +267,11 @@ def small_problem(length: float) -> DamageProblem:
         dx=1e-3,
         pd_box=(0.007, 0.004, 0.013, 0.008),
     )
-    model = pdc.CoupledModel(domain, pdc.Material(2e11, 1 / 3))
-    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=2e-5, uy=0.0)]
-    return DamageProblem(
-        model, PMB(model.critical_stretch(100.0)), bcs, cracks=[[(0.007, 0.0065), (0.0095, 0.0065)]]
-    )
+    material = pdc.Material(c["E"], c["nu"])
+    model = pdc.CoupledModel(domain, material, thickness=c["thickness"], band_poisson=c["nu"] != 1 / 3)
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=c["pull"], uy=0.0)]
+    law = PMB(critical_stretch(100.0, 2e11, model.horizon, model.plane))  # the same s0 throughout
+    return DamageProblem(model, law, bcs, c["loads"], cracks=[c["crack"]], no_fail=c["no_fail"])
 
 
 def test_runner_refuses_a_checkpoint_of_another_mesh(shared_tmp):
@@ -274,6 +287,38 @@ def test_runner_refuses_a_checkpoint_of_another_mesh(shared_tmp):
         "belongs to another model or parameter set: model.n_cells is 240 there but 252 here",
     )
     other.destroy()
+
+
+@pytest.mark.parametrize(
+    "change, key",
+    [
+        ({"crack": [(0.007, 0.0055), (0.0095, 0.0055)]}, "problem.bonds cut by the initial cracks"),
+        ({"pull": 3e-5}, "problem.Dirichlet values"),
+        ({"E": 2.1e11}, "problem.bond stiffness"),
+        ({"nu": 0.3}, "problem.continuum stiffness"),
+        ({"thickness": 0.5}, "problem.bond stiffness"),
+        ({"no_fail": (["right"], 8e-3)}, "problem.no-fail bonds"),
+        ({"loads": [pdc.Traction("top", (0.0, 1e5))]}, "problem.loads"),
+    ],
+    ids=["crack", "dirichlet", "E", "nu", "thickness", "no-fail", "load"],
+)
+def test_runner_refuses_a_checkpoint_of_another_problem_on_the_same_mesh(shared_tmp, change, key):
+    """A crack, condition, load or material the caller's fingerprint does not mention is still
+    told apart (the run resumed with the old crack's bonds and the old pull before), 1-3 ranks."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    first.destroy()
+    other = small_problem(0.02, **change)
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(other, StepControl(steps=2), shared_tmp, restart=True, **kw),
+        f"belongs to another model or parameter set: {key}",
+    )
+    other.destroy()
+    same = small_problem(0.02)  # and the same problem resumes
+    assert run_steps(same, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
+    same.destroy()
 
 
 @pytest.mark.parametrize(
