@@ -160,7 +160,7 @@ def main(argv=None) -> int:
         "load_steps": len(run.curve.records) - 1,
         "newton_iterations": run.stepper.newton_total,
         "solves": run.stepper.solves_total,
-        "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
+        "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "wall_time_s": run.wall_time,
         "ranks": comm.size,

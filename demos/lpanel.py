@@ -385,7 +385,7 @@ def main(argv=None) -> int:
         "newton_iterations": run.stepper.newton_total,
         "solves": run.stepper.solves_total,
         "secant_solves": problem.secant_solves,
-        "factorisations": problem._lowrank.factorisations if problem._lowrank else None,
+        "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "wall_time_s": run.wall_time,
         "ranks": comm.size,

@@ -118,6 +118,17 @@ def function_array(u: Function) -> np.ndarray:
 
 def scatter_forward(u: Function) -> None:
     u.x.scatter_forward()
+    u.vector.stateIncrease()
+
+
+def assign(u: Function, values: np.ndarray, rows=slice(None)) -> None:
+    """``u``'s local values at `rows` = `values`.
+
+    Writing the array alone leaves PETSc's cached norms of ``u.vector`` in place:
+    after a restore, ``u.vector.norm()`` gave the norm of the state before it.
+    """
+    u.x.array[rows] = values
+    u.vector.stateIncrease()
 
 
 def new_index_map(comm, local_size: int, ghosts: np.ndarray, owners: np.ndarray):

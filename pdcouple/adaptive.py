@@ -50,6 +50,11 @@ class OutsideRegionError(RuntimeError):
     """The growth criterion asks for nodes outside the candidate region and the run was told to stop."""
 
 
+def _print_on_root(comm, text: str) -> None:
+    if comm.rank == 0:
+        print(text, flush=True)
+
+
 def bond_keys(model) -> np.ndarray:
     """Key gi * N + gj of every local bond (N = global node count)."""
     fam = model.family
@@ -228,7 +233,7 @@ class AdaptiveProblem(DamageProblem):
         self._start(new_model)
         self.relaxations, self.secant_solves = self._before["relaxations"], self._before["secant_solves"]
         self._before["relaxations"] = self._before["secant_solves"] = 0
-        dfx.function_array(self.u)[:] = u
+        dfx.assign(self.u, u)
         self.load, self._converged_residual, self._scale = saved
         carry_history(new_model, self._keys, self.state, keys, state, pd_old)
         self._cache = None
@@ -277,7 +282,6 @@ class AdaptiveProblem(DamageProblem):
             "events": self.events,
             "generation": self.model.generation,
             "rebuild_time": self.rebuild_time,
-            "factorisations": self.factorisations,
         }
         return {**super().state_dict(), "adaptive": to_builtin(zone)}
 
@@ -287,9 +291,8 @@ class AdaptiveProblem(DamageProblem):
         self.events = list(zone["events"])
         self.model.generation = zone["generation"]
         self.rebuild_time = zone["rebuild_time"]
-        self._before["factorisations"] = zone["factorisations"] - (
-            self._lowrank.factorisations if self._lowrank else 0
-        )
+        done = d.get("factorisations", zone.get("factorisations", 0))  # (in the zone until stop 18)
+        self._before["factorisations"] = done - (self._lowrank.factorisations if self._lowrank else 0)
 
     @property
     def factorisations(self) -> int:
@@ -311,7 +314,7 @@ class AdaptiveProblem(DamageProblem):
         if generation == self.model.generation:
             return super().restore(tuple(snap[:-3]))
         u, state, load, residual = snap[:4]
-        dfx.function_array(self.u)[:] = u
+        dfx.assign(self.u, u)
         fresh = BondState.intact(len(self._keys))
         if self.model.family is not None:
             fresh.broken |= crack_cuts(self.model, self.cracks)
@@ -343,7 +346,8 @@ class AdaptiveStepper(LoadStepper):
 
     Args:
         problem: the :class:`AdaptiveProblem`.
-        notify: ``f(text)`` for growth and region-edge messages (default: print on rank 0).
+        notify: ``f(text, always=False)`` for growth and region-edge messages (default: print on
+            rank 0); `always` marks those that say why the run stops (printed also when quiet).
         on_grow: ``f(stepper, event)`` after each growth (e.g. relabel a field writer).
         **kwargs: as for :class:`~pdcouple.stepping.LoadStepper`.
 
@@ -354,7 +358,7 @@ class AdaptiveStepper(LoadStepper):
 
     def __init__(self, problem: AdaptiveProblem, control=None, *, notify=None, on_grow=None, **kwargs):
         super().__init__(problem, control, **kwargs)
-        self.notify = notify or (lambda text: print(text, flush=True) if problem.comm.rank == 0 else None)
+        self.notify = notify or (lambda text, always=False: _print_on_root(problem.comm, text))
         self.on_grow = on_grow
         self.pd_nodes: list[int] = []
         self.outside: list[dict] = []
@@ -378,7 +382,7 @@ class AdaptiveStepper(LoadStepper):
 
     def run(self):
         if self._stop is not None:  # resumed from the step where the run stopped at the region edge
-            self.notify(f"the run stopped at the region edge before the restart: {self._stop}")
+            self.notify(f"the run stopped at the region edge before the restart: {self._stop}", always=True)
             raise OutsideRegionError(self._stop)
         return super().run()
 
@@ -449,7 +453,7 @@ class AdaptiveStepper(LoadStepper):
             "field reaches the edge of the region; "
             + ("stopping after this step" if stop else "they stay FEM (enlarge the region to let PD follow)")
         )
-        self.notify(text)
+        self.notify(text, always=stop)
         if stop:
             self._stop = text.strip()
 

@@ -248,8 +248,7 @@ class Checkpoint:
         node_pos, message = _find(data["node_key"], node_key[:n_own], "node", self.path)
         bond_pos, message2 = _find(data["bond_key"], bond_key, "bond", self.path)
         raise_on_all(comm, message or message2, PdcoupleError)
-        U = dfx.function_array(p.u).reshape(-1, 2)
-        U[:n_own] = data["u"][node_pos]
+        dfx.assign(p.u, data["u"][node_pos].ravel(), slice(0, 2 * n_own))
         dfx.scatter_forward(p.u)
         pos = bond_pos
         p.state.smax[:] = data["smax"][pos]

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable
+from pathlib import Path
 
 
 class PdcoupleError(ValueError):
@@ -99,14 +101,16 @@ def choose(name: str, value: str, allowed: Iterable[str]) -> str:
 
 
 def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int | None:
-    """Run a program's ``main()`` so that an error on some ranks ends the MPI job.
+    """Run a program's ``main()`` so that an error ends the MPI job, and bad input reads as one line.
 
-    pdcouple raises its errors on every rank, but an unexpected one (a bug, a
-    full disk on one rank) leaves the other ranks waiting in their next
-    collective call and mpirun hangs. Here an exception is printed on its rank
-    and, under MPI, the job is aborted `grace` seconds later (meanwhile the
-    other ranks that raised print theirs). Serially it is simply raised.
-    ``SystemExit`` (argparse, an exit status) passes through.
+    A :class:`PdcoupleError` that every rank raised (pdcouple raises its input
+    errors on every rank) is printed once, by rank 0, as ``prog: Kind: message``
+    without a traceback, and the program exits with status 1
+    (``PDCOUPLE_TRACEBACK=1`` prints the traceback too). Any other error, or one that some ranks did not
+    reach within `grace` seconds (a bug, a full disk on one rank: the others wait
+    in their next collective call and mpirun would hang), is printed with its
+    traceback on its rank, and under MPI the job is aborted. ``SystemExit``
+    (argparse, an exit status) passes through.
 
     Example:
         >>> if __name__ == "__main__":
@@ -116,12 +120,39 @@ def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int
         return main()
     except SystemExit:
         raise
+    except PdcoupleError as err:
+        if not _every_rank_here(comm, grace):
+            _abort(comm, 0.0)
+        if os.environ.get("PDCOUPLE_TRACEBACK"):
+            traceback.print_exc()
+        elif comm.rank == 0:
+            notes = "".join(f"\n{note}" for note in getattr(err, "__notes__", ()))
+            line = f"{Path(sys.argv[0]).name}: {type(err).__name__}: {err}{notes}"
+            print(line, file=sys.stderr, flush=True)
+        raise SystemExit(1) from None  # also when the caller does not pass the status to sys.exit
     except BaseException:
         if comm.size == 1:
             raise
-        traceback.print_exc()
-        sys.stderr.flush()
-        sys.stdout.flush()
-        time.sleep(grace)
-        comm.Abort(1)
+        _abort(comm, grace)
         raise  # not reached
+
+
+def _every_rank_here(comm, grace: float) -> bool:
+    """True if every rank reaches this point within `grace` seconds (a non-blocking barrier)."""
+    if comm.size == 1:
+        return True
+    request, t0 = comm.Ibarrier(), time.monotonic()
+    while not request.Test():
+        if time.monotonic() - t0 > grace:
+            return False  # some rank is elsewhere (in a collective): the caller aborts
+        time.sleep(0.005)
+    return True
+
+
+def _abort(comm, grace: float) -> None:
+    """Print the exception being handled on this rank and abort the job `grace` seconds later."""
+    traceback.print_exc()
+    sys.stderr.flush()
+    sys.stdout.flush()
+    time.sleep(grace)
+    comm.Abort(1)

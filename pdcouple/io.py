@@ -351,7 +351,8 @@ class Progress:
     Args:
         comm: communicator (lines are printed by its rank 0).
         target: final load (for the estimated time left); ``None`` for none.
-        quiet: print nothing.
+        quiet: print nothing but the notes that say why a run did not go as asked
+            (``note(..., always=True)``: a run stopped early, a restart without checkpoint).
         load_name, load_unit, reaction_unit: labels of the columns.
         stream: where to print (default ``sys.stdout``).
     """
@@ -370,6 +371,7 @@ class Progress:
         self.comm = comm
         self.target = target
         self.quiet = quiet or comm.rank != 0
+        self._root = comm.rank == 0
         self.load_name, self.load_unit, self.reaction_unit = load_name, load_unit, reaction_unit
         self.stream = stream
         self.start = time.perf_counter()
@@ -421,9 +423,9 @@ class Progress:
         self.note(line)
         return line
 
-    def note(self, text: str) -> None:
-        """Print a free line (step cut, restart) on rank 0 unless quiet."""
-        if self.quiet:
+    def note(self, text: str, always: bool = False) -> None:
+        """Print a free line (step cut, restart) on rank 0 unless quiet (`always`: also then)."""
+        if self.quiet and not (always and self._root):
             return
         print(text, file=self.stream or sys.stdout, flush=True)
         self.lines += 1

@@ -132,6 +132,7 @@ class DamageProblem:
         self._rate = 1.0
         self.secant_solves = 0
         self.relaxations = 0
+        self._factorised_before = 0  # factorisations of the run before a restart
         self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
 
     # --- SNES -----------------------------------------------------------------------
@@ -366,7 +367,7 @@ class DamageProblem:
         return dfx.function_array(self.u).copy(), self.state.copy(), self.load, self._converged_residual
 
     def restore(self, snap: tuple) -> None:
-        dfx.function_array(self.u)[:] = snap[0]
+        dfx.assign(self.u, snap[0])
         s = snap[1]
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
         self.load, self._converged_residual = snap[2], snap[3]
@@ -380,13 +381,25 @@ class DamageProblem:
             "scale": self._scale,
             "relaxations": self.relaxations,
             "secant_solves": self.secant_solves,
+            "factorisations": self.factorisations,
         }
 
     def load_state_dict(self, d: dict) -> None:
         self.load, self._converged_residual, self._scale = d["load"], d["converged_residual"], d["scale"]
         # a resumed run reports the counts of the whole run (checkpoints before stop 18 lack them)
         self.relaxations, self.secant_solves = d.get("relaxations", 0), d.get("secant_solves", 0)
+        done = d.get("factorisations")  # a resumed run said 1 where the whole run made 2
+        if done is not None and self._lowrank is not None:
+            self._factorised_before = done - self._lowrank.factorisations
         self._cache = None
+
+    @property
+    def factorisations(self) -> int | None:
+        """LU factorisations of the whole run (also those before a restart); None without
+        the low-rank solver (another preconditioner chosen)."""
+        if self._lowrank is None:
+            return None
+        return self._factorised_before + self._lowrank.factorisations
 
     # --- results --------------------------------------------------------------------
     def residual_force(self) -> np.ndarray:

@@ -129,6 +129,8 @@ def run_steps(
         progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
     elif checkpoint.exists(comm):
         run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
+    if restart and resumed is None:  # a mistyped --out would re-run everything without a word
+        progress.note(f"no checkpoint {checkpoint.path}: the run starts from the first step", always=True)
     progress.restart(displacement(problem.load))
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
@@ -160,7 +162,7 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
         except driver.stops as err:
             failure = str(err)
             if not isinstance(err, driver.announced):
-                progress.note(f"stopped: {failure}")
+                progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
             rec.write_last(stepper)
         finally:
             rec.close()

@@ -158,7 +158,11 @@ def _edge_run(stop: bool):
     problem = problem_for(model, growth=growth, bcs=_uniaxial(model, 1e-3))
     messages = []
     stepper = AdaptiveStepper(
-        problem, StepControl(steps=1), reaction="right", component=0, notify=messages.append
+        problem,
+        StepControl(steps=1),
+        reaction="right",
+        component=0,
+        notify=lambda text, always=False: messages.append(text),
     )
     return problem, stepper, messages
 
@@ -323,7 +327,9 @@ def _crack_problem(comm, zone=CRACK_ZONE, region=CRACK_REGION):
 def crack_run(comm) -> dict:
     """Notched plate opened at the top: the zone follows the crack from a box at its tip."""
     problem = _crack_problem(comm)
-    stepper = AdaptiveStepper(problem, StepControl(steps=8), reaction="top", notify=lambda text: None)
+    stepper = AdaptiveStepper(
+        problem, StepControl(steps=8), reaction="top", notify=lambda text, always=False: None
+    )
     curve = stepper.run()
     out = {
         "reaction": curve.column("reaction"),
@@ -445,7 +451,10 @@ def test_lpanel_adaptive_zone_matches_the_fixed_zone():
     ref = LoadStepper(fixed, StepControl(steps=10, min_fraction=1 / 64), reaction="load").run()
     _, region, model, problem = lpa.build(lpa.parser().parse_args(argv), COMM)
     stepper = AdaptiveStepper(
-        problem, StepControl(steps=10, min_fraction=1 / 64), reaction="load", notify=lambda text: None
+        problem,
+        StepControl(steps=10, min_fraction=1 / 64),
+        reaction="load",
+        notify=lambda text, always=False: None,
     )
     curve = stepper.run()
     model = problem.model

@@ -450,14 +450,15 @@ HANG_CASES = {
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("case", sorted(HANG_CASES))
 def test_bad_input_exits_under_mpirun(case):
-    """Two ranks, one bad input: both exit non-zero with the error, well before the timeout."""
+    """Two ranks, one bad input: the job exits non-zero with the error, printed once by rank 0 without
+    a traceback (each rank printed its traceback), well before the timeout."""
     proc = run(mpirun(2, HERE / "bad_input_cases.py", case, tag=True), timeout=60)
     out, err = proc.stdout, proc.stderr
     assert proc.returncode != 0, f"exit status 0; stdout: {out}"
     assert "raised no error" not in out
     streams = rank_streams(err)
-    for rank in (0, 1):
-        assert HANG_CASES[case] in streams.get(rank, ""), f"rank {rank} error missing:\n{err[-3000:]}"
+    assert f"bad_input_cases.py: {HANG_CASES[case]}" in streams.get(0, ""), f"error missing:\n{err[-3000:]}"
+    assert "Traceback" not in err and HANG_CASES[case] not in streams.get(1, "")
 
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")

@@ -471,7 +471,8 @@ def test_demo_exits_nonzero_when_snes_fails(tmp_path, ranks):
 @serial_only
 @pytest.mark.slow
 def test_demo_bad_parameter_under_mpirun(tmp_path):
-    """Two ranks, G0 < 0: both exit non-zero with the error, well before the timeout.
+    """Two ranks, G0 < 0: the job exits non-zero with the error as one line from rank 0 (no
+    traceback per rank), well before the timeout.
 
     (k_r and steps take the same path: raised on every rank before any collective
     call; test_demo_refuses_parameters checks them in-process on 1, 2 and 3 ranks.)
@@ -480,9 +481,9 @@ def test_demo_bad_parameter_under_mpirun(tmp_path):
     proc = run(mpirun(2, *args, tag=True), timeout=120)
     assert proc.returncode != 0
     streams = rank_streams(proc.stderr)
-    for rank in (0, 1):
-        needle = "MaterialError: parameter G0 = -1.0 must be a finite number > 0"
-        assert needle in streams.get(rank, ""), f"rank {rank} error missing:\n{proc.stderr[-3000:]}"
+    needle = "cantilever.py: MaterialError: parameter G0 = -1.0 must be a finite number > 0"
+    assert needle in streams.get(0, ""), f"error missing:\n{proc.stderr[-3000:]}"
+    assert "Traceback" not in proc.stderr and needle not in streams.get(1, "")
 
 
 @serial_only
@@ -491,8 +492,8 @@ def test_crack_error_under_mpirun():
     proc = run(mpirun(2, HERE / "bad_input_cases.py", "crack_leaves_pd_zone", tag=True), timeout=120)
     assert proc.returncode != 0 and "raised no error" not in proc.stdout
     streams = rank_streams(proc.stderr)
-    for rank in (0, 1):
-        assert "PdcoupleError: initial crack 0 leaves the PD zone at (0.013, 0.0065)" in streams.get(rank, "")
+    assert "PdcoupleError: initial crack 0 leaves the PD zone at (0.013, 0.0065)" in streams.get(0, "")
+    assert "Traceback" not in proc.stderr
 
 
 def test_a_destroyed_problem_refuses_to_solve(model):

@@ -321,6 +321,34 @@ def test_runner_refuses_a_checkpoint_of_another_problem_on_the_same_mesh(shared_
     same.destroy()
 
 
+def _owned_norm(problem) -> float:
+    u = problem.u.x.array[: 2 * problem.model.nodes.n_owned]
+    return float(np.sqrt(COMM.allreduce(float(u @ u))))
+
+
+def test_restored_and_resumed_states_drop_petscs_cached_norm(shared_tmp):
+    """After a restore (a failed step) u.vector.norm() gave the norm of the diverged iterate:
+    the demos' final |u| after a convergence failure was wrong, and differed between rank counts."""
+    p = small_problem(0.02)
+    snap = p.snapshot()
+    p.solve(0.5)
+    moved = p.u.vector.norm()
+    assert moved > 0 and np.isclose(moved, _owned_norm(p), rtol=1e-12)
+    p.restore(snap)
+    assert p.u.vector.norm() == _owned_norm(p) == 0.0
+    p.destroy()
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    final = _owned_norm(first)
+    first.destroy()
+    again = small_problem(0.02)
+    again.u.vector.norm()  # cached at zero
+    assert run_steps(again, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
+    assert np.isclose(again.u.vector.norm(), final, rtol=1e-12) and final > 0
+    again.destroy()
+
+
 @pytest.mark.parametrize(
     "displacement, time_is", [(lambda lam: 2e-5 * lam, "displacement"), (lambda lam: -2e-5 * lam, "load")]
 )
@@ -417,8 +445,9 @@ def test_a_failed_last_write_keeps_the_run_result(shared_tmp, monkeypatch):
 
 
 def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp, monkeypatch):
-    """Relaxations and secant solves of the steps before the checkpoint are counted after a restart
-    (they started again from 0, so summary.json of a resumed run said fewer than happened)."""
+    """Relaxations, secant solves and factorisations of the steps before the checkpoint are counted
+    after a restart (they started again from 0, so summary.json of a resumed run said fewer than
+    happened)."""
     problem = small_problem(0.02)
     solve = problem.solve
 
@@ -432,11 +461,15 @@ def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp, monkeypatch
     with pytest.raises(RuntimeError, match="killed"):
         run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
     before = (problem.relaxations, problem.secant_solves)
+    factorised = problem.factorisations  # those of steps 1-2 and of the failed step 3
     problem.destroy()
     resumed = small_problem(0.02)
     run = run_steps(resumed, StepControl(steps=4), shared_tmp, restart=True, **KW)
     assert run.ok and run.resumed_from == 2
     assert before[0] >= 2 and (resumed.relaxations, resumed.secant_solves) == before
+    # factorisations too (a resumed cantilever said 1 where the whole run made 2): at least those of
+    # the checkpointed steps and the resumed run's own
+    assert factorised >= 1 and resumed.factorisations >= resumed._lowrank.factorisations + 1
     resumed.destroy()
 
 
