@@ -21,7 +21,8 @@ Run::
     .venv/bin/python demos/adaptive.py --reference results/cantilever/summary.json
 
 ``--reference`` compares with a fixed-zone run of ``demos/cantilever.py
---model coupled`` (same dx, law and steps): peak, PD nodes, wall time.
+--model coupled`` (same dx, law and steps; its ``--out`` directory or its
+``summary.json``, checked before the run): peak, PD nodes, wall time.
 
 Writes ``summary.json``, ``curve.csv`` (with the PD node count of every
 step), ``fields.xdmf`` (displacement, damage, node label per step),
@@ -41,11 +42,17 @@ import numpy as np
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive, run_summary
+from pdcouple.adaptive import (
+    AdaptiveProblem,
+    compare_with_fixed,
+    fixed_run_summary,
+    run_adaptive,
+    run_summary,
+)
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
-from pdcouple.runner import add_output_arguments, computed_arguments
+from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -126,23 +133,25 @@ def build(args, comm):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--dx", type=float, default=1e-5, help="grid spacing (m)")
+    p.add_argument("--dx", type=positive, default=1e-5, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
     p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
-    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument(
         "--tip-box", type=float, default=2.0, help="initial box around the crack tip: half-size in horizons"
     )
     p.add_argument("--strip-rows", type=int, default=2, help="initial PD node rows on each side of the crack")
     add_growth_arguments(p)
     p.add_argument(
-        "--reference", help="summary.json of a fixed-zone run of demos/cantilever.py to compare with"
+        "--reference",
+        help="a fixed-zone run of demos/cantilever.py to compare with (its --out or summary.json)",
     )
     add_output_arguments(p, "results/adaptive")
     args = p.parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
+    reference = fixed_run_summary(args.reference, comm) if args.reference else None
 
     g, boxes, model, problem, crack = build(args, comm)
     control = StepControl(steps=args.steps)
@@ -168,8 +177,8 @@ def main(argv=None) -> int:
         "dx": g["dx"],
     }
     peak, at = summary["peak_force"], summary["displacement_at_peak"]
-    if args.reference:
-        summary["reference"] = compare_with_fixed(Path(args.reference), summary)
+    if reference:
+        summary["reference"] = compare_with_fixed(reference, summary)
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, crack, g))
     write_json(out / "summary.json", summary, comm)

@@ -53,7 +53,7 @@ from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import add_output_arguments, computed_arguments, run_steps
+from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int, run_steps
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +104,7 @@ def build(args, comm):
     law = PMB(s0) if args.law == "pmb" else Bilinear(s0, args.k_r)
     no_fail = None if coupled else ([top, bottom, "right"], model.horizon)
     crack = [(0.0, g["crack_y"]), (CRACK_TIP, g["crack_y"])]
-    options = dict(kv.split("=", 1) for kv in args.petsc_option)
+    options = dict((*kv.split("=", 1), "")[:2] for kv in args.petsc_option)  # snes_monitor = snes_monitor=
     problem = DamageProblem(model, law, bcs, cracks=[crack], no_fail=no_fail, petsc_options=options)
     return g, model, problem, crack
 
@@ -112,12 +112,12 @@ def build(args, comm):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
-    p.add_argument("--dx", type=float, default=1e-5, help="grid spacing (m)")
+    p.add_argument("--dx", type=positive, default=1e-5, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
     p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
     p.add_argument("--G0", type=float, default=G0, help="fracture energy giving s0 (J/m^2)")
-    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument("--sequential", action="store_true", help="PMB: break one bond (pair) per solve")
     add_output_arguments(p, "results/cantilever")
     p.add_argument(

@@ -46,6 +46,7 @@ from mpi4py import MPI
 import pdcouple as pdc
 from pdcouple.io import write_csv, write_json
 from pdcouple.plot import plot_curves
+from pdcouple.runner import positive
 
 ROOT = Path(__file__).resolve().parents[1]
 LENGTH, HEIGHT, E, NU, V_TIP = 0.4, 0.1, 200e9, 1.0 / 3.0, 1e-4
@@ -84,7 +85,7 @@ def solve(dx: float, m: float, model: str, comm, correct: bool = False) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--dx", type=float, nargs="+", default=[5e-3, 2.5e-3, 1.25e-3])
+    p.add_argument("--dx", type=positive, nargs="+", default=[5e-3, 2.5e-3, 1.25e-3])
     p.add_argument("--m", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0])
     p.add_argument("--out", default="results/equilibrium")
     args = p.parse_args(argv)

@@ -14,7 +14,8 @@ continuum within one horizon of the current PD zone gets the PD Poisson ratio
 1/3 (``band_poisson``), 0.18 elsewhere, at every growth.
 
 ``--reference DIR`` compares with a fixed-zone run of ``demos/lpanel.py``
-(its ``summary.json``): peak, PD nodes and wall time.
+(its ``--out`` directory or its ``summary.json``, checked before the run):
+peak, PD nodes and wall time.
 
 Run::
 
@@ -44,11 +45,17 @@ from mpi4py import MPI
 
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
-from pdcouple.adaptive import AdaptiveProblem, compare_with_fixed, run_adaptive, run_summary
+from pdcouple.adaptive import (
+    AdaptiveProblem,
+    compare_with_fixed,
+    fixed_run_summary,
+    run_adaptive,
+    run_summary,
+)
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
-from pdcouple.runner import add_output_arguments, computed_arguments
+from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -125,19 +132,21 @@ def build(args, comm):
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--dx", type=float, default=5e-3, help="grid spacing (m)")
+    p.add_argument("--dx", type=positive, default=5e-3, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
-    p.add_argument("--patch", type=float, default=0.02, help="loading patch width (m)")
+    p.add_argument("--patch", type=positive, default=0.02, help="loading patch width (m)")
     p.add_argument(
         "--candidate", type=float, nargs=4, default=lpanel.PD_BOX, metavar=("X0", "Y0", "X1", "Y1")
     )
     p.add_argument("--start-box", type=float, default=2.0, help="initial zone: half-size in horizons")
-    p.add_argument("--coarse", type=float, default=0.025, help="largest element size (m)")
-    p.add_argument("--u-max", type=float, default=0.8e-3, help="final load-point displacement (m)")
-    p.add_argument("--steps", type=int, default=80)
+    p.add_argument("--coarse", type=positive, default=0.025, help="largest element size (m)")
+    p.add_argument("--u-max", type=positive, default=0.8e-3, help="final load-point displacement (m)")
+    p.add_argument("--steps", type=positive_int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     add_growth_arguments(p)
-    p.add_argument("--reference", help="directory of a fixed-zone run of demos/lpanel.py to compare with")
+    p.add_argument(
+        "--reference", help="a fixed-zone run of demos/lpanel.py to compare with (its --out or summary.json)"
+    )
     add_output_arguments(p, "results/lpanel_adaptive")
     return p
 
@@ -146,6 +155,8 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
+    reference = fixed_run_summary(args.reference, comm) if args.reference else None
+    args.reference = reference and str(reference)  # the summary.json (not in the fingerprint)
     box, region, model, problem = build(args, comm)
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction)
     run = run_adaptive(
@@ -175,8 +186,8 @@ def main(argv=None) -> int:
     }
     peak, at = summary["peak_force"], summary["displacement_at_peak"]
     summary["peak_error_vs_experiment"] = peak / lpanel.EXPERIMENT_PEAK[1] - 1.0
-    if args.reference:
-        summary["reference"] = compare_with_fixed(Path(args.reference) / "summary.json", summary)
+    if reference:
+        summary["reference"] = compare_with_fixed(reference, summary)
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, phi, args))
     write_json(out / "summary.json", summary, comm)
@@ -212,7 +223,7 @@ def pictures(out, problem, run, phi, args) -> dict:
         {"label": "experiment (Winkler 2001)", "x": 1e3 * d, "y": F, "style": "markers"},
     ]
     if args.reference:
-        ref = read_csv(Path(args.reference) / "curve.csv")
+        ref = read_csv(Path(args.reference).parent / "curve.csv")  # beside its summary.json
         curves.insert(
             1,
             {

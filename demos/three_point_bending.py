@@ -109,7 +109,7 @@ from pdcouple.io import gather_nodes, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import add_output_arguments, computed_arguments, run_steps
+from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int, run_steps
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -204,7 +204,7 @@ def parser() -> argparse.ArgumentParser:
     """The command line (tests build their cases from its defaults)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
-    p.add_argument("--dx", type=float, default=DX, help="grid spacing (m); the thesis: 5e-3")
+    p.add_argument("--dx", type=positive, default=DX, help="grid spacing (m); the thesis: 5e-3")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
     p.add_argument(
@@ -221,8 +221,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
     )
-    p.add_argument("--u-max", type=float, default=0.4e-3, help="final load-point displacement (m)")
-    p.add_argument("--steps", type=int, default=80)
+    p.add_argument("--u-max", type=positive, default=0.4e-3, help="final load-point displacement (m)")
+    p.add_argument("--steps", type=positive_int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 1024, help="smallest step / nominal step")
     p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
     p.add_argument(

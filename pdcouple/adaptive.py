@@ -512,6 +512,21 @@ def _columns(stepper: AdaptiveStepper) -> dict[str, np.ndarray]:
     return out
 
 
+def fixed_run_summary(path: str | Path, comm) -> Path:
+    """The summary.json of a fixed-zone run, given it or its directory; checked before a run (collective).
+
+    A wrong path failed after the whole adaptive run, which then wrote no summary.
+    """
+    path = Path(path)
+    found = None
+    if comm.rank == 0:
+        found = next((str(p) for p in (path / "summary.json", path) if p.is_file()), None)
+    found = comm.bcast(found, root=0)
+    message = None if found else f"--reference {path}: neither a summary.json nor a directory holding one"
+    raise_on_all(comm, message, PdcoupleError)
+    return Path(found)
+
+
 def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:
     """Peak, PD nodes and wall time of a fixed-zone run's summary.json against an adaptive `summary`.
 

@@ -21,6 +21,8 @@ Demos add the pictures and ``summary.json``.
 
 from __future__ import annotations
 
+import argparse
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,6 +183,28 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
 OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every")
 
 
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0 (``--dx 0`` ended in a ZeroDivisionError)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number > 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer > 0")
+    return value
+
+
 def add_output_arguments(parser, out: str) -> None:
     """The output options of a damage demo's argparse front (``OUTPUT_OPTIONS``); `out` is the default."""
     a = parser.add_argument
@@ -188,7 +212,12 @@ def add_output_arguments(parser, out: str) -> None:
     a("--restart", action="store_true", help="resume from OUT/checkpoint.npz")
     a("--quiet", action="store_true")
     a("--no-pictures", action="store_true")
-    a("--fields-every", type=int, default=1, help="write the XDMF fields every n steps (and the last)")
+    a(
+        "--fields-every",
+        type=positive_int,
+        default=1,
+        help="write the XDMF fields every n steps (and the last)",
+    )
 
 
 def computed_arguments(args, *more_output: str) -> dict:

@@ -7,6 +7,7 @@ assertion is on gathered (global) values, so it holds on every rank.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -501,3 +502,38 @@ def test_field_file_follows_the_growing_zone(tmp_path_factory):
 
     assert on_root(labels) == counts
     problem.destroy()
+
+
+@pytest.mark.parametrize("demo", ["adaptive", "lpanel_adaptive"])
+def test_a_reference_run_is_found_before_the_run_and_may_be_its_directory_or_summary(shared_tmp, demo):
+    """A wrong --reference failed after the whole run (no summary.json written); the two demos
+    wanted one a file, the other a directory. Both take either now, and refuse a wrong one first."""
+    from _support import load_demo
+
+    quick = {
+        "adaptive": ["--dx", "3e-5", "--steps", "2"],
+        "lpanel_adaptive": ["--dx", "10e-3", "--u-max", "0.02e-3", "--steps", "2"],
+    }[demo]
+    main = load_demo(demo).main
+    out = shared_tmp / "run"
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: main(
+            [*quick, "--quiet", "--no-pictures", "--out", str(out), "--reference", str(shared_tmp / "no")]
+        ),
+        "--reference",
+        "neither a summary.json nor a directory holding one",
+    )
+    assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)  # nothing ran
+    fixed = shared_tmp / "fixed"
+    if COMM.rank == 0:
+        fixed.mkdir()
+        (fixed / "summary.json").write_text(
+            '{"peak_force": 1.0, "displacement_at_peak": 1e-5, "n_pd_nodes": 10, "wall_time_s": 1.0}'
+        )
+        (fixed / "curve.csv").write_text("displacement,reaction\n0,0\n1e-5,1\n")
+    COMM.barrier()
+    for given in (fixed, fixed / "summary.json"):
+        assert main([*quick, "--quiet", "--out", str(out), "--reference", str(given)]) == 0
+        summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
+        assert summary["reference"]["file"] == str(fixed / "summary.json")

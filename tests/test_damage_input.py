@@ -91,10 +91,8 @@ def test_load_steps_out_of_range(steps):
         (["--G0", "nan"], "parameter G0 = nan"),
         (["--law", "bilinear", "--k-r", "1"], "parameter k_r = 1.0 must be a finite number > 1"),
         (["--law", "bilinear", "--k-r", "nan"], "parameter k_r = nan"),
-        (["--steps", "0"], "parameter steps = 0 (load steps) must be an integer > 0"),
-        (["--fields-every", "0"], "parameter fields_every = 0 must be an integer >= 1"),
     ],
-    ids=["G0=0", "G0<0", "G0=nan", "k_r=1", "k_r=nan", "steps=0", "fields_every=0"],
+    ids=["G0=0", "G0<0", "G0=nan", "k_r=1", "k_r=nan"],
 )
 def test_demo_refuses_parameters(out_dir, options, needle):
     """Through the demo's own path (argparse -> model -> law -> stepping), before any output."""
@@ -103,6 +101,27 @@ def test_demo_refuses_parameters(out_dir, options, needle):
     expect_error(
         PdcoupleError, lambda: demo.main(["--model", "coupled", *COARSE, "--out", str(out), *options]), needle
     )
+    assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)
+
+
+@pytest.mark.parametrize(
+    "options, needle",
+    [
+        (["--steps", "0"], "argument --steps: '0' is not an integer > 0"),
+        (["--steps", "-5"], "argument --steps: '-5' is not an integer > 0"),
+        (["--fields-every", "0"], "argument --fields-every: '0' is not an integer > 0"),
+        (["--dx", "0"], "argument --dx: '0' is not a finite number > 0"),  # was a ZeroDivisionError
+        (["--dx", "nan"], "argument --dx: 'nan' is not a finite number > 0"),
+    ],
+    ids=["steps=0", "steps<0", "fields_every=0", "dx=0", "dx=nan"],
+)
+def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, capsys):
+    """Before the model is built (steps < 0 was refused only after it), on every rank alike."""
+    demo = load_demo("cantilever")
+    out = out_dir / "refused"
+    with pytest.raises(SystemExit) as exit_:
+        demo.main(["--model", "coupled", *COARSE, "--out", str(out), *options])
+    assert exit_.value.code == 2 and needle in capsys.readouterr().err
     assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)
 
 
