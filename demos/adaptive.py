@@ -218,7 +218,7 @@ def pictures(out, problem, run, crack, g) -> dict:
             "reaction at the top loaded nodes (N)",
             title="pre-cracked cantilever, adaptive PD zone",
             comm=model.comm,
-            csv=False,  # beside curve.png it would replace the run's curve.csv
+            csv=False,  # the run's curve.csv holds these data
         ),
         "zone_png": plot_model(
             model,

@@ -241,7 +241,7 @@ def pictures(out, problem, run, phi, args) -> dict:
             "load (N)",
             title="L-panel, adaptive PD zone",
             comm=model.comm,
-            csv=False,  # beside curve.png it would replace the run's curve.csv
+            csv=False,  # the run's curve.csv holds these data
         ),
         "zone_png": plot_model(
             model,

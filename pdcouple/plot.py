@@ -531,7 +531,7 @@ def plot_curves(
     size: Size = (1000, 700),
     csv: bool = True,
 ) -> Path:
-    """x-y curves with matplotlib as PNG, and their data as CSV beside it (same name, .csv).
+    """x-y curves with matplotlib as PNG, and their data as CSV beside it (``<name>_data.csv``).
 
     Args:
         path: PNG file.
@@ -542,7 +542,8 @@ def plot_curves(
         title: text above the plot.
         comm: communicator; only its rank 0 draws (``None``: the calling process).
         size: picture size in pixels.
-        csv: also write the CSV (columns ``<label>: <xlabel>``, ``<label>: <ylabel>``).
+        csv: also write the CSV (columns ``<label>: <xlabel>``, ``<label>: <ylabel>``); named
+            ``curve_data.csv`` for ``curve.png``, so that it never replaces a run's ``curve.csv``.
     """
     size = check_size(size)
     path = Path(path)
@@ -579,7 +580,7 @@ def plot_curves(
         for c in curves:
             columns[f"{c['label']}: {xlabel}"] = c["x"]
             columns[f"{c['label']}: {ylabel}"] = c["y"]
-        write_csv(path.with_suffix(".csv"), columns, comm)
+        write_csv(path.with_name(f"{path.stem}_data.csv"), columns, comm)
     return path
 
 

@@ -107,8 +107,9 @@ def test_plot_curves_writes_png_and_csv(shared_tmp):
     check(picture(path), (1000, 700))
     table = None
     if COMM.rank == 0:
-        lines = (shared_tmp / "curve.csv").read_text().splitlines()
-        table = (lines[0], np.genfromtxt(shared_tmp / "curve.csv", delimiter=",", skip_header=1))
+        # not curve.csv: drawn beside a run's output it replaced the load history (user review)
+        lines = (shared_tmp / "curve_data.csv").read_text().splitlines()
+        table = (lines[0], np.genfromtxt(shared_tmp / "curve_data.csv", delimiter=",", skip_header=1))
     header, data = COMM.bcast(table, root=0)
     assert header == "coupled: U (m),coupled: F (N),thesis: U (m),thesis: F (N)"
     np.testing.assert_allclose(data[:, 0], U, rtol=1e-15)
