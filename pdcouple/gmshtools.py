@@ -26,6 +26,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from .errors import MeshError
+
 Box = tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
 
 
@@ -155,7 +157,11 @@ def grid_body(
     gmsh.model.mesh.generate(2)
     types = set(gmsh.model.mesh.getElementTypes(2))
     if cell == "quad" and types != {3}:
-        raise RuntimeError("recombination left triangles in a quad mesh; change coarse or the outline")
+        raise MeshError(
+            "gmsh's recombination left triangles in a quad mesh (an unstructured piece outside the "
+            "band has an odd number of edges on its boundary): try another coarse size (--coarse of "
+            "meshes/rectangle.py), another band width or outline, or triangles (cell='tri')"
+        )
 
     pd_tags = [t for (t, _), p in zip(blocks, is_pd) if p]
     candidate_tags = [t for (t, _), p, q in zip(blocks, is_pd, is_candidate) if q and not p]
