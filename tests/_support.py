@@ -69,10 +69,16 @@ def mpirun(n: int, *args, tag: bool = False) -> list[str]:
     return cmd + [PYTHON, *map(str, args)]
 
 
-def run(cmd: list[str], timeout: float = 120) -> subprocess.CompletedProcess:
-    """Run `cmd` in a session of its own; on a timeout kill everything in it and fail (a hang)."""
+def run(cmd: list[str], timeout: float = 120, cwd=None) -> subprocess.CompletedProcess:
+    """Run `cmd` (in `cwd`) in a session of its own; on a timeout kill everything in it and fail (a hang)."""
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=MPI_ENV, start_new_session=True
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=MPI_ENV,
+        start_new_session=True,
+        cwd=cwd,
     )
     try:
         out, err = proc.communicate(timeout=timeout)

@@ -42,3 +42,19 @@ def test_demo_on_two_ranks(demo, tmp_path):
     steps = read_csv(out / "curve.csv")["step"]
     written = (out / "fields.xdmf").read_text().count("<Time ")
     assert written == len({s for s in steps if s % 2 == 0} | {steps[-1]}), (written, steps)
+
+
+@serial_only
+def test_the_readme_library_example_runs(tmp_path):
+    """The README's "Using the library" block as it stands (it read a plate.msh whose coordinates
+    were not the cantilever's, and failed on its crack), from a copy of the repository layout."""
+    text = (ROOT / "README.md").read_text()
+    start = text.index("```python", text.index("## Using the library")) + len("```python")
+    code = text[start : text.index("```", start)]
+    code = code.replace("StepControl(steps=60)", "StepControl(steps=6)")  # short
+    (tmp_path / "meshes").symlink_to(ROOT / "meshes")
+    script = tmp_path / "example.py"
+    script.write_text(code)
+    done = run(mpirun(2, script), timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "results" / "run" / "curve.csv").exists()
