@@ -29,6 +29,7 @@ from .errors import PdcoupleError, raise_on_all
 from .laws import BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
+    FACTOR_KEYS,
     KSP_DEFAULTS,
     Options,
     ksp_defaults,
@@ -137,6 +138,9 @@ class DamageProblem:
 
     # --- SNES -----------------------------------------------------------------------
     def _make_snes(self, prefix: str, options: dict | None, reuse: bool) -> PETSc.SNES:
+        chosen = user_options(prefix, options)  # the same on every rank (same_options)
+        if reuse and "pc_type" not in chosen and self.op.has_bonds:
+            options = inner_lu_options(prefix, options, chosen)
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
@@ -482,6 +486,26 @@ def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
         out[name] = int(value)
     raise_on_all(comm, message, PdcoupleError)
     return out  # values that differ between ranks: refused by linear.same_options
+
+
+def inner_lu_options(prefix: str, options: dict | None, chosen: dict) -> dict:
+    """`options` with the factorisation options (``pc_factor_*``, ``mat_mumps_*``) also given to the
+    low-rank solver's own LU (``lu_*``), which alone factorises (they were silently ignored).
+
+    The low-rank corrections need MUMPS (sparse right-hand sides): another
+    ``pc_factor_mat_solver_type`` is refused here, on every rank alike (the
+    options are the same everywhere), instead of failing at the first correction.
+    """
+    key = "pc_factor_mat_solver_type"
+    solver = str(chosen.get(f"lu_{key}", chosen.get(key, "mumps")))
+    if solver != "mumps":
+        raise PdcoupleError(
+            f"PETSc option {prefix}{key} = {solver!r}: the damage solver's low-rank corrections of "
+            f"its LU need MUMPS; pass reuse_factorisation=False to factorise with {solver!r} at "
+            "every Newton iteration"
+        )
+    inner = {f"lu_{k}": v for k, v in chosen.items() if k.startswith(FACTOR_KEYS) and f"lu_{k}" not in chosen}
+    return {**(options or {}), **inner}
 
 
 def _mark_used(prefix: str) -> None:

@@ -775,6 +775,23 @@ def _ordering_used(ksp) -> int:
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("key", ["pc_factor_mat_solver_type", "lu_pc_factor_mat_solver_type"])
+def test_the_low_rank_solver_refuses_another_factorisation_package(key):
+    """The outer one was silently ignored (MUMPS factorised), the inner one failed at the first
+    correction ("Matrix B must be MATDENSE"): both are refused by name, and the plain LU takes it."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-8, name="pull")]
+    make = lambda: DamageProblem(model, PMB(1.0), bcs, petsc_options={key: "superlu_dist"})  # noqa: E731
+    expect_error(pdc.PdcoupleError, make, "superlu_dist", "need MUMPS", "reuse_factorisation=False")
+    if key.startswith("pc_"):
+        options = {key: "superlu_dist"}
+        problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options, reuse_factorisation=False)
+        assert problem.solve(1.0).converged
+        assert problem.snes.getKSP().getPC().getFactorSolverType() == "superlu_dist"
+        problem.destroy()
+
+
+@pytest.mark.mpi
 def test_factor_options_reach_the_factorisation():
     """MUMPS reads mat_mumps_* when it factorises, after set-up: options given as petsc_options must
     still be there then (they were removed after setFromOptions and silently ignored)."""
@@ -789,10 +806,11 @@ def test_factor_options_reach_the_factorisation():
         lin.solve()
         assert _ordering_used(lin.ksp) == ordering
         lin.destroy()
-        problem = DamageProblem(model, PMB(1.0), bcs, petsc_options={"lu_mat_mumps_icntl_7": ordering})
-        assert problem.solve(1.0).converged
-        assert _ordering_used(problem._lowrank.lu) == ordering
-        problem.destroy()
+        for key in ("lu_mat_mumps_icntl_7", "mat_mumps_icntl_7"):  # the second was silently ignored
+            problem = DamageProblem(model, PMB(1.0), bcs, petsc_options={key: ordering})
+            assert problem.solve(1.0).converged
+            assert _ordering_used(problem._lowrank.lu) == ordering
+            problem.destroy()
     # and nothing is left behind for the next solver under the same prefix
     assert not PETSc.Options().hasName("pdcouple_lu_mat_mumps_icntl_7")
     assert not PETSc.Options().hasName("pdcouple_mat_mumps_icntl_7")
