@@ -464,6 +464,7 @@ def checks(rows: list[dict], refusals: list[dict]) -> list[dict]:
                     "check": name,
                     "value": worst,
                     "limit": limit,
+                    "at_most": at_most,
                     "passed": bool(passed),
                     "n_cases": len(values),
                 }
@@ -562,7 +563,8 @@ def main(argv: list[str] | None = None) -> int:
     results = checks(rows, refusals)
     for c in results:
         say(
-            f"{'PASS' if c['passed'] else 'FAIL'}  {c['check']}: {c['value']:.4g} (limit {c['limit']:g}, "
+            f"{'PASS' if c['passed'] else 'FAIL'}  {c['check']}: {c['value']:.4g} "
+            f"({'at most' if c['at_most'] else 'at least'} {c['limit']:g}, "
             f"{c['n_cases']} cases)"
         )
     if comm.rank == 0:

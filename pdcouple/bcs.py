@@ -9,6 +9,7 @@ minus the external ones at those dofs.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,6 +84,11 @@ def select_nodes(model, where: Where, what: str = "a node selector") -> np.ndarr
     gives the wrong shape on one rank is reported on every rank, naming `what`.
     """
     nodes = model.nodes
+    if not callable(where) and (isinstance(where, bool) or not isinstance(where, (str, numbers.Integral))):
+        raise BoundaryConditionError(  # the same input on every rank: raised on all
+            f"{what}: where = {where!r} is neither a physical curve group (its name or tag) nor a "
+            "predicate f(x) giving one bool per node (arguments swapped?)"
+        )
     if callable(where):
         mask, message = None, None
         try:  # a user function failing on one rank only must not leave the others in a collective

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import os
 import runpy
 from collections.abc import Callable
@@ -144,11 +145,18 @@ def _finalize(comm, rank: int) -> None:
             pass
 
 
+def _check_source(comm, rank: int, path: Path, missing: str) -> None:
+    """`rank` is a rank of `comm`, and `path` a file there (only that rank reads it), on every rank."""
+    if not (isinstance(rank, numbers.Integral) and 0 <= rank < comm.size):
+        raise MeshError(f"rank = {rank!r}: the rank that reads the mesh must be one of 0..{comm.size - 1}")
+    exists = comm.bcast(path.is_file() if comm.rank == rank else None, root=rank)
+    raise_on_all(comm, None if exists else missing, MeshError)
+
+
 def read_mesh(path: str | os.PathLike, comm, rank: int = 0) -> Domain:
-    """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh and distribute it."""
+    """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it."""
     path = Path(path)
-    exists = path.is_file()
-    raise_on_all(comm, None if exists else f"mesh file {str(path)!r} does not exist", MeshError)
+    _check_source(comm, rank, path, f"mesh file {str(path)!r} does not exist")
     import gmsh
 
     def load():
@@ -172,7 +180,7 @@ def mesh_from_script(script: str | os.PathLike, comm, rank: int = 0, **params) -
     run standalone they write a ``.msh`` file instead.
     """
     script = Path(script)
-    raise_on_all(comm, None if script.is_file() else f"mesh script {str(script)!r} not found", MeshError)
+    _check_source(comm, rank, script, f"mesh script {str(script)!r} not found")
     import gmsh
 
     def build():

@@ -49,8 +49,8 @@ class ConvergenceError(RuntimeError):
 def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
     """Raise `kind` on every rank if any rank passes a message.
 
-    The first message (lowest rank) is raised; with several failing ranks the
-    error also says how many.
+    The first message (lowest rank) is raised; if other ranks failed with
+    other messages, the error also says how many.
     """
     if comm.size == 1:
         if message is not None:
@@ -59,7 +59,9 @@ def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleErro
     messages = comm.allgather(message)
     bad = [m for m in messages if m is not None]
     if bad:
-        extra = f" (and {len(bad) - 1} more rank(s) failed)" if len(bad) > 1 else ""
+        # a check of global data finds the same on every rank: no "more ranks failed" then
+        others = sum(m != bad[0] for m in bad)
+        extra = f" (and {others} more rank(s) failed)" if others else ""
         raise kind(bad[0] + extra)
 
 

@@ -68,6 +68,17 @@ FIXED = [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
 
 
 # --- mesh files and physical groups --------------------------------------------------------
+@pytest.mark.parametrize("rank", [-1, COMM.size, 0.5])
+def test_the_reading_rank_must_be_a_rank(rank):
+    """rank = 5 on 3 ranks ended in MPI_ERR_ROOT: invalid root."""
+    for make in (lambda: pdc.read_mesh(RECTANGLE, COMM, rank=rank), lambda: rectangle_on(rank)):
+        expect_error(errors.MeshError, make, f"rank = {rank!r}", f"one of 0..{COMM.size - 1}")
+
+
+def rectangle_on(rank):
+    return pdc.mesh_from_script(RECTANGLE, COMM, rank=rank, length=0.02, height=0.012, dx=DX)
+
+
 def test_mesh_file_missing(shared_dir):
     missing = shared_dir / "nowhere.msh"
     expect_error(errors.MeshError, lambda: pdc.read_mesh(missing, COMM), str(missing), "does not exist")
@@ -178,6 +189,15 @@ def test_a_node_predicate_failing_on_one_rank_is_raised_on_every_rank(model, pre
         make = lambda: DamageProblem(model, PMB(1e-3), FIXED, no_fail=([predicate], 3 * DX))  # noqa: E731
         names = "no-fail zone"
     expect_error(errors.BoundaryConditionError, make, names, said)
+
+
+@pytest.mark.parametrize("where", [(1.0, 1.0), 2.5, None, True])
+def test_a_selector_that_is_neither_a_group_nor_a_predicate_is_named(model, where):
+    """NodalForce((1.0, 1.0), ...) said "physical curve group (1.0, 1.0) not found"."""
+    make = lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.NodalForce(where, (0.0, 1.0))])  # noqa: E731
+    expect_error(errors.BoundaryConditionError, make, f"where = {where!r} is neither a physical curve group")
+    make = lambda: pdc.LinearProblem(model, FIXED + [pdc.Dirichlet(where, ux=0.0, name="d")])  # noqa: E731
+    expect_error(errors.BoundaryConditionError, make, "Dirichlet condition 'd'", "is neither")
 
 
 def test_a_no_fail_zone_selecting_nothing_is_refused(model):
