@@ -195,6 +195,8 @@ def read_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 def _cell(v) -> str:
+    if v is None:  # a missing value (equilibrium.csv said "None"): an empty cell, NaN for read_csv
+        return ""
     if isinstance(v, (float, np.floating)):
         return "" if not np.isfinite(v) else repr(float(v))
     if isinstance(v, (np.integer, np.bool_)):

@@ -120,6 +120,16 @@ class Options:
         self.restore()
 
 
+def refused_options(prefix: str, options: dict | None, err: PETSc.Error) -> PdcoupleError:
+    """The error for options PETSc refused at set-up (a bad value): which options, not only a code."""
+    given = user_options(prefix, options)
+    listed = ", ".join(f"{prefix}{k}={v}" for k, v in sorted(given.items())) or "(none given)"
+    return PdcoupleError(
+        f"PETSc refused the solver options ({listed}): {err}; PETSc's message above names the value "
+        "(an unknown type, a number that does not parse)"
+    )
+
+
 def make_ksp(
     comm, A: PETSc.Mat, prefix: str, options: dict | None, defaults: dict = KSP_DEFAULTS
 ) -> tuple[PETSc.KSP, Options]:
@@ -130,8 +140,10 @@ def make_ksp(
     try:
         ksp.setOperators(A)
         ksp.setFromOptions()
-    except BaseException:  # a bad value (unknown ksp_type, say): nothing left behind
+    except BaseException as err:  # a bad value (unknown ksp_type, say): nothing left behind
         ksp.destroy()
+        if isinstance(err, PETSc.Error):  # "error code 86" alone did not say which option
+            raise refused_options(prefix, options, err) from err
         raise
     finally:  # the database as it was: a value left behind would look like the command line's
         opts.restore()

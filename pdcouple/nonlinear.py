@@ -33,6 +33,7 @@ from .linear import (
     KSP_DEFAULTS,
     Options,
     ksp_defaults,
+    refused_options,
     rigid_body_modes,
     same_options,
     user_options,
@@ -168,8 +169,10 @@ class DamageProblem:
                 pc = ksp.getPC()
                 pc.setType("python")
                 pc.setPythonContext(self._lowrank)
-        except BaseException:  # a bad value (unknown snes_type, say): nothing left behind
+        except BaseException as err:  # a bad value (unknown snes_type, say): nothing left behind
             snes.destroy()
+            if isinstance(err, PETSc.Error):  # "error code 86" alone did not say which option
+                raise refused_options(prefix, options, err) from err
             raise
         finally:  # the database as it was (see linear.make_ksp)
             opts.restore()

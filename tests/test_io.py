@@ -239,7 +239,7 @@ def test_json_and_csv_read_back(shared_tmp):
     x, y = np.linspace(0.0, 1.2e-6, 7), np.array([0, 1, 2, 3, 2, 1, 0.5]) * 1e3
     write_csv(
         shared_tmp / "out" / "curve.csv",
-        {"U (m)": x, "F (N)": y, "short": [1, 2]},
+        {"U (m)": x, "F (N)": y, "short": [1, 2], "missing": [None, 3.0, *[None] * 5]},
         COMM,
         header="units: m, N",
     )
@@ -254,13 +254,15 @@ def test_json_and_csv_read_back(shared_tmp):
     d, first, names, table, files = on_root(read)
     assert d == {"peak_force": 1650.5, "steps": 60, "curve": [0.0, 0.5, 1.0], "nan": None}
     assert first == "# units: m, N"
-    assert names == ["U (m)", "F (N)", "short"]
+    assert names == ["U (m)", "F (N)", "short", "missing"]
+    assert "None" not in on_root(lambda: (shared_tmp / "out" / "curve.csv").read_text())  # it wrote None
     np.testing.assert_array_equal(table[:, 0], x)  # repr() keeps every digit
     np.testing.assert_array_equal(table[:, 1], y)
     assert table[:2, 2].tolist() == [1, 2] and np.isnan(table[2:, 2]).all()
     assert files == ["curve.csv", "summary.json"]  # no temporary files left
     back = read_csv(shared_tmp / "out" / "curve.csv")  # every rank reads it
-    assert list(back) == ["U (m)", "F (N)", "short"]
+    assert list(back) == ["U (m)", "F (N)", "short", "missing"]
+    assert np.isnan(back["missing"][0]) and back["missing"][1] == 3.0
     np.testing.assert_array_equal(back["U (m)"], x)
     np.testing.assert_array_equal(back["F (N)"], y)
     assert back["short"][:2].tolist() == [1, 2] and np.isnan(back["short"][2:]).all()

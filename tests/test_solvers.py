@@ -463,8 +463,9 @@ def test_a_bad_option_value_leaves_the_options_database_as_it_was(kind):
         "damage": lambda o: DamageProblem(model, PMB(1.0), bcs, petsc_options=o, prefix="badvalue_"),
     }[kind]
     before = PETSc.Options().getAll()
-    with pytest.raises(PETSc.Error):
-        make(bad)
+    with pytest.raises(pdc.PdcoupleError, match="PETSc refused the solver options") as refused:
+        make(bad)  # a bare "error code 86" before: the message now lists the options given
+    assert all(f"badvalue_{k}={v}" in str(refused.value) for k, v in bad.items())
     assert PETSc.Options().getAll() == before
     problem = make(None)  # the same prefix works again
     try:
