@@ -236,6 +236,7 @@ def test_restart_of_a_finished_run_is_accepted(short_run):
     assert load_demo("cantilever").main(base + ["--restart"]) == 0
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
     assert summary["resumed_from_step"] == 3 and summary["load_steps"] == 3
+    assert summary["files"]["fields_before_restart"] == [str(out / "fields.xdmf")]
 
 
 def test_restart_with_other_output_options_is_accepted(short_run):
