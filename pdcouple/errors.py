@@ -108,11 +108,11 @@ def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int
     A :class:`PdcoupleError` that every rank raised (pdcouple raises its input
     errors on every rank) is printed once, by rank 0, as ``prog: Kind: message``
     without a traceback, and the program exits with status 1
-    (``PDCOUPLE_TRACEBACK=1`` prints the traceback too). Any other error, or one that some ranks did not
-    reach within `grace` seconds (a bug, a full disk on one rank: the others wait
-    in their next collective call and mpirun would hang), is printed with its
-    traceback on its rank, and under MPI the job is aborted. ``SystemExit``
-    (argparse, an exit status) passes through.
+    (``PDCOUPLE_TRACEBACK=1`` prints the traceback too). Any other error, or one
+    that some ranks did not reach within `grace` seconds (a bug, a full disk on
+    one rank: the others wait in their next collective call and mpirun would
+    hang), is printed with its traceback on its rank, and under MPI the job is
+    aborted. ``SystemExit`` (argparse, an exit status) passes through.
 
     Example:
         >>> if __name__ == "__main__":
