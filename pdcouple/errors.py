@@ -118,12 +118,16 @@ def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int
         >>> if __name__ == "__main__":
         ...     sys.exit(run_program(main, MPI.COMM_WORLD))
     """
+    # The barrier that tells "every rank raised" runs on a communicator of its own: on the
+    # program's, it could match another rank's non-blocking collective (communicator creation
+    # in dolfinx and PETSc uses one) and hang both.
+    private = comm.Dup() if comm.size > 1 else comm
     try:
-        return main()
+        status = main()
     except SystemExit:
         raise
     except PdcoupleError as err:
-        if not _every_rank_here(comm, grace):
+        if not _every_rank_here(private, grace):
             _abort(comm, 0.0)
         if os.environ.get("PDCOUPLE_TRACEBACK"):
             traceback.print_exc()
@@ -137,17 +141,23 @@ def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int
             raise
         _abort(comm, grace)
         raise  # not reached
+    if private is not comm:
+        private.Free()
+    return status
 
 
 def _every_rank_here(comm, grace: float) -> bool:
     """True if every rank reaches this point within `grace` seconds (a non-blocking barrier)."""
     if comm.size == 1:
         return True
-    request, t0 = comm.Ibarrier(), time.monotonic()
-    while not request.Test():
-        if time.monotonic() - t0 > grace:
-            return False  # some rank is elsewhere (in a collective): the caller aborts
-        time.sleep(0.005)
+    try:
+        request, t0 = comm.Ibarrier(), time.monotonic()
+        while not request.Test():
+            if time.monotonic() - t0 > grace:
+                return False  # some rank is elsewhere (in a collective): the caller aborts
+            time.sleep(0.005)
+    except Exception:  # noqa: BLE001 - an MPI error here: not every rank is here, abort
+        return False
     return True
 
 

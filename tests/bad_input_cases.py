@@ -67,6 +67,15 @@ def error_on_one_rank():
     COMM.barrier()
 
 
+def input_error_on_one_rank():
+    """A pdcouple error on rank 0 alone while the others enter their first mpi4py collective
+    (which duplicates the communicator with a non-blocking allreduce): run_program's barrier on
+    the program's communicator matched it, and the job hung for good."""
+    if COMM.rank == 0:
+        raise pdc.PdcoupleError("bad input on rank 0 alone")
+    COMM.allreduce(1)
+
+
 CASES = {
     f.__name__: f
     for f in (
@@ -77,6 +86,7 @@ CASES = {
         rigid_free,
         crack_leaves_pd_zone,
         error_on_one_rank,
+        input_error_on_one_rank,
     )
 }
 

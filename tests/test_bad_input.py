@@ -483,6 +483,15 @@ def test_bad_input_exits_under_mpirun(case):
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("ranks", [2, 3])
+def test_an_input_error_on_one_rank_ends_the_job(ranks):
+    """run_program waits for the other ranks on a communicator of its own, then aborts (review)."""
+    proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "input_error_on_one_rank", tag=True), timeout=60)
+    assert proc.returncode != 0 and "raised no error" not in proc.stdout
+    assert "PdcoupleError: bad input on rank 0 alone" in rank_streams(proc.stderr).get(0, "")
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
+@pytest.mark.parametrize("ranks", [2, 3])
 def test_an_unexpected_error_on_one_rank_ends_the_job(ranks):
     """An error that is not raised on every rank (a bug, a full disk) left the others in a barrier and
     mpirun hung; pdcouple.run_program, which the demos run under, aborts the job after printing it."""
