@@ -151,7 +151,7 @@ Run::
 Writes ``summary.json``, ``curve.csv`` (displacement in m, reaction in N,
 broken bonds), ``fields.xdmf`` (displacement, damage, node label per step),
 ``curve_vs_experiment.png`` (computed curve over the experimental points,
-its data in ``curve_vs_experiment.csv``), ``damage.png``
+its data in ``curve_vs_experiment_data.csv``), ``damage.png``
 (the crack path: node damage, the ridge of the damage marked in the summary
 as ``crack_path``), ``model.png`` and ``deformed.png``; ``--restart`` resumes
 a killed run from its checkpoint.

@@ -291,12 +291,15 @@ class AdaptiveProblem(DamageProblem):
         self.events = list(zone["events"])
         self.model.generation = zone["generation"]
         self.rebuild_time = zone["rebuild_time"]
-        done = d.get("factorisations", zone.get("factorisations", 0))  # (in the zone until stop 18)
+        done = d.get("factorisations") or zone.get("factorisations") or 0  # (in the zone until stop 18)
         self._before["factorisations"] = done - (self._lowrank.factorisations if self._lowrank else 0)
 
     @property
-    def factorisations(self) -> int:
-        """LU factorisations of all zones so far."""
+    def factorisations(self) -> int | None:
+        """LU factorisations of all zones so far; None without the low-rank solver (as
+        :attr:`DamageProblem.factorisations`)."""
+        if self._lowrank is None and not self._before["factorisations"]:
+            return None
         return self._before["factorisations"] + (self._lowrank.factorisations if self._lowrank else 0)
 
     # --- snapshots across zones -------------------------------------------------------
@@ -518,13 +521,28 @@ def fixed_run_summary(path: str | Path, comm) -> Path:
     A wrong path failed after the whole adaptive run, which then wrote no summary.
     """
     path = Path(path)
-    found = None
+    found, message = None, None
     if comm.rank == 0:
-        found = next((str(p) for p in (path / "summary.json", path) if p.is_file()), None)
-    found = comm.bcast(found, root=0)
-    message = None if found else f"--reference {path}: neither a summary.json nor a directory holding one"
+        found = next((p for p in (path / "summary.json", path) if p.is_file()), None)
+        message = f"--reference {path}: neither a summary.json nor a directory holding one"
+        if found is not None:
+            message = _unusable_summary(found)
+    found, message = comm.bcast((found, message), root=0)
     raise_on_all(comm, message, PdcoupleError)
-    return Path(found)
+    return found
+
+
+def _unusable_summary(path: Path) -> str | None:
+    """Why `path` is not a summary.json that compare_with_fixed can use, or None."""
+    try:
+        ref = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        return f"--reference {path}: not a summary.json ({type(err).__name__}: {err})"
+    need = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s")
+    bad = [k for k in need if not isinstance(ref, dict) or not isinstance(ref.get(k), (int, float))]
+    if bad:
+        return f"--reference {path}: no number {bad[0]!r} in it (a fixed-zone run's summary.json)"
+    return None
 
 
 def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:

@@ -20,13 +20,15 @@ from __future__ import annotations
 import json
 import os
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
 from . import _dolfinx as dfx
-from .errors import PdcoupleError, raise_on_all
+from .cracks import no_fail_nodes
+from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
 
 FILE = "checkpoint.npz"
 EXTRA = "extra_"  # prefix of the problem's own arrays in the file (checkpoint_arrays)
@@ -40,13 +42,17 @@ def _extra(comm, problem) -> dict | None:
     return dict(zip(names, gathered)) if comm.rank == 0 else None
 
 
-def _weights(keys: np.ndarray, salt: int) -> np.ndarray:
-    """A pseudo-random weight in [0.5, 1.5) for every integer key (splitmix64 of key and salt)."""
-    h = keys.astype(np.uint64) * np.uint64(8) + np.uint64(salt)
+def _mix(h: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser (uint64 arithmetic wraps, as it should)."""
     h = h + np.uint64(0x9E3779B97F4A7C15)
     h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    h = h ^ (h >> np.uint64(31))
+    return h ^ (h >> np.uint64(31))
+
+
+def _weights(keys: np.ndarray, salt: int) -> np.ndarray:
+    """A pseudo-random weight in [0.5, 1.5) for every integer key, one independent set per salt."""
+    h = _mix(_mix(keys.astype(np.uint64)) + np.uint64(salt))
     return 0.5 + (h >> np.uint64(11)).astype(np.float64) * 2.0**-53
 
 
@@ -103,6 +109,13 @@ def problem_fingerprint(problem) -> dict:
         out["bond stiffness"] = _sums(comm, bond_key, op.k, 13)
         out["bonds cut by the initial cracks"] = _mask(comm, bond_key, problem.initial_cut, 15)
         out["no-fail bonds"] = _mask(comm, bond_key, problem.state.no_fail, 17)
+    if (
+        getattr(problem, "no_fail", None) is not None
+    ):  # its nodes too: an adaptive zone may not reach them yet
+        where, distance = problem.no_fail
+        picked = np.zeros(n_own, bool)
+        picked[no_fail_nodes(problem.model, where)] = True
+        out["no-fail nodes"] = {**_mask(comm, node_key[:n_own], picked, 19), "distance": float(distance)}
     return out
 
 
@@ -127,6 +140,8 @@ class Checkpoint:
         self.path = self.directory / FILE
         self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
         self._saved = None  # (what the keys depend on, gathered keys, sort orders)
+        self.fields: list[str] = []  # the run's field files so far (each restart starts one)
+        self.fields_before: list[str] | None = None  # those of the run a restart resumed
         self._pending: _Background | None = None  # rank 0: the write in progress
 
     @staticmethod
@@ -196,6 +211,7 @@ class Checkpoint:
             "fingerprint": self.fingerprint,
             "stepper": stepper.state_dict(),
             "problem": stepper.problem.state_dict(),
+            "fields": self.fields,
         }
         # The curve grows by one record per step: its JSON comes encoded record by record.
         return json.dumps(meta, default=float)[:-1] + ', "curve": ' + stepper.curve.to_json() + "}"
@@ -241,6 +257,7 @@ class Checkpoint:
         raise_on_all(comm, message, PdcoupleError)
         data = comm.bcast(data, root=0)
         meta = json.loads(str(data["meta"]))
+        self.fields_before = meta.get("fields") or [str(self.directory / "fields.xdmf")]  # (stop 19)
         if hasattr(p, "restore_checkpoint_arrays"):  # e.g. the adaptive zone, before its bonds are matched
             p.restore_checkpoint_arrays({k[len(EXTRA) :]: v for k, v in data.items() if k.startswith(EXTRA)})
         node_key, bond_key = self._keys(p)
@@ -259,7 +276,16 @@ class Checkpoint:
         return stepper.curve.records[-1].step
 
     def _compare(self, stored: dict) -> str | None:
-        diff = _first_difference(stored, self.fingerprint)
+        here = self.fingerprint
+        if "problem" not in stored and "problem" in here:  # written before the digests (stop 18)
+            here = {k: v for k, v in here.items() if k != "problem"}
+            warnings.warn(
+                f"checkpoint {self.path} was written before the problem digests: its cracks, "
+                "conditions, loads and material are not checked against this run's",
+                PdcoupleWarning,
+                stacklevel=2,
+            )
+        diff = _first_difference(stored, here)
         if diff is None:
             return None
         key, there, here = diff

@@ -237,6 +237,29 @@ def _kink_touch(p, q, segs, owner, js, tol: float) -> np.ndarray:
     return out
 
 
+def no_fail_nodes(model, where) -> np.ndarray:
+    """Owned nodes picked by the no-fail selectors `where` (one, or a sequence; collective).
+
+    Refused on every rank: no selector at all, or one that selects no node (a
+    mistyped selector would silently let bonds fail next to a clamp).
+    """
+    from .bcs import select_nodes
+
+    if isinstance(where, (str, int)) or callable(where):  # one selector, not a sequence of them
+        where = [where]
+    where = list(where)
+    if not where:
+        raise BoundaryConditionError("no-fail zone: no selector given (a curve group or a predicate)")
+    nodes = model.nodes
+    picked = [select_nodes(model, w, f"no-fail zone {w!r}") for w in where]
+    owned = [p[p < nodes.n_owned] for p in picked]
+    empty = [w for w, p in zip(where, owned) if model.comm.allreduce(len(p)) == 0]
+    raise_on_all(
+        model.comm, f"no-fail zone {empty[0]!r} selects no node" if empty else None, BoundaryConditionError
+    )
+    return np.unique(np.concatenate(owned))
+
+
 def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
     """Bonds (local) with an end within `distance` of the nodes picked by `where`.
 
@@ -245,22 +268,10 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
             :func:`pdcouple.bcs.select_nodes`).
         distance: e.g. one horizon.
     """
-    from .bcs import select_nodes
-
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather
-    if isinstance(where, (str, int)) or callable(where):  # one selector, not a sequence of them
-        where = [where]
     fam, nodes = model.family, model.nodes
-    picked = [select_nodes(model, w, f"no-fail zone {w!r}") for w in where]
-    own = np.unique(np.concatenate(picked)) if picked else np.zeros(0, int)
-    own = own[own < nodes.n_owned]
+    own = no_fail_nodes(model, where)
     (x,) = _gather(model.comm, nodes.x[own])
-    empty = [w for w, p in zip(where, picked) if model.comm.allreduce(int(np.sum(p < nodes.n_owned))) == 0]
-    raise_on_all(  # a mistyped selector would silently let bonds fail next to a clamp
-        model.comm,
-        f"no-fail zone {empty[0]!r} selects no node" if empty else None,
-        BoundaryConditionError,
-    )
     mask = np.zeros(fam.n_bonds, bool)
     if fam.n_bonds == 0:
         return mask

@@ -120,9 +120,9 @@ class Options:
         self.restore()
 
 
-def refused_options(prefix: str, options: dict | None, err: PETSc.Error) -> PdcoupleError:
-    """The error for options PETSc refused at set-up (a bad value): which options, not only a code."""
-    given = user_options(prefix, options)
+def refused_options(prefix: str, given: dict, err: PETSc.Error) -> PdcoupleError:
+    """The error for options PETSc refused at set-up (a bad value): which of the user's options
+    (`given`, read before the defaults were applied), not only an error code."""
     listed = ", ".join(f"{prefix}{k}={v}" for k, v in sorted(given.items())) or "(none given)"
     return PdcoupleError(
         f"PETSc refused the solver options ({listed}): {err}; PETSc's message above names the value "
@@ -136,6 +136,7 @@ def make_ksp(
     """A KSP configured under `prefix`, and its Options (to apply again around its solves)."""
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
+    given = user_options(prefix, options)  # before the defaults join them in the database
     opts = Options(prefix, options, defaults)
     try:
         ksp.setOperators(A)
@@ -143,7 +144,7 @@ def make_ksp(
     except BaseException as err:  # a bad value (unknown ksp_type, say): nothing left behind
         ksp.destroy()
         if isinstance(err, PETSc.Error):  # "error code 86" alone did not say which option
-            raise refused_options(prefix, options, err) from err
+            raise refused_options(prefix, given, err) from err
         raise
     finally:  # the database as it was: a value left behind would look like the command line's
         opts.restore()

@@ -114,6 +114,7 @@ class DamageProblem:
             if no_fail is not None:
                 self.state.no_fail |= no_fail_bonds(model, no_fail[0], no_fail[1])
             self.state.damage[:] = self.state.broken
+        self.no_fail = no_fail  # (selectors, distance), for the restart fingerprint
         self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
         self.n_initially_cut = self.count(self.state.broken)
         self.u = dfx.Function(model.V)
@@ -164,7 +165,7 @@ class DamageProblem:
                 from .solvers import LowRankLU
 
                 self._lowrank = LowRankLU(self.op, prefix, **self._lowrank_options)
-                _mark_used(prefix)
+                _mark_used(prefix, [*LOWRANK_OPTIONS, *(k for k in chosen if k.startswith(FACTOR_KEYS))])
                 # the KSP around it stays the options' (preonly by default; a user's ksp_type kept)
                 pc = ksp.getPC()
                 pc.setType("python")
@@ -172,7 +173,7 @@ class DamageProblem:
         except BaseException as err:  # a bad value (unknown snes_type, say): nothing left behind
             snes.destroy()
             if isinstance(err, PETSc.Error):  # "error code 86" alone did not say which option
-                raise refused_options(prefix, options, err) from err
+                raise refused_options(prefix, chosen, err) from err
             raise
         finally:  # the database as it was (see linear.make_ksp)
             opts.restore()
@@ -511,9 +512,10 @@ def inner_lu_options(prefix: str, options: dict | None, chosen: dict) -> dict:
     return {**(options or {}), **inner}
 
 
-def _mark_used(prefix: str) -> None:
-    """Read the lowrank_* options of the database, so that PETSc counts them as used."""
+def _mark_used(prefix: str, keys) -> None:
+    """Read `keys` (the lowrank_* options, the factorisation options given to the inner LU as
+    lu_*) in the database, so that PETSc counts them as used (-options_left named them)."""
     db = PETSc.Options(prefix)
-    for key in LOWRANK_OPTIONS:
+    for key in keys:
         if db.hasName(key):
             db.getString(key)

@@ -137,6 +137,7 @@ def run_steps(
     if resumed is not None:
         xdmf = out / f"fields_from_step{resumed}.xdmf"
         _finish_killed_fields(out, comm, progress)
+    checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
     rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
     rec.header = _header(load_unit)
     if driver.configure is not None:
@@ -153,20 +154,10 @@ def run_steps(
         failure = f"{failure}; then {err}"  # the run's result and both reasons
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
     if resumed is not None:
-        files["fields_before_restart"] = _earlier_fields(out, resumed, comm)
+        files["fields_before_restart"] = checkpoint.fields_before
         if failure is None and stepper.curve.records[-1].step == resumed:
             progress.note(f"the checkpoint (step {resumed}) is of a finished run: nothing was left to run")
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
-
-
-def _earlier_fields(out: Path, resumed: int, comm) -> list[str]:
-    """The field files of the run before its restart at step `resumed` (each restart starts one)."""
-    found = None
-    if comm.rank == 0:
-        steps = {p: p.stem[len("fields_from_step") :] for p in out.glob("fields_from_step*.xdmf")}
-        parts = sorted((int(k), str(p)) for p, k in steps.items() if k.isdigit() and int(k) < resumed)
-        found = [str(out / "fields.xdmf")] + [p for _, p in parts]
-    return comm.bcast(found, root=0)
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:

@@ -537,3 +537,25 @@ def test_a_reference_run_is_found_before_the_run_and_may_be_its_directory_or_sum
         assert main([*quick, "--quiet", "--out", str(out), "--reference", str(given)]) == 0
         summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
         assert summary["reference"]["file"] == str(fixed / "summary.json")
+
+
+def test_the_restart_fingerprint_holds_no_fail_nodes_the_initial_zone_does_not_reach():
+    """The digests covered the initial zone's bonds only: a no-fail zone in the candidate region
+    but away from the initial zone left them unchanged, so its checkpoint resumed the other run."""
+    from pdcouple.checkpoint import _first_difference, problem_fingerprint
+
+    def fingerprint(**kw):
+        model = plate(COMM, pd=CRACK_ZONE, candidate=(CRACK_REGION,))
+        growth = Growth(strain_fraction=0.7, damage_distance=model.horizon, margin=0.5 * model.horizon)
+        bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-5, name="top")]
+        p = AdaptiveProblem(
+            model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, 0.011), (0.012, 0.011)]], **kw
+        )
+        out = (problem_fingerprint(p), int(COMM.allreduce(int(p.state.no_fail.sum()))))
+        p.destroy()
+        return out
+
+    far = lambda x: (x[0] > 0.024) & (x[0] < 0.034) & (np.abs(x[1] - 0.011) < 0.004)  # noqa: E731
+    (without, _), (with_far, bonds) = fingerprint(), fingerprint(no_fail=([far], 1e-3))
+    assert bonds == 0  # no bond of the initial zone is held: only the nodes tell the runs apart
+    assert _first_difference(without, with_far)[0] == "no-fail nodes"

@@ -200,6 +200,12 @@ def test_a_selector_that_is_neither_a_group_nor_a_predicate_is_named(model, wher
     expect_error(errors.BoundaryConditionError, make, "Dirichlet condition 'd'", "is neither")
 
 
+def test_a_no_fail_zone_without_selectors_is_refused(model):
+    """no_fail=([], h) was accepted: no zone, nothing said."""
+    make = lambda: DamageProblem(model, PMB(1e-3), FIXED, no_fail=([], 3 * DX))  # noqa: E731
+    expect_error(errors.BoundaryConditionError, make, "no-fail zone: no selector given")
+
+
 def test_a_no_fail_zone_selecting_nothing_is_refused(model):
     """It was accepted: no bond held next to the clamp it was meant for, and nothing said so."""
     expect_error(

@@ -18,6 +18,7 @@ import signal
 import subprocess
 import threading
 import time
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -320,6 +321,31 @@ def test_runner_refuses_a_checkpoint_of_another_problem_on_the_same_mesh(shared_
     same = small_problem(0.02)  # and the same problem resumes
     assert run_steps(same, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
     same.destroy()
+
+
+def test_a_checkpoint_from_before_the_problem_digests_resumes_with_a_warning(shared_tmp):
+    """Checkpoints of stop 18 and earlier hold no problem digests: refused ('problem is (missing)
+    there'), they would have had to be thrown away (review); they resume, saying what is unchecked."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    first.destroy()
+    if COMM.rank == 0:  # as an older version wrote it
+        path = shared_tmp / "checkpoint.npz"
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data["meta"]))
+        del meta["fingerprint"]["problem"]
+        data["meta"] = np.array(json.dumps(meta))
+        np.savez(path, **data)
+    COMM.barrier()
+    again = small_problem(0.02)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert run_steps(again, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
+    again.destroy()
+    said = [str(w.message) for w in seen if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert (COMM.rank != 0) or any("written before the problem digests" in m for m in said)
 
 
 def _owned_norm(problem) -> float:

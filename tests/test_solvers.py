@@ -466,6 +466,7 @@ def test_a_bad_option_value_leaves_the_options_database_as_it_was(kind):
     with pytest.raises(pdc.PdcoupleError, match="PETSc refused the solver options") as refused:
         make(bad)  # a bare "error code 86" before: the message now lists the options given
     assert all(f"badvalue_{k}={v}" in str(refused.value) for k, v in bad.items())
+    assert "badvalue_pc_type" not in str(refused.value)  # the defaults are not the user's (review)
     assert PETSc.Options().getAll() == before
     problem = make(None)  # the same prefix works again
     try:
