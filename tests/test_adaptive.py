@@ -533,6 +533,8 @@ def test_a_reference_run_is_found_before_the_run_and_may_be_its_directory_or_sum
         )
         (fixed / "curve.csv").write_text("displacement,reaction\n0,0\n1e-5,1\n")
     COMM.barrier()
+    bad = [*quick, "--quiet", "--no-pictures", "--out", str(out), "--reference", str(fixed / "curve.csv")]
+    expect_error(pdc.PdcoupleError, lambda: main(bad), "not a summary.json")  # failed after the run
     for given in (fixed, fixed / "summary.json"):
         assert main([*quick, "--quiet", "--out", str(out), "--reference", str(given)]) == 0
         summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
