@@ -294,6 +294,7 @@ def main(argv=None) -> int:
         "completed": run.ok,
         "failure": run.failure,
         "resumed_from_step": run.resumed_from,
+        "wall_time_before_restart_s": run.wall_time_before,
         "files": run.files,
     }
     if not args.no_pictures:

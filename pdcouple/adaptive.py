@@ -584,6 +584,7 @@ def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
         "completed": run.ok,
         "failure": run.failure,
         "resumed_from_step": run.resumed_from,
+        "wall_time_before_restart_s": run.wall_time_before,
         "files": run.files,
         "stopped_at_region_edge": any(e["stopped"] for e in run.stepper.outside),
     }

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -142,6 +143,8 @@ class Checkpoint:
         self._saved = None  # (what the keys depend on, gathered keys, sort orders)
         self.fields: list[str] = []  # the run's field files so far (each restart starts one)
         self.fields_before: list[str] | None = None  # those of the run a restart resumed
+        self.started: float | None = None  # perf_counter at the run's start (set by the runner)
+        self.time_before = 0.0  # wall time of the run before the restart this one resumed
         self._pending: _Background | None = None  # rank 0: the write in progress
 
     @staticmethod
@@ -212,6 +215,7 @@ class Checkpoint:
             "stepper": stepper.state_dict(),
             "problem": stepper.problem.state_dict(),
             "fields": self.fields,
+            "wall_time": self.time_before + (time.perf_counter() - self.started if self.started else 0.0),
         }
         # The curve grows by one record per step: its JSON comes encoded record by record.
         return json.dumps(meta, default=float)[:-1] + ', "curve": ' + stepper.curve.to_json() + "}"
@@ -258,6 +262,7 @@ class Checkpoint:
         data = comm.bcast(data, root=0)
         meta = json.loads(str(data["meta"]))
         self.fields_before = meta.get("fields") or [str(self.directory / "fields.xdmf")]  # (stop 19)
+        self.time_before = float(meta.get("wall_time") or 0.0)
         if hasattr(p, "restore_checkpoint_arrays"):  # e.g. the adaptive zone, before its bonds are matched
             p.restore_checkpoint_arrays({k[len(EXTRA) :]: v for k, v in data.items() if k.startswith(EXTRA)})
         node_key, bond_key = self._keys(p)

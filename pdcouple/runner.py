@@ -46,6 +46,7 @@ class RunResult:
     resumed_from: int | None = None
     failure: str | None = None
     files: dict = field(default_factory=dict)
+    wall_time_before: float = 0.0  # a resumed run: the wall time up to its checkpoint (rank 0's clock)
 
     @property
     def ok(self) -> bool:
@@ -116,6 +117,7 @@ def run_steps(
     }
     fp.update(fingerprint or {})
     checkpoint = Checkpoint(out, fp)
+    checkpoint.started = t0
     xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
     stepper = driver.stepper(
         problem,
@@ -157,7 +159,8 @@ def run_steps(
         files["fields_before_restart"] = checkpoint.fields_before
         if failure is None and stepper.curve.records[-1].step == resumed:
             progress.note(f"the checkpoint (step {resumed}) is of a finished run: nothing was left to run")
-    return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files)
+    before = checkpoint.time_before  # read from the checkpoint on every rank
+    return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:

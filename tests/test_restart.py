@@ -494,6 +494,7 @@ def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp, monkeypatch
     run = run_steps(resumed, StepControl(steps=4), shared_tmp, restart=True, **KW)
     assert run.ok and run.resumed_from == 2
     assert before[0] >= 2 and (resumed.relaxations, resumed.secant_solves) == before
+    assert run.wall_time_before > 0  # the time of steps 1-2 (summary.json said only the resumed part's)
     # factorisations too (a resumed cantilever said 1 where the whole run made 2): at least those of
     # the checkpointed steps and the resumed run's own
     assert factorised >= 1 and resumed.factorisations >= resumed._lowrank.factorisations + 1
