@@ -83,7 +83,7 @@ def problem_fingerprint(problem) -> dict:
     """What defines a damage problem beyond its mesh counts, independent of the partition (collective).
 
     Bond stiffness (material, thickness, partial volumes, moment correction), the
-    bonds cut by the initial cracks and the no-fail bonds, the Dirichlet dofs and
+    bonds cut by the initial cracks, the no-fail bonds and nodes, the Dirichlet dofs and
     values, the external loads and the continuum stiffness (applied to a
     pseudo-random field of the node keys): a checkpoint of the same mesh with
     another crack, condition, load or material is refused by name. Floats agree
@@ -110,9 +110,7 @@ def problem_fingerprint(problem) -> dict:
         out["bond stiffness"] = _sums(comm, bond_key, op.k, 13)
         out["bonds cut by the initial cracks"] = _mask(comm, bond_key, problem.initial_cut, 15)
         out["no-fail bonds"] = _mask(comm, bond_key, problem.state.no_fail, 17)
-    if (
-        getattr(problem, "no_fail", None) is not None
-    ):  # its nodes too: an adaptive zone may not reach them yet
+    if getattr(problem, "no_fail", None) is not None:  # the nodes: an adaptive zone may not reach them yet
         where, distance = problem.no_fail
         picked = np.zeros(n_own, bool)
         picked[no_fail_nodes(problem.model, where)] = True
