@@ -28,7 +28,6 @@ import numpy as np
 from mpi4py import MPI
 
 from . import _dolfinx as dfx
-from .cracks import no_fail_nodes
 from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
 
 FILE = "checkpoint.npz"
@@ -90,7 +89,7 @@ def problem_fingerprint(problem) -> dict:
     to round-off between partitions (see :func:`_sums`).
     """
     comm, op = problem.comm, problem.op
-    node_key, bond_key = Checkpoint._keys(problem)
+    node_key, bond_key = node_bond_keys(problem)
     n_own = problem.model.nodes.n_owned
     dof_key = (2 * node_key[:n_own, None] + np.arange(2)).ravel()
     cons = problem.constraints
@@ -110,12 +109,25 @@ def problem_fingerprint(problem) -> dict:
         out["bond stiffness"] = _sums(comm, bond_key, op.k, 13)
         out["bonds cut by the initial cracks"] = _mask(comm, bond_key, problem.initial_cut, 15)
         out["no-fail bonds"] = _mask(comm, bond_key, problem.state.no_fail, 17)
-    if getattr(problem, "no_fail", None) is not None:  # the nodes: an adaptive zone may not reach them yet
-        where, distance = problem.no_fail
+    if problem.no_fail is not None:  # the nodes too: an adaptive zone may not reach them yet
         picked = np.zeros(n_own, bool)
-        picked[no_fail_nodes(problem.model, where)] = True
-        out["no-fail nodes"] = {**_mask(comm, node_key[:n_own], picked, 19), "distance": float(distance)}
+        picked[problem.no_fail_nodes] = True
+        distance = float(problem.no_fail[1])
+        out["no-fail nodes"] = {**_mask(comm, node_key[:n_own], picked, 19), "distance": distance}
     return out
+
+
+def node_bond_keys(problem) -> tuple[np.ndarray, np.ndarray]:
+    """Keys of the local nodes (mesh-file index) and bonds (node key, offset): partition independent."""
+    model = problem.model
+    nodes = model.nodes
+    node_key = dfx.input_node_index(model.domain.mesh, nodes.cells)
+    fam = model.family
+    bond_key = np.zeros(0, dtype=np.int64)
+    if fam is not None:
+        T = np.int64(len(fam.template.beta))
+        bond_key = node_key[fam.i] * T + fam.kind
+    return node_key, bond_key
 
 
 def _gather(comm, *arrays):
@@ -145,19 +157,6 @@ class Checkpoint:
         self.time_before = 0.0  # wall time of the run before the restart this one resumed
         self._pending: _Background | None = None  # rank 0: the write in progress
 
-    @staticmethod
-    def _keys(problem):
-        """Keys of the local nodes and bonds, independent of the partition."""
-        model = problem.model
-        nodes = model.nodes
-        node_key = dfx.input_node_index(model.domain.mesh, nodes.cells)
-        fam = model.family
-        bond_key = np.zeros(0, dtype=np.int64)
-        if fam is not None:
-            T = np.int64(len(fam.template.beta))
-            bond_key = node_key[fam.i] * T + fam.kind
-        return node_key, bond_key
-
     def save(self, stepper) -> None:
         """Write the state after the last accepted step (collective)."""
         p, comm = stepper.problem, stepper.problem.comm
@@ -167,7 +166,7 @@ class Checkpoint:
         depends = (p.model, fam, None if fam is None else fam.i)
         stale = self._saved is None or any(a is not b for a, b in zip(self._saved[0], depends))
         if comm.allreduce(int(stale), op=MPI.MAX):  # the gathers below are collective
-            node_key, bond_key = self._keys(p)
+            node_key, bond_key = node_bond_keys(p)
             keys = _gather(comm, node_key[:n_own], bond_key)
             order = (np.argsort(keys[0]), np.argsort(keys[1])) if comm.rank == 0 else None
             self._saved = (depends, keys, order)
@@ -263,7 +262,7 @@ class Checkpoint:
         self.time_before = float(meta.get("wall_time") or 0.0)
         if hasattr(p, "restore_checkpoint_arrays"):  # e.g. the adaptive zone, before its bonds are matched
             p.restore_checkpoint_arrays({k[len(EXTRA) :]: v for k, v in data.items() if k.startswith(EXTRA)})
-        node_key, bond_key = self._keys(p)
+        node_key, bond_key = node_bond_keys(p)
         n_own = p.model.nodes.n_owned
         node_pos, message = _find(data["node_key"], node_key[:n_own], "node", self.path)
         bond_pos, message2 = _find(data["bond_key"], bond_key, "bond", self.path)

@@ -268,9 +268,13 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
             :func:`pdcouple.bcs.select_nodes`).
         distance: e.g. one horizon.
     """
+    return bonds_near(model, no_fail_nodes(model, where), distance)
+
+
+def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
+    """Bonds (local) with an end within `distance` of the owned nodes `own` of any rank (collective)."""
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather
     fam, nodes = model.family, model.nodes
-    own = no_fail_nodes(model, where)
     (x,) = _gather(model.comm, nodes.x[own])
     mask = np.zeros(fam.n_bonds, bool)
     if fam.n_bonds == 0:

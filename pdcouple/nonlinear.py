@@ -24,7 +24,7 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
-from .cracks import check_crack_path, crack_cuts, crack_polylines, no_fail_bonds
+from .cracks import bonds_near, check_crack_path, crack_cuts, crack_polylines, no_fail_nodes
 from .errors import PdcoupleError, raise_on_all
 from .laws import BondState, Elastic
 from .linear import (
@@ -109,12 +109,14 @@ class DamageProblem:
         self.f_ext = external_force(model, list(loads))
         n = self.op.n_bonds
         self.state = BondState.intact(n)
+        self.no_fail = no_fail  # (selectors, distance)
+        # the selected nodes, owned: their bonds never break; the restart fingerprint holds them
+        self.no_fail_nodes = None if no_fail is None else no_fail_nodes(model, no_fail[0])
         if model.family is not None:
             self.state.broken |= crack_cuts(model, self.cracks, check=True)
             if no_fail is not None:
-                self.state.no_fail |= no_fail_bonds(model, no_fail[0], no_fail[1])
+                self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
             self.state.damage[:] = self.state.broken
-        self.no_fail = no_fail  # (selectors, distance), for the restart fingerprint
         self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
         self.n_initially_cut = self.count(self.state.broken)
         self.u = dfx.Function(model.V)

@@ -20,6 +20,7 @@ from _support import read_curve as read_csv_columns
 from mpi4py import MPI
 
 import pdcouple as pdc
+from pdcouple.checkpoint import node_bond_keys
 from pdcouple.errors import MaterialError, PdcoupleError
 from pdcouple.laws import PMB, Bilinear, Elastic
 from pdcouple.nonlinear import DamageProblem, SolveResult
@@ -369,7 +370,7 @@ def test_failure_keeps_every_completed_step(model, out_dir):
     assert [r["step"] for r in saved["meta"]["curve"]] == [0, 1, 2, 3]
     assert saved["meta"]["problem"]["load"] == 0.375
     # The state is back at step 3: it matches the checkpoint (by mesh-file node index) and the counts.
-    node_key, _ = result.stepper.checkpoint._keys(failing)
+    node_key, _ = node_bond_keys(failing)
     n = model.nodes.n_owned
     pos = np.searchsorted(saved["node_key"], node_key[:n])
     U = failing.u.x.array.reshape(-1, 2)[:n]
