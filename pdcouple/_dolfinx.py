@@ -112,6 +112,23 @@ def function_vector(u: Function) -> PETSc.Vec:
     return u.vector  # 0.9+: u.x.petsc_vec
 
 
+def release(u: Function) -> None:
+    """Destroy the PETSc vector that wraps ``u``'s values, if one was made (0.5: nothing else does;
+    0.9+: ``u.x.petsc_vec`` is destroyed with its ``la.Vector``). Its values stay readable."""
+    if u._petsc_x is not None:
+        u._petsc_x.destroy()
+        u._petsc_x = None
+
+
+def collect_garbage(comm) -> None:
+    """Destroy the PETSc objects of `comm` that Python dropped without destroying (collective).
+
+    petsc4py (3.18+) only queues the objects of a parallel communicator that are
+    garbage-collected, so as not to destroy them in an order that differs by rank.
+    """
+    PETSc.garbage_cleanup(comm)
+
+
 def function_array(u: Function) -> np.ndarray:
     return u.x.array
 

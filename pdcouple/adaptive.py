@@ -28,17 +28,18 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from . import _dolfinx as dfx
+from .bcs import Dirichlet, Load
 from .cracks import crack_cuts
 from .errors import ConvergenceError, MaterialError, PdcoupleError, raise_on_all
 from .growth import Decision, Growth, decide
 from .io import to_builtin
-from .laws import BondState
+from .laws import BondLaw, BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
 from .runner import Run, RunResult, curve_columns, run_steps
@@ -142,13 +143,13 @@ class AdaptiveProblem(DamageProblem):
     def __init__(
         self,
         model: AdaptiveModel,
-        law=None,
-        bcs=(),
-        loads=(),
+        law: BondLaw | None = None,
+        bcs: Sequence[Dirichlet] = (),
+        loads: Sequence[Load] = (),
         *,
         growth: Growth | None = None,
-        cracks=(),
-        no_fail=None,
+        cracks: Sequence[Sequence[tuple[float, float]]] = (),
+        no_fail: tuple[Sequence, float] | None = None,
         petsc_options: dict | None = None,
         prefix: str = DEFAULT_PREFIX,
         reuse_factorisation: bool = True,

@@ -132,6 +132,9 @@ def _values(spec: Value, x: np.ndarray) -> np.ndarray:
     return np.full(len(x), float(spec))
 
 
+Load = Traction | BodyForce | NodalForce  # the loads a problem takes
+
+
 @dataclass
 class Constraints:
     """Owned constrained dofs, their values at unit load, and the condition of each."""
@@ -229,6 +232,16 @@ def external_force(model, loads: list) -> PETSc.Vec:
         elif not isinstance(load, NodalForce):
             raise BoundaryConditionError(f"unknown load {load!r}")
     f = dfx.ghosted_vector(dfx.index_map(V), 2)
+    try:
+        _assemble_loads(model, loads, terms, f)
+    except BaseException:  # a nodal force that selects nothing, say: the vector goes too
+        f.destroy()
+        raise
+    return f
+
+
+def _assemble_loads(model, loads, terms: list, f: PETSc.Vec) -> None:
+    """`f` = the assembled `terms` (tractions, body forces) + the nodal forces of `loads`."""
     f.zeroEntries()
     if terms:
         L = dfx.form(sum(terms[1:], terms[0]))
@@ -250,7 +263,6 @@ def external_force(model, loads: list) -> PETSc.Vec:
                 BoundaryConditionError,
             )
             F[sel] += np.asarray(load.value, float) / n
-    return f
 
 
 def reactions(cons: Constraints, residual: np.ndarray, comm) -> dict[str, list[float]]:

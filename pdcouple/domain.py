@@ -8,11 +8,15 @@ import runpy
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import _dolfinx as dfx
 from .errors import MeshError, raise_on_all
+
+if TYPE_CHECKING:
+    from mpi4py import MPI
 
 
 @dataclass
@@ -77,12 +81,23 @@ def _physical_names(gmsh, dim: int) -> dict[str, int]:
     return names
 
 
-def from_gmsh_model(gmsh, comm, rank: int = 0, source: str = "gmsh model") -> Domain:
-    """Distribute the current gmsh model of `rank` (gmsh initialised there only)."""
+def from_gmsh_model(gmsh, comm: MPI.Comm, rank: int = 0, source: str = "gmsh model") -> Domain:
+    """Distribute the current gmsh model of `rank` (gmsh initialised there only).
+
+    The model is checked first (:func:`check_model`); a refused one, or a gmsh
+    failure on `rank`, raises a :class:`MeshError` on every rank.
+    """
     groups = None
     if comm.rank == rank:
-        groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
-    cell_groups, facet_groups = comm.bcast(groups, root=rank)
+        try:
+            check_model(gmsh)
+            groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
+        except Exception as err:  # noqa: BLE001 - reported to every rank below
+            groups = f"{source}: {err}"
+    groups = comm.bcast(groups, root=rank)
+    if isinstance(groups, str):
+        raise MeshError(groups)
+    cell_groups, facet_groups = groups
     mesh, ct, ft = dfx.model_to_mesh(gmsh.model, comm, rank)
     return Domain(mesh, ct, ft, cell_groups, facet_groups, source)
 
@@ -153,7 +168,7 @@ def _check_source(comm, rank: int, path: Path, missing: str) -> None:
     raise_on_all(comm, None if exists else missing, MeshError)
 
 
-def read_mesh(path: str | os.PathLike, comm, rank: int = 0) -> Domain:
+def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
     """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it."""
     path = Path(path)
     _check_source(comm, rank, path, f"mesh file {str(path)!r} does not exist")
@@ -173,7 +188,7 @@ def read_mesh(path: str | os.PathLike, comm, rank: int = 0) -> Domain:
         _finalize(comm, rank)
 
 
-def mesh_from_script(script: str | os.PathLike, comm, rank: int = 0, **params) -> Domain:
+def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, **params) -> Domain:
     """Build a mesh with the ``build(gmsh, **params)`` function of a gmsh script.
 
     The scripts under ``meshes/`` author each geometry with the gmsh Python API;

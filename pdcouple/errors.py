@@ -16,6 +16,10 @@ import time
 import traceback
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from mpi4py import MPI
 
 
 class PdcoupleError(ValueError):
@@ -46,7 +50,7 @@ class ConvergenceError(RuntimeError):
     """A solver did not converge: the nonlinear one after the allowed step cuts, or a linear solve."""
 
 
-def raise_on_all(comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
+def raise_on_all(comm: MPI.Comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
     """Raise `kind` on every rank if any rank passes a message.
 
     The first message (lowest rank) is raised; if other ranks failed with
@@ -102,7 +106,7 @@ def choose(name: str, value: str, allowed: Iterable[str]) -> str:
     return value
 
 
-def run_program(main: Callable[[], int | None], comm, grace: float = 2.0) -> int | None:
+def run_program(main: Callable[[], int | None], comm: MPI.Comm, grace: float = 2.0) -> int | None:
     """Run a program's ``main()`` so that an error ends the MPI job, and bad input reads as one line.
 
     A :class:`PdcoupleError` that every rank raised (pdcouple raises its input

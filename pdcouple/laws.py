@@ -66,6 +66,7 @@ class Elastic:
     def evaluate(
         self, s, state: BondState, frozen: bool = False, rate: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Force factor s and tangent 1 of every bond (no damage; the arguments of the other laws)."""
         return s, np.ones_like(s)
 
     def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
@@ -75,6 +76,7 @@ class Elastic:
         return np.zeros(len(s), bool)
 
     def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        """No bond ever breaks: zeros."""
         return np.zeros(len(s))
 
     def parameters(self) -> dict:
@@ -99,6 +101,8 @@ class PMB:
     def evaluate(
         self, s, state: BondState, frozen: bool = False, rate: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Force factor s and tangent 1 of the intact bonds, 0 of the broken ones (brittle: a bond
+        breaks in :meth:`commit`, not here; `frozen` and `rate` are the softening law's)."""
         intact = (~state.broken).astype(float)
         return s * intact, intact
 
@@ -222,6 +226,7 @@ class Bilinear:
         return ~state.broken & ~state.no_fail & (s > self.s0 + tol) & (s > state.smax + tol)
 
     def excess(self, s: np.ndarray, state: BondState) -> np.ndarray:
+        """Zeros: softening bonds lose their force gradually, none breaks at once."""
         return np.zeros(len(s))
 
     def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
@@ -252,3 +257,6 @@ def pmb_fracture_energy(s0: float, E: float, horizon: float, plane: str) -> floa
     if choose("plane", plane, PLANES) == "stress":
         return 9.0 * E * horizon * s0**2 / (4.0 * math.pi)
     return 12.0 * E * horizon * s0**2 / (5.0 * math.pi)
+
+
+BondLaw = Elastic | PMB | Bilinear  # what DamageProblem takes as its law

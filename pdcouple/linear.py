@@ -8,13 +8,19 @@ over ranks; a multigrid solve that does not converge is done again by LU.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
+from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
 from .errors import ConvergenceError, PdcoupleError
+
+if TYPE_CHECKING:
+    from .model import CoupledModel
 
 DEFAULT_PREFIX = "pdcouple_"
 KSP_DEFAULTS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -77,6 +83,16 @@ def ksp_defaults(prefix: str, options: dict | None) -> dict:
     return dict(KSP_DEFAULTS)
 
 
+def check_prefix(prefix) -> None:
+    """Refuse an options prefix that is empty (the house rule: solvers read their own options only),
+    not a string, or that PETSc would not take (a leading '-', white space)."""
+    if not (isinstance(prefix, str) and prefix and prefix[0] != "-" and not any(c.isspace() for c in prefix)):
+        raise PdcoupleError(
+            f"parameter prefix = {prefix!r}: PETSc options need a non-empty prefix without a leading "
+            "'-' or white space, e.g. 'pdcouple_'"
+        )
+
+
 class Options:
     """Apply options under a prefix: defaults unless already set (command line wins),
     user values always. :meth:`restore` removes what was set here, so the next
@@ -89,8 +105,7 @@ class Options:
     on to their Options and put them back for every solve (``with options:``)."""
 
     def __init__(self, prefix: str, user: dict | None, defaults: dict):
-        if not prefix:
-            raise ValueError("PETSc options need a non-empty prefix")
+        check_prefix(prefix)
         self.prefix, self.db = prefix, PETSc.Options()
         user = user or {}
         # defaults the command line has not set, then the user's values (which win over both)
@@ -204,17 +219,28 @@ class LinearProblem:
 
     def __init__(
         self,
-        model,
-        bcs: list[Dirichlet],
-        loads=(),
+        model: CoupledModel,
+        bcs: Sequence[Dirichlet],
+        loads: Sequence[Load] = (),
         *,
-        petsc_options=None,
-        prefix=DEFAULT_PREFIX,
+        petsc_options: dict | None = None,
+        prefix: str = DEFAULT_PREFIX,
         solver: str = "auto",
     ):
+        check_prefix(prefix)
         if solver not in ("auto", *SOLVERS):
             raise PdcoupleError(f"parameter solver = {solver!r} is not one of 'auto', 'lu', 'iterative'")
+        self._destroyed = False
         self.model = model
+        dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
+        try:
+            self._build(bcs, loads, petsc_options, prefix, solver)
+        except BaseException:  # refused input: the PETSc objects made so far go too
+            self.destroy()
+            raise
+
+    def _build(self, bcs, loads, petsc_options, prefix: str, solver: str) -> None:
+        model = self.model
         self.constraints = resolve_dirichlet(model, list(bcs))
         self.operator = CoupledOperator(model, self.constraints.dofs)
         self._near_null = rigid_body_modes(model, self.operator.A)
@@ -239,7 +265,18 @@ class LinearProblem:
             return "lu"
         return "iterative" if self.operator.A.getSize()[0] >= ITERATIVE_FROM else "lu"
 
+    def _alive(self, what: str) -> None:
+        # the PETSc objects are gone: using them would crash the process, not raise
+        if self._destroyed:
+            raise PdcoupleError(f"LinearProblem.{what}: the problem was destroyed (destroy() was called)")
+
     def solve(self) -> dfx.Function:
+        """Solve K u = f with the Dirichlet values (collective); returns the displacement ``u``.
+
+        Raises:
+            ConvergenceError: the KSP did not converge (after the LU fallback of ``solver="auto"``).
+        """
+        self._alive("solve")
         A = self.operator.jacobian()
         b = self.f_ext.copy()
         b.getArray()[self.constraints.dofs] = self.constraints.values
@@ -270,6 +307,7 @@ class LinearProblem:
     def residual(self) -> np.ndarray:
         """Internal minus external force at the owned dofs of the current solution."""
         if self._residual is None:
+            self._alive("residual")
             r = self.f_ext.duplicate()
             self.operator.internal_force(dfx.function_vector(self.u), r)
             self._residual = r.getArray() - self.f_ext.getArray(readonly=True)
@@ -285,16 +323,32 @@ class LinearProblem:
 
         See :func:`pdcouple.bcs.out_of_balance`.
         """
+        self._alive("out_of_balance")
         return out_of_balance(
             self.constraints, self.residual(), self.f_ext.getArray(readonly=True), self.model.comm
         )
 
     def applied_load(self) -> np.ndarray:
+        """The total load (Fx, Fy) of the loads at load factor 1 (collective)."""
+        self._alive("applied_load")
         F = self.f_ext.getArray(readonly=True).reshape(-1, 2).sum(axis=0)
         return np.asarray(self.model.comm.allreduce(F))
 
     def destroy(self) -> None:
-        self.ksp.destroy()
-        self.operator.destroy()
-        self._near_null.destroy()
-        self.f_ext.destroy()
+        """Destroy the PETSc objects (collective; again: nothing); ``u``'s values stay readable."""
+        if self._destroyed:
+            return
+        self._destroyed = True
+        for name in ("ksp", "operator", "_near_null", "f_ext"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.destroy()
+        if getattr(self, "u", None) is not None:
+            dfx.release(self.u)
+        dfx.collect_garbage(self.model.comm)
+
+    def __enter__(self) -> LinearProblem:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.destroy()

@@ -15,7 +15,9 @@ history changes only when a converged state is committed
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from mpi4py import MPI
@@ -23,15 +25,16 @@ from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, external_force, out_of_balance, reactions, resolve_dirichlet
+from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import bonds_near, check_crack_path, crack_cuts, crack_polylines, no_fail_nodes
 from .errors import PdcoupleError, raise_on_all
-from .laws import BondState, Elastic
+from .laws import BondLaw, BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
     KSP_DEFAULTS,
     Options,
+    check_prefix,
     ksp_defaults,
     refused_options,
     rigid_body_modes,
@@ -39,6 +42,9 @@ from .linear import (
     user_options,
 )
 from .nodes import ghost_reduce
+
+if TYPE_CHECKING:
+    from .model import CoupledModel
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
 SNES_DEFAULTS = {
@@ -84,61 +90,70 @@ class DamageProblem:
 
     def __init__(
         self,
-        model,
-        law=None,
-        bcs: list[Dirichlet] = (),
-        loads=(),
+        model: CoupledModel,
+        law: BondLaw | None = None,
+        bcs: Sequence[Dirichlet] = (),
+        loads: Sequence[Load] = (),
         *,
-        cracks=(),
-        no_fail=None,
+        cracks: Sequence[Sequence[tuple[float, float]]] = (),
+        no_fail: tuple[Sequence, float] | None = None,
         petsc_options: dict | None = None,
         prefix: str = DEFAULT_PREFIX,
         reuse_factorisation: bool = True,
         secant_fallback: bool = False,
     ):
         self.model, self.comm = model, model.comm
-        self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
-        same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
-        self.law = law if law is not None else Elastic()
-        self.cracks = crack_polylines(cracks)
-        check_crack_path(model, self.cracks)
-        self.constraints = resolve_dirichlet(model, list(bcs))
-        self.op = CoupledOperator(model, self.constraints.dofs)
-        self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
-        self.op.A.setNearNullSpace(self._near_null)
-        self.f_ext = external_force(model, list(loads))
-        n = self.op.n_bonds
-        self.state = BondState.intact(n)
-        self.no_fail = no_fail  # (selectors, distance)
-        # the selected nodes, owned: their bonds never break; the restart fingerprint holds them
-        self.no_fail_nodes = None if no_fail is None else no_fail_nodes(model, no_fail[0])
-        if model.family is not None:
-            self.state.broken |= crack_cuts(model, self.cracks, check=True)
-            if no_fail is not None:
-                self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
-            self.state.damage[:] = self.state.broken
-        self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
-        self.n_initially_cut = self.count(self.state.broken)
-        self.u = dfx.Function(model.V)
-        self.u.name = "displacement"
-        self.load = 0.0
-        self._r = self.f_ext.duplicate()
-        self._cache = None
-        self._evaluations = 0  # bond-state evaluations at a new x (cache misses)
-        self._residuals_computed = 0  # residuals computed (not copied from the last one)
-        self._F, self._F_of = self.f_ext.duplicate(), (-1, None)  # the last residual, its (evaluation, load)
-        self._scale = 0.0
-        self._atol = 0.0
-        self._converged_residual = 0.0
-        self._lowrank = None
+        check_prefix(prefix)
         self._destroyed = False
-        self._secant = False
-        self.secant_fallback = bool(secant_fallback)
-        self._rate = 1.0
-        self.secant_solves = 0
-        self.relaxations = 0
-        self._factorised_before = 0  # factorisations of the run before a restart
-        self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
+        dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
+        try:
+            self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
+            same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
+            self.law = law if law is not None else Elastic()
+            self.cracks = crack_polylines(cracks)
+            check_crack_path(model, self.cracks)
+            self.constraints = resolve_dirichlet(model, list(bcs))
+            self.op = CoupledOperator(model, self.constraints.dofs)
+            self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
+            self.op.A.setNearNullSpace(self._near_null)
+            self.f_ext = external_force(model, list(loads))
+            n = self.op.n_bonds
+            self.state = BondState.intact(n)
+            self.no_fail = no_fail  # (selectors, distance)
+            # the selected nodes, owned: their bonds never break; the restart fingerprint holds them
+            self.no_fail_nodes = None if no_fail is None else no_fail_nodes(model, no_fail[0])
+            if model.family is not None:
+                self.state.broken |= crack_cuts(model, self.cracks, check=True)
+                if no_fail is not None:
+                    self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
+                self.state.damage[:] = self.state.broken
+            self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
+            self.n_initially_cut = self.count(self.state.broken)
+            self.u = dfx.Function(model.V)
+            self.u.name = "displacement"
+            self.load = 0.0
+            self._r = self.f_ext.duplicate()
+            self._cache = None
+            self._evaluations = 0  # bond-state evaluations at a new x (cache misses)
+            self._residuals_computed = 0  # residuals computed (not copied from the last one)
+            self._F, self._F_of = (
+                self.f_ext.duplicate(),
+                (-1, None),
+            )  # the last residual, its (evaluation, load)
+            self._scale = 0.0
+            self._atol = 0.0
+            self._converged_residual = 0.0
+            self._lowrank = None
+            self._secant = False
+            self.secant_fallback = bool(secant_fallback)
+            self._rate = 1.0
+            self.secant_solves = 0
+            self.relaxations = 0
+            self._factorised_before = 0  # factorisations of the run before a restart
+            self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
+        except BaseException:  # refused input: the PETSc objects made so far go too
+            self.destroy()
+            raise
 
     # --- SNES -----------------------------------------------------------------------
     def _make_snes(self, prefix: str, options: dict | None, reuse: bool) -> PETSc.SNES:
@@ -348,6 +363,7 @@ class DamageProblem:
 
     # --- history --------------------------------------------------------------------
     def stretch(self) -> np.ndarray:
+        """Stretch of every local bond at the current displacement (collective)."""
         return self.op.stretch(self.op.gather(dfx.function_vector(self.u)))
 
     def commit(self, min_ratio: float = 1.0) -> int:
@@ -374,9 +390,11 @@ class DamageProblem:
         return self.count(self.state.broken)
 
     def snapshot(self) -> tuple:
+        """The state a failed step goes back to: displacement, bond state, load, converged residual."""
         return dfx.function_array(self.u).copy(), self.state.copy(), self.load, self._converged_residual
 
     def restore(self, snap: tuple) -> None:
+        """Go back to a :meth:`snapshot`."""
         dfx.assign(self.u, snap[0])
         s = snap[1]
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
@@ -423,6 +441,7 @@ class DamageProblem:
         return out
 
     def reactions(self) -> dict[str, list[float]]:
+        """Total reaction (Fx, Fy) of every Dirichlet condition at the current state (collective)."""
         return reactions(self.constraints, self.residual_force(), self.comm)
 
     def out_of_balance(self) -> dict:
@@ -452,11 +471,19 @@ class DamageProblem:
         if self._destroyed:
             return
         self._destroyed = True
-        for obj in (self.snes, self._r, self._F, self.f_ext, self._near_null):
-            obj.destroy()
-        if self._lowrank is not None:
-            self._lowrank.destroy()
-        self.op.destroy()
+        for name in ("snes", "_r", "_F", "f_ext", "_near_null", "_lowrank", "op"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.destroy()
+        if getattr(self, "u", None) is not None:
+            dfx.release(self.u)
+        dfx.collect_garbage(self.comm)
+
+    def __enter__(self) -> DamageProblem:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.destroy()
 
 
 # LowRankLU's settings as PETSc options under the problem's prefix (its defaults where not set)

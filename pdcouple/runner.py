@@ -26,6 +26,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from .errors import ConvergenceError, PdcoupleError, check_integer
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
 from .stepping import Curve, LoadStepper, StepControl
+
+if TYPE_CHECKING:
+    from .nonlinear import DamageProblem
 
 
 @dataclass
@@ -72,7 +76,7 @@ class Run:
 
 
 def run_steps(
-    problem,
+    problem: DamageProblem,
     control: StepControl,
     out: str | Path,
     *,

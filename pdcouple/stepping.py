@@ -18,10 +18,14 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import ConvergenceError, PdcoupleError, check_integer, check_positive, is_finite_number
+
+if TYPE_CHECKING:
+    from .nonlinear import DamageProblem
 
 
 @dataclass
@@ -153,7 +157,7 @@ class LoadStepper:
 
     def __init__(
         self,
-        problem,
+        problem: DamageProblem,
         control: StepControl | None = None,
         *,
         reaction: str,

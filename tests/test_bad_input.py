@@ -119,6 +119,27 @@ def test_mesh_dolfinx_cannot_take(kind, needle):
     )
 
 
+def test_a_gmsh_model_of_ones_own_is_checked_on_every_rank():
+    """``from_gmsh_model`` (a script's own gmsh model): a model dolfinx cannot take is refused on
+    every rank (the other ranks waited in a broadcast for a failure on the gmsh rank)."""
+    import gmsh
+
+    from pdcouple.domain import from_gmsh_model
+
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("no groups")
+        gmsh.model.occ.addRectangle(0.0, 0.0, 0.0, 1.0, 1.0)
+        gmsh.model.occ.synchronize()
+        gmsh.model.mesh.generate(2)
+    try:
+        expect_error(errors.MeshError, lambda: from_gmsh_model(gmsh, COMM), "no physical surface group")
+    finally:
+        if COMM.rank == 0:
+            gmsh.finalize()
+
+
 def test_pd_group_not_found(domain):
     msg = expect_error(
         errors.MeshError, lambda: pdc.CoupledModel(domain, STEEL, pd_zone="crack"), "'crack'", "not found"

@@ -1,0 +1,75 @@
+"""A problem owns its PETSc objects: ``with`` or ``destroy()`` frees every one of them, a refused
+constructor leaves none behind, and a destroyed problem raises instead of crashing the process."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _support import expect_error, run
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.laws import PMB
+from pdcouple.nonlinear import DamageProblem
+
+pytestmark = pytest.mark.mpi
+
+COMM = MPI.COMM_WORLD
+HERE = Path(__file__).parent
+BCS = [
+    pdc.Dirichlet("left", ux=0.0, uy=0.0, name="clamp"),
+    pdc.Dirichlet("right", ux=1e-6, name="pull"),
+]
+
+
+@pytest.fixture(scope="module")
+def model():
+    domain = pdc.mesh_from_script(
+        HERE.parent / "meshes" / "rectangle.py",
+        COMM,
+        length=0.02,
+        height=0.012,
+        dx=1e-3,
+        pd_box=(0.007, 0.004, 0.013, 0.008),
+    )
+    return pdc.CoupledModel(domain, pdc.Material(E=2e11, nu=1 / 3))
+
+
+def test_linear_problem_in_a_with_block(model):
+    with pdc.LinearProblem(model, BCS) as problem:
+        u = problem.solve()
+        norm = u.vector.norm()
+    assert norm > 0
+    assert np.all(np.isfinite(u.x.array))  # the values stay readable
+    problem.destroy()  # again: nothing
+    for call in (problem.solve, problem.reactions, problem.applied_load, problem.out_of_balance):
+        expect_error(pdc.PdcoupleError, call, "LinearProblem", "destroyed")
+
+
+def test_damage_problem_in_a_with_block(model):
+    with DamageProblem(model, PMB(model.critical_stretch(G0=1.0)), BCS) as problem:
+        problem.solve(1.0)
+    problem.destroy()
+    expect_error(pdc.PdcoupleError, lambda: problem.solve(2.0), "DamageProblem.solve", "destroyed")
+
+
+@pytest.mark.parametrize("make", [pdc.LinearProblem, DamageProblem])
+@pytest.mark.parametrize("prefix", ["", "-pdc_", "my prefix_", None])
+def test_an_options_prefix_petsc_cannot_take_is_refused(model, make, prefix):
+    expect_error(pdc.PdcoupleError, lambda: make(model, bcs=BCS, prefix=prefix), "prefix", repr(prefix))
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts a process of its own")
+def test_no_petsc_object_is_left_behind():
+    """PETSc's log counts the objects made and destroyed: a solved problem in a `with` block, and
+    constructors that refuse their input (after they made their matrix), leave none alive."""
+    proc = run([sys.executable, str(HERE / "petsc_objects.py")], timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cases = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert len(cases) == 6
+    for case in cases:
+        assert case["after"] == case["before"], case
