@@ -219,8 +219,17 @@ class Checkpoint:
 
     def _write_file(self, text: str, keys, order, nodes, bonds, extra=None) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = self.directory / f".{FILE}.{os.getpid()}.tmp"
+        try:
+            self._savez(tmp, keys, order, nodes, bonds, text, extra)
+            os.replace(tmp, self.path)
+        except BaseException:  # a full disk, say: no partial file left behind
+            tmp.unlink(missing_ok=True)
+            raise
+
+    @staticmethod
+    def _savez(tmp: Path, keys, order, nodes, bonds, text: str, extra) -> None:
         o, b = order
-        tmp = self.directory / f".{FILE}.tmp"
         with open(tmp, "wb") as f:
             np.savez(
                 f,
@@ -235,7 +244,6 @@ class Checkpoint:
             )
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, self.path)
 
     def exists(self, comm) -> bool:
         self.wait(comm)
@@ -253,7 +261,10 @@ class Checkpoint:
                 meta = json.loads(str(data["meta"]))
                 message = self._compare(meta["fingerprint"])
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
-                message = f"cannot read checkpoint {self.path}: {type(err).__name__}: {err}"
+                message = (
+                    f"cannot read checkpoint {self.path}: {type(err).__name__}: {err} (damaged, or not "
+                    "a pdcouple checkpoint; remove it to start over)"
+                )
         message = comm.bcast(message, root=0)
         raise_on_all(comm, message, PdcoupleError)
         data = comm.bcast(data, root=0)
@@ -291,8 +302,9 @@ class Checkpoint:
         if diff is None:
             return None
         key, there, here = diff
+        cause = _CAUSES.get(key.split(".")[1] if key.startswith("problem.") else "", "")
         return (
-            f"checkpoint {self.path} belongs to another model or parameter set: {key} is "
+            f"checkpoint {self.path} belongs to another model or parameter set: {key}{cause} is "
             f"{there!r} there but {here!r} here; use another directory or start without --restart"
         )
 
@@ -322,7 +334,16 @@ class _Background:
 
 
 _MISSING = "(missing)"
-_FIRST = ("args", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
+# what changed, where a digest of problem_fingerprint differs and the mesh counts do not
+_CAUSES = {
+    "continuum stiffness": " (the node coordinates, the material or the thickness changed)",
+    "bond stiffness": " (the node coordinates, the material, the horizon or the partial volumes changed)",
+    "bonds cut by the initial cracks": " (the initial cracks changed)",
+    "Dirichlet dofs": " (the Dirichlet conditions select other nodes)",
+    "Dirichlet values": " (the Dirichlet values changed)",
+    "loads": " (the loads changed)",
+}
+_FIRST = ("demo", "args", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
 _LAST = ("problem",)  # the digests (problem_fingerprint): other entries name a cause better
 
 

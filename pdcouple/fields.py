@@ -397,13 +397,14 @@ def read_steps(index: Path) -> tuple[dict, list]:
     return json.loads(lines[0]), steps
 
 
-def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
+def finish_fields(directory: str | os.PathLike, comm=None, before: float | None = None) -> list[Path]:
     """Finish the fields files a killed run left in `directory` (collective).
 
     A :class:`FieldWriter` keeps its steps' index beside the file until it
     closes; a file with such an index was not closed. Its ``.xdmf`` is written
-    again from the index (every step that reached the disk), and the index is
-    removed. A file that cannot be finished (an index from an older pdcouple,
+    again from the index (every step that reached the disk, or those of time
+    below `before`: a restart computes its checkpoint's step and the later ones
+    again), and the index is removed. A file that cannot be finished (an index from an older pdcouple,
     data missing from the ``.bin``) does not stop the others: its index is
     renamed ``*.steps.jsonl.unfinished`` and, once all are done, an error
     names it.
@@ -417,13 +418,16 @@ def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
     def work():
         for index in sorted(Path(directory).glob("*.steps.jsonl")):
             try:
-                path = _finish(index)
+                path = _finish(index, before)
                 if path is not None:
                     finished.append(path)
                 index.unlink()
             except Exception as err:  # noqa: BLE001 - named with the file, raised on every rank below
                 failed.append(f"{index}: {type(err).__name__}: {err}")
-                index.rename(index.with_name(index.name + ".unfinished"))
+                try:
+                    index.rename(index.with_name(index.name + ".unfinished"))
+                except OSError as later:  # a read-only directory, say: the first error is the one
+                    failed[-1] += f" (and it cannot be renamed: {later})"
         if failed:
             raise PdcoupleError("; ".join(failed))
 
@@ -431,8 +435,10 @@ def finish_fields(directory: str | os.PathLike, comm=None) -> list[Path]:
     return comm.bcast(finished, root=0) if comm is not None and comm.size > 1 else finished
 
 
-def _finish(index: Path) -> Path | None:
+def _finish(index: Path, before: float | None = None) -> Path | None:
     header, steps = read_steps(index)
+    if before is not None:
+        steps = [step for step in steps if step[0] < before - 1e-12 * abs(before)]
     if header.get("format") != FORMAT:
         raise PdcoupleError(
             f"index of format {header.get('format', 1)}, not {FORMAT} (an older pdcouple wrote it)"
@@ -441,13 +447,25 @@ def _finish(index: Path) -> Path | None:
     if not path.with_suffix(".h5").exists():
         return None
     sizes = {"Node": header["nodes"], "Cell": header["cells"]}
-    need: dict[str, int] = {}
+    have: dict[str, int] = {}
     for _, attributes in steps:
-        for _, data, seek, center, width in attributes:
-            need[data] = max(need.get(data, 0), seek + 8 * width * sizes[center])
-    for data, n in sorted(need.items()):
-        have = (index.parent / data).stat().st_size if (index.parent / data).exists() else 0
-        if have < n:
-            raise PdcoupleError(f"{index.parent / data} holds {have} bytes, its steps need {n}")
-    write_xdmf(path, header["mesh"], steps, sizes)
+        for _, data, *_ in attributes:
+            if data not in have:
+                file = index.parent / data
+                have[data] = file.stat().st_size if file.exists() else 0
+
+    def end(step) -> tuple[str, int] | None:  # a data file that ends before `step`'s data does
+        for _, data, seek, center, width in step[1]:
+            if have[data] < seek + 8 * width * sizes[center]:
+                return data, seek + 8 * width * sizes[center]
+        return None
+
+    short = next(((k, end(step)) for k, step in enumerate(steps) if end(step)), None)
+    write_xdmf(path, header["mesh"], steps if short is None else steps[: short[0]], sizes)
+    if short is not None:  # the .xdmf keeps the whole steps (it pointed past the file's end)
+        k, (data, n) = short
+        raise PdcoupleError(
+            f"{index.parent / data} holds {have[data]} bytes, its step {k + 1} needs {n}: "
+            f"{path.name} keeps the first {k} of {len(steps)} steps"
+        )
     return path

@@ -30,10 +30,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .checkpoint import FILE as CHECKPOINT_FILE
 from .checkpoint import Checkpoint, problem_fingerprint
 from .errors import ConvergenceError, PdcoupleError, check_integer
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
+from .lock import take as take_lock
 from .stepping import Curve, LoadStepper, StepControl
 
 if TYPE_CHECKING:
@@ -107,51 +109,51 @@ def run_steps(
         driver: the kind of run (:class:`Run`; :func:`pdcouple.adaptive.run_adaptive` passes its own).
     """
     out, comm, t0 = start(out, problem.comm, fields_every)
-    displacement = displacement or (lambda lam: lam)
-    progress = Progress(
-        comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
-    )
-    # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
-    model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
-    fp = {
-        "model": model_fp,
-        "problem": problem_fingerprint(problem),
-        "law": problem.law.parameters(),
-        "control": vars(control),
-    }
-    fp.update(fingerprint or {})
-    checkpoint = Checkpoint(out, fp)
-    checkpoint.started = t0
-    xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
-    stepper = driver.stepper(
-        problem,
-        control,
-        reaction=reaction,
-        component=component,
-        displacement=displacement,
-        checkpoint=checkpoint,
-    )
-    resumed = None
-    if restart and stepper.resume():
-        resumed = stepper.curve.records[-1].step
-        progress.note(f"resumed from {checkpoint.path} after step {resumed} (load factor {problem.load:.6g})")
-    elif checkpoint.exists(comm):
-        run_on_root(comm, checkpoint.path.unlink, f"cannot remove the old checkpoint {checkpoint.path}")
-    if restart and resumed is None:  # a mistyped --out would re-run everything without a word
-        progress.note(f"no checkpoint {checkpoint.path}: the run starts from the first step", always=True)
-    progress.restart(displacement(problem.load))
-    if resumed is not None:
-        xdmf = out / f"fields_from_step{resumed}.xdmf"
-        _finish_killed_fields(out, comm, progress)
-    checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
-    rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
-    rec.header = _header(load_unit)
-    if driver.configure is not None:
-        driver.configure(stepper, rec, progress)
-    if resumed is not None:  # the new file starts where the old one may stop (killed before its fields)
-        rec.write_fields(stepper.curve.records[-1])
-    stepper.on_step = rec.on_step
-    failure = _step_to_end(driver, stepper, rec, progress, checkpoint)
+    lock = take_lock(out, comm, restart, out / CHECKPOINT_FILE)
+    try:  # until the run starts: a refusal (another run's checkpoint, say) leaves no lock
+        displacement = displacement or (lambda lam: lam)
+        progress = Progress(
+            comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
+        )
+        # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
+        model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
+        fp = {
+            "model": model_fp,
+            "problem": problem_fingerprint(problem),
+            "law": problem.law.parameters(),
+            "control": vars(control),
+        }
+        fp.update(fingerprint or {})
+        checkpoint = Checkpoint(out, fp)
+        checkpoint.started = t0
+        xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
+        stepper = driver.stepper(
+            problem,
+            control,
+            reaction=reaction,
+            component=component,
+            displacement=displacement,
+            checkpoint=checkpoint,
+        )
+        resumed = _resume_or_start(stepper, checkpoint, restart, progress)
+        progress.restart(displacement(problem.load))
+        if resumed is not None:
+            xdmf = out / f"fields_from_step{resumed}.xdmf"
+            last, ended = stepper.curve.records[-1], problem.load >= control.max_load * (1 - 1e-12)
+            t = last.displacement if increasing(displacement, control.max_load) else last.load
+            _finish_killed_fields(out, comm, progress, before=None if ended else t)
+        checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
+        rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
+        rec.header = _header(load_unit)
+        if driver.configure is not None:
+            driver.configure(stepper, rec, progress)
+        if resumed is not None and not ended:
+            rec.write_fields(last)  # the step resumed after: the new file's first (the old files stop before)
+        stepper.on_step = rec.on_step
+    except BaseException:
+        lock.release()
+        raise
+    failure = _step_to_end(driver, stepper, rec, progress, checkpoint)  # raising, it leaves the lock
     try:
         checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
     except PdcoupleError as err:
@@ -164,7 +166,33 @@ def run_steps(
         if failure is None and stepper.curve.records[-1].step == resumed:
             progress.note(f"the checkpoint (step {resumed}) is of a finished run: nothing was left to run")
     before = checkpoint.time_before  # read from the checkpoint on every rank
+    lock.release()
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
+
+
+def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -> int | None:
+    """Resume from the checkpoint (the step resumed after), or start afresh: the directory's earlier
+    (finished) run's checkpoint and restart files go (collective)."""
+    comm, out = stepper.problem.comm, checkpoint.directory
+    if restart and stepper.resume():
+        resumed = stepper.curve.records[-1].step
+        progress.note(
+            f"resumed from {checkpoint.path} after step {resumed} (load factor {stepper.problem.load:.6g})"
+        )
+        return resumed
+    if restart:  # a mistyped --out would re-run everything without a word
+        progress.note(f"no checkpoint {checkpoint.path}: the run starts from the first step", always=True)
+
+    def clean():
+        # a finished run's (lock.py refused a killed run's): its fields_from_step* would sit
+        # beside this run's fields as if they were a part of it
+        checkpoint.path.unlink(missing_ok=True)
+        for old in out.glob("fields_from_step*"):
+            old.unlink()
+
+    checkpoint.wait(comm)
+    run_on_root(comm, clean, f"cannot remove the earlier run's checkpoint and fields in {out}")
+    return None
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
@@ -172,14 +200,20 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
     failure = None
     try:
         try:
-            stepper.run()
-        except driver.stops as err:
-            failure = str(err)
-            if not isinstance(err, driver.announced):
-                progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
-            rec.write_last(stepper)
-        finally:
-            rec.close()
+            try:
+                stepper.run()
+            except driver.stops as err:
+                failure = str(err)
+                if not isinstance(err, driver.announced):
+                    progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
+                rec.write_last(stepper)
+        except BaseException as err:
+            try:
+                rec.close()
+            except Exception as later:  # noqa: BLE001 - the first error is the one to report (a full
+                err.add_note(f"then, closing the fields: {type(later).__name__}: {later}")  # disk, say)
+            raise
+        rec.close()
     except BaseException as err:
         # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
         # joined on rank 0 alone: the other ranks may not be here
@@ -238,10 +272,11 @@ def computed_arguments(args, *more_output: str) -> dict:
     return {k: v for k, v in vars(args).items() if k not in skip}
 
 
-def _finish_killed_fields(out: Path, comm, progress) -> None:
-    """The fields files of the killed run (or runs) as time series; a damaged one is reported, not fatal."""
+def _finish_killed_fields(out: Path, comm, progress, before: float) -> None:
+    """The fields files of the killed run (or runs) as time series of the times below `before`; a
+    damaged one is reported, not fatal."""
     try:
-        for path in finish_fields(out, comm):
+        for path in finish_fields(out, comm, before):
             progress.note(f"finished {path} (left open by the run that stopped)")
     except PdcoupleError as err:
         progress.note(f"{err}; the run goes on")

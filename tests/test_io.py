@@ -170,7 +170,11 @@ def test_finishing_a_damaged_fields_file_names_it_on_every_rank(model, shared_tm
         "cannot finish a fields file",
         str(shared_tmp / "cut.steps.jsonl"),
         "cut.bin holds",
+        "its step 2 needs",
+        "cut.xdmf keeps the first 1 of 2 steps",
     )
+    times = COMM.bcast(read_xdmf(shared_tmp / "cut.xdmf")[0] if COMM.rank == 0 else None)
+    assert list(times) == [1.0]  # the whole step; the .xdmf pointed past the end of the file
 
 
 @pytest.mark.mpi

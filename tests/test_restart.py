@@ -181,10 +181,10 @@ def check_fields_of_killed_run(out: Path, stopped: int, reference: Path) -> None
     U = read_curve(out)["displacement"]
     t_old, old = read_xdmf(out / "fields.xdmf")
     t_new, new = read_xdmf(out / f"fields_from_step{stopped}.xdmf")
-    # the killed file: steps 0, 1, ... in order, up to the checkpoint's (or one before: killed between
-    # the checkpoint and the fields); the resumed one from the checkpoint's step to the end
-    assert stopped - 1 <= len(t_old) - 1 <= stopped + 1, (len(t_old), stopped)
-    assert np.array_equal(t_old, U[: len(t_old)])
+    # every step once: the killed file steps 0, 1, ... up to the one before the checkpoint's (it may
+    # have written a step or two more, computed again by the restart: they went), the resumed one
+    # from the checkpoint's step to the end
+    assert np.array_equal(t_old, U[:stopped]), (len(t_old), stopped)
     assert np.array_equal(t_new, U[stopped:])
     t_ref, ref = read_xdmf(reference / "fields.xdmf")
     assert np.array_equal(t_ref, U)
@@ -585,7 +585,7 @@ def test_checkpoint_file_is_never_partial(tmp_path):
         time.sleep(rng.uniform(0.0, 0.08))
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
-        tmp = tmp_path / ".checkpoint.npz.tmp"
+        tmp = tmp_path / f".checkpoint.npz.{pid}.tmp"  # the writer's
         mid_write += tmp.exists()
         tmp.unlink(missing_ok=True)
         data = read_checkpoint(tmp_path)

@@ -1,0 +1,141 @@
+"""One run at a time in an output directory (pdcouple/lock.py), and the checkpoint of a run that
+did not end is not thrown away by a run that forgot --restart.
+
+Two runs in one directory overwrote each other: the second emptied the first's
+fields file (the first then ended "completed" with every field zero) and
+removed its checkpoint. The lock file names its process; a lock whose process
+is gone is a killed run's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+from _support import COARSE_CASES, expect_error, load_demo
+from mpi4py import MPI
+
+from pdcouple.errors import PdcoupleError
+from pdcouple.lock import LOCK, take
+from pdcouple.runner import Run, _step_to_end
+
+pytestmark = pytest.mark.mpi
+
+COMM = MPI.COMM_WORLD
+
+
+@pytest.fixture
+def out(tmp_path) -> Path:
+    path = Path(COMM.bcast(str(tmp_path), root=0)) / "out"
+    if COMM.rank == 0:
+        path.mkdir()
+    COMM.barrier()
+    return path
+
+
+def on_root(work):
+    value = work() if COMM.rank == 0 else None
+    return COMM.bcast(value, root=0)
+
+
+def write_lock(out: Path, pid: int, host: str | None = None) -> None:
+    mine = {"host": host or socket.gethostname(), "pid": pid, "started": "2026-12-17 12:00:00"}
+    on_root(lambda: (out / LOCK).write_text(json.dumps(mine)))
+
+
+def dead_pid() -> int:
+    def work():
+        proc = subprocess.Popen(["true"])
+        proc.wait()
+        return proc.pid
+
+    return on_root(work)
+
+
+def test_a_second_run_in_a_directory_in_use_is_refused(out):
+    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
+    try:
+        pid = on_root(lambda: sleeper.pid)
+        write_lock(out, pid)
+        expect_error(
+            PdcoupleError,
+            lambda: take(out, COMM, False, out / "checkpoint.npz"),
+            "in use by another run",
+            str(pid),
+        )
+        argv = [*COARSE_CASES["pd"], "--steps", "2", "--quiet", "--no-pictures", "--out", str(out)]
+        expect_error(PdcoupleError, lambda: load_demo("cantilever").main(argv), "in use by another run")
+        assert on_root(lambda: json.loads((out / LOCK).read_text())["pid"]) == pid  # the other run's, kept
+        assert on_root(lambda: sorted(p.name for p in out.iterdir())) == [LOCK]  # nothing written
+    finally:
+        if sleeper is not None:
+            sleeper.kill()
+            sleeper.wait()
+
+
+def test_the_checkpoint_of_a_killed_run_is_kept_until_restart(out):
+    write_lock(out, dead_pid())
+    checkpoint = out / "checkpoint.npz"
+    on_root(lambda: checkpoint.write_bytes(b"the killed run's"))
+    for _ in range(2):  # refused, and refused again: nothing was removed
+        expect_error(
+            PdcoupleError,
+            lambda: take(out, COMM, False, checkpoint),
+            "did not end",
+            "--restart",
+            str(checkpoint),
+        )
+    assert on_root(checkpoint.read_bytes) == b"the killed run's"
+    lock = take(out, COMM, True, checkpoint)  # --restart: the lock taken over
+    assert on_root(lambda: json.loads((out / LOCK).read_text())["pid"]) == on_root(os.getpid)
+    lock.release()
+    assert not on_root((out / LOCK).exists)
+
+
+def test_a_killed_run_without_a_checkpoint_is_taken_over(out):
+    write_lock(out, dead_pid())
+    take(out, COMM, False, out / "checkpoint.npz").release()
+    assert not on_root((out / LOCK).exists)
+
+
+def test_a_lock_from_another_host_is_named(out):
+    write_lock(out, 12345, host="another-host")
+    expect_error(
+        PdcoupleError,
+        lambda: take(out, COMM, True, out / "checkpoint.npz"),
+        "another host",
+        "another-host",
+        LOCK,
+    )
+
+
+def test_a_run_ends_without_its_lock(out):
+    argv = [*COARSE_CASES["pd"], "--steps", "2", "--quiet", "--no-pictures", "--out", str(out)]
+    assert load_demo("cantilever").main(argv) == 0
+    assert not on_root((out / LOCK).exists)
+    on_root(lambda: (out / "fields_from_step1.xdmf").write_text("an earlier run's restart"))
+    assert load_demo("cantilever").main(argv) == 0  # a finished run's directory: started afresh
+    assert not on_root((out / "fields_from_step1.xdmf").exists)  # not a part of this run
+
+
+def test_the_first_error_of_a_run_is_the_one_raised():
+    """A full disk failed the checkpoint, then closing the fields: the second error hid the first
+    (shown only with PDCOUPLE_TRACEBACK=1). The second is a note of the first now."""
+
+    def fail(message, kind=PdcoupleError):
+        def raise_it(*args):
+            raise kind(message)
+
+        return raise_it
+
+    stepper = SimpleNamespace(run=fail("cannot write checkpoint: No space left on device"))
+    rec = SimpleNamespace(close=fail("cannot finish fields.xdmf: No space left on device", OSError))
+    checkpoint = SimpleNamespace(close=lambda: None)
+    with pytest.raises(PdcoupleError, match="cannot write checkpoint") as err:
+        _step_to_end(Run(), stepper, rec, SimpleNamespace(note=print), checkpoint)
+    assert any("cannot finish fields.xdmf" in note for note in err.value.__notes__)
