@@ -269,7 +269,10 @@ class Checkpoint:
         raise_on_all(comm, message, PdcoupleError)
         data = comm.bcast(data, root=0)
         meta = json.loads(str(data["meta"]))
-        self.fields_before = meta.get("fields") or [str(self.directory / "fields.xdmf")]  # (stop 19)
+        # in this directory (it may have been moved since; a checkpoint of stop 19 lists no fields)
+        self.fields_before = [
+            str(self.directory / Path(f).name) for f in meta.get("fields") or ["fields.xdmf"]
+        ]
         self.time_before = float(meta.get("wall_time") or 0.0)
         if hasattr(p, "restore_checkpoint_arrays"):  # e.g. the adaptive zone, before its bonds are matched
             p.restore_checkpoint_arrays({k[len(EXTRA) :]: v for k, v in data.items() if k.startswith(EXTRA)})

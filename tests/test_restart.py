@@ -116,6 +116,8 @@ def test_killed_run_resumes_to_the_same_answer(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] and summary["resumed_from_step"] == stopped
     assert (out / f"fields_from_step{stopped}.xdmf").is_file()
+    # in the copy, not in the directory the killed run wrote
+    assert summary["files"]["fields_before_restart"] == [str(out / "fields.xdmf")]
     for ranks in sorted({killed_ranks, restart_ranks}):
         reference = cantilever_runs("pd", ranks)
         diff = compare_runs(out, reference)
