@@ -131,6 +131,28 @@ def check_model(gmsh) -> None:
     if not types <= _LINEAR_CELLS.keys():
         name = gmsh.model.mesh.getElementProperties(types.pop())[0]
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
+    _check_curve_groups(gmsh)
+
+
+def _check_curve_groups(gmsh) -> None:
+    """Refuse physical-curve elements off the 2D elements: a .msh written without one of its
+    physical surfaces keeps that surface's boundary curves, and dolfinx crashed on them (segfault)."""
+    parts = [
+        np.asarray(n) for _, s in gmsh.model.getEntities(2) for n in gmsh.model.mesh.getElements(2, s)[2]
+    ]
+    surface_nodes = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.uint64)
+    for dim, tag in gmsh.model.getPhysicalGroups(1):
+        for curve in gmsh.model.getEntitiesForPhysicalGroup(dim, tag):
+            for nodes in gmsh.model.mesh.getElements(1, curve)[2]:
+                off = np.unique(np.asarray(nodes)[~np.isin(nodes, surface_nodes)])
+                if len(off):
+                    name = gmsh.model.getPhysicalName(dim, tag) or str(tag)
+                    x = gmsh.model.mesh.getNode(int(off[0]))[0][:2]
+                    raise MeshError(
+                        f"physical curve group '{name}' has {len(off)} node(s) in no 2D element, "
+                        f"e.g. node {int(off[0])} at ({x[0]:.6g}, {x[1]:.6g}): the surface elements "
+                        "there are missing (a physical surface left out when the mesh was written?)"
+                    )
 
 
 def _on_root(comm, rank: int, work: Callable[[], None], what: str) -> None:

@@ -143,20 +143,23 @@ def poisson_band(
     dist, _ = cKDTree(x_pd).query(nodes.x, distance_upper_bound=horizon * (1 + 1e-9))
     near_node = np.isfinite(dist)
     band = cells & near_node[nodes.cells].any(axis=1)
+    pd_cell = ~cells  # every node PD: bonds alone, whose nu is nu_pd whatever the material says
     if band_poisson:
-        nu[band] = nu_pd
+        nu[band | pd_cell] = nu_pd
         return nu
     message = None
-    wrong = np.flatnonzero(band & (np.abs(nu - nu_pd) > 1e-12))
-    if check and len(wrong):
-        from . import _dolfinx as dfx
-
-        idx, val = dfx.tag_arrays(domain.cell_tags)
-        k = np.searchsorted(idx, wrong[0])
-        tag = val[k] if k < len(idx) and idx[k] == wrong[0] else None
-        names = [n for n, v in domain.cell_groups.items() if v == tag] or [str(tag)]
+    wrong = np.flatnonzero((band | pd_cell) & (np.abs(nu - nu_pd) > 1e-12))
+    if check and len(wrong) and pd_cell[wrong[0]]:
         message = (
-            f"the continuum within one horizon of the PD zone (group '{names[0]}') has nu = "
+            f"the PD zone (group '{_group_of(domain, wrong[0])}') is given nu = {nu[wrong[0]]:.6g}, but "
+            f"bond-based PD in plane {plane} has nu = {nu_pd:.6g} whatever the material says; give it "
+            f"nu = {nu_pd:.6g} (band_poisson=True does, and in the continuum within one horizon of "
+            "the zone), or check_poisson=False to override this check"
+        )
+    elif check and len(wrong):
+        group = _group_of(domain, wrong[0])
+        message = (
+            f"the continuum within one horizon of the PD zone (group '{group}') has nu = "
             f"{nu[wrong[0]]:.6g}, but bond-based PD in plane {plane} has nu = {nu_pd:.6g}; the coupling "
             f"needs nu = {nu_pd:.6g} there (else bending comes out several times too stiff). Pass "
             f"band_poisson=True to give those elements nu = {nu_pd:.6g}, or check_poisson=False to "
@@ -164,3 +167,13 @@ def poisson_band(
         )
     raise_on_all(comm, message, MaterialError)
     return nu
+
+
+def _group_of(domain, cell: int) -> str:
+    """The name of the physical surface group of local `cell` (its tag if unnamed)."""
+    from . import _dolfinx as dfx
+
+    idx, val = dfx.tag_arrays(domain.cell_tags)
+    k = np.searchsorted(idx, cell)
+    tag = val[k] if k < len(idx) and idx[k] == cell else None
+    return next((n for n, v in domain.cell_groups.items() if v == tag), str(tag))

@@ -155,6 +155,11 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
     lengths = np.linalg.norm(d, axis=1)
     axis = np.min(d, axis=1) <= 1e-8 * lengths
     dx = _common_length(lengths[axis], comm)
+    if not np.isfinite(dx) and comm.allreduce(len(lengths)):
+        raise MeshError(
+            "the PD zone's cells have no edge along x or y: the PD grid must be aligned with the x "
+            "and y axes (a rotated grid?)"
+        )
     if not np.isfinite(dx):
         raise MeshError("the PD zone holds no cells: check the PD physical group")
     message = None

@@ -378,7 +378,10 @@ class DamageProblem:
         return self.comm.allreduce(float(ex.max()) if len(ex) else 0.0, op=MPI.MAX)
 
     def count(self, mask: np.ndarray) -> int:
-        """Global number of physical bonds in a per-bond mask (PD-PD pairs once)."""
+        """Global number of physical bonds in a per-bond mask (PD-PD pairs once).
+
+        Collective: every rank calls it (``if comm.rank == 0: print(problem.broken)`` hangs mpirun).
+        """
         fam = self.model.family
         if fam is None:
             return 0
@@ -387,6 +390,7 @@ class DamageProblem:
 
     @property
     def broken(self) -> int:
+        """Global number of broken physical bonds (collective: read it on every rank, see :meth:`count`)."""
         return self.count(self.state.broken)
 
     def snapshot(self) -> tuple:

@@ -13,12 +13,23 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``mixed``: quadrilaterals on the left half, triangles on the right;
 * ``no_groups``: a meshed rectangle without any physical group;
 * ``untagged``: two surfaces, only the left one in a physical group;
-* ``quadratic``: one grid of 6-node triangles.
+* ``quadratic``: one grid of 6-node triangles;
+* ``rotated``: one regular grid of quadrilaterals, all PD, rotated by 30 degrees.
 """
 
 from __future__ import annotations
 
-KINDS = ("perturbed", "unstructured", "two_dx", "coarse_band", "mixed", "no_groups", "untagged", "quadratic")
+KINDS = (
+    "perturbed",
+    "unstructured",
+    "two_dx",
+    "coarse_band",
+    "mixed",
+    "no_groups",
+    "untagged",
+    "quadratic",
+    "rotated",
+)
 
 
 def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
@@ -28,6 +39,8 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         return _perturbed(gmsh, length, height, dx)
     if kind == "unstructured":
         return _unstructured(gmsh, length, height, dx)
+    if kind == "rotated":
+        return _rotated(gmsh, length, height, dx)
     x0, x1 = (length / 3, 2 * length / 3)
     if kind == "two_dx":
         blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), 2 * dx, "PD", True)]
@@ -106,3 +119,19 @@ def _unstructured(gmsh, length, height, dx):
     gmsh.model.mesh.generate(2)
     gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, [s]), "PD")
     _name_sides(gmsh, (0.0, 0.0, length, height))
+
+
+def _rotated(gmsh, length, height, dx):
+    import math
+
+    occ = gmsh.model.occ
+    s = occ.addRectangle(0.0, 0.0, 0.0, length, height)
+    occ.rotate([(2, s)], 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, math.pi / 6)
+    occ.synchronize()
+    mesh = gmsh.model.mesh
+    for _, c in gmsh.model.getBoundary([(2, s)], oriented=False):
+        mesh.setTransfiniteCurve(c, round(gmsh.model.occ.getMass(1, c) / dx) + 1)
+    mesh.setTransfiniteSurface(s)
+    mesh.setRecombine(2, s)
+    mesh.generate(2)
+    gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, [s]), "PD")

@@ -359,6 +359,45 @@ def test_pd_zone_not_a_regular_grid(kind, needle):
     )
 
 
+def test_a_pd_zone_given_another_poisson_ratio_is_refused(domain):
+    """PD bonds have nu = 1/3 (plane stress) whatever the material says: a PD group given nu = 0.2
+    was accepted and silently ignored. band_poisson=True gives it the PD value, like the band."""
+    material = {"PD": pdc.Material(E=2e11, nu=0.2), "default": STEEL}
+    expect_error(
+        errors.MaterialError,
+        lambda: pdc.CoupledModel(domain, material),
+        "the PD zone (group 'PD') is given nu = 0.2",
+        "nu = 0.333333",
+    )
+    assert np.allclose(pdc.CoupledModel(domain, material, band_poisson=True).nu_cell, 1 / 3)
+
+
+def test_a_pd_grid_not_along_x_and_y_is_named():
+    """A regular grid rotated by 30 degrees was reported as "the PD zone holds no cells"."""
+    domain = pdc.mesh_from_script(BAD_MESHES, COMM, kind="rotated")
+    expect_error(errors.MeshError, lambda: pdc.CoupledModel(domain, STEEL), "aligned with the x and y axes")
+
+
+def test_a_mesh_file_without_one_of_its_surfaces_is_refused(shared_dir):
+    """gmsh writes the elements of physical groups only: a .msh whose right half is in no physical
+    surface keeps the right half's boundary curves, and dolfinx crashed on their nodes (segfault)."""
+    import runpy
+
+    import gmsh
+
+    path = shared_dir / "half.msh"
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        runpy.run_path(str(BAD_MESHES))["build"](gmsh, kind="untagged")
+        gmsh.write(str(path))
+        gmsh.finalize()
+    COMM.barrier()
+    expect_error(
+        errors.MeshError, lambda: pdc.read_mesh(path, COMM), "physical curve group", "in no 2D element"
+    )
+
+
 @pytest.mark.parametrize("cell", ["quad", "tri"])
 def test_band_narrower_than_horizon(cell):
     """A structured band of 2 dx with coarser elements beyond it, horizon 3 dx."""
