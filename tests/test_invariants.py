@@ -407,3 +407,44 @@ def test_random_pd_boxes_touching_edges_family_search(seed):
     gi, gj, pdj = gather(fam.global_index[fam.i], fam.global_index[fam.j], fam.is_pd[fam.j])
     pairs = set(zip(gi[pdj].tolist(), gj[pdj].tolist(), strict=True))
     assert all((j, i) in pairs for i, j in pairs)
+
+
+# --- visibility at a re-entrant corner, by brute force -----------------------------------------
+def _crosses_open_quadrant(p: np.ndarray, q: np.ndarray, corner=(0.25, 0.25), tol=1e-9) -> np.ndarray:
+    """Whether segments p -> q pass through the open cut-out {x > X, y < Y} of the L-panel (an
+    interval of the segment's parameter, not sampled points: a grazing bond is not missed; the
+    cut-out shrunk by 1e-12 m for the round-off of node coordinates on its edges)."""
+    lo, hi = np.zeros(len(p)), np.ones(len(p))
+    for axis, sign in ((0, 1.0), (1, -1.0)):  # x > X, then -y > -Y
+        a, d = sign * p[:, axis], sign * (q[:, axis] - p[:, axis])
+        level = sign * corner[axis] + 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (level - a) / d
+        lo = np.where(d > 0, np.maximum(lo, t), lo)
+        hi = np.where(d < 0, np.minimum(hi, t), hi)
+        hi = np.where((d == 0) & (a <= level), -1.0, hi)  # parallel, on the body's side: never
+    return hi - lo > tol
+
+
+@pytest.mark.mpi
+def test_no_bond_crosses_the_re_entrant_corner_of_the_l_panel():
+    """Pure PD L-panel, dx = 10 mm, m = 3: every node's family is exactly the grid points of its
+    horizon that lie in the (closed) L and that it sees without passing through the cut-out.
+    Bonds through the corner changed the L-panel's peak by 2 % only (mutation review)."""
+    domain = pdc.mesh_from_script(RECTANGLE.parent / "lpanel.py", COMM, dx=0.01, cell="quad")
+    model = pdc.CoupledModel(domain, pdc.Material(E, NU), pd_zone="all", thickness=0.1)
+    fam, n_own, dx = model.family, model.nodes.n_owned, model.grid.dx
+    assert not np.any(_crosses_open_quadrant(fam.x[fam.i], fam.x[fam.j]))
+    # brute force: every (owned node, template offset)
+    t = fam.template
+    pd_owned = np.flatnonzero(model.nodes.is_pd[:n_own])
+    p = np.repeat(model.nodes.x[pd_owned], len(t.offsets), axis=0)
+    q = p + np.tile(t.offsets * dx, (len(pd_owned), 1))
+    tol = 1e-9 * dx
+    in_l = np.all((q >= -tol) & (q <= 0.5 + tol), axis=1) & ~((q[:, 0] > 0.25 + tol) & (q[:, 1] < 0.25 - tol))
+    seen = in_l & ~_crosses_open_quadrant(p, q)
+    expected = seen.reshape(len(pd_owned), -1).sum(axis=1)
+    have = np.bincount(fam.i, minlength=n_own)[pd_owned]
+    assert np.array_equal(have, expected), np.flatnonzero(have != expected)[:5]
+    hidden = COMM.allreduce(int(np.count_nonzero(in_l & ~seen)))
+    assert hidden > 0 and COMM.allreduce(fam.n_cut_invisible) == hidden  # the corner hides some

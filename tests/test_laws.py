@@ -192,3 +192,64 @@ def test_bilinear_rejects_bad_parameters():
         Bilinear.from_fracture_energy(S0, 0.0, 1e9, 0.01, "stress")
     with pytest.raises(ValueError, match=r"sc = k_r s0 = 1e\+308 \* 10.0 is not a finite number"):
         Bilinear(10.0, 1e308)  # each finite, the final stretch not (damage NaN before)
+
+
+# --- the constants from their defining integrals (mutation review: a plane-strain micromodulus
+# of 45 instead of 48, or a critical stretch changed with pmb_fracture_energy, passed the suite) ---
+def _lame(E: float, nu: float, plane: str) -> tuple[float, float]:
+    """(lambda, mu) of 2D elasticity, written out here (not pdcouple's plane_lame)."""
+    mu = E / (2.0 * (1.0 + nu))
+    lam = E * nu / (1.0 - nu**2) if plane == "stress" else E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    return lam, mu
+
+
+@pytest.mark.parametrize("plane, nu", [("stress", 1.0 / 3.0), ("strain", 0.25)])
+@pytest.mark.parametrize("a, b", [(1.0, 1.0), (1.0, 0.0)], ids=["equibiaxial", "uniaxial strain"])
+def test_micromodulus_gives_the_continuum_energy(plane, nu, a, b):
+    """u = eps (a x, b y): the bond stretch is s = eps (a cos^2 + b sin^2), and the PD energy
+    density W = 1/4 c h int_H s^2 |xi| dA (quadrature over the disc) equals the classical
+    1/2 [lambda (a + b)^2 + 2 mu (a^2 + b^2)] eps^2 with PD's nu, for two strain states."""
+    from scipy import integrate
+
+    from pdcouple.material import micromodulus
+
+    E, delta, h, eps = 7.0e10, 0.003, 0.7, 1e-4
+    c = micromodulus(E, delta, h, plane)
+    s2 = lambda r, t: (eps * (a * np.cos(t) ** 2 + b * np.sin(t) ** 2)) ** 2 * r * r  # noqa: E731
+    integral, _ = integrate.dblquad(s2, 0.0, 2.0 * np.pi, 0.0, delta, epsabs=0.0, epsrel=1e-12)
+    lam, mu = _lame(E, nu, plane)
+    W_classical = 0.5 * (lam * (a + b) ** 2 + 2.0 * mu * (a * a + b * b)) * eps**2
+    assert 0.25 * c * h * integral == pytest.approx(W_classical, rel=1e-10)
+
+
+@pytest.mark.parametrize("plane", ["stress", "strain"])
+def test_critical_stretch_gives_the_fracture_energy(plane):
+    """G0 = the energy of the bonds crossing a unit area of crack, broken at s0:
+    G0 = c s0^2 h int_0^delta int_z^delta xi^2 arccos(z / xi) dxi dz (Silling and Askari), by
+    quadrature, not pdcouple's pmb_fracture_energy."""
+    from scipy import integrate
+
+    from pdcouple.material import micromodulus
+
+    E, delta, h, G0 = 25.85e9, 0.015, 0.1, 65.0
+    s0 = critical_stretch(G0, E, delta, plane)
+    integral, _ = integrate.dblquad(
+        lambda xi, z: xi * xi * np.arccos(z / xi), 0.0, delta, lambda z: z, delta, epsabs=0.0, epsrel=1e-12
+    )
+    assert micromodulus(E, delta, h, plane) * s0**2 * h * integral == pytest.approx(G0, rel=1e-8)
+    assert pmb_fracture_energy(s0, E, delta, plane) == pytest.approx(G0, rel=1e-12)
+
+
+@pytest.mark.parametrize("m", [2.0, 3.0, 4.0])
+def test_moment_correction_matches_the_fourth_moments_of_the_disc(m):
+    """With the correction, the template's sums of g beta L e_x^4 and g beta L e_x^2 e_y^2 are the
+    disc's integrals of |xi| cos^4 and |xi| cos^2 sin^2 (dx = 1): pi m^3 / 4 and pi m^3 / 12."""
+    from pdcouple.family import Template
+
+    t = Template.make(m, "exact", correct=True)
+    w = t.factor * t.beta * t.length
+    ex, ey = t.direction.T
+    assert w @ ex**4 == pytest.approx(np.pi * m**3 / 4.0, rel=1e-12)
+    assert w @ (ex**2 * ey**2) == pytest.approx(np.pi * m**3 / 12.0, rel=1e-12)
+    plain = Template.make(m, "exact")
+    assert plain.beta @ (plain.length * ex**4) != pytest.approx(np.pi * m**3 / 4.0, rel=1e-3)  # it corrects
