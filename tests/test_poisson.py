@@ -66,7 +66,8 @@ def test_band_poisson_gives_exactly_the_elements_within_one_horizon(square):
     near = (dist <= model.horizon * (1 + 1e-9))[nodes.cells].any(axis=1) & model.fem_cells
     nu = model.nu_cell
     assert everywhere(np.abs(nu[near] - 1 / 3) <= 1e-15)
-    assert everywhere(nu[~near] == 0.18)
+    assert everywhere(nu[~near & model.fem_cells] == 0.18)
+    assert everywhere(np.abs(nu[~model.fem_cells] - 1 / 3) <= 1e-15)  # the PD cells: what the bonds have
     assert COMM.allreduce(int(np.count_nonzero(near))) > 0
     assert COMM.allreduce(int(np.count_nonzero(~near & model.fem_cells))) > 0
 
@@ -87,9 +88,12 @@ def test_plane_strain_needs_one_quarter(square):
 
 
 def test_pure_models_need_no_band(square):
-    """No continuum next to PD nodes (pure PD) or no PD at all (pure FEM): nothing to check."""
+    """No continuum next to PD nodes (pure PD) or no PD at all (pure FEM): no band to check. A pure
+    PD model given another nu than PD's is refused: its bonds have nu = 1/3 whatever it says."""
     assert pdc.CoupledModel(square, pdc.Material(E, 0.18), pd_zone=None).n_pd == 0
-    assert pdc.CoupledModel(square, pdc.Material(E, 0.18), pd_zone=pdc.ALL).n_pd == 61 * 61
+    assert pdc.CoupledModel(square, pdc.Material(E, 1 / 3), pd_zone=pdc.ALL).n_pd == 61 * 61
+    message = refusal(square, pdc.Material(E, 0.18), pd_zone=pdc.ALL)
+    assert "the PD zone" in message and "is given nu = 0.18" in message
 
 
 # --- bending (issue 2, case 4) ----------------------------------------------------------------
