@@ -267,9 +267,27 @@ def add_output_arguments(parser, out: str) -> None:
 
 
 def computed_arguments(args, *more_output: str) -> dict:
-    """The parsed arguments without the output options (and `more_output`): for a run's fingerprint."""
+    """The parsed arguments without the output options (and `more_output`): for a run's fingerprint.
+
+    PETSc options that only report (monitors, views, ``converged_reason``,
+    ``options_left``) are left out of ``--petsc-option`` too: a run resumed with
+    ``snes_monitor`` added was refused as another parameter set.
+    """
     skip = OUTPUT_OPTIONS + more_output
-    return {k: v for k, v in vars(args).items() if k not in skip}
+    out = {k: v for k, v in vars(args).items() if k not in skip}
+    if isinstance(out.get("petsc_option"), list):
+        out["petsc_option"] = [kv for kv in out["petsc_option"] if not reports_only(kv.split("=", 1)[0])]
+    return out
+
+
+def reports_only(key: str) -> bool:
+    """Whether PETSc option `key` (without prefix or '-') only prints or draws, changing no result."""
+    key = key.lstrip("-")
+    return (
+        key.endswith(("_monitor", "_view", "converged_reason", "options_left", "log_view"))
+        or "_monitor_" in key
+        or key in ("log_view", "options_left", "malloc_dump")
+    )
 
 
 def _finish_killed_fields(out: Path, comm, progress, before: float) -> None:

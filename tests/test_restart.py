@@ -219,8 +219,9 @@ def short_run(tmp_path_factory):
         (["--law", "bilinear"], "args.law is 'pmb' there but 'bilinear' here"),
         (["--G0", "6"], "args.G0 is 5.0 there but 6.0 here"),
         (["--steps", "4"], "args.steps is 3 there but 4 here"),
+        (["--petsc-option", "snes_rtol=1e-3"], "args.petsc_option is [] there but ['snes_rtol=1e-3'] here"),
     ],
-    ids=["dx", "law", "G0", "steps"],
+    ids=["dx", "law", "G0", "steps", "petsc option"],
 )
 def test_restart_refuses_another_parameter_set(short_run, change, key):
     out, base = short_run
@@ -243,9 +244,11 @@ def test_restart_of_a_finished_run_is_accepted(short_run):
 
 
 def test_restart_with_other_output_options_is_accepted(short_run):
-    """Output options (runner.OUTPUT_OPTIONS) are not part of the fingerprint: resuming with others works."""
+    """Output options (runner.OUTPUT_OPTIONS) are not part of the fingerprint: resuming with others works;
+    so are PETSc options that only report (a monitor added to see why a resumed run is slow)."""
     out, base = short_run
-    assert load_demo("cantilever").main(base + ["--fields-every", "2", "--restart"]) == 0
+    more = ["--fields-every", "2", "--petsc-option", "snes_monitor=", "--petsc-option", "ksp_view="]
+    assert load_demo("cantilever").main(base + more + ["--restart"]) == 0
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
     assert summary["resumed_from_step"] == 3
 
