@@ -277,6 +277,21 @@ def xdmf_write_mesh(file, mesh: Mesh) -> None:
     file.write_mesh(mesh)
 
 
+def xdmf_mesh_parts(path) -> list:
+    """The ``Topology`` and ``Geometry`` elements of the mesh that :func:`xdmf_write_mesh` wrote to
+    `path`, as ``xml.etree`` elements, with every ``DataItem``'s number type stated (0.5 leaves it
+    out: readers then assume 4-byte floats)."""
+    import xml.etree.ElementTree as ET
+
+    grid = ET.parse(path).getroot().find("Domain/Grid")
+    parts = [grid.find("Topology"), grid.find("Geometry")]
+    for item in grid.iter("DataItem"):
+        if "NumberType" not in item.attrib:
+            item.set("NumberType", "Float")
+            item.set("Precision", "8")
+    return parts
+
+
 def named_function(V: FunctionSpace, name: str) -> Function:
     u = Function(V)
     u.name = name

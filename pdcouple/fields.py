@@ -222,12 +222,7 @@ class FieldWriter:
         self._fh, self.data, self._end = fh, path, 0
 
     def _start_index(self) -> None:
-        mesh = ET.parse(self.path).getroot().find("Domain/Grid")
-        parts = [mesh.find("Topology"), mesh.find("Geometry")]
-        for item in mesh.iter("DataItem"):  # dolfinx 0.5 leaves it out: readers then assume 4-byte floats
-            if "NumberType" not in item.attrib:
-                item.set("NumberType", "Float")
-                item.set("Precision", "8")
+        parts = dfx.xdmf_mesh_parts(self.path)
         for part in parts:
             ET.indent(part, space="  ", level=3)
         self._mesh_xml = "".join("      " + ET.tostring(p, encoding="unicode").rstrip() + "\n" for p in parts)
