@@ -210,8 +210,9 @@ class CoupledModel:
             "n_bonds": int(self.n_bonds),
             "n_cells": int(self.comm.allreduce(dfx.num_owned(self.domain.mesh, 2))),
             "cell_type": self.domain.cell_type,
-            "dx": self.grid.dx if self.grid else None,
-            "horizon": self.horizon if self.grid else None,
+            # to 12 digits: dx is measured on node coordinates (0.0004999999999999796 for 5e-4)
+            "dx": float(f"{self.grid.dx:.12g}") if self.grid else None,
+            "horizon": float(f"{self.horizon:.12g}") if self.grid else None,
             "plane": self.plane,
             "ranks": self.comm.size,
         }
