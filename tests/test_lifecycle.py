@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _support import expect_error, run
+from bad_input_cases import _rectangle
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -28,15 +29,7 @@ BCS = [
 
 @pytest.fixture(scope="module")
 def model():
-    domain = pdc.mesh_from_script(
-        HERE.parent / "meshes" / "rectangle.py",
-        COMM,
-        length=0.02,
-        height=0.012,
-        dx=1e-3,
-        pd_box=(0.007, 0.004, 0.013, 0.008),
-    )
-    return pdc.CoupledModel(domain, pdc.Material(E=2e11, nu=1 / 3))
+    return pdc.CoupledModel(_rectangle(), pdc.Material(E=2e11, nu=1 / 3))  # the bad-input cases' plate
 
 
 def test_linear_problem_in_a_with_block(model):
