@@ -50,6 +50,16 @@ class ConvergenceError(RuntimeError):
     """A solver did not converge: the nonlinear one after the allowed step cuts, or a linear solve."""
 
 
+# Raised on every rank alike (PdcoupleError by raise_on_all, ConvergenceError after a collective
+# solve): after them collective clean-up is safe. After anything else some ranks may be elsewhere.
+EVERY_RANK = (PdcoupleError, ConvergenceError)
+
+
+def on_every_rank(err: BaseException | None) -> bool:
+    """Whether the ranks can all be in the same place after `err` (None: no error)."""
+    return err is None or isinstance(err, EVERY_RANK)
+
+
 def raise_on_all(comm: MPI.Comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
     """Raise `kind` on every rank if any rank passes a message.
 

@@ -17,7 +17,7 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
-from .errors import ConvergenceError, PdcoupleError
+from .errors import ConvergenceError, PdcoupleError, on_every_rank
 
 if TYPE_CHECKING:
     from .model import CoupledModel
@@ -235,8 +235,9 @@ class LinearProblem:
         dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
         try:
             self._build(bcs, loads, petsc_options, prefix, solver)
-        except BaseException:  # refused input: the PETSc objects made so far go too
-            self.destroy()
+        except BaseException as err:  # refused input: the PETSc objects made so far go too
+            if on_every_rank(err):
+                self.destroy()
             raise
 
     def _build(self, bcs, loads, petsc_options, prefix: str, solver: str) -> None:
@@ -350,5 +351,6 @@ class LinearProblem:
     def __enter__(self) -> LinearProblem:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.destroy()
+    def __exit__(self, kind, err, tb) -> None:
+        if on_every_rank(err):  # else the job aborts: a collective destroy would hang it (run_program)
+            self.destroy()

@@ -27,7 +27,7 @@ from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import bonds_near, check_crack_path, crack_cuts, crack_polylines, no_fail_nodes
-from .errors import PdcoupleError, raise_on_all
+from .errors import PdcoupleError, on_every_rank, raise_on_all
 from .laws import BondLaw, BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
@@ -151,8 +151,9 @@ class DamageProblem:
             self.relaxations = 0
             self._factorised_before = 0  # factorisations of the run before a restart
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
-        except BaseException:  # refused input: the PETSc objects made so far go too
-            self.destroy()
+        except BaseException as err:  # refused input: the PETSc objects made so far go too
+            if on_every_rank(err):
+                self.destroy()
             raise
 
     # --- SNES -----------------------------------------------------------------------
@@ -486,8 +487,9 @@ class DamageProblem:
     def __enter__(self) -> DamageProblem:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.destroy()
+    def __exit__(self, kind, err, tb) -> None:
+        if on_every_rank(err):  # else the job aborts: a collective destroy would hang it (run_program)
+            self.destroy()
 
 
 # LowRankLU's settings as PETSc options under the problem's prefix (its defaults where not set)

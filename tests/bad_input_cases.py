@@ -67,6 +67,15 @@ def error_on_one_rank():
     COMM.barrier()
 
 
+def error_in_a_with_block_on_one_rank():
+    """As error_on_one_rank, inside ``with LinearProblem(...)``: its exit destroyed the problem's
+    PETSc objects (collective) on the failing rank alone, and the job hung instead of aborting."""
+    model = pdc.CoupledModel(_rectangle(), pdc.Material(2e11, 1 / 3))
+    with pdc.LinearProblem(model, [pdc.Dirichlet("left", ux=0.0, uy=0.0)]) as problem:
+        problem.solve()
+        error_on_one_rank()
+
+
 def input_error_on_one_rank():
     """A pdcouple error on rank 0 alone while the others enter their first mpi4py collective
     (which duplicates the communicator with a non-blocking allreduce): run_program's barrier on
@@ -86,6 +95,7 @@ CASES = {
         rigid_free,
         crack_leaves_pd_zone,
         error_on_one_rank,
+        error_in_a_with_block_on_one_rank,
         input_error_on_one_rank,
     )
 }

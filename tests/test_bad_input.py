@@ -558,10 +558,12 @@ def test_an_input_error_on_one_rank_ends_the_job(ranks):
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("ranks", [2, 3])
-def test_an_unexpected_error_on_one_rank_ends_the_job(ranks):
+@pytest.mark.parametrize("case", ["error_on_one_rank", "error_in_a_with_block_on_one_rank"])
+def test_an_unexpected_error_on_one_rank_ends_the_job(ranks, case):
     """An error that is not raised on every rank (a bug, a full disk) left the others in a barrier and
-    mpirun hung; pdcouple.run_program, which the demos run under, aborts the job after printing it."""
-    proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "error_on_one_rank", tag=True), timeout=60)
+    mpirun hung; pdcouple.run_program, which the demos run under, aborts the job after printing it.
+    A problem's `with` block does not destroy it then (a collective call on one rank)."""
+    proc = run(mpirun(ranks, HERE / "bad_input_cases.py", case, tag=True), timeout=60)
     assert proc.returncode != 0 and "raised no error" not in proc.stdout
     streams = rank_streams(proc.stderr)
     assert f"RuntimeError: unexpected failure on rank {ranks - 1} alone" in streams.get(ranks - 1, "")
