@@ -245,6 +245,11 @@ class Checkpoint:
             f.flush()
             os.fsync(f.fileno())
 
+    def remove_temporaries(self) -> None:
+        """Remove the temporary files of writes a kill interrupted (rank 0; the run holds the lock)."""
+        for tmp in self.directory.glob(f".{FILE}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+
     def exists(self, comm) -> bool:
         self.wait(comm)
         return bool(comm.bcast(self.path.is_file(), root=0))

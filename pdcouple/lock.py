@@ -5,9 +5,11 @@ writes anything there and removes it when it returns. A second run in the
 same directory is refused while the first is alive: both wrote the same
 checkpoint and fields files, and the first run's fields came out as zeros.
 
-A lock whose process is gone marks a run that was killed (or raised): its
-checkpoint is what the run saved, and a new run without ``--restart`` would
-delete it. That run is refused and told how to resume or start over.
+A lock whose process is gone marks a run that did not end (killed, or it
+raised): its checkpoint is what the run saved, and a new run without
+``--restart`` would delete it. That run is refused and told how to resume
+or start over. A run refused later in its set-up (another parameter set,
+say) puts the mark back.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ import json
 import os
 import socket
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import PdcoupleError, raise_on_all
+from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
 
 LOCK = ".pdcouple.lock"
 
@@ -30,15 +33,25 @@ class RunLock:
 
     path: Path
     held: bool = False  # on rank 0: this run wrote the lock file
+    previous: str | None = None  # the lock of the run that did not end, taken over
 
-    def release(self) -> None:
-        """Remove the lock file (not collective: also on error paths; a no-op on the other ranks)."""
-        if self.held:
-            self.held = False
-            try:
+    def release(self, started: bool = True) -> None:
+        """Remove the lock file (not collective: also on error paths; a no-op on the other ranks).
+
+        Args:
+            started: whether the run started; if not, the lock it took over (the mark of a
+                run that did not end) is put back.
+        """
+        if not self.held:
+            return
+        self.held = False
+        try:
+            if self.previous is not None and not started:
+                self.path.write_text(self.previous)
+            else:
                 self.path.unlink()
-            except OSError:
-                pass
+        except OSError:
+            pass
 
 
 def take(out: Path, comm, restart: bool, checkpoint: Path) -> RunLock:
@@ -48,43 +61,51 @@ def take(out: Path, comm, restart: bool, checkpoint: Path) -> RunLock:
     message = None
     if comm.rank == 0:
         try:
-            message = _refusal(lock.path, restart, checkpoint) or _write(lock)
+            message = _refusal(lock, restart, checkpoint) or _write(lock)
         except OSError as err:
             message = f"cannot take the lock {lock.path}: {err}"
     raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
     return lock
 
 
-def _refusal(path: Path, restart: bool, checkpoint: Path) -> str | None:
-    """Why a run may not use the directory of lock `path` (None: it may, the lock taken over)."""
+def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
+    """Why a run may not use the directory of `lock` (None: it may, the old lock taken over)."""
+    path = lock.path
     try:
-        other = json.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         return None
-    except (OSError, ValueError):  # half written (killed as it wrote), or not ours: no process named
+    try:
+        other = json.loads(text)
+    except ValueError:  # half written (killed as it wrote): no process named
         other = {}
     who = f"process {other.get('pid', '?')} on {other.get('host', '?')}, started {other.get('started', '?')}"
+    remove = f"if no run uses it any more, remove {path}"
     if _alive(other):
         return (
             f"output directory {path.parent} is in use by another run ({who}): two runs there would "
-            "overwrite each other's checkpoint and fields; wait for it, or choose another --out"
+            f"overwrite each other's checkpoint and fields; wait for it, or choose another --out ({remove})"
         )
-    if other.get("host") not in (None, socket.gethostname()):
-        return (
-            f"output directory {path.parent} is locked by a run on another host ({who}); if no run "
-            f"uses it any more, remove {path}"
-        )
+    elsewhere = other.get("host") not in (None, socket.gethostname())
+    if elsewhere and not restart:
+        return f"output directory {path.parent} is locked by a run on another host ({who}); {remove}"
     if checkpoint.is_file() and not restart:
         return (
             f"output directory {path.parent} holds the checkpoint of a run that did not end ({who}): "
             f"--restart resumes it (restart=True); to start over, remove {checkpoint}"
         )
-    path.unlink()  # the killed run's: taken over
+    if elsewhere:  # a requeued job, a new container: --restart says that run is gone
+        warnings.warn(
+            f"--restart takes over the lock of a run on another host ({who})", PdcoupleWarning, stacklevel=3
+        )
+    path.unlink()
+    lock.previous = text
     return None
 
 
 def _alive(other: dict) -> bool:
-    """Whether the lock's process runs on this host (this process: a run of it that raised)."""
+    """Whether the lock's process runs on this host (this process: a run of it that raised; a pid
+    reused by another process since: not the run)."""
     pid = other.get("pid")
     if other.get("host") != socket.gethostname() or not isinstance(pid, int) or pid == os.getpid():
         return False
@@ -93,8 +114,27 @@ def _alive(other: dict) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # another user's process
-        return True
-    return True
+        pass
+    state, began = _process_state(pid)
+    if state in ("Z", "X"):  # killed, not yet reaped (an mpirun rank a moment after the kill)
+        return False
+    return began is None or other.get("pid_start") in (None, began)
+
+
+def _process_state(pid: int) -> tuple[str | None, int | None]:
+    """State letter of process `pid` and when it started (clock ticks since boot), from Linux's
+    /proc; None where unknown."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return fields[0], int(fields[19])
+    except (OSError, ValueError, IndexError):
+        return None, None
+
+
+def _process_start(pid: int) -> int | None:
+    """When process `pid` started (clock ticks since boot; Linux), None where unknown."""
+    return _process_state(pid)[1]
 
 
 def _write(lock: RunLock) -> str | None:
@@ -103,7 +143,12 @@ def _write(lock: RunLock) -> str | None:
         fd = os.open(lock.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     except FileExistsError:
         return f"output directory {lock.path.parent} is in use by another run that started just now"
-    mine = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    mine = {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "pid_start": _process_start(os.getpid()),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     with os.fdopen(fd, "w") as f:
         json.dump(mine, f)
     lock.held = True

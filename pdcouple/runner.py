@@ -137,23 +137,27 @@ def run_steps(
         )
         resumed = _resume_or_start(stepper, checkpoint, restart, progress)
         progress.restart(displacement(problem.load))
+        ended = resumed is not None and problem.load >= control.max_load * (1 - 1e-12)
+        rec = None  # a finished run resumed: nothing to record, no new fields file (only the mesh)
         if resumed is not None:
-            xdmf = out / f"fields_from_step{resumed}.xdmf"
-            last, ended = stepper.curve.records[-1], problem.load >= control.max_load * (1 - 1e-12)
+            last = stepper.curve.records[-1]
             t = last.displacement if increasing(displacement, control.max_load) else last.load
             _finish_killed_fields(out, comm, progress, before=None if ended else t)
-        checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
-        rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
-        rec.header = _header(load_unit)
-        if driver.configure is not None:
-            driver.configure(stepper, rec, progress)
-        if resumed is not None and not ended:
-            rec.write_fields(last)  # the step resumed after: the new file's first (the old files stop before)
-        stepper.on_step = rec.on_step
+            xdmf = Path(checkpoint.fields_before[-1]) if ended else out / f"fields_from_step{resumed}.xdmf"
+        if not ended:
+            checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
+            rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
+            rec.header = _header(load_unit)
+            if driver.configure is not None:
+                driver.configure(stepper, rec, progress)
+            if resumed is not None:  # the step resumed after: the new file's first (the old ones stop before)
+                rec.write_fields(last)
+            stepper.on_step = rec.on_step
     except BaseException:
-        lock.release()
+        lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
-    failure = _step_to_end(driver, stepper, rec, progress, checkpoint)  # raising, it leaves the lock
+    # raising, it leaves the lock: the mark of a run that did not end
+    failure = None if rec is None else _step_to_end(driver, stepper, rec, progress, checkpoint)
     try:
         checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
     except PdcoupleError as err:
@@ -174,6 +178,8 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
     """Resume from the checkpoint (the step resumed after), or start afresh: the directory's earlier
     (finished) run's checkpoint and restart files go (collective)."""
     comm, out = stepper.problem.comm, checkpoint.directory
+    checkpoint.wait(comm)
+    run_on_root(comm, checkpoint.remove_temporaries, f"cannot remove temporary checkpoint files in {out}")
     if restart and stepper.resume():
         resumed = stepper.curve.records[-1].step
         progress.note(
@@ -185,12 +191,13 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
 
     def clean():
         # a finished run's (lock.py refused a killed run's): its fields_from_step* would sit
-        # beside this run's fields as if they were a part of it
+        # beside this run's fields as if they were a part of it, its summary.json (the demos')
+        # say "completed" until this run writes its own
         checkpoint.path.unlink(missing_ok=True)
+        (out / "summary.json").unlink(missing_ok=True)
         for old in out.glob("fields_from_step*"):
             old.unlink()
 
-    checkpoint.wait(comm)
     run_on_root(comm, clean, f"cannot remove the earlier run's checkpoint and fields in {out}")
     return None
 

@@ -13,6 +13,8 @@ import json
 import os
 import socket
 import subprocess
+import time
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -21,7 +23,7 @@ from _support import COARSE_CASES, expect_error, load_demo
 from mpi4py import MPI
 
 from pdcouple.errors import PdcoupleError
-from pdcouple.lock import LOCK, take
+from pdcouple.lock import LOCK, _process_start, take
 from pdcouple.runner import Run, _step_to_end
 
 pytestmark = pytest.mark.mpi
@@ -103,15 +105,55 @@ def test_a_killed_run_without_a_checkpoint_is_taken_over(out):
     assert not on_root((out / LOCK).exists)
 
 
-def test_a_lock_from_another_host_is_named(out):
+def test_a_lock_from_another_host_is_named_and_taken_over_by_a_restart(out):
+    """Another host's process cannot be asked: refused, naming the lock, unless --restart says the
+    run is gone (a requeued batch job, a new container)."""
     write_lock(out, 12345, host="another-host")
+    checkpoint = out / "checkpoint.npz"
     expect_error(
-        PdcoupleError,
-        lambda: take(out, COMM, True, out / "checkpoint.npz"),
-        "another host",
-        "another-host",
-        LOCK,
+        PdcoupleError, lambda: take(out, COMM, False, checkpoint), "another host", "another-host", LOCK
     )
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        take(out, COMM, True, checkpoint).release()
+    assert COMM.rank != 0 or any("another host" in str(w.message) for w in seen)
+
+
+def test_a_reused_process_number_is_not_the_run(out):
+    """The lock keeps when its process started: another process with the same number since is not
+    the run (a lock naming pid 1 was 'in use' for ever)."""
+    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
+    try:
+        pid = on_root(lambda: sleeper.pid)
+        start = on_root(lambda: _process_start(pid))
+        for began, in_use in ((start, True), (start - 1, False)):
+            on_root(
+                lambda b=began: (out / LOCK).write_text(
+                    json.dumps({"host": socket.gethostname(), "pid": pid, "pid_start": b})
+                )
+            )
+            if in_use:
+                expect_error(
+                    PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "in use", LOCK
+                )
+            else:
+                take(out, COMM, False, out / "checkpoint.npz").release()
+    finally:
+        if sleeper is not None:
+            sleeper.kill()
+            sleeper.wait()
+
+
+def test_a_refused_restart_keeps_the_mark_of_the_killed_run(out):
+    """A restart refused in its set-up (another parameter set) had removed the killed run's lock:
+    the next run without --restart then deleted the checkpoint without a word."""
+    write_lock(out, dead_pid())
+    killed = on_root(lambda: (out / LOCK).read_text())
+    checkpoint = out / "checkpoint.npz"
+    on_root(lambda: checkpoint.write_bytes(b"the killed run's"))
+    take(out, COMM, True, checkpoint).release(started=False)  # as run_steps after a refused set-up
+    assert on_root(lambda: (out / LOCK).read_text()) == killed
+    expect_error(PdcoupleError, lambda: take(out, COMM, False, checkpoint), "did not end")
 
 
 def test_a_run_ends_without_its_lock(out):
@@ -139,3 +181,23 @@ def test_the_first_error_of_a_run_is_the_one_raised():
     with pytest.raises(PdcoupleError, match="cannot write checkpoint") as err:
         _step_to_end(Run(), stepper, rec, SimpleNamespace(note=print), checkpoint)
     assert any("cannot finish fields.xdmf" in note for note in err.value.__notes__)
+
+
+def test_a_killed_process_not_yet_reaped_is_not_a_run():
+    """An mpirun rank killed a moment ago can linger as a zombie: os.kill(pid, 0) still succeeds."""
+    from pdcouple.lock import _alive
+
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    try:
+        for _ in range(200):  # until it has exited (a zombie: nobody waited for it yet)
+            if (
+                _process_start(pid) is None
+                or open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z"
+            ):
+                break
+            time.sleep(0.01)
+        assert not _alive({"host": socket.gethostname(), "pid": pid, "pid_start": _process_start(pid)})
+    finally:
+        os.waitpid(pid, 0)

@@ -241,6 +241,9 @@ def test_restart_of_a_finished_run_is_accepted(short_run):
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
     assert summary["resumed_from_step"] == 3 and summary["load_steps"] == 3
     assert summary["files"]["fields_before_restart"] == [str(out / "fields.xdmf")]
+    # no new fields file holding only the mesh: the run's fields are its last file's
+    assert summary["files"]["fields"] == str(out / "fields.xdmf")
+    assert not COMM.bcast(list(map(str, out.glob("fields_from_step*"))) if COMM.rank == 0 else None)
 
 
 def test_restart_with_other_output_options_is_accepted(short_run):
@@ -592,7 +595,8 @@ def test_checkpoint_file_is_never_partial(tmp_path):
         os.waitpid(pid, 0)
         tmp = tmp_path / f".checkpoint.npz.{pid}.tmp"  # the writer's
         mid_write += tmp.exists()
-        tmp.unlink(missing_ok=True)
+        checkpoint.remove_temporaries()  # as the next run does
+        assert not tmp.exists()
         data = read_checkpoint(tmp_path)
         k = data["meta"]["stepper"]["k"]
         assert data["meta"]["fingerprint"] == {"case": "atomic"}
