@@ -313,7 +313,8 @@ class Checkpoint:
         cause = _CAUSES.get(key.split(".")[1] if key.startswith("problem.") else "", "")
         return (
             f"checkpoint {self.path} belongs to another model or parameter set: {key}{cause} is "
-            f"{there!r} there but {here!r} here; use another directory or start without --restart"
+            f"{there!r} there but {here!r} here; use another directory, or remove the checkpoint to "
+            "start over"
         )
 
 

@@ -158,8 +158,13 @@ class FieldWriter:
         self._labels_new = True
         self._target = None  # a displacement on model.V, for one given on another space
 
-    def close(self) -> None:
-        """Close the data file and write the final index (collective)."""
+    def close(self, keep_index: bool = False) -> None:
+        """Close the data file and write the final index (collective).
+
+        Args:
+            keep_index: keep the steps' index beside the file, as a killed run leaves it: a
+                restart from an earlier step then cuts the file there (:func:`finish_fields`).
+        """
         if self._closed:
             return
         self._closed = True
@@ -169,7 +174,8 @@ class FieldWriter:
             if self._xml is not None:
                 self._xml[0].close()
             write_xdmf(self.path, self._mesh_xml, self._steps, self._sizes())
-            steps_path(self.path).unlink(missing_ok=True)
+            if not keep_index:
+                steps_path(self.path).unlink(missing_ok=True)
 
         run_on_root(self.comm, finish, f"cannot finish {self.path}")
 

@@ -14,6 +14,7 @@ say) puts the mark back.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import socket
@@ -25,6 +26,7 @@ from pathlib import Path
 from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
 
 LOCK = ".pdcouple.lock"
+ENDED_GRACE = 60.0  # seconds a program whose run ended keeps the directory (its summary, pictures)
 
 
 @dataclass
@@ -34,6 +36,7 @@ class RunLock:
     path: Path
     held: bool = False  # on rank 0: this run wrote the lock file
     previous: str | None = None  # the lock of the run that did not end, taken over
+    text: str = ""  # what this run wrote (a file with other content is another run's)
 
     def release(self, started: bool = True) -> None:
         """Remove the lock file (not collective: also on error paths; a no-op on the other ranks).
@@ -46,12 +49,33 @@ class RunLock:
             return
         self.held = False
         try:
+            if self.path.read_text() != self.text:  # taken over since (this process's next run)
+                return
             if self.previous is not None and not started:
                 self.path.write_text(self.previous)
             else:
                 self.path.unlink()
         except OSError:
             pass
+
+    def end(self) -> None:
+        """The run ended: mark the lock so, and remove it when the program exits (rank 0).
+
+        The program still writes into the directory after the run (a demo's summary.json and
+        pictures): a run started meanwhile was accepted, and its clean-up undone. A later run of
+        this process, one after this process ended, or one :data:`ENDED_GRACE` seconds after the
+        run ended (a notebook goes on) takes an ended lock over.
+        """
+        if not self.held:
+            return
+        try:
+            if self.path.read_text() != self.text:
+                return
+            self.text = json.dumps({**json.loads(self.text), "ended": time.time()})
+            self.path.write_text(self.text)
+        except OSError:
+            return
+        atexit.register(self.release)
 
 
 def take(out: Path, comm, restart: bool, checkpoint: Path) -> RunLock:
@@ -79,8 +103,17 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
         other = json.loads(text)
     except ValueError:  # half written (killed as it wrote): no process named
         other = {}
+    if not isinstance(other, dict):  # edited by hand
+        other = {}
     who = f"process {other.get('pid', '?')} on {other.get('host', '?')}, started {other.get('started', '?')}"
     remove = f"if no run uses it any more, remove {path}"
+    if isinstance(other.get("ended"), float) and time.time() - other["ended"] < ENDED_GRACE and _alive(other):
+        return (
+            f"output directory {path.parent} is in use: its run ended, and its program ({who}) is "
+            f"still writing its outputs there (summary, pictures); wait for it ({remove})"
+        )
+    if other.get("ended"):  # nothing to protect: the run ended
+        return _take_over(lock, text)
     if _alive(other):
         return (
             f"output directory {path.parent} is in use by another run ({who}): two runs there would "
@@ -98,7 +131,22 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
         warnings.warn(
             f"--restart takes over the lock of a run on another host ({who})", PdcoupleWarning, stacklevel=3
         )
-    path.unlink()
+    return _take_over(lock, text)
+
+
+def _take_over(lock: RunLock, text: str) -> str | None:
+    """Move the stale lock (read as `text`) out of the way, atomically: of two runs taking it over
+    at once, one renames it and the other finds it gone (or finds another lock, put back)."""
+    aside = lock.path.with_name(f"{LOCK}.{os.getpid()}.stale")
+    busy = f"output directory {lock.path.parent} was taken by another run just now"
+    try:
+        os.rename(lock.path, aside)
+    except FileNotFoundError:
+        return busy
+    if aside.read_text() != text:  # another run's new lock: not ours to take
+        os.rename(aside, lock.path)
+        return busy
+    aside.unlink()
     lock.previous = text
     return None
 
@@ -107,7 +155,12 @@ def _alive(other: dict) -> bool:
     """Whether the lock's process runs on this host (this process: a run of it that raised; a pid
     reused by another process since: not the run)."""
     pid = other.get("pid")
-    if other.get("host") != socket.gethostname() or not isinstance(pid, int) or pid == os.getpid():
+    if (
+        other.get("host") != socket.gethostname()
+        or not isinstance(pid, int)
+        or pid <= 0
+        or pid == os.getpid()
+    ):
         return False
     try:
         os.kill(pid, 0)
@@ -142,14 +195,15 @@ def _write(lock: RunLock) -> str | None:
     try:
         fd = os.open(lock.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     except FileExistsError:
-        return f"output directory {lock.path.parent} is in use by another run that started just now"
+        return f"output directory {lock.path.parent} was taken by another run just now"
     mine = {
         "host": socket.gethostname(),
         "pid": os.getpid(),
         "pid_start": _process_start(os.getpid()),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
+    lock.text = json.dumps(mine)
     with os.fdopen(fd, "w") as f:
-        json.dump(mine, f)
+        f.write(lock.text)
     lock.held = True
     return None

@@ -158,19 +158,14 @@ def run_steps(
         raise
     # raising, it leaves the lock: the mark of a run that did not end
     failure = None if rec is None else _step_to_end(driver, stepper, rec, progress, checkpoint)
-    try:
-        checkpoint.wait(comm)  # the last checkpoint on disk when the run returns
-    except PdcoupleError as err:
-        if failure is None:
-            raise
-        failure = f"{failure}; then {err}"  # the run's result and both reasons
+    checkpoint.wait(comm)  # the last checkpoint on disk when the run returns (done: a finished run's)
     files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
     if resumed is not None:
         files["fields_before_restart"] = checkpoint.fields_before
         if failure is None and stepper.curve.records[-1].step == resumed:
             progress.note(f"the checkpoint (step {resumed}) is of a finished run: nothing was left to run")
     before = checkpoint.time_before  # read from the checkpoint on every rank
-    lock.release()
+    lock.end()  # removed when the program exits: it writes its summary and pictures there next
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
 
 
@@ -203,7 +198,13 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
-    """Step to the end; the reason if one of the driver's stops ended it early."""
+    """Step to the end; the reason if one of the driver's stops ended it early.
+
+    The fields close after the last checkpoint is on disk: killed in between, a restart found
+    a closed fields file beyond its checkpoint's step and wrote those steps twice. A run that
+    stopped or raised keeps its fields' index, so that its restart cuts the file at the
+    checkpoint's step.
+    """
     failure = None
     try:
         try:
@@ -214,13 +215,19 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
                 if not isinstance(err, driver.announced):
                     progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
                 rec.write_last(stepper)
+            try:
+                checkpoint.wait(stepper.problem.comm)
+            except PdcoupleError as err:
+                if failure is None:
+                    raise
+                failure = f"{failure}; then {err}"  # the run's result and both reasons
         except BaseException as err:
             try:
-                rec.close()
+                rec.close(keep_index=True)
             except Exception as later:  # noqa: BLE001 - the first error is the one to report (a full
                 err.add_note(f"then, closing the fields: {type(later).__name__}: {later}")  # disk, say)
             raise
-        rec.close()
+        rec.close(keep_index=failure is not None)
     except BaseException as err:
         # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
         # joined on rank 0 alone: the other ranks may not be here
@@ -388,8 +395,8 @@ class Recorder:
                 self.writer.relabel(self.problem.model)
             self.write_fields(last)
 
-    def close(self) -> None:
-        self.writer.close()
+    def close(self, keep_index: bool = False) -> None:
+        self.writer.close(keep_index)
 
 
 def increasing(displacement, max_load: float, samples: int = 201) -> bool:

@@ -23,7 +23,7 @@ from _support import COARSE_CASES, expect_error, load_demo
 from mpi4py import MPI
 
 from pdcouple.errors import PdcoupleError
-from pdcouple.lock import LOCK, _process_start, take
+from pdcouple.lock import ENDED_GRACE, LOCK, _process_start, take
 from pdcouple.runner import Run, _step_to_end
 
 pytestmark = pytest.mark.mpi
@@ -156,10 +156,36 @@ def test_a_refused_restart_keeps_the_mark_of_the_killed_run(out):
     expect_error(PdcoupleError, lambda: take(out, COMM, False, checkpoint), "did not end")
 
 
-def test_a_run_ends_without_its_lock(out):
+def test_an_ended_run_keeps_its_directory_while_its_program_writes_there(out):
+    """A demo writes its summary.json and pictures after the run: a run started meanwhile was
+    accepted (and its clean-up undone). Another process's ended lock is refused for ENDED_GRACE s."""
+    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
+    try:
+        pid = on_root(lambda: sleeper.pid)
+        for ago, refused in ((1.0, True), (2 * ENDED_GRACE, False)):
+            ended = on_root(lambda a=ago: time.time() - a)
+            on_root(
+                lambda e=ended: (out / LOCK).write_text(
+                    json.dumps({"host": socket.gethostname(), "pid": pid, "ended": e})
+                )
+            )
+            if refused:
+                expect_error(
+                    PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "still writing"
+                )
+            else:
+                take(out, COMM, False, out / "checkpoint.npz").release()
+    finally:
+        if sleeper is not None:
+            sleeper.kill()
+            sleeper.wait()
+
+
+def test_a_run_ends_with_its_lock_marked_ended(out):
     argv = [*COARSE_CASES["pd"], "--steps", "2", "--quiet", "--no-pictures", "--out", str(out)]
     assert load_demo("cantilever").main(argv) == 0
-    assert not on_root((out / LOCK).exists)
+    # the run ended, its program goes on writing there (summary, pictures): marked so until it exits
+    assert on_root(lambda: isinstance(json.loads((out / LOCK).read_text()).get("ended"), float))
     on_root(lambda: (out / "fields_from_step1.xdmf").write_text("an earlier run's restart"))
     assert load_demo("cantilever").main(argv) == 0  # a finished run's directory: started afresh
     assert not on_root((out / "fields_from_step1.xdmf").exists)  # not a part of this run
@@ -170,7 +196,7 @@ def test_the_first_error_of_a_run_is_the_one_raised():
     (shown only with PDCOUPLE_TRACEBACK=1). The second is a note of the first now."""
 
     def fail(message, kind=PdcoupleError):
-        def raise_it(*args):
+        def raise_it(*args, **kwargs):
             raise kind(message)
 
         return raise_it

@@ -230,7 +230,7 @@ def test_restart_refuses_another_parameter_set(short_run, change, key):
         PdcoupleError,
         lambda: demo.main(base + change + ["--restart"]),
         f"checkpoint {out / 'checkpoint.npz'} belongs to another model or parameter set: {key}",
-        "use another directory or start without --restart",
+        "use another directory, or remove the checkpoint to start over",
     )
 
 
