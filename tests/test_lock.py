@@ -40,13 +40,25 @@ def out(tmp_path) -> Path:
     return path
 
 
+@pytest.fixture
+def live_pid():
+    """The process number of a live process that is not a run (on every rank)."""
+    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
+    try:
+        yield on_root(lambda: sleeper.pid)
+    finally:
+        if sleeper is not None:
+            sleeper.kill()
+            sleeper.wait()
+
+
 def on_root(work):
     value = work() if COMM.rank == 0 else None
     return COMM.bcast(value, root=0)
 
 
-def write_lock(out: Path, pid: int, host: str | None = None) -> None:
-    mine = {"host": host or socket.gethostname(), "pid": pid, "started": "2026-12-17 12:00:00"}
+def write_lock(out: Path, pid: int, host: str | None = None, **more) -> None:
+    mine = {"host": host or socket.gethostname(), "pid": pid, "started": "2026-12-17 12:00:00", **more}
     on_root(lambda: (out / LOCK).write_text(json.dumps(mine)))
 
 
@@ -59,25 +71,18 @@ def dead_pid() -> int:
     return on_root(work)
 
 
-def test_a_second_run_in_a_directory_in_use_is_refused(out):
-    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
-    try:
-        pid = on_root(lambda: sleeper.pid)
-        write_lock(out, pid)
-        expect_error(
-            PdcoupleError,
-            lambda: take(out, COMM, False, out / "checkpoint.npz"),
-            "in use by another run",
-            str(pid),
-        )
-        argv = [*COARSE_CASES["pd"], "--steps", "2", "--quiet", "--no-pictures", "--out", str(out)]
-        expect_error(PdcoupleError, lambda: load_demo("cantilever").main(argv), "in use by another run")
-        assert on_root(lambda: json.loads((out / LOCK).read_text())["pid"]) == pid  # the other run's, kept
-        assert on_root(lambda: sorted(p.name for p in out.iterdir())) == [LOCK]  # nothing written
-    finally:
-        if sleeper is not None:
-            sleeper.kill()
-            sleeper.wait()
+def test_a_second_run_in_a_directory_in_use_is_refused(out, live_pid):
+    write_lock(out, live_pid)
+    expect_error(
+        PdcoupleError,
+        lambda: take(out, COMM, False, out / "checkpoint.npz"),
+        "in use by another run",
+        str(live_pid),
+    )
+    argv = [*COARSE_CASES["pd"], "--steps", "2", "--quiet", "--no-pictures", "--out", str(out)]
+    expect_error(PdcoupleError, lambda: load_demo("cantilever").main(argv), "in use by another run")
+    assert on_root(lambda: json.loads((out / LOCK).read_text())["pid"]) == live_pid  # the other run's, kept
+    assert on_root(lambda: sorted(p.name for p in out.iterdir())) == [LOCK]  # nothing written
 
 
 def test_the_checkpoint_of_a_killed_run_is_kept_until_restart(out):
@@ -119,29 +124,14 @@ def test_a_lock_from_another_host_is_named_and_taken_over_by_a_restart(out):
     assert COMM.rank != 0 or any("another host" in str(w.message) for w in seen)
 
 
-def test_a_reused_process_number_is_not_the_run(out):
+def test_a_reused_process_number_is_not_the_run(out, live_pid):
     """The lock keeps when its process started: another process with the same number since is not
     the run (a lock naming pid 1 was 'in use' for ever)."""
-    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
-    try:
-        pid = on_root(lambda: sleeper.pid)
-        start = on_root(lambda: _process_start(pid))
-        for began, in_use in ((start, True), (start - 1, False)):
-            on_root(
-                lambda b=began: (out / LOCK).write_text(
-                    json.dumps({"host": socket.gethostname(), "pid": pid, "pid_start": b})
-                )
-            )
-            if in_use:
-                expect_error(
-                    PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "in use", LOCK
-                )
-            else:
-                take(out, COMM, False, out / "checkpoint.npz").release()
-    finally:
-        if sleeper is not None:
-            sleeper.kill()
-            sleeper.wait()
+    start = on_root(lambda: _process_start(live_pid))
+    write_lock(out, live_pid, pid_start=start)
+    expect_error(PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "in use", LOCK)
+    write_lock(out, live_pid, pid_start=start - 1)
+    take(out, COMM, False, out / "checkpoint.npz").release()
 
 
 def test_a_refused_restart_keeps_the_mark_of_the_killed_run(out):
@@ -156,29 +146,13 @@ def test_a_refused_restart_keeps_the_mark_of_the_killed_run(out):
     expect_error(PdcoupleError, lambda: take(out, COMM, False, checkpoint), "did not end")
 
 
-def test_an_ended_run_keeps_its_directory_while_its_program_writes_there(out):
+def test_an_ended_run_keeps_its_directory_while_its_program_writes_there(out, live_pid):
     """A demo writes its summary.json and pictures after the run: a run started meanwhile was
     accepted (and its clean-up undone). Another process's ended lock is refused for ENDED_GRACE s."""
-    sleeper = subprocess.Popen(["sleep", "120"]) if COMM.rank == 0 else None
-    try:
-        pid = on_root(lambda: sleeper.pid)
-        for ago, refused in ((1.0, True), (2 * ENDED_GRACE, False)):
-            ended = on_root(lambda a=ago: time.time() - a)
-            on_root(
-                lambda e=ended: (out / LOCK).write_text(
-                    json.dumps({"host": socket.gethostname(), "pid": pid, "ended": e})
-                )
-            )
-            if refused:
-                expect_error(
-                    PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "still writing"
-                )
-            else:
-                take(out, COMM, False, out / "checkpoint.npz").release()
-    finally:
-        if sleeper is not None:
-            sleeper.kill()
-            sleeper.wait()
+    write_lock(out, live_pid, ended=on_root(lambda: time.time() - 1.0))
+    expect_error(PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "still writing")
+    write_lock(out, live_pid, ended=on_root(lambda: time.time() - 2 * ENDED_GRACE))
+    take(out, COMM, False, out / "checkpoint.npz").release()
 
 
 def test_a_run_ends_with_its_lock_marked_ended(out):
