@@ -625,3 +625,39 @@ def test_curve_columns_and_json_follow_the_records():
     assert curve.column("step").tolist() == [7, 9]
     with pytest.raises(KeyError):
         curve.column("no such column")
+
+
+def _times(path: Path) -> list[float]:
+    """The time of every step of an XDMF file (from its index as written)."""
+    import re
+
+    return [float(t) for t in re.findall(r'<Time Value="([^"]+)"', path.read_text())]
+
+
+def test_a_run_that_raised_resumes_with_every_step_in_one_fields_file(shared_tmp):
+    """A run that raised closed its fields file (index removed) up to its last step, and its
+    restart wrote the checkpoint's step again: twice across the files (re-attack review). The file
+    now keeps its index, and the restart cuts it before the checkpoint's step."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    control = StepControl(steps=6)
+    problem = small_problem(0.02)
+    solve = problem.solve
+
+    def failing(load, *args, **kwargs):  # on every rank alike, at the fifth step
+        if load > 4.5 / 6:
+            raise PdcoupleError("stopped by the test")
+        return solve(load, *args, **kwargs)
+
+    problem.solve = failing
+    with pytest.raises(PdcoupleError, match="stopped by the test"):
+        run_steps(problem, control, shared_tmp, **kw)
+    problem.destroy()
+    resumed = small_problem(0.02)
+    run = run_steps(resumed, control, shared_tmp, restart=True, **kw)
+    resumed.destroy()
+    assert run.ok and run.resumed_from == 4
+    times = COMM.bcast(
+        [_times(p) for p in sorted(shared_tmp.glob("fields*.xdmf"))] if COMM.rank == 0 else None, root=0
+    )
+    every = [t for part in times for t in part]
+    assert sorted(every) == sorted(set(every)) and len(every) == 7, times  # steps 0..6, each once
