@@ -81,7 +81,9 @@ def _physical_names(gmsh, dim: int) -> dict[str, int]:
     return names
 
 
-def from_gmsh_model(gmsh, comm: MPI.Comm, rank: int = 0, source: str = "gmsh model") -> Domain:
+def from_gmsh_model(
+    gmsh, comm: MPI.Comm, rank: int = 0, source: str = "gmsh model", *, _checked: bool = False
+) -> Domain:
     """Distribute the current gmsh model of `rank` (gmsh initialised there only).
 
     The model is checked first (:func:`check_model`); a refused one, or a gmsh
@@ -90,7 +92,8 @@ def from_gmsh_model(gmsh, comm: MPI.Comm, rank: int = 0, source: str = "gmsh mod
     groups = None
     if comm.rank == rank:
         try:
-            check_model(gmsh)
+            if not _checked:  # read_mesh and mesh_from_script checked it, naming the file
+                check_model(gmsh)
             groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
         except Exception as err:  # noqa: BLE001 - reported to every rank below
             groups = f"{source}: {err}"
@@ -205,7 +208,7 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
 
     try:
         _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh")
-        return from_gmsh_model(gmsh, comm, rank, source=str(path))
+        return from_gmsh_model(gmsh, comm, rank, source=str(path), _checked=True)
     finally:
         _finalize(comm, rank)
 
@@ -226,6 +229,6 @@ def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, *
 
     try:
         _on_root(comm, rank, build, f"gmsh script {script.name} failed")
-        return from_gmsh_model(gmsh, comm, rank, source=f"{script.name} {params}")
+        return from_gmsh_model(gmsh, comm, rank, source=f"{script.name} {params}", _checked=True)
     finally:
         _finalize(comm, rank)
