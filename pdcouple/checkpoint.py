@@ -156,6 +156,7 @@ class Checkpoint:
         self.started: float | None = None  # perf_counter at the run's start (set by the runner)
         self.time_before = 0.0  # wall time of the run before the restart this one resumed
         self._pending: _Background | None = None  # rank 0: the write in progress
+        self.step: int | None = None  # the step of the last save asked for (or resumed), every rank
 
     def save(self, stepper) -> None:
         """Write the state after the last accepted step (collective)."""
@@ -183,9 +184,11 @@ class Checkpoint:
                 text = self._meta(stepper)
                 if message is None:
                     self._pending = _Background(self._write_file, text, keys, order, nodes, bonds, extra)
+                    self.step = stepper.curve.records[-1].step
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
                 message = message or f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
+        self.step = stepper.curve.records[-1].step
 
     def wait(self, comm) -> None:
         """Wait for the checkpoint being written (collective); its failure is raised on every rank."""
@@ -294,7 +297,8 @@ class Checkpoint:
         p.state.damage[:] = data["damage"][pos]
         p.load_state_dict(meta["problem"])
         stepper.load_state_dict(meta["stepper"], meta["curve"])
-        return stepper.curve.records[-1].step
+        self.step = stepper.curve.records[-1].step
+        return self.step
 
     def _compare(self, stored: dict) -> str | None:
         here = self.fingerprint

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import signal
 import sys
 import time
 import traceback
@@ -126,7 +127,10 @@ def run_program(main: Callable[[], int | None], comm: MPI.Comm, grace: float = 2
     that some ranks did not reach within `grace` seconds (a bug, a full disk on
     one rank: the others wait in their next collective call and mpirun would
     hang), is printed with its traceback on its rank, and under MPI the job is
-    aborted. ``SystemExit`` (argparse, an exit status) passes through.
+    aborted. ``SystemExit`` (argparse, an exit status) passes through. Ctrl-C
+    (``KeyboardInterrupt``) ends a serial program with the interruption's notes
+    (the run's checkpoint and how to resume) and status 130; under MPI, on the
+    rank it reached, it aborts the job.
 
     Example:
         >>> if __name__ == "__main__":
@@ -150,6 +154,12 @@ def run_program(main: Callable[[], int | None], comm: MPI.Comm, grace: float = 2
             line = f"{Path(sys.argv[0]).name}: {type(err).__name__}: {err}{notes}"
             print(line, file=sys.stderr, flush=True)
         raise SystemExit(1) from None  # also when the caller does not pass the status to sys.exit
+    except KeyboardInterrupt as err:
+        if comm.size > 1:  # one rank's (mpirun does not pass Ctrl-C on): the others would wait for it
+            _abort(comm, grace)
+        notes = "".join(f"\n{note}" for note in getattr(err, "__notes__", ()))
+        print(f"{Path(sys.argv[0]).name}: interrupted (Ctrl-C){notes}", file=sys.stderr, flush=True)
+        raise SystemExit(128 + signal.SIGINT) from None
     except BaseException:
         if comm.size == 1:
             raise

@@ -234,8 +234,17 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
         lost = checkpoint.close()
         if lost:
             err.add_note(lost)
+        elif isinstance(err, KeyboardInterrupt):
+            err.add_note(_interrupted(checkpoint))
         raise
     return failure
+
+
+def _interrupted(checkpoint: Checkpoint) -> str:
+    """What an interrupted run (Ctrl-C) left: the step its checkpoint holds, and how to resume."""
+    if checkpoint.step is None:
+        return f"no step was finished: nothing to resume in {checkpoint.directory}"
+    return f"{checkpoint.path} holds step {checkpoint.step}: run again with --restart (restart=True) to resume"
 
 
 # Demo options that say where and how results are written, not what is computed: they stay out of

@@ -661,3 +661,37 @@ def test_a_run_that_raised_resumes_with_every_step_in_one_fields_file(shared_tmp
     )
     every = [t for part in times for t in part]
     assert sorted(every) == sorted(set(every)) and len(every) == 7, times  # steps 0..6, each once
+
+
+def test_an_interrupted_run_names_its_checkpoint_and_resumes(shared_tmp):
+    """Ctrl-C mid-run (a KeyboardInterrupt, here at the fourth step on every rank) leaves the
+    checkpoint of the step before, names it and how to resume; the restart resumes from it."""
+    control = StepControl(steps=6)
+    problem = small_problem(0.02)
+    _failing_solve(problem, KeyboardInterrupt(), at_load=3.5 / 6)
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_steps(problem, control, shared_tmp, **KW)
+    problem.destroy()
+    notes = getattr(info.value, "__notes__", [])
+    assert f"{shared_tmp / 'checkpoint.npz'} holds step 3: run again with --restart" in " ".join(notes)
+    resumed = small_problem(0.02)
+    run = run_steps(resumed, control, shared_tmp, restart=True, **KW)
+    resumed.destroy()
+    assert run.ok and run.resumed_from == 3 and run.curve.records[-1].step == 6
+
+
+@serial_only
+def test_ctrl_c_ends_a_serial_program_with_its_notes_and_status_130(capsys):
+    """run_program: an interrupted serial program prints one line and the run's notes, no
+    traceback, and exits with 128 + SIGINT."""
+
+    def main():
+        err = KeyboardInterrupt()
+        err.add_note("out/checkpoint.npz holds step 7: run again with --restart (restart=True) to resume")
+        raise err
+
+    with pytest.raises(SystemExit) as info:
+        pdc.run_program(main, COMM)
+    assert info.value.code == 130
+    err = capsys.readouterr().err
+    assert "interrupted (Ctrl-C)\nout/checkpoint.npz holds step 7" in err and "Traceback" not in err
