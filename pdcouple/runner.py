@@ -244,7 +244,8 @@ def _interrupted(checkpoint: Checkpoint) -> str:
     """What an interrupted run (Ctrl-C) left: the step its checkpoint holds, and how to resume."""
     if checkpoint.step is None:
         return f"no step was finished: nothing to resume in {checkpoint.directory}"
-    return f"{checkpoint.path} holds step {checkpoint.step}: run again with --restart (restart=True) to resume"
+    step = checkpoint.step
+    return f"{checkpoint.path} holds step {step}: run again with --restart (restart=True) to resume"
 
 
 # Demo options that say where and how results are written, not what is computed: they stay out of

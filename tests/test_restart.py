@@ -16,6 +16,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -695,3 +696,52 @@ def test_ctrl_c_ends_a_serial_program_with_its_notes_and_status_130(capsys):
     assert info.value.code == 130
     err = capsys.readouterr().err
     assert "interrupted (Ctrl-C)\nout/checkpoint.npz holds step 7" in err and "Traceback" not in err
+
+
+KILLED_BEFORE_LAST_CHECKPOINT = """
+import sys, time
+sys.path.insert(0, {tests!r})
+import test_restart as T
+from pdcouple.checkpoint import Checkpoint
+from pdcouple.runner import run_steps
+from pdcouple.stepping import StepControl
+
+write, calls = Checkpoint._write_file, []
+
+def stalled_last(self, *args):  # the 7th write (steps 0..6) waits: the process is killed meanwhile
+    calls.append(1)
+    if len(calls) == 7:
+        time.sleep(120)
+    write(self, *args)
+
+Checkpoint._write_file = stalled_last
+run_steps(T.small_problem(0.02), StepControl(steps=6), {out!r}, reaction="right", component=0, quiet=True)
+"""
+
+
+@serial_only
+def test_a_kill_between_the_last_step_and_its_checkpoint_resumes_with_each_step_once(tmp_path):
+    """Killed after the last step's fields and curve, before its checkpoint reached the disk (the
+    fields closed first until stop 20, re-attack review): the restart resumes from step 5, and
+    every step is in one fields file once."""
+    out = tmp_path / "out"
+    script = KILLED_BEFORE_LAST_CHECKPOINT.format(tests=str(ROOT / "tests"), out=str(out))
+    with open(tmp_path / "stderr", "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", script], stderr=err, env=MPI_ENV, start_new_session=True, cwd=ROOT
+        )
+        t0 = time.monotonic()
+        try:
+            while completed_steps(out) < 6:
+                assert proc.poll() is None, (tmp_path / "stderr").read_text()[-2000:]
+                assert time.monotonic() - t0 < 120, "step 6 not reached"
+                time.sleep(0.005)
+            time.sleep(0.2)  # the main thread waits for the stalled write, after the last step
+        finally:
+            kill_session(proc)
+    problem = small_problem(0.02)
+    run = run_steps(problem, StepControl(steps=6), out, restart=True, **KW)
+    problem.destroy()
+    assert run.ok and run.resumed_from == 5
+    every = [t for p in sorted(out.glob("fields*.xdmf")) for t in _times(p)]
+    assert sorted(every) == sorted(set(every)) and len(every) == 7, every  # steps 0..6, each once
