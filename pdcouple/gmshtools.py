@@ -99,39 +99,78 @@ def grid_body(
             (e.g. a loading patch far from the band; put the point on the outline
             as a vertex so that a node lies there).
     """
-    occ = gmsh.model.occ
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)
-    if band is None:
-        region = body_box
-    else:
-        grown = [(b[0] - band, b[1] - band, b[2] + band, b[3] + band) for b in structured]
-        region = (
-            max(body_box[0], min(b[0] for b in grown)),
-            max(body_box[1], min(b[1] for b in grown)),
-            min(body_box[2], max(b[2] for b in grown)),
-            min(body_box[3], max(b[3] for b in grown)),
-        )
-        region = tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
+    region = _structured_region(body_box, structured, band, origin, dx)
     xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes)
+    covered = band is None or (
+        all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)) and _is_rectangle(outline)
+    )
+    blocks, outer = _fragment(gmsh, outline, blocks, covered)
+    _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
+    if outer:
+        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine)
+        if cell == "quad":
+            for t in outer:
+                gmsh.model.mesh.setRecombine(2, t)
+    _generate(gmsh, cell)
+    tags = [t for t, _ in blocks]
+    groups = {
+        "PD": [t for t, k in zip(tags, kinds) if k == "PD"],
+        "candidate": [t for t, k in zip(tags, kinds) if k == "candidate"],
+        "band": [t for t, k in zip(tags, kinds) if k == "band"],
+        "outer": outer,
+    }
+    for name, group in groups.items():
+        if group:
+            gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, group), name)
+    _name_curves(gmsh, curves or {})
+    if cell == "tri" and diagonal == "random":
+        _randomise_diagonals(gmsh, tags, np.random.default_rng(seed))
 
-    blocks, is_pd, is_candidate = [], [], []
+
+def _structured_region(body_box: Box, structured: list, band: float | None, origin, dx: float) -> Box:
+    """The rectangle meshed as a grid: the body's box, or the structured boxes grown by `band`
+    (within the body's box, snapped outwards to the grid)."""
+    if band is None:
+        return body_box
+    grown = [(b[0] - band, b[1] - band, b[2] + band, b[3] + band) for b in structured]
+    region = (
+        max(body_box[0], min(b[0] for b in grown)),
+        max(body_box[1], min(b[1] for b in grown)),
+        min(body_box[2], max(b[2] for b in grown)),
+        min(body_box[3], max(b[3] for b in grown)),
+    )
+    return tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
+
+
+def _inside_any(c: tuple[float, float], boxes: Sequence[Box]) -> bool:
+    return any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in boxes)
+
+
+def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes) -> tuple[list, list[str]]:
+    """The rectangles between the grid breaks that lie in the body: [(surface tag, box)], and
+    the kind of each ("PD", "candidate" (not PD) or "band")."""
+    occ = gmsh.model.occ
+    blocks, kinds = [], []
     for x0, x1 in zip(xb[:-1], xb[1:]):
         for y0, y1 in zip(yb[:-1], yb[1:]):
             c = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
             if not _inside_polygon(c, outline):
                 continue
             blocks.append((occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0), (x0, y0, x1, y1)))
-            is_pd.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in pd_boxes))
-            is_candidate.append(any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in candidate_boxes))
+            pd, candidate = _inside_any(c, pd_boxes), _inside_any(c, candidate_boxes)
+            kinds.append("PD" if pd else "candidate" if candidate else "band")
+    return blocks, kinds
 
-    covered = (
-        band is None
-        or all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box))
-        and _is_rectangle(outline)
-    )
+
+def _fragment(gmsh, outline, blocks: list, covered: bool) -> tuple[list, list[int]]:
+    """Make the blocks (and the rest of the body, unless the blocks cover it) one conforming
+    model: the blocks' new tags, and the tags of the unstructured rest ("outer")."""
+    occ = gmsh.model.occ
     outer = []
     if not covered:
         pts = [occ.addPoint(x, y, 0.0) for x, y in outline]
@@ -145,13 +184,11 @@ def grid_body(
         _, out_map = occ.fragment([(2, blocks[0][0])], [(2, t) for t, _ in blocks[1:]])
         blocks = [(out_map[k][0][1], box) for k, (_, box) in enumerate(blocks)]
     occ.synchronize()
+    return blocks, outer
 
-    _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
-    if outer:
-        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine)
-        if cell == "quad":
-            for t in outer:
-                gmsh.model.mesh.setRecombine(2, t)
+
+def _generate(gmsh, cell: str) -> None:
+    """Mesh the model in 2D; a quad mesh must hold quads only."""
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # 8 (quads) crashes in gmsh 4.8
     gmsh.option.setNumber("Mesh.RecombinationAlgorithm", 1)
     gmsh.model.mesh.generate(2)
@@ -162,17 +199,6 @@ def grid_body(
             "band has an odd number of edges on its boundary): try another coarse size (--coarse of "
             "meshes/rectangle.py), another band width or outline, or triangles (cell='tri')"
         )
-
-    pd_tags = [t for (t, _), p in zip(blocks, is_pd) if p]
-    candidate_tags = [t for (t, _), p, q in zip(blocks, is_pd, is_candidate) if q and not p]
-    band_tags = [t for (t, _), p, q in zip(blocks, is_pd, is_candidate) if not (p or q)]
-    groups = (("PD", pd_tags), ("candidate", candidate_tags), ("band", band_tags), ("outer", outer))
-    for name, tags in groups:
-        if tags:
-            gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, tags), name)
-    _name_curves(gmsh, curves or {})
-    if cell == "tri" and diagonal == "random":
-        _randomise_diagonals(gmsh, [t for t, _ in blocks], np.random.default_rng(seed))
 
 
 def _is_rectangle(outline) -> bool:

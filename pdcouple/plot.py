@@ -298,66 +298,29 @@ def _field_map(
 
     def build():
         x = mesh.x if U_all is None else mesh.x + scale * U_all
-        lo, hi = (float(np.nanmin(v)), float(np.nanmax(v))) if clim is None else clim
-        if hi <= lo:
-            lo, hi = lo - 0.5 * max(abs(lo), 1e-300), hi + 0.5 * max(abs(hi), 1e-300)
+        lo, hi = _colour_limits(v, clim)
         bounds = box_of(np.vstack([x, mesh.x]) if undeformed else x)
+        style = dict(
+            cmap=cmap,
+            clim=(lo, hi),
+            lighting=False,
+            show_scalar_bar=False,
+            edge_color="#000000",
+            edge_opacity=0.3,
+            line_width=0.6,
+        )
 
         def draw(p, pv, view, px):
             grid = vtk_grid(pv, mesh, U_all, scale)
             grid.point_data["values"] = v
-            show = cell_px(mesh, px) > 9 if edges is None else edges
-            style = dict(
-                cmap=cmap,
-                clim=(lo, hi),
-                lighting=False,
-                show_scalar_bar=False,
-                show_edges=show,
-                edge_color="#000000",
-                edge_opacity=0.3,
-                line_width=0.6,
-            )
+            shown = {**style, "show_edges": cell_px(mesh, px) > 9 if edges is None else edges}
             if squares and mesh.is_pd.any():
-                p.add_mesh(
-                    grid,
-                    color=cmap_colour(cmap, lo, hi, 0.0),
-                    **{
-                        k: style[k]
-                        for k in ("lighting", "show_edges", "edge_color", "edge_opacity", "line_width")
-                    },
-                )
-                sq = node_squares(pv, mesh, x, v, np.flatnonzero(mesh.is_pd))
-                p.add_mesh(
-                    sq.translate((0, 0, 1e-4 * (view[1] - view[0])), inplace=False),
-                    scalars="values",
-                    **{**style, "show_edges": False},
-                )
+                _add_node_squares(p, pv, view, grid, mesh, x, v, shown)
             else:
-                p.add_mesh(grid, scalars="values", interpolate_before_map=True, **style)
+                p.add_mesh(grid, scalars="values", interpolate_before_map=True, **shown)
 
         panel = Panel(title, bounds, draw)
-        entries = []
-        if undeformed:
-            panel.extra.append(
-                lines_overlay(
-                    mesh.x, boundary_edges(mesh), colors="#7a7a7a", linewidths=1.2, linestyles=(0, (5, 3))
-                )
-            )
-            from matplotlib.lines import Line2D
-
-            entries.append(
-                Line2D(
-                    [], [], color="#7a7a7a", linewidth=1.2, linestyle=(0, (5, 3)), label="undeformed outline"
-                )
-            )
-        panel.extra += zone_overlays(mesh, x)
-        entries += zone_entries(mesh)
-        for line in cracks:
-            panel.extra.append(
-                crack_overlay(line if U_all is None else line + scale * interpolate_at(mesh.x, U_all, line))
-            )
-        if cracks:
-            entries += handles([("thick", CRACK_COLOUR, "initial crack")])
+        entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed)
         options = {
             "colorbar": {"cmap": cmap, "clim": (lo, hi), "label": label, "sci": sci},
             "legend": entries,
@@ -365,6 +328,46 @@ def _field_map(
         return [panel], options
 
     return draw_on_root(model.comm, path, size, build)
+
+
+def _colour_limits(v: np.ndarray, clim: tuple[float, float] | None) -> tuple[float, float]:
+    """The colour range: `clim`, or the values' range (widened when all values are equal)."""
+    lo, hi = (float(np.nanmin(v)), float(np.nanmax(v))) if clim is None else clim
+    if hi <= lo:
+        lo, hi = lo - 0.5 * max(abs(lo), 1e-300), hi + 0.5 * max(abs(hi), 1e-300)
+    return lo, hi
+
+
+def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict) -> None:
+    """The mesh in the colour of zero, and each PD node's value as the square of its volume
+    (side dx) on top of it."""
+    lo, hi = style["clim"]
+    plain = ("lighting", "show_edges", "edge_color", "edge_opacity", "line_width")
+    p.add_mesh(grid, color=cmap_colour(style["cmap"], lo, hi, 0.0), **{k: style[k] for k in plain})
+    sq = node_squares(pv, mesh, x, v, np.flatnonzero(mesh.is_pd))
+    lifted = sq.translate((0, 0, 1e-4 * (view[1] - view[0])), inplace=False)
+    p.add_mesh(lifted, scalars="values", **{**style, "show_edges": False})
+
+
+def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool) -> list:
+    """Outline, zones and initial cracks over the field map (moved with the displacement);
+    their legend entries."""
+    entries = []
+    if undeformed:
+        dashed = dict(linewidths=1.2, linestyles=(0, (5, 3)))
+        panel.extra.append(lines_overlay(mesh.x, boundary_edges(mesh), colors="#7a7a7a", **dashed))
+        from matplotlib.lines import Line2D
+
+        outline = dict(color="#7a7a7a", linewidth=1.2, linestyle=(0, (5, 3)), label="undeformed outline")
+        entries.append(Line2D([], [], **outline))
+    panel.extra += zone_overlays(mesh, x)
+    entries += zone_entries(mesh)
+    for line in cracks:
+        moved = line if U_all is None else line + scale * interpolate_at(mesh.x, U_all, line)
+        panel.extra.append(crack_overlay(moved))
+    if cracks:
+        entries += handles([("thick", CRACK_COLOUR, "initial crack")])
+    return entries
 
 
 def plot_damage(

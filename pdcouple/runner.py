@@ -115,18 +115,8 @@ def run_steps(
         progress = Progress(
             comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
         )
-        # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
-        model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
-        fp = {
-            "model": model_fp,
-            "problem": problem_fingerprint(problem),
-            "law": problem.law.parameters(),
-            "control": vars(control),
-        }
-        fp.update(fingerprint or {})
-        checkpoint = Checkpoint(out, fp)
+        checkpoint = Checkpoint(out, _fingerprint(problem, control, fingerprint))
         checkpoint.started = t0
-        xdmf, curve_csv = out / "fields.xdmf", out / "curve.csv"
         stepper = driver.stepper(
             problem,
             control,
@@ -137,29 +127,14 @@ def run_steps(
         )
         resumed = _resume_or_start(stepper, checkpoint, restart, progress)
         progress.restart(displacement(problem.load))
-        ended = resumed is not None and problem.load >= control.max_load * (1 - 1e-12)
-        rec = None  # a finished run resumed: nothing to record, no new fields file (only the mesh)
-        if resumed is not None:
-            last = stepper.curve.records[-1]
-            t = last.displacement if increasing(displacement, control.max_load) else last.load
-            _finish_killed_fields(out, comm, progress, before=None if ended else t)
-            xdmf = Path(checkpoint.fields_before[-1]) if ended else out / f"fields_from_step{resumed}.xdmf"
-        if not ended:
-            checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
-            rec = Recorder(problem, xdmf, curve_csv, progress, control.max_load, fields_every, displacement)
-            rec.header = _header(load_unit)
-            if driver.configure is not None:
-                driver.configure(stepper, rec, progress)
-            if resumed is not None:  # the step resumed after: the new file's first (the old ones stop before)
-                rec.write_fields(last)
-            stepper.on_step = rec.on_step
+        xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, fields_every, load_unit)
     except BaseException:
         lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
     # raising, it leaves the lock: the mark of a run that did not end
     failure = None if rec is None else _step_to_end(driver, stepper, rec, progress, checkpoint)
     checkpoint.wait(comm)  # the last checkpoint on disk when the run returns (done: a finished run's)
-    files = {"fields": str(xdmf), "curve": str(curve_csv), "checkpoint": str(checkpoint.path)}
+    files = {"fields": str(xdmf), "curve": str(out / "curve.csv"), "checkpoint": str(checkpoint.path)}
     if resumed is not None:
         files["fields_before_restart"] = checkpoint.fields_before
         if failure is None and stepper.curve.records[-1].step == resumed:
@@ -167,6 +142,46 @@ def run_steps(
     before = checkpoint.time_before  # read from the checkpoint on every rank
     lock.end()  # removed when the program exits: it writes its summary and pictures there next
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
+
+
+def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | None) -> dict:
+    """What a checkpoint must match to be resumed: model, problem, law, control, the caller's."""
+    # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
+    model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
+    fp = {
+        "model": model_fp,
+        "problem": problem_fingerprint(problem),
+        "law": problem.law.parameters(),
+        "control": vars(control),
+    }
+    fp.update(given or {})
+    return fp
+
+
+def _recording(stepper, checkpoint: Checkpoint, resumed: int | None, progress, driver: Run, every: int, unit):
+    """The run's fields file and its :class:`Recorder` (None: a finished run resumed, nothing to
+    record and no new fields file). A resumed run first finishes the killed run's fields file up to
+    the step before the checkpoint's, then writes that step first in its own."""
+    problem, out, comm = stepper.problem, checkpoint.directory, stepper.problem.comm
+    control, displacement = stepper.control, stepper.displacement
+    ended = resumed is not None and problem.load >= control.max_load * (1 - 1e-12)
+    xdmf = out / "fields.xdmf"
+    if resumed is not None:
+        last = stepper.curve.records[-1]
+        t = last.displacement if increasing(displacement, control.max_load) else last.load
+        _finish_killed_fields(out, comm, progress, before=None if ended else t)
+        xdmf = Path(checkpoint.fields_before[-1]) if ended else out / f"fields_from_step{resumed}.xdmf"
+    if ended:
+        return xdmf, None
+    checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
+    rec = Recorder(problem, xdmf, out / "curve.csv", progress, control.max_load, every, displacement)
+    rec.header = _header(unit)
+    if driver.configure is not None:
+        driver.configure(stepper, rec, progress)
+    if resumed is not None:  # the step resumed after: the new file's first (the old ones stop before)
+        rec.write_fields(last)
+    stepper.on_step = rec.on_step
+    return xdmf, rec
 
 
 def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -> int | None:
