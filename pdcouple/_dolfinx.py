@@ -8,6 +8,9 @@ spelling where it differs.
 
 from __future__ import annotations
 
+import signal
+import threading
+
 import dolfinx
 import dolfinx.cpp
 import dolfinx.fem
@@ -20,6 +23,25 @@ from dolfinx.io import gmshio
 from petsc4py import PETSc
 
 VERSION = dolfinx.__version__
+
+
+def _python_sigint_back() -> None:
+    """Put back the SIGINT handler that importing gmsh (through gmshio) replaced.
+
+    gmsh 4.8 sets SIGINT to the system default when imported and restores the
+    previous handler only in ``gmsh.finalize()``, which runs on the rank that
+    meshed: Ctrl-C killed the other ranks (and any process before its first
+    mesh) without Python's KeyboardInterrupt, so without the run's message.
+    A Ctrl-C during meshing now waits until gmsh returns.
+    """
+    import gmsh
+
+    previous = getattr(gmsh, "oldsig", None)
+    if previous is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, previous)
+
+
+_python_sigint_back()
 
 Mesh = dolfinx.mesh.Mesh
 Function = dolfinx.fem.Function

@@ -201,8 +201,9 @@ class Checkpoint:
 
     def _finished(self) -> str | None:
         """Join the write in progress (rank 0); what went wrong with it, if anything."""
-        pending, self._pending = self._pending, None
-        err = pending.join() if pending is not None else None
+        # cleared after the join: a join that Ctrl-C interrupted leaves the write to the next one
+        err = self._pending.join() if self._pending is not None else None
+        self._pending = None
         return None if err is None else f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
 
     def _write(self, stepper, keys, order, nodes, bonds, extra=None) -> None:

@@ -32,7 +32,7 @@ import numpy as np
 
 from .checkpoint import FILE as CHECKPOINT_FILE
 from .checkpoint import Checkpoint, problem_fingerprint
-from .errors import ConvergenceError, PdcoupleError, check_integer
+from .errors import ConvergenceError, PdcoupleError, check_integer, on_every_rank
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
 from .lock import take as take_lock
@@ -220,7 +220,7 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
     stopped or raised keeps its fields' index, so that its restart cuts the file at the
     checkpoint's step.
     """
-    failure = None
+    failure, comm = None, stepper.problem.comm
     try:
         try:
             try:
@@ -231,16 +231,20 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
                     progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
                 rec.write_last(stepper)
             try:
-                checkpoint.wait(stepper.problem.comm)
+                checkpoint.wait(comm)
             except PdcoupleError as err:
                 if failure is None:
                     raise
                 failure = f"{failure}; then {err}"  # the run's result and both reasons
         except BaseException as err:
-            try:
-                rec.close(keep_index=True)
-            except Exception as later:  # noqa: BLE001 - the first error is the one to report (a full
-                err.add_note(f"then, closing the fields: {type(later).__name__}: {later}")  # disk, say)
+            # closing is collective: after an error not raised on every rank (Ctrl-C on one rank,
+            # a bug) the others are elsewhere, and run_program aborts the job; the restart
+            # finishes the fields file as a killed run's
+            if comm.size == 1 or on_every_rank(err):
+                try:
+                    rec.close(keep_index=True)
+                except Exception as later:  # noqa: BLE001 - the first error is the one to report (a
+                    err.add_note(f"then, closing the fields: {type(later).__name__}: {later}")  # full disk)
             raise
         rec.close(keep_index=failure is not None)
     except BaseException as err:

@@ -85,6 +85,31 @@ def input_error_on_one_rank():
     COMM.allreduce(1)
 
 
+def interrupt_on_one_rank():
+    """Ctrl-C (a KeyboardInterrupt) on the last rank alone, at the fourth load step of a run: its
+    clean-up closed the fields file (collective) while the others solved, and the job hung."""
+    import tempfile
+
+    from pdcouple.laws import PMB
+    from pdcouple.nonlinear import DamageProblem
+    from pdcouple.runner import run_steps
+    from pdcouple.stepping import StepControl
+
+    model = pdc.CoupledModel(_rectangle(), pdc.Material(2e11, 1 / 3))
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-5, uy=0.0)]
+    problem = DamageProblem(model, PMB(1.0), bcs)
+    solve = problem.solve
+
+    def interrupted(load, *args, **kwargs):
+        if COMM.rank == COMM.size - 1 and load > 3.5 / 6:
+            raise KeyboardInterrupt
+        return solve(load, *args, **kwargs)
+
+    problem.solve = interrupted
+    out = COMM.bcast(tempfile.mkdtemp(prefix="pdcouple_interrupt_") if COMM.rank == 0 else None)
+    run_steps(problem, StepControl(steps=6), out, reaction="right", component=0, quiet=True)
+
+
 CASES = {
     f.__name__: f
     for f in (
@@ -97,6 +122,7 @@ CASES = {
         error_on_one_rank,
         error_in_a_with_block_on_one_rank,
         input_error_on_one_rank,
+        interrupt_on_one_rank,
     )
 }
 

@@ -549,6 +549,16 @@ def test_bad_input_exits_under_mpirun(case):
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("ranks", [2, 3])
+def test_ctrl_c_on_one_rank_ends_the_job(ranks):
+    """A KeyboardInterrupt on one rank mid-run: the run's clean-up skips the collective close of
+    its fields (the job hung, review), and run_program aborts the job."""
+    proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "interrupt_on_one_rank", tag=True), timeout=60)
+    assert proc.returncode != 0 and "raised no error" not in proc.stdout
+    assert "KeyboardInterrupt" in rank_streams(proc.stderr).get(ranks - 1, ""), proc.stderr[-3000:]
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
+@pytest.mark.parametrize("ranks", [2, 3])
 def test_an_input_error_on_one_rank_ends_the_job(ranks):
     """run_program waits for the other ranks on a communicator of its own, then aborts (review)."""
     proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "input_error_on_one_rank", tag=True), timeout=60)

@@ -745,3 +745,15 @@ def test_a_kill_between_the_last_step_and_its_checkpoint_resumes_with_each_step_
     assert run.ok and run.resumed_from == 5
     every = [t for p in sorted(out.glob("fields*.xdmf")) for t in _times(p)]
     assert sorted(every) == sorted(set(every)) and len(every) == 7, every  # steps 0..6, each once
+
+
+@serial_only
+def test_importing_pdcouple_keeps_pythons_ctrl_c_handler():
+    """gmsh 4.8, imported through dolfinx's gmshio, sets SIGINT to the system default until
+    gmsh.finalize() (on the meshing rank only): Ctrl-C killed the other ranks without a word."""
+    code = (
+        "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); import pdcouple; "
+        "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.stdout.strip() == "True", proc.stdout + proc.stderr[-2000:]
