@@ -21,8 +21,9 @@ Run::
     .venv/bin/python demos/adaptive.py --reference results/cantilever/summary.json
 
 ``--reference`` compares with a fixed-zone run of ``demos/cantilever.py
---model coupled`` (same dx, law and steps; its ``--out`` directory or its
-``summary.json``, checked before the run): peak, PD nodes, wall time.
+--model coupled`` (its ``--out`` directory or its ``summary.json``; one of
+another dx, horizon or bond law is refused before the run; the steps are
+not checked): peak, PD nodes, wall time.
 
 Writes ``summary.json``, ``curve.csv`` (with the PD node count of every
 step), ``fields.xdmf`` (displacement, damage, node label per step),
@@ -44,6 +45,7 @@ from mpi4py import MPI
 import pdcouple as pdc
 from pdcouple.adaptive import (
     AdaptiveProblem,
+    check_reference,
     compare_with_fixed,
     fixed_run_summary,
     run_adaptive,
@@ -154,6 +156,10 @@ def main(argv=None) -> int:
     reference = fixed_run_summary(args.reference, comm) if args.reference else None
 
     g, boxes, model, problem, crack = build(args, comm)
+    if reference:  # a fixed-zone run of this one's grid, horizon and law
+        law = problem.law.parameters()
+        expect = {"demo": "cantilever", "dx": g["dx"], "horizon": model.horizon, "law": law}
+        check_reference(reference, expect, comm)
     control = StepControl(steps=args.steps)
     U = cantilever.U_MAX
     run = run_adaptive(

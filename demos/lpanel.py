@@ -59,13 +59,13 @@ with the nominal E has.
 
 Load stepping: U from 0 to ``--u-max`` (0.8 mm) in ``--steps`` (80) equal
 increments, cut automatically; the smallest increment is ``--min-fraction``
-(1/64) of the nominal one. With the solver's default 1/1024 the steps near the
-peak are cut ten times before the damage relaxation is tried, and in the pure
-PD model that relaxation then stalls (see the report of issue 4); 1/64 gives
-the same curve (coupled: the same peak to 5 digits) in well under half the
-time (181 s against 461 s for the coupled model on a busy machine, measured
-before the low-rank solver's spurious refactorisations were removed; the
-coupled run now takes 11 to 18 s).
+(1/64) of the nominal one. With 1/1024 (StepControl's default when this was
+measured; now 1/64) the steps near the peak are cut ten times before the
+damage relaxation is tried, and in the pure PD model that relaxation then
+stalls (see the report of issue 4); 1/64 gives the same curve (coupled: the
+same peak to 5 digits) in well under half the time (181 s against 461 s for
+the coupled model on a busy machine, measured before the low-rank solver's
+spurious refactorisations were removed; the coupled run now takes 11 to 18 s).
 
 Experimental data: ``demos/data/winkler_lpanel_series_A.csv`` (Winkler 2001,
 Fig. 7.12, test series A; peak 7219 N at 0.208 mm).

@@ -14,8 +14,8 @@ continuum within one horizon of the current PD zone gets the PD Poisson ratio
 1/3 (``band_poisson``), 0.18 elsewhere, at every growth.
 
 ``--reference DIR`` compares with a fixed-zone run of ``demos/lpanel.py``
-(its ``--out`` directory or its ``summary.json``, checked before the run):
-peak, PD nodes and wall time.
+(its ``--out`` directory or its ``summary.json``; one of another dx, horizon
+or bond law is refused before the run): peak, PD nodes and wall time.
 
 Run::
 
@@ -47,6 +47,7 @@ import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple.adaptive import (
     AdaptiveProblem,
+    check_reference,
     compare_with_fixed,
     fixed_run_summary,
     run_adaptive,
@@ -158,6 +159,10 @@ def main(argv=None) -> int:
     reference = fixed_run_summary(args.reference, comm) if args.reference else None
     args.reference = reference and str(reference)  # the summary.json (not in the fingerprint)
     box, region, model, problem = build(args, comm)
+    if reference:  # a fixed-zone run of this one's grid, horizon and law
+        law = problem.law.parameters()
+        expect = {"demo": "lpanel", "dx": args.dx, "horizon": model.horizon, "law": law}
+        check_reference(reference, expect, comm)
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction)
     run = run_adaptive(
         problem,

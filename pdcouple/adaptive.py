@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -531,6 +532,37 @@ def fixed_run_summary(path: str | Path, comm) -> Path:
     found, message = comm.bcast((found, message), root=0)
     raise_on_all(comm, message, PdcoupleError)
     return found
+
+
+def check_reference(path: Path, expect: Mapping, comm) -> None:
+    """Refuse a fixed-zone summary.json of another run (collective): its values of the keys of
+    `expect` (say the demo, dx, horizon and bond law) must be this run's; floats to 1e-9.
+
+    A reference of another grid spacing was compared without a word (review).
+    """
+    message = None
+    if comm.rank == 0:
+        ref = json.loads(Path(path).read_text())
+        for key, value in expect.items():
+            theirs = ref.get(key)
+            if not _same_value(theirs, value):
+                message = (
+                    f"--reference {path}: its {key} is {theirs!r}, this run's {value!r} (compare with "
+                    "a fixed-zone run of the same demo, grid spacing, horizon and bond law)"
+                )
+                break
+    raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
+
+
+def _same_value(a, b) -> bool:
+    """Equal, with floats to a relative 1e-9 (a JSON round trip), in dicts and lists too."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b))
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b)):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
+    return a == b
 
 
 def _unusable_summary(path: Path) -> str | None:

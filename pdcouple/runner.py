@@ -22,6 +22,7 @@ Demos add the pictures and ``summary.json``.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -204,12 +205,25 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
         # beside this run's fields as if they were a part of it, its summary.json (the demos')
         # say "completed" until this run writes its own
         checkpoint.path.unlink(missing_ok=True)
+        for old in _summary_files(out / "summary.json"):  # its pictures: a run without them kept them
+            old.unlink(missing_ok=True)
         (out / "summary.json").unlink(missing_ok=True)
         for old in out.glob("fields_from_step*"):
             old.unlink()
 
-    run_on_root(comm, clean, f"cannot remove the earlier run's checkpoint and fields in {out}")
+    run_on_root(comm, clean, f"cannot remove the earlier run's checkpoint, fields and pictures in {out}")
     return None
+
+
+def _summary_files(summary: Path) -> list[Path]:
+    """The files a demo's summary.json lists (its "files") that lie in its own directory."""
+    try:
+        listed = json.loads(summary.read_text()).get("files") or {}
+    except (OSError, ValueError, AttributeError):  # none, or not a demo's summary
+        return []
+    names = [v for v in listed.values() if isinstance(v, str)] if isinstance(listed, dict) else []
+    here = summary.parent.resolve()
+    return [here / Path(v).name for v in names if (summary.parent / v).resolve().parent == here]
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:

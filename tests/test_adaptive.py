@@ -561,3 +561,28 @@ def test_the_restart_fingerprint_holds_no_fail_nodes_the_initial_zone_does_not_r
     (without, _), (with_far, bonds) = fingerprint(), fingerprint(no_fail=([far], 1e-3))
     assert bonds == 0  # no bond of the initial zone is held: only the nodes tell the runs apart
     assert _first_difference(without, with_far)[0] == "no-fail nodes"
+
+
+def test_a_reference_of_another_grid_spacing_or_law_is_refused(shared_tmp):
+    """--reference: a fixed-zone summary of another dx (or law) was compared without a word
+    (docs review); the same run's values, through a JSON round trip, are accepted."""
+    from pdcouple.adaptive import check_reference
+
+    law = PMB(1.23456789e-3).parameters()
+    ours = {"demo": "cantilever", "dx": 1e-5, "horizon": 3e-5, "law": law}
+    path = shared_tmp / "summary.json"
+    if MPI.COMM_WORLD.rank == 0:
+        path.write_text(json.dumps({**ours, "dx": 3e-5, "peak_force": 1.0}))
+    MPI.COMM_WORLD.barrier()
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: check_reference(path, ours, MPI.COMM_WORLD),
+        f"--reference {path}: its dx is 3e-05, this run's 1e-05",
+    )
+    MPI.COMM_WORLD.barrier()
+    if MPI.COMM_WORLD.rank == 0:
+        path.write_text(json.dumps({**ours, "horizon": 3e-5 * (1 + 1e-12), "peak_force": 1.0}))
+    MPI.COMM_WORLD.barrier()
+    check_reference(path, ours, MPI.COMM_WORLD)
+    other = {**ours, "law": PMB(2e-3).parameters()}
+    expect_error(pdc.PdcoupleError, lambda: check_reference(path, other, MPI.COMM_WORLD), "its law is")

@@ -757,3 +757,22 @@ def test_importing_pdcouple_keeps_pythons_ctrl_c_handler():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert proc.stdout.strip() == "True", proc.stdout + proc.stderr[-2000:]
+
+
+def test_a_fresh_run_removes_the_pictures_its_predecessors_summary_lists(shared_tmp):
+    """A finished run's directory is replaced: a run without pictures (--no-pictures) kept the
+    earlier run's PNGs beside its own summary (docs review). Files the summary lists outside
+    the directory stay."""
+    out, outside = shared_tmp / "out", shared_tmp / "mine.png"
+    if COMM.rank == 0:
+        out.mkdir()
+        (out / "damage.png").write_bytes(b"old")
+        outside.write_bytes(b"mine")
+        files = {"damage_png": str(out / "damage.png"), "user": str(outside)}
+        (out / "summary.json").write_text(json.dumps({"demo": "test", "files": files}))
+    COMM.barrier()
+    problem = small_problem(0.02)
+    run_steps(problem, StepControl(steps=2), out, **KW)
+    problem.destroy()
+    left = COMM.bcast([(out / "damage.png").exists(), outside.exists()] if COMM.rank == 0 else None)
+    assert left == [False, True]
