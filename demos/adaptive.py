@@ -74,18 +74,24 @@ cantilever = _cantilever()
 
 
 def initial_zone(g: dict, horizon: float, tip_box: float, strip_rows: int) -> list[tuple]:
-    """PD boxes: a strip of `strip_rows` node rows on each side of the crack, a box around its tip."""
+    """PD boxes: a strip of `strip_rows` node rows on each side of the crack, a box around its tip,
+    both within the region where the zone may grow (the fixed zone, g["pd_box"]).
+
+    On coarse grids the box reached beyond the region, next to the loaded nodes, whose bonds
+    broke there (at dx = 3e-5 the load rose to 5669 N against 1560 N with the fixed zone).
+    """
     dx, y, tip = g["dx"], g["crack_y"], cantilever.CRACK_TIP
     half = (strip_rows - 0.5) * dx  # the crack line lies half-way between two node rows
     strip = (0.0, y - half, _snap(tip, dx, False), y + half)
     r = tip_box * horizon
-    box = (
-        max(0.0, _snap(tip - r, dx, True)),
-        _snap(y - r, dx, True),
-        _snap(tip + r, dx, False),
-        _snap(y + r, dx, False),
-    )
-    return [strip, box]
+    box = (_snap(tip - r, dx, True), _snap(y - r, dx, True), _snap(tip + r, dx, False))
+    box += (_snap(y + r, dx, False),)
+    return [_within(strip, g["pd_box"]), _within(box, g["pd_box"])]
+
+
+def _within(box: tuple, region: tuple) -> tuple:
+    """The part of `box` inside `region` (both x0, y0, x1, y1)."""
+    return (max(box[0], region[0]), max(box[1], region[1]), min(box[2], region[2]), min(box[3], region[3]))
 
 
 def _snap(v: float, dx: float, down: bool) -> float:

@@ -271,6 +271,41 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
     return bonds_near(model, no_fail_nodes(model, where), distance)
 
 
+def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
+    """Warn (rank 0) if bonds that may break end within one horizon of a node whose
+    displacement is imposed non-zero (collective).
+
+    Bonds next to imposed displacements carry the largest stretches and fail there first
+    (the pure PD demos keep them with a no-fail zone; an adaptive zone started next to the
+    loaded nodes of a coarse cantilever broke them and the load rose 3.6 times, review).
+    """
+    if model.family is None:
+        return
+    loaded = np.unique(constraints.dofs[constraints.values != 0.0] // 2)
+    if model.comm.allreduce(len(loaded)) == 0:
+        return
+    near = bonds_near(model, loaded, model.horizon) & ~no_fail
+    counts = model.comm.allgather(int(np.count_nonzero(near)))
+    if sum(counts) == 0:
+        return
+    first = None
+    if counts[model.comm.rank]:
+        b = np.flatnonzero(near)[0]
+        first = tuple(float(v) for v in model.family.x[model.family.i[b]])
+    first = next(f for f in model.comm.allgather(first) if f is not None)
+    labels = sorted({constraints.labels[k] for k in constraints.owner[constraints.values != 0.0]})
+    labels = sorted(set().union(*model.comm.allgather(labels)))
+    if model.comm.rank == 0:
+        warnings.warn(
+            f"{sum(counts)} bonds that may break end within one horizon of nodes whose displacement "
+            f"is imposed ({', '.join(map(repr, labels))}; the first from the node at "
+            f"({first[0]:.6g}, {first[1]:.6g})): they fail there first. Keep them with a no-fail "
+            "zone (no_fail=([selector], horizon)) or keep the PD zone a horizon away",
+            PdcoupleWarning,
+            stacklevel=3,
+        )
+
+
 def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
     """Bonds (local) with an end within `distance` of the owned nodes `own` of any rank (collective)."""
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather

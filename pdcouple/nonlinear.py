@@ -26,7 +26,14 @@ from petsc4py import PETSc
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
-from .cracks import bonds_near, check_crack_path, crack_cuts, crack_polylines, no_fail_nodes
+from .cracks import (
+    bonds_near,
+    check_crack_path,
+    crack_cuts,
+    crack_polylines,
+    no_fail_nodes,
+    warn_breakable_near_loads,
+)
 from .errors import PdcoupleError, on_every_rank, raise_on_all
 from .laws import BondLaw, BondState, Elastic
 from .linear import (
@@ -126,6 +133,8 @@ class DamageProblem:
                 self.state.broken |= crack_cuts(model, self.cracks, check=True)
                 if no_fail is not None:
                     self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
+                if not isinstance(self.law, Elastic):
+                    warn_breakable_near_loads(model, self.constraints, self.state.no_fail | self.state.broken)
                 self.state.damage[:] = self.state.broken
             self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
             self.n_initially_cut = self.count(self.state.broken)

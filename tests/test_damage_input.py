@@ -529,3 +529,29 @@ def test_a_destroyed_problem_refuses_to_solve(model):
     with pytest.raises(pdc.PdcoupleError, match="out_of_balance"):
         problem.out_of_balance()
     assert np.all(problem.node_damage() == 0.0)
+
+
+def _pulled_pd_plate():
+    domain = pdc.mesh_from_script(ROOT / "meshes" / "rectangle.py", COMM, length=0.02, height=0.012, dx=1e-3)
+    return pdc.CoupledModel(domain, pdc.Material(2e11, 1 / 3), pd_zone="all")
+
+
+@pytest.mark.parametrize(
+    "law, no_fail, warned",
+    [(PMB(1e-3), None, True), (PMB(1e-3), (["right"], 3e-3), False), (Elastic(), None, False)],
+)
+def test_breakable_bonds_next_to_an_imposed_displacement_are_named(law, no_fail, warned):
+    """Bonds next to imposed displacements fail there first (an adaptive zone started next to the
+    coarse cantilever's loaded nodes raised its load 3.6 times): a warning on rank 0, unless a
+    no-fail zone keeps them or the bonds cannot break. The clamp (zero) does not count."""
+    model = _pulled_pd_plate()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-5, uy=0.0, name="pull")]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        problem = DamageProblem(model, law, bcs, no_fail=no_fail)
+    problem.destroy()
+    texts = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+    named = [t for t in texts if "end within one horizon of nodes whose displacement is imposed" in t]
+    assert bool(named) == (warned and COMM.rank == 0), texts
+    if named:
+        assert "('pull'; the first from the node at" in named[0] and "'left'" not in named[0]
