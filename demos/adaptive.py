@@ -23,7 +23,7 @@ Run::
 ``--reference`` compares with a fixed-zone run of ``demos/cantilever.py
 --model coupled`` (its ``--out`` directory or its ``summary.json``; one of
 another dx, horizon or bond law is refused before the run; the steps are
-not checked): peak, PD nodes, wall time.
+not checked, nor what the summary does not hold): peak, PD nodes, wall time.
 
 Writes ``summary.json``, ``curve.csv`` (with the PD node count of every
 step), ``fields.xdmf`` (displacement, damage, node label per step),

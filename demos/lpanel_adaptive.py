@@ -15,7 +15,7 @@ continuum within one horizon of the current PD zone gets the PD Poisson ratio
 
 ``--reference DIR`` compares with a fixed-zone run of ``demos/lpanel.py``
 (its ``--out`` directory or its ``summary.json``; one of another dx, horizon
-or bond law is refused before the run): peak, PD nodes and wall time.
+or bond law is refused before the run, as far as it holds them): peak, PD nodes and wall time.
 
 Run::
 

@@ -536,7 +536,8 @@ def fixed_run_summary(path: str | Path, comm) -> Path:
 
 def check_reference(path: Path, expect: Mapping, comm) -> None:
     """Refuse a fixed-zone summary.json of another run (collective): its values of the keys of
-    `expect` (say the demo, dx, horizon and bond law) must be this run's; floats to 1e-9.
+    `expect` (say the demo, dx, horizon and bond law) must be this run's; floats to 1e-9. A key
+    it does not hold is not compared (a summary written by hand, or by another code).
 
     A reference of another grid spacing was compared without a word (review).
     """
@@ -545,7 +546,7 @@ def check_reference(path: Path, expect: Mapping, comm) -> None:
         ref = json.loads(Path(path).read_text())
         for key, value in expect.items():
             theirs = ref.get(key)
-            if not _same_value(theirs, value):
+            if key in ref and not _same_value(theirs, value):
                 message = (
                     f"--reference {path}: its {key} is {theirs!r}, this run's {value!r} (compare with "
                     "a fixed-zone run of the same demo, grid spacing, horizon and bond law)"

@@ -272,8 +272,8 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
 
 
 def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
-    """Warn (rank 0) if bonds that may break end within one horizon of a node whose
-    displacement is imposed non-zero (collective).
+    """Warn (rank 0) if bonds that may break start from a PD node within one horizon of a node
+    whose displacement is imposed non-zero (collective).
 
     Bonds next to imposed displacements carry the largest stretches and fail there first
     (the pure PD demos keep them with a no-fail zone; an adaptive zone started next to the
@@ -284,7 +284,7 @@ def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
     loaded = np.unique(constraints.dofs[constraints.values != 0.0] // 2)
     if model.comm.allreduce(len(loaded)) == 0:
         return
-    near = bonds_near(model, loaded, model.horizon) & ~no_fail
+    near = bonds_near(model, loaded, model.horizon, ends="i") & ~no_fail  # the PD nodes bonded to them
     counts = model.comm.allgather(int(np.count_nonzero(near)))
     if sum(counts) == 0:
         return
@@ -297,7 +297,7 @@ def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
     labels = sorted(set().union(*model.comm.allgather(labels)))
     if model.comm.rank == 0:
         warnings.warn(
-            f"{sum(counts)} bonds that may break end within one horizon of nodes whose displacement "
+            f"{sum(counts)} bonds that may break start within one horizon of nodes whose displacement "
             f"is imposed ({', '.join(map(repr, labels))}; the first from the node at "
             f"({first[0]:.6g}, {first[1]:.6g})): they fail there first. Keep them with a no-fail "
             "zone (no_fail=([selector], horizon)) or keep the PD zone a horizon away",
@@ -306,8 +306,9 @@ def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
         )
 
 
-def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
-    """Bonds (local) with an end within `distance` of the owned nodes `own` of any rank (collective)."""
+def bonds_near(model, own: np.ndarray, distance: float, ends: str = "ij") -> np.ndarray:
+    """Bonds (local) with an end (of `ends`: "i" the bond's PD node, "j" its other end) within
+    `distance` of the owned nodes `own` of any rank (collective)."""
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather
     fam, nodes = model.family, model.nodes
     (x,) = _gather(model.comm, nodes.x[own])
@@ -316,7 +317,7 @@ def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
         return mask
     tree = cKDTree(x)
     r = distance * (1 + 1e-9)
-    for end in (fam.x[fam.i], fam.x[fam.j]):
+    for end in (fam.x[getattr(fam, e)] for e in ends):
         d, _ = tree.query(end, distance_upper_bound=r)
         mask |= np.isfinite(d)
     return mask

@@ -586,3 +586,8 @@ def test_a_reference_of_another_grid_spacing_or_law_is_refused(shared_tmp):
     check_reference(path, ours, MPI.COMM_WORLD)
     other = {**ours, "law": PMB(2e-3).parameters()}
     expect_error(pdc.PdcoupleError, lambda: check_reference(path, other, MPI.COMM_WORLD), "its law is")
+    MPI.COMM_WORLD.barrier()
+    if MPI.COMM_WORLD.rank == 0:  # one written by hand (or another code): what it holds is compared
+        path.write_text(json.dumps({"dx": 1e-5, "peak_force": 1.0}))
+    MPI.COMM_WORLD.barrier()
+    check_reference(path, other, MPI.COMM_WORLD)
