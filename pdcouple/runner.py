@@ -223,7 +223,8 @@ def _summary_files(summary: Path) -> list[Path]:
         return []
     names = [v for v in listed.values() if isinstance(v, str)] if isinstance(listed, dict) else []
     here = summary.parent.resolve()
-    return [here / Path(v).name for v in names if (summary.parent / v).resolve().parent == here]
+    files = [here / Path(v).name for v in names if (summary.parent / v).resolve().parent == here]
+    return [f for f in files if f.is_file()]
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
