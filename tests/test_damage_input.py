@@ -424,11 +424,16 @@ def test_max_broken_cuts_steps_for_every_law(model, law):
         stepper = LoadStepper(problem, control, reaction="right", component=0)
         stepper.run()
         records = stepper.curve.records
-        runs[limit] = (len(records), max(r.new_broken for r in records), problem.load)
+        runs[limit] = (len(records), max(r.new_broken for r in records), problem.load, records)
         problem.destroy()
-    (n_free, most_free, load_free), (n_cut, _, load_cut) = runs[None], runs[0]
+    (n_free, most_free, load_free, free), (n_cut, _, load_cut, cut) = runs[None], runs[0]
     assert load_free == load_cut == 1.0 and most_free > 0
     assert n_cut > n_free  # cut steps: more, smaller ones
+    # until the free run's first break, the limit cuts nothing (">=" for ">" cut every step of the
+    # softening law, mutation review): the same steps, and only the cuts convergence asked for
+    intact = next(k for k, r in enumerate(free) if r.new_broken > 0)
+    assert intact > 1
+    assert [(r.load, r.cuts) for r in cut[:intact]] == [(r.load, r.cuts) for r in free[:intact]]
 
 
 @pytest.mark.parametrize("distance", [None, "1e-3", -1.0, np.nan])

@@ -150,9 +150,9 @@ def _domain(**params) -> pdc.Domain:
 
 def _build(name: str) -> pdc.CoupledModel:
     mat = pdc.Material(E, NU)
-    if name == "pure_pd":
+    if name in ("pure_pd", "pure_pd_corrected"):
         domain = _domain(length=0.016, height=0.016, dx=DX, cell="quad")
-        return pdc.CoupledModel(domain, mat, pd_zone="all")
+        return pdc.CoupledModel(domain, mat, pd_zone="all", moment_correction=name == "pure_pd_corrected")
     coupled = dict(length=0.02, height=0.016, dx=DX, pd_box=(0.007, 0.005, 0.013, 0.011))
     if name == "coupled_quad":
         return pdc.CoupledModel(_domain(**coupled, cell="quad"), mat)
@@ -198,6 +198,28 @@ def random_table(model, seed: int, amplitude: float = 1e-6) -> np.ndarray:
     differ between ranks by round-off).
     """
     return amplitude * np.random.default_rng(seed).standard_normal((model.n_nodes, 2))
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["pure_pd", "coupled_quad", "coupled_tri", "pure_fem"])
+def test_internal_force_is_the_jacobian_times_u_for_intact_bonds(models, name):
+    """Elastic, intact bonds: the internal force (continuum copy + bond sum) is A u, the matrix
+    that SNES factorises. The continuum copy keeping its PD rows passed every matrix, patch and
+    invariant test, caught only by the damage runs (mutation review)."""
+    model, op = models(name)
+    values = random_table(model, seed=9)[model.nodes.global_index]
+    f = internal_force(model, op, values)
+    A = op.jacobian()
+    u = A.createVecRight()
+    n = model.nodes.n_owned
+    u.setArray(values[:n].ravel())
+    Au = A.createVecLeft()
+    A.mult(u, Au)
+    Au_owned = Au.getArray().reshape(-1, 2)
+    scale = global_max(np.abs(Au_owned).max(initial=0.0))
+    assert scale > 0 and global_max(np.abs(f - Au_owned).max(initial=0.0)) <= 1e-12 * scale
+    for v in (u, Au):
+        v.destroy()
 
 
 @pytest.mark.mpi
@@ -307,6 +329,31 @@ def test_uniform_stretch_gives_pd_bulk_response(models, kind, strain, W_classica
     quadrature = (t.beta * t.length * pattern).sum() / moment - 1.0
     assert abs(deviation - quadrature) <= 1e-10
     assert abs(deviation) <= 0.03, f"{kind}: PD energy density deviates {deviation:+.4%} from classical"
+
+
+@pytest.mark.parametrize(
+    "strain, W_classical", [((1.0, 1.0), E / (1.0 - NU)), ((1.0, 0.0), 0.5 * E / (1.0 - NU**2))]
+)
+def test_moment_correction_gives_the_classical_energy_density(models, strain, W_classical):
+    """moment_correction=True: interior nodes of a pure PD body under a uniform stretch store the
+    classical energy density exactly (the +1.4 % / +2.2 % of the test above go), and their bond
+    stiffness is the factor times the uncorrected one. Dropping the factor from
+    bond_stiffness passed the suite (mutation review)."""
+    model, op = models("pure_pd_corrected")
+    plain, _ = models("pure_pd")
+    eps, (a, b) = 1e-4, strain
+    stretch = lambda x: eps * np.column_stack([a * x[:, 0], b * x[:, 1]])  # noqa: E731
+    inner = _interior(model)
+    fam = model.family
+    U = stretch(fam.x)
+    s = np.einsum("ij,ij->i", U[fam.j] - U[fam.i], fam.direction) / fam.length
+    k = model.bond_stiffness()
+    W = 0.25 * np.bincount(fam.i, k * (fam.length * s) ** 2, minlength=model.nodes.n_owned) / model.volume
+    W_inner = np.concatenate(COMM.allgather(W[inner]))
+    assert COMM.allreduce(len(inner)) == 81
+    assert np.abs(W_inner / (W_classical * eps**2) - 1.0).max() <= 1e-10
+    np.testing.assert_allclose(k, fam.factor * plain.bond_stiffness(), rtol=1e-13, atol=0.0)
+    assert np.ptp(fam.factor) > 1e-3  # the factors are not all one
 
 
 # --- random meshes and PD zones ----------------------------------------------------------------

@@ -33,6 +33,8 @@ def test_pmb_force_and_breaking():
     assert phi[3] == 0.0 and dphi[3] == 0.0 and phi[4] == s[4]
     # broken for good, even back in compression
     assert law.commit(-np.abs(s), st).sum() == 0 and st.broken[3]
+    # a bond breaks when its stretch exceeds s0, not at s0 (the critical stretch is reached)
+    assert not law.commit(np.array([S0]), state(1)).any()
 
 
 def test_pmb_sequential_breaks_only_the_worst():

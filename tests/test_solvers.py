@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import numpy as np
@@ -328,7 +329,7 @@ def _cantilever():
     return mod
 
 
-def _cantilever_run(model: str, law: str, petsc_option=()):
+def _cantilever_run(model: str, law: str, petsc_option=(), on_step=None):
     """The demo's cantilever at dx = 3e-5 (24 x 16 nodes), 60 load steps: (problem, stepper, curve)."""
     import argparse
 
@@ -338,14 +339,30 @@ def _cantilever_run(model: str, law: str, petsc_option=()):
     stepper = LoadStepper(
         problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
     )
+    stepper.on_step = on_step
     return problem, stepper, stepper.run()
+
+
+def _free_residual_ratio(problem) -> float:
+    """|residual at the free dofs| / |reactions|: an accepted state is in equilibrium."""
+    r = problem.residual_force()
+    fixed = np.zeros(len(r), bool)
+    fixed[problem.constraints.dofs] = True
+    free, reaction = comm.allreduce(float(r[~fixed] @ r[~fixed])), comm.allreduce(float(r[fixed] @ r[fixed]))
+    return math.sqrt(free / reaction) if reaction > 0 else 0.0
 
 
 @pytest.mark.mpi
 def test_pure_pd_cantilever_coarse_peak():
     """The thesis' pure PD cantilever at dx = 3e-5 (24 x 16 nodes): peak near 1650-1700 N."""
-    problem, _, curve = _cantilever_run("pd", "pmb")
+    ratios = []
+    problem, _, curve = _cantilever_run(
+        "pd", "pmb", on_step=lambda st, rec: ratios.append(_free_residual_ratio(st.problem))
+    )
     peak, at = curve.peak()
+    # every accepted step is in equilibrium after its last breaks (re-solved: without it the peak
+    # moved by 8 %, inside the tolerance below, mutation review)
+    assert len(ratios) == len(curve.records) and max(ratios) <= 1e-8, max(ratios)
     assert abs(peak - 1700.0) <= 0.10 * 1700.0
     assert 4.5e-7 <= at <= 7.5e-7
     # the crack grew: bonds beyond the initial cut broke
