@@ -175,7 +175,8 @@ def test_the_first_error_of_a_run_is_the_one_raised():
 
         return raise_it
 
-    stepper = SimpleNamespace(run=fail("cannot write checkpoint: No space left on device"))
+    problem = SimpleNamespace(comm=COMM)
+    stepper = SimpleNamespace(run=fail("cannot write checkpoint: No space left on device"), problem=problem)
     rec = SimpleNamespace(close=fail("cannot finish fields.xdmf: No space left on device", OSError))
     checkpoint = SimpleNamespace(close=lambda: None)
     with pytest.raises(PdcoupleError, match="cannot write checkpoint") as err:
