@@ -37,7 +37,9 @@ def _python_sigint_back() -> None:
     import gmsh
 
     previous = getattr(gmsh, "oldsig", None)
-    if previous is not None and threading.current_thread() is threading.main_thread():
+    if previous is None or threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGINT) is signal.SIG_DFL:  # gmsh's; a handler set since stays
         signal.signal(signal.SIGINT, previous)
 
 

@@ -543,7 +543,10 @@ def check_reference(path: Path, expect: Mapping, comm) -> None:
     """
     message = None
     if comm.rank == 0:
-        ref = json.loads(Path(path).read_text())
+        try:
+            ref = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as err:  # changed since fixed_run_summary read it: on every rank
+            ref, message = {}, f"--reference {path}: {type(err).__name__}: {err}"
         for key, value in expect.items():
             theirs = ref.get(key)
             if key in ref and not _same_value(theirs, value):

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .errors import BoundaryConditionError, PdcoupleError, PdcoupleWarning, check_positive, raise_on_all
+from .errors import BoundaryConditionError, PdcoupleError, check_positive, raise_on_all
 from .family import _gather
 from .geometry import Boundary, cross2, separates, side
 from .nodes import _fmt
@@ -54,7 +53,7 @@ def _pairs(mid_a, half_a, mid_b, half_b):
     return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
 
 
-def check_crack_path(model, polylines: Sequence) -> None:
+def check_crack_path(model, polylines: Sequence) -> str | None:
     """Refuse a crack that leaves the PD zone through FEM elements (the continuum cannot open there).
 
     Every part of a crack inside the body must lie in the closed PD zone (the
@@ -62,6 +61,9 @@ def check_crack_path(model, polylines: Sequence) -> None:
     element, or along an edge between two FEM elements, is an error naming the
     crack, the point where it leaves the PD zone and the element. Parts
     outside the body are allowed (a crack drawn from just outside an edge).
+    Returns the warning for a crack through a node (rank 0; None elsewhere), for the caller
+    to issue after its last collective call: raised as an error (``-W error``) on rank 0 in
+    the middle of a constructor, it left the other ranks in the next collective call.
     """
     segs, owner = _segments(polylines)
     message = None
@@ -73,7 +75,8 @@ def check_crack_path(model, polylines: Sequence) -> None:
     if len(segs):
         notes = [n for n in model.comm.allgather(_through_a_node(model, segs, owner)) if n]
         if notes and model.comm.rank == 0:
-            warnings.warn(notes[0], PdcoupleWarning, stacklevel=3)
+            return notes[0]
+    return None
 
 
 def _through_a_node(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
@@ -271,39 +274,39 @@ def no_fail_bonds(model, where: Sequence, distance: float) -> np.ndarray:
     return bonds_near(model, no_fail_nodes(model, where), distance)
 
 
-def warn_breakable_near_loads(model, constraints, no_fail: np.ndarray) -> None:
-    """Warn (rank 0) if bonds that may break start from a PD node within one horizon of a node
-    whose displacement is imposed non-zero (collective).
+def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
+    """The warning (the same on every rank) if bonds that may break start from a PD node within
+    one horizon of a node whose displacement is imposed non-zero, else None (collective).
 
     Bonds next to imposed displacements carry the largest stretches and fail there first
     (the pure PD demos keep them with a no-fail zone; an adaptive zone started next to the
     loaded nodes of a coarse cantilever broke them and the load rose 3.6 times, review).
+    The message names the conditions of the loaded nodes those bonds start next to.
     """
     if model.family is None:
-        return
+        return None
     loaded = np.unique(constraints.dofs[constraints.values != 0.0] // 2)
-    if model.comm.allreduce(len(loaded)) == 0:
-        return
-    near = bonds_near(model, loaded, model.horizon, ends="i") & ~no_fail  # the PD nodes bonded to them
+    label_of = dict(zip(constraints.dofs // 2, constraints.owner))
+    x, owner = _gather(model.comm, model.nodes.x[loaded], np.array([label_of[n] for n in loaded], dtype=int))
+    if len(x) == 0:
+        return None
+    fam = model.family
+    d, nearest = cKDTree(x).query(fam.x[fam.i], distance_upper_bound=model.horizon * (1 + 1e-9))
+    near = np.isfinite(d) & ~no_fail
     counts = model.comm.allgather(int(np.count_nonzero(near)))
     if sum(counts) == 0:
-        return
-    first = None
-    if counts[model.comm.rank]:
-        b = np.flatnonzero(near)[0]
-        first = tuple(float(v) for v in model.family.x[model.family.i[b]])
+        return None
+    mine = np.flatnonzero(near)
+    first = tuple(float(v) for v in fam.x[fam.i[mine[0]]]) if len(mine) else None
     first = next(f for f in model.comm.allgather(first) if f is not None)
-    labels = sorted({constraints.labels[k] for k in constraints.owner[constraints.values != 0.0]})
-    labels = sorted(set().union(*model.comm.allgather(labels)))
-    if model.comm.rank == 0:
-        warnings.warn(
-            f"{sum(counts)} bonds that may break start within one horizon of nodes whose displacement "
-            f"is imposed ({', '.join(map(repr, labels))}; the first from the node at "
-            f"({first[0]:.6g}, {first[1]:.6g})): they fail there first. Keep them with a no-fail "
-            "zone (no_fail=([selector], horizon)) or keep the PD zone a horizon away",
-            PdcoupleWarning,
-            stacklevel=3,
-        )
+    kinds = set().union(*model.comm.allgather({int(k) for k in owner[nearest[near]]}))
+    labels = ", ".join(repr(constraints.labels[k]) for k in sorted(kinds))
+    return (
+        f"{sum(counts)} bonds that may break start within one horizon of nodes whose displacement "
+        f"is imposed ({labels}; the first from the node at ({first[0]:.6g}, {first[1]:.6g})): they "
+        "fail there first. Keep them with a no-fail zone (no_fail=([selector], horizon)) or keep "
+        "the PD zone a horizon away"
+    )
 
 
 def bonds_near(model, own: np.ndarray, distance: float, ends: str = "ij") -> np.ndarray:

@@ -15,6 +15,7 @@ history changes only when a converged state is committed
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -28,13 +29,13 @@ from .assembly import CoupledOperator
 from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
 from .cracks import (
     bonds_near,
+    breakable_near_loads,
     check_crack_path,
     crack_cuts,
     crack_polylines,
     no_fail_nodes,
-    warn_breakable_near_loads,
 )
-from .errors import PdcoupleError, on_every_rank, raise_on_all
+from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .laws import BondLaw, BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
@@ -118,7 +119,7 @@ class DamageProblem:
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
             self.law = law if law is not None else Elastic()
             self.cracks = crack_polylines(cracks)
-            check_crack_path(model, self.cracks)
+            notes = [check_crack_path(model, self.cracks)]  # warnings: issued after the set-up
             self.constraints = resolve_dirichlet(model, list(bcs))
             self.op = CoupledOperator(model, self.constraints.dofs)
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
@@ -133,8 +134,11 @@ class DamageProblem:
                 self.state.broken |= crack_cuts(model, self.cracks, check=True)
                 if no_fail is not None:
                     self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
-                if not isinstance(self.law, Elastic):
-                    warn_breakable_near_loads(model, self.constraints, self.state.no_fail | self.state.broken)
+                if not isinstance(self.law, Elastic) and not getattr(self, "_warned_near_loads", False):
+                    kept = self.state.no_fail | self.state.broken
+                    notes.append(breakable_near_loads(model, self.constraints, kept))
+                    # once: an adaptive problem sets itself up again at every growth (the same on every rank)
+                    self._warned_near_loads = notes[-1] is not None
                 self.state.damage[:] = self.state.broken
             self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
             self.n_initially_cut = self.count(self.state.broken)
@@ -164,6 +168,10 @@ class DamageProblem:
             if on_every_rank(err):
                 self.destroy()
             raise
+        # rank 0's, after the last collective call: as errors (-W error) they would otherwise
+        # leave the other ranks waiting in the next one
+        for note in filter(None, notes if self.comm.rank == 0 else ()):
+            warnings.warn(note, PdcoupleWarning, stacklevel=2)
 
     # --- SNES -----------------------------------------------------------------------
     def _make_snes(self, prefix: str, options: dict | None, reuse: bool) -> PETSc.SNES:

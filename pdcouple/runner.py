@@ -216,15 +216,23 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
 
 
 def _summary_files(summary: Path) -> list[Path]:
-    """The files a demo's summary.json lists (its "files") that lie in its own directory."""
+    """The files a demo's summary.json lists (its "files") that lie in its own directory.
+
+    The paths are as the demo wrote them: absolute, or relative to the working directory
+    (a relative ``--out``). Only their directory is resolved: a listed symlink elsewhere
+    that points into this directory names no file here.
+    """
     try:
-        listed = json.loads(summary.read_text()).get("files") or {}
-    except (OSError, ValueError, AttributeError):  # none, or not a demo's summary
+        ref = json.loads(summary.read_text())
+        listed = ref.get("files") if isinstance(ref, dict) and "demo" in ref else None
+        if not isinstance(listed, dict):
+            return []
+        here = summary.parent.resolve()
+        names = [Path(v) for v in listed.values() if isinstance(v, str)]
+        files = [here / p.name for p in names if p.parent.resolve() == here]
+        return [f for f in files if f.is_file() or f.is_symlink()]
+    except (OSError, ValueError, RuntimeError):  # none, damaged, or a path that cannot be resolved
         return []
-    names = [v for v in listed.values() if isinstance(v, str)] if isinstance(listed, dict) else []
-    here = summary.parent.resolve()
-    files = [here / Path(v).name for v in names if (summary.parent / v).resolve().parent == here]
-    return [f for f in files if f.is_file()]
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:

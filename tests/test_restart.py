@@ -766,13 +766,19 @@ def test_a_fresh_run_removes_the_pictures_its_predecessors_summary_lists(shared_
     out, outside = shared_tmp / "out", shared_tmp / "mine.png"
     if COMM.rank == 0:
         out.mkdir()
-        (out / "damage.png").write_bytes(b"old")
+        for name in ("damage.png", "curve.png", "mine.png"):
+            (out / name).write_bytes(b"old")
         outside.write_bytes(b"mine")
-        files = {"damage_png": str(out / "damage.png"), "user": str(outside)}
+        files = {
+            "damage_png": str(out / "damage.png"),
+            "curve_png": os.path.relpath(out / "curve.png"),  # a relative --out (make demo's)
+            "user": str(outside),
+        }
         (out / "summary.json").write_text(json.dumps({"demo": "test", "files": files}))
     COMM.barrier()
     problem = small_problem(0.02)
     run_steps(problem, StepControl(steps=2), out, **KW)
     problem.destroy()
-    left = COMM.bcast([(out / "damage.png").exists(), outside.exists()] if COMM.rank == 0 else None)
-    assert left == [False, True]
+    left = ["damage.png", "curve.png", "mine.png"]
+    left = COMM.bcast([(out / n).exists() for n in left] + [outside.exists()] if COMM.rank == 0 else None)
+    assert left == [False, False, True, True]  # out/mine.png: not listed (the user's outside is)
