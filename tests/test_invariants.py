@@ -331,6 +331,7 @@ def test_uniform_stretch_gives_pd_bulk_response(models, kind, strain, W_classica
     assert abs(deviation) <= 0.03, f"{kind}: PD energy density deviates {deviation:+.4%} from classical"
 
 
+@pytest.mark.mpi
 @pytest.mark.parametrize(
     "strain, W_classical", [((1.0, 1.0), E / (1.0 - NU)), ((1.0, 0.0), 0.5 * E / (1.0 - NU**2))]
 )
@@ -340,7 +341,6 @@ def test_moment_correction_gives_the_classical_energy_density(models, strain, W_
     stiffness is the factor times the uncorrected one. Dropping the factor from
     bond_stiffness passed the suite (mutation review)."""
     model, op = models("pure_pd_corrected")
-    plain, _ = models("pure_pd")
     eps, (a, b) = 1e-4, strain
     stretch = lambda x: eps * np.column_stack([a * x[:, 0], b * x[:, 1]])  # noqa: E731
     inner = _interior(model)
@@ -352,7 +352,8 @@ def test_moment_correction_gives_the_classical_energy_density(models, strain, W_
     W_inner = np.concatenate(COMM.allgather(W[inner]))
     assert COMM.allreduce(len(inner)) == 81
     assert np.abs(W_inner / (W_classical * eps**2) - 1.0).max() <= 1e-10
-    np.testing.assert_allclose(k, fam.factor * plain.bond_stiffness(), rtol=1e-13, atol=0.0)
+    uncorrected = model.micromodulus * fam.beta * model.volume**2 / fam.length  # c beta V_i V_j / L
+    np.testing.assert_allclose(k, fam.factor * uncorrected, rtol=1e-13, atol=0.0)
     assert np.ptp(fam.factor) > 1e-3  # the factors are not all one
 
 
