@@ -309,9 +309,8 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     )
 
 
-def bonds_near(model, own: np.ndarray, distance: float, ends: str = "ij") -> np.ndarray:
-    """Bonds (local) with an end (of `ends`: "i" the bond's PD node, "j" its other end) within
-    `distance` of the owned nodes `own` of any rank (collective)."""
+def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
+    """Bonds (local) with an end within `distance` of the owned nodes `own` of any rank (collective)."""
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather
     fam, nodes = model.family, model.nodes
     (x,) = _gather(model.comm, nodes.x[own])
@@ -320,7 +319,7 @@ def bonds_near(model, own: np.ndarray, distance: float, ends: str = "ij") -> np.
         return mask
     tree = cKDTree(x)
     r = distance * (1 + 1e-9)
-    for end in (fam.x[getattr(fam, e)] for e in ends):
+    for end in (fam.x[fam.i], fam.x[fam.j]):
         d, _ = tree.query(end, distance_upper_bound=r)
         mask |= np.isfinite(d)
     return mask
