@@ -184,6 +184,8 @@ class Checkpoint:
                 text = self._meta(stepper)
                 if message is None:
                     self._pending = _Background(self._write_file, text, keys, order, nodes, bonds, extra)
+                    # set on rank 0 as soon as the write is under way (Ctrl-C may come in the bcast
+                    # below), on the others after it; before, it names the step the file still holds
                     self.step = stepper.curve.records[-1].step
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
                 message = message or f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"

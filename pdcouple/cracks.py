@@ -285,9 +285,9 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     """
     if model.family is None:
         return None
-    loaded = np.unique(constraints.dofs[constraints.values != 0.0] // 2)
-    label_of = dict(zip(constraints.dofs // 2, constraints.owner))
-    x, owner = _gather(model.comm, model.nodes.x[loaded], np.array([label_of[n] for n in loaded], dtype=int))
+    imposed = constraints.values != 0.0
+    loaded, first = np.unique(constraints.dofs[imposed] // 2, return_index=True)
+    x, owner = _gather(model.comm, model.nodes.x[loaded], constraints.owner[imposed][first])
     if len(x) == 0:
         return None
     fam = model.family

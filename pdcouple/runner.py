@@ -159,7 +159,9 @@ def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | Non
     return fp
 
 
-def _recording(stepper, checkpoint: Checkpoint, resumed: int | None, progress, driver: Run, every: int, unit):
+def _recording(
+    stepper, checkpoint: Checkpoint, resumed: int | None, progress, driver: Run, every: int, unit: str
+):
     """The run's fields file and its :class:`Recorder` (None: a finished run resumed, nothing to
     record and no new fields file). A resumed run first finishes the killed run's fields file up to
     the step before the checkpoint's, then writes that step first in its own."""
@@ -350,13 +352,13 @@ def reports_only(key: str) -> bool:
     """Whether PETSc option `key` (without prefix or '-') only prints or draws, changing no result."""
     key = key.lstrip("-")
     return (
-        key.endswith(("_monitor", "_view", "converged_reason", "options_left", "log_view"))
+        key.endswith(("_monitor", "_view", "converged_reason", "options_left"))
         or "_monitor_" in key
-        or key in ("log_view", "options_left", "malloc_dump")
+        or key == "malloc_dump"
     )
 
 
-def _finish_killed_fields(out: Path, comm, progress, before: float) -> None:
+def _finish_killed_fields(out: Path, comm, progress, before: float | None) -> None:
     """The fields files of the killed run (or runs) as time series of the times below `before`; a
     damaged one is reported, not fatal."""
     try:
