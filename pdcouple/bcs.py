@@ -284,8 +284,11 @@ def out_of_balance(cons: Constraints, residual: np.ndarray, f_applied: np.ndarra
     at constrained ones), sum(f_int) = sum(r) + sum(f_ext) = reactions +
     applied loads. A conservative discretisation gives zero; the FEM-PD
     coupling does not once the field is not linear (Ongaro et al., CMAME
-    381, 2021). Reported relative to the applied load, or to the largest
-    reaction of one condition when the loading is by imposed displacements.
+    381, 2021). Reported relative to the largest of: the resultant of the
+    applied loads, half the sum of their nodal magnitudes (the force on each
+    side of loads that balance each other, such as equal and opposite
+    tractions, whose resultant is zero), and the largest reaction of one
+    condition (loading by imposed displacements).
 
     Args:
         residual: f_int - f_ext at the owned dofs.
@@ -293,9 +296,10 @@ def out_of_balance(cons: Constraints, residual: np.ndarray, f_applied: np.ndarra
     """
     total = comm.allreduce(residual.reshape(-1, 2).sum(axis=0) + f_applied.reshape(-1, 2).sum(axis=0))
     applied = comm.allreduce(f_applied.reshape(-1, 2).sum(axis=0))
+    spread = 0.5 * comm.allreduce(float(np.linalg.norm(f_applied.reshape(-1, 2), axis=1).sum()))
     per_bc = reactions(cons, residual, comm)
     largest = max([float(np.linalg.norm(v)) for v in per_bc.values()] + [0.0])
-    scale = max(float(np.linalg.norm(applied)), largest, 1e-300)
+    scale = max(float(np.linalg.norm(applied)), spread, largest, 1e-300)
     return {
         "force": [float(v) for v in total],
         "relative": float(np.linalg.norm(total) / scale),

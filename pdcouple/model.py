@@ -104,6 +104,7 @@ class CoupledModel:
         self.nodes: Nodes = make_nodes(self.V, pd_cells)
         self.n_nodes = self.V.dofmap.index_map.size_global
         self.n_pd = self.comm.allreduce(int(np.count_nonzero(self.nodes.is_pd[: self.nodes.n_owned])))
+        self.n_cells = self.comm.allreduce(dfx.num_owned(mesh, 2))
         E, nu = cell_materials(domain, material, self.comm)
         n_cells = len(self.nodes.cells)
         self.fem_cells = ~self.nodes.is_pd[self.nodes.cells].all(axis=1)
@@ -203,12 +204,13 @@ class CoupledModel:
         return self.micromodulus * f.beta * f.factor * self.volume**2 / f.length
 
     def summary(self) -> dict:
-        """Counts and sizes for reports (identical on every rank)."""
+        """Counts and sizes for reports (identical on every rank; not collective, so one rank may
+        ask alone: the counts are taken at construction)."""
         return {
             "n_nodes": int(self.n_nodes),
             "n_pd_nodes": int(self.n_pd),
             "n_bonds": int(self.n_bonds),
-            "n_cells": int(self.comm.allreduce(dfx.num_owned(self.domain.mesh, 2))),
+            "n_cells": int(self.n_cells),
             "cell_type": self.domain.cell_type,
             # to 12 digits: dx is measured on node coordinates (0.0004999999999999796 for 5e-4)
             "dx": float(f"{self.grid.dx:.12g}") if self.grid else None,

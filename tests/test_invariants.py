@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import small_plate
 from mpi4py import MPI
 from scipy import integrate
 
@@ -496,3 +497,25 @@ def test_no_bond_crosses_the_re_entrant_corner_of_the_l_panel():
     assert np.array_equal(have, expected), np.flatnonzero(have != expected)[:5]
     hidden = COMM.allreduce(int(np.count_nonzero(in_l & ~seen)))
     assert hidden > 0 and COMM.allreduce(fam.n_cut_invisible) == hidden  # the corner hides some
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("zone", [None, "PD"])
+def test_self_balanced_tractions_are_in_balance_relative_to_one_side(zone):
+    """Equal and opposite tractions have a zero resultant: the imbalance is measured against the
+    force on one side (fresh user: a round-off reaction was the scale, 'relative' read 1.0)."""
+    model = small_plate(COMM)
+    if zone is None:
+        model = pdc.CoupledModel(model.domain, pdc.Material(1.0, 1 / 3), pd_zone=None)
+    corner = lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.0)  # noqa: E731
+    above = lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.04)  # noqa: E731
+    bcs = [pdc.Dirichlet(corner, ux=0.0, uy=0.0, name="pin"), pdc.Dirichlet(above, ux=0.0, name="roller")]
+    t = 2.5e-3
+    loads = [pdc.Traction("left", (-t, 0.0)), pdc.Traction("right", (t, 0.0))]
+    with pdc.LinearProblem(model, bcs, loads=loads) as problem:
+        problem.solve()
+        balance = problem.out_of_balance()
+    side = t * 0.04 * model.thickness
+    assert balance["scale"] == pytest.approx(side, rel=1e-12)
+    assert balance["relative"] < 1e-10  # a linear field: the coupling balances it too
+    assert max(np.linalg.norm(r) for r in balance["reactions"].values()) < 1e-10 * side

@@ -173,3 +173,12 @@ def test_group_nodes_do_not_depend_on_the_partition():
             picked[name] = x[np.lexsort((r[:, 1], r[:, 0]))]
         assert picked["distributed"].shape == picked["serial"].shape, group
         assert np.allclose(picked["distributed"], picked["serial"], rtol=0, atol=1e-12), group
+
+
+def test_one_rank_may_ask_for_the_model_summary():
+    """summary() is not collective (fresh user: `if rank == 0: print(model.summary())` hung)."""
+    model = small_grid(COMM)
+    mine = model.summary() if COMM.rank == 0 else None
+    everyone = model.summary()
+    assert COMM.bcast(mine, root=0) == everyone
+    assert everyone["n_cells"] == COMM.allreduce(model.domain.mesh.topology.index_map(2).size_local)
