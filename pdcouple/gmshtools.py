@@ -103,6 +103,7 @@ def grid_body(
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)
     region = _structured_region(body_box, structured, band, origin, dx)
+    _check_outline(outline, region, dx)
     xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
     blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes)
@@ -145,6 +146,43 @@ def _structured_region(body_box: Box, structured: list, band: float | None, orig
         min(body_box[3], max(b[3] for b in grown)),
     )
     return tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
+
+
+def _check_outline(outline, region: Box, dx: float) -> None:
+    """Refuse an outline gmsh cannot mesh with a grid in `region`: too few vertices, a repeated
+    vertex (a zero-length edge), an edge that is not axis-aligned through the region (gmsh aborted
+    the process there, fresh user)."""
+    if len(outline) < 3:
+        raise MeshError(f"the outline needs at least 3 vertices, got {len(outline)}")
+    tol = 1e-9 * dx
+    for k, a in enumerate(outline):
+        b = outline[(k + 1) % len(outline)]
+        edge = f"outline edge {k} from ({a[0]:.6g}, {a[1]:.6g}) to ({b[0]:.6g}, {b[1]:.6g})"
+        if abs(b[0] - a[0]) <= tol and abs(b[1] - a[1]) <= tol:
+            raise MeshError(f"{edge} has zero length (a repeated vertex; a cut needs a width)")
+        slanted = abs(b[0] - a[0]) > tol and abs(b[1] - a[1]) > tol
+        if slanted and _crosses_box(a, b, region, tol):
+            raise MeshError(
+                f"{edge} is not axis-aligned and passes through the structured grid (PD zone and "
+                f"band, x {region[0]:.6g} to {region[2]:.6g}, y {region[1]:.6g} to {region[3]:.6g}): "
+                "edges there must follow grid lines (a slanted edge may run in the unstructured part "
+                "only; model a slanted or curved edge in the grid as a staircase)"
+            )
+
+
+def _crosses_box(a, b, box: Box, tol: float) -> bool:
+    """True if segment ab meets the interior of `box` (Liang-Barsky clipping)."""
+    t0, t1 = 0.0, 1.0
+    d = (b[0] - a[0], b[1] - a[1])
+    for k in (0, 1):
+        lo, hi = box[k] + tol, box[k + 2] - tol
+        if abs(d[k]) < 1e-300:
+            if not lo < a[k] < hi:
+                return False
+            continue
+        ta, tb = sorted(((lo - a[k]) / d[k], (hi - a[k]) / d[k]))
+        t0, t1 = max(t0, ta), min(t1, tb)
+    return t0 < t1
 
 
 def _inside_any(c: tuple[float, float], boxes: Sequence[Box]) -> bool:

@@ -14,7 +14,9 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``no_groups``: a meshed rectangle without any physical group;
 * ``untagged``: two surfaces, only the left one in a physical group;
 * ``quadratic``: one grid of 6-node triangles;
-* ``rotated``: one regular grid of quadrilaterals, all PD, rotated by 30 degrees.
+* ``rotated``: one regular grid of quadrilaterals, all PD, rotated by 30 degrees;
+* ``slanted``: ``grid_body`` with an outline edge at 45 degrees through the PD box's band;
+* ``repeated_vertex``: ``grid_body`` with the first outline vertex repeated at the end.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ KINDS = (
     "untagged",
     "quadratic",
     "rotated",
+    "slanted",
+    "repeated_vertex",
 )
 
 
@@ -41,6 +45,8 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         return _unstructured(gmsh, length, height, dx)
     if kind == "rotated":
         return _rotated(gmsh, length, height, dx)
+    if kind in ("slanted", "repeated_vertex"):
+        return _outline(gmsh, kind, length, height, dx)
     x0, x1 = (length / 3, 2 * length / 3)
     if kind == "two_dx":
         blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), 2 * dx, "PD", True)]
@@ -108,6 +114,17 @@ def _perturbed(gmsh, length, height, dx):
     xy = coords.reshape(-1, 3)
     k = int(((xy[:, 0] - 0.5 * length) ** 2 + (xy[:, 1] - 0.5 * height) ** 2).argmin())
     gmsh.model.mesh.setNode(int(tags[k]), [xy[k, 0] + 0.2 * dx, xy[k, 1], 0.0], [])
+
+
+def _outline(gmsh, kind, length, height, dx):
+    from pdcouple.gmshtools import grid_body
+
+    box = (length / 3, height / 4, 2 * length / 3, 3 * height / 4)  # on the grid
+    if kind == "slanted":  # the top-left corner cut at 45 degrees, through the band
+        outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.5 * length, height), (0.0, 0.5 * height)]
+    else:
+        outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height), (0.0, 0.0)]
+    grid_body(gmsh, outline, dx, [box], 2 * dx, "tri")
 
 
 def _unstructured(gmsh, length, height, dx):

@@ -111,6 +111,8 @@ def test_file_that_is_not_a_mesh(shared_dir, name, data):
         ("no_groups", "no physical surface group"),
         ("untagged", "belongs to no physical surface group"),
         ("quadratic", "Triangle 6"),
+        ("slanted", "outline edge 3 from (0.006, 0.008) to (0, 0.004) is not axis-aligned"),
+        ("repeated_vertex", "outline edge 4 from (0, 0) to (0, 0) has zero length"),
     ],
 )
 def test_mesh_dolfinx_cannot_take(kind, needle):
