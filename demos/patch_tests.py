@@ -130,6 +130,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -138,6 +139,7 @@ import numpy as np
 from mpi4py import MPI
 
 import pdcouple as pdc
+from pdcouple import PdcoupleWarning
 
 ROOT = Path(__file__).resolve().parent.parent
 RECTANGLE = ROOT / "meshes" / "rectangle.py"
@@ -320,7 +322,12 @@ def _owned(model: pdc.CoupledModel, u) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _solve(model: pdc.CoupledModel, loading: Loading):
-    problem = pdc.LinearProblem(model, loading.bcs, loading.loads)
+    with warnings.catch_warnings():
+        if model.n_pd == model.n_nodes:  # pure PD shows the surface effect at the rollers on purpose
+            warnings.filterwarnings(
+                "ignore", r".* PD nodes lie within one horizon of the roller", PdcoupleWarning
+            )
+        problem = pdc.LinearProblem(model, loading.bcs, loading.loads)
     try:
         u = problem.solve()
         x, U = _owned(model, u)

@@ -182,6 +182,69 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
     return cons
 
 
+def pd_against_rollers(model, cons: Constraints) -> str | None:
+    """The warning (the same on every rank) if PD nodes lie within one horizon of a roller, else
+    None (collective).
+
+    A roller here is a condition that fixes one component to zero on nodes along a line normal
+    to it, at least two horizons long: the symmetry plane of a half or quarter model. PD families
+    stop there as at a free edge, so the PD nodes next to it show PD's surface effect (a uniform
+    field is not reproduced: 2.3e-2 of the displacement with the PD zone in the corner of a
+    quarter plate, fresh user) where a symmetry plane is meant. Point supports and imposed
+    displacements are not rollers.
+    """
+    if model.family is None:
+        return None
+    comm, nodes, delta = model.comm, model.nodes, model.horizon
+    pd_x = nodes.x[nodes.pd_owned]
+    rollers, near, first = [], np.zeros(len(pd_x), bool), None
+    for k, label in enumerate(cons.labels):
+        line = _roller_line(comm, cons, nodes.x, k, 1e-6 * model.grid.dx, 2 * delta)
+        if line is None:
+            continue
+        c, at, lo, hi = line
+        along = pd_x[:, 1 - c]
+        here = (np.abs(pd_x[:, c] - at) < delta) & (along > lo - delta) & (along < hi + delta)
+        if comm.allreduce(int(np.count_nonzero(here))):
+            rollers.append(f"{label!r} (u{'xy'[c]} = 0 along {'xy'[c]} = {at:.6g})")
+        near |= here
+    count = comm.allreduce(int(np.count_nonzero(near)))
+    if count == 0:
+        return None
+    tol = 1e-6 * model.grid.dx
+    mine = tuple(round(v / tol) * tol + 0.0 for v in pd_x[np.flatnonzero(near)[0]]) if near.any() else None
+    first = next(f for f in comm.allgather(mine) if f is not None)
+    return (
+        f"{count} PD nodes lie within one horizon of the roller{'s' * (len(rollers) > 1)} "
+        f"{', '.join(rollers)} (the first at "
+        f"({first[0]:.6g}, {first[1]:.6g})): PD families stop there as at a free edge, so these nodes "
+        "show PD's surface effect (not even a uniform field is reproduced); PD does not model a "
+        "symmetry plane. Model the body across it, or keep the PD zone a horizon away from it"
+    )
+
+
+def _roller_line(comm, cons: Constraints, x: np.ndarray, k: int, tol: float, length: float):
+    """(component, line coordinate, extent along the line) of condition k if it fixes one
+    component to zero on a line normal to it at least `length` long, else None (collective)."""
+    mine = cons.owner == k
+    p = x[cons.dofs[mine] // 2]
+    local = (
+        np.bincount(cons.dofs[mine] % 2, minlength=2),
+        bool(np.all(cons.values[mine] == 0.0)),
+        p.min(axis=0, initial=np.inf),
+        p.max(axis=0, initial=-np.inf),
+    )
+    parts = comm.allgather(local)
+    comps = sum(q[0] for q in parts)
+    lo, hi = np.min([q[2] for q in parts], axis=0), np.max([q[3] for q in parts], axis=0)
+    if np.count_nonzero(comps) != 1 or not all(q[1] for q in parts):
+        return None
+    c = int(np.argmax(comps))
+    if hi[c] - lo[c] > tol or hi[1 - c] - lo[1 - c] < length:
+        return None
+    return c, round(float(lo[c]) / tol) * tol + 0.0, float(lo[1 - c]), float(hi[1 - c])  # 0, not 1e-20
+
+
 def _non_finite(values: np.ndarray, sel: np.ndarray, what: str, nodes) -> str | None:
     bad = np.flatnonzero(~np.isfinite(values))
     if len(bad) == 0:

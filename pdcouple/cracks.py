@@ -73,25 +73,32 @@ def check_crack_path(model, polylines: Sequence) -> str | None:
         message = _leaves_pd_zone(model, segs, owner)
     raise_on_all(model.comm, message, PdcoupleError)
     if len(segs):
-        notes = [n for n in model.comm.allgather(_through_a_node(model, segs, owner)) if n]
-        if notes and model.comm.rank == 0:
-            return notes[0]
+        return _through_nodes(model, segs, owner)
     return None
 
 
-def _through_a_node(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
-    """A crack through a node of this rank: it stays bonded across (a bond ending on a crack is not cut)."""
+def _through_nodes(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
+    """The warning (rank 0) for a crack through nodes: it stays bonded across there (a bond ending
+    on a crack is not cut). Names the first crack that does, its node count and first node."""
     nodes = model.nodes
     x = nodes.x[: nodes.n_owned]
+    mine = {}  # crack -> (nodes on it here, the first one)
     for k in np.unique(owner):
         on = np.flatnonzero(Boundary(segs[owner == k], 1e-6 * model.grid.dx).on_boundary(x))
         if len(on):
-            return (
-                f"initial crack {k} passes through the node at {_fmt(x[on[0]])}: bonds that end on a "
-                "crack are not cut, so the crack is bridged at such nodes; draw it between node rows "
-                "(for instance dx / 2 off the grid lines) for a clean cut"
-            )
-    return None
+            mine[int(k)] = (len(on), tuple(x[on[0]]))
+    found = model.comm.gather(mine, root=0)
+    if model.comm.rank != 0 or not any(found):
+        return None
+    k = min(c for part in found for c in part)
+    count = sum(part[k][0] for part in found if k in part)
+    first = next(part[k][1] for part in found if k in part)
+    nodes_text = "the node" if count == 1 else f"{count} nodes (the first"
+    return (
+        f"initial crack {k} passes through {nodes_text} at {_fmt(np.array(first))}"
+        f"{')' * (count > 1)}: bonds that end on a crack are not cut, so the crack is bridged at such "
+        "nodes; draw it between node rows (for instance dx / 2 off the grid lines) for a clean cut"
+    )
 
 
 def _leaves_pd_zone(model, segs: np.ndarray, owner: np.ndarray) -> str | None:

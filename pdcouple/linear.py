@@ -8,6 +8,7 @@ over ranks; a multigrid solve that does not converge is done again by LU.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -16,8 +17,16 @@ from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
-from .errors import ConvergenceError, PdcoupleError, on_every_rank
+from .bcs import (
+    Dirichlet,
+    Load,
+    external_force,
+    out_of_balance,
+    pd_against_rollers,
+    reactions,
+    resolve_dirichlet,
+)
+from .errors import ConvergenceError, PdcoupleError, PdcoupleWarning, on_every_rank
 
 if TYPE_CHECKING:
     from .model import CoupledModel
@@ -235,10 +244,13 @@ class LinearProblem:
         dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
         try:
             self._build(bcs, loads, petsc_options, prefix, solver)
+            note = pd_against_rollers(model, self.constraints)
         except BaseException as err:  # refused input: the PETSc objects made so far go too
             if on_every_rank(err):
                 self.destroy()
             raise
+        if note and model.comm.rank == 0:  # after the last collective call (see DamageProblem)
+            warnings.warn(note, PdcoupleWarning, stacklevel=2)
 
     def _build(self, bcs, loads, petsc_options, prefix: str, solver: str) -> None:
         model = self.model

@@ -26,7 +26,15 @@ from petsc4py import PETSc
 
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
-from .bcs import Dirichlet, Load, external_force, out_of_balance, reactions, resolve_dirichlet
+from .bcs import (
+    Dirichlet,
+    Load,
+    external_force,
+    out_of_balance,
+    pd_against_rollers,
+    reactions,
+    resolve_dirichlet,
+)
 from .cracks import (
     bonds_near,
     breakable_near_loads,
@@ -121,6 +129,9 @@ class DamageProblem:
             self.cracks = crack_polylines(cracks)
             notes = [check_crack_path(model, self.cracks)]  # warnings: issued after the set-up
             self.constraints = resolve_dirichlet(model, list(bcs))
+            if not getattr(self, "_warned_rollers", False):  # once, as the warning below
+                notes.append(pd_against_rollers(model, self.constraints))
+                self._warned_rollers = notes[-1] is not None
             self.op = CoupledOperator(model, self.constraints.dofs)
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
             self.op.A.setNearNullSpace(self._near_null)

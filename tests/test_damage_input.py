@@ -227,16 +227,16 @@ def test_crack_kink_touching_a_bond_cuts_it_only_where_the_crack_crosses(model):
 
 
 @pytest.mark.parametrize(
-    "crack, node",
+    "crack, node, count",
     [
-        ([(0.008, 0.008), (0.012, 0.008)], "(0.008, 0.008)"),
-        ([(0.007, 0.004), (0.013, 0.008)], "(0.007, 0.004)"),
+        ([(0.008, 0.008), (0.012, 0.008)], "(0.008, 0.008)", 5),
+        ([(0.007, 0.004), (0.013, 0.008)], "(0.007, 0.004)", 3),
     ],
     ids=["grid-line", "diagonal"],
 )
-def test_crack_through_nodes_warns(model, crack, node):
-    """A crack through nodes cuts none of their bonds (bridged there): rank 0 warns, naming a node;
-    between node rows nothing is said."""
+def test_crack_through_nodes_warns(model, crack, node, count):
+    """A crack through nodes cuts none of their bonds (bridged there): rank 0 warns, naming how
+    many nodes (on every rank) and one; between node rows nothing is said."""
     for line, warned in ((crack, True), (INSIDE, False)):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -245,7 +245,7 @@ def test_crack_through_nodes_warns(model, crack, node):
         expected = warned and COMM.rank == 0
         assert len(mine) == int(expected)
         if expected:
-            assert "initial crack 0 passes through the node at" in str(mine[0].message)
+            assert f"initial crack 0 passes through {count} nodes (the first at" in str(mine[0].message)
     # which node is named depends on the rank that owns the first one; serially the first on the line
     if COMM.size == 1:
         with pytest.warns(pdc.PdcoupleWarning, match=re.escape(node)):

@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import functools
 import json
+import warnings
 
+import numpy as np
 import pytest
-from _support import load_demo, shared_dir
+from _support import ROOT, load_demo, shared_dir
 from mpi4py import MPI
+
+import pdcouple as pdc
 
 patch = load_demo("patch_tests")
 COMM = MPI.COMM_WORLD
@@ -110,3 +114,30 @@ def test_case_list_covers_the_issue():
         assert {patch.NU_QUARTER, patch.PLANE_STRAIN} <= variants
     assert {patch.MESHES[c.mesh].element for c in cases} == {"Q4", "TRI"}
     assert any(patch.MESHES[c.mesh].unstructured for c in cases)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("corner", [False, True])
+def test_pd_zone_against_rollers_is_named(corner):
+    """A quarter model's symmetry planes are rollers; PD families stop there as at a free edge, so a
+    PD zone against them misses the uniform field (fresh user, no word said): a warning names the
+    rollers. The same zone inside the plate is exact and says nothing."""
+    box = (0.0, 0.0, 0.01, 0.008) if corner else (0.01, 0.006, 0.02, 0.014)
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py", COMM, length=0.03, height=0.02, dx=1e-3, pd_box=box, band=3e-3
+    )
+    model = pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD")
+    bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet("bottom", uy=0.0)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
+            u = problem.solve()
+            n = model.nodes.n_owned
+            x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
+    exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
+    error = COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) / (1e-3 * 0.03)
+    texts = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert (error > 1e-3) == corner and (error < 1e-12) != corner, error
+    assert len(texts) == (corner and COMM.rank == 0), texts
+    if texts:
+        assert "of the rollers 'left' (ux = 0 along x = 0), 'bottom' (uy = 0 along y = 0)" in texts[0]
