@@ -17,6 +17,7 @@ import numpy as np
 import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
+from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
 from .errors import BoundaryConditionError, raise_on_all
@@ -187,62 +188,59 @@ def pd_against_rollers(model, cons: Constraints) -> str | None:
     None (collective).
 
     A roller here is a condition that fixes one component to zero on nodes along a line normal
-    to it, at least two horizons long: the symmetry plane of a half or quarter model. PD families
-    stop there as at a free edge, so the PD nodes next to it show PD's surface effect (a uniform
-    field is not reproduced: 2.3e-2 of the displacement with the PD zone in the corner of a
-    quarter plate, fresh user) where a symmetry plane is meant. Point supports and imposed
-    displacements are not rollers.
+    to it: the symmetry plane of a half or quarter model. PD families stop there as at a free
+    edge, so the PD nodes next to it show PD's surface effect (a uniform field is not
+    reproduced: 2.3e-2 of the displacement with the PD zone in the corner of a quarter plate,
+    fresh user) where a symmetry plane is meant. A PD node counts when it lies within one horizon
+    of the line and at least three of the roller's nodes lie within two horizons of it, so point
+    supports (the three-point bending beam's two corners on y = 0) are not rollers; nor are
+    imposed displacements.
     """
     if model.family is None:
         return None
     comm, nodes, delta = model.comm, model.nodes, model.horizon
+    tol = 1e-6 * model.grid.dx
     pd_x = nodes.x[nodes.pd_owned]
-    rollers, near, first = [], np.zeros(len(pd_x), bool), None
+    rollers, near = [], np.zeros(len(pd_x), bool)
     for k, label in enumerate(cons.labels):
-        line = _roller_line(comm, cons, nodes.x, k, 1e-6 * model.grid.dx, 2 * delta)
+        line = _roller_line(comm, cons, nodes.x, k, tol)
         if line is None:
             continue
-        c, at, lo, hi = line
-        along = pd_x[:, 1 - c]
-        here = (np.abs(pd_x[:, c] - at) < delta) & (along > lo - delta) & (along < hi + delta)
-        if comm.allreduce(int(np.count_nonzero(here))):
+        c, at, points = line
+        close = np.flatnonzero(np.abs(pd_x[:, c] - at) < delta)
+        counts = cKDTree(points).query_ball_point(pd_x[close], 2 * delta, return_length=True)
+        here = close[np.asarray(counts, dtype=int) >= 3] if len(close) else close
+        if comm.allreduce(len(here)):
             rollers.append(f"{label!r} (u{'xy'[c]} = 0 along {'xy'[c]} = {at:.6g})")
-        near |= here
+        near[here] = True
     count = comm.allreduce(int(np.count_nonzero(near)))
     if count == 0:
         return None
-    tol = 1e-6 * model.grid.dx
     mine = tuple(round(v / tol) * tol + 0.0 for v in pd_x[np.flatnonzero(near)[0]]) if near.any() else None
     first = next(f for f in comm.allgather(mine) if f is not None)
     return (
         f"{count} PD nodes lie within one horizon of the roller{'s' * (len(rollers) > 1)} "
-        f"{', '.join(rollers)} (the first at "
-        f"({first[0]:.6g}, {first[1]:.6g})): PD families stop there as at a free edge, so these nodes "
-        "show PD's surface effect (not even a uniform field is reproduced); PD does not model a "
-        "symmetry plane. Model the body across it, or keep the PD zone a horizon away from it"
+        f"{', '.join(rollers)} (the first at ({first[0]:.6g}, {first[1]:.6g})): PD families stop "
+        "there as at a free edge, so these nodes show PD's surface effect (not even a uniform field "
+        "is reproduced); PD does not model a symmetry plane. Model the body across it, or keep the "
+        "PD zone a horizon away from it"
     )
 
 
-def _roller_line(comm, cons: Constraints, x: np.ndarray, k: int, tol: float, length: float):
-    """(component, line coordinate, extent along the line) of condition k if it fixes one
-    component to zero on a line normal to it at least `length` long, else None (collective)."""
+def _roller_line(comm, cons: Constraints, x: np.ndarray, k: int, tol: float):
+    """(fixed component, line coordinate, the nodes (every rank's)) of condition k if it fixes one
+    component to zero on nodes along a line normal to it, else None (collective)."""
     mine = cons.owner == k
-    p = x[cons.dofs[mine] // 2]
-    local = (
-        np.bincount(cons.dofs[mine] % 2, minlength=2),
-        bool(np.all(cons.values[mine] == 0.0)),
-        p.min(axis=0, initial=np.inf),
-        p.max(axis=0, initial=-np.inf),
-    )
+    local = (np.bincount(cons.dofs[mine] % 2, minlength=2), bool(np.all(cons.values[mine] == 0.0)))
     parts = comm.allgather(local)
     comps = sum(q[0] for q in parts)
-    lo, hi = np.min([q[2] for q in parts], axis=0), np.max([q[3] for q in parts], axis=0)
     if np.count_nonzero(comps) != 1 or not all(q[1] for q in parts):
         return None
     c = int(np.argmax(comps))
-    if hi[c] - lo[c] > tol or hi[1 - c] - lo[1 - c] < length:
+    points = np.concatenate(comm.allgather(x[cons.dofs[mine] // 2]))
+    if len(points) < 3 or np.ptp(points[:, c]) > tol:
         return None
-    return c, round(float(lo[c]) / tol) * tol + 0.0, float(lo[1 - c]), float(hi[1 - c])  # 0, not 1e-20
+    return c, round(float(points[0, c]) / tol) * tol + 0.0, points  # 0, not 1e-20
 
 
 def _non_finite(values: np.ndarray, sel: np.ndarray, what: str, nodes) -> str | None:

@@ -117,7 +117,7 @@ def grid_body(
         if cell == "quad":
             for t in outer:
                 gmsh.model.mesh.setRecombine(2, t)
-    _generate(gmsh, cell)
+    _generate(gmsh, cell, outer)
     tags = [t for t, _ in blocks]
     groups = {
         "PD": [t for t, k in zip(tags, kinds) if k == "PD"],
@@ -225,18 +225,59 @@ def _fragment(gmsh, outline, blocks: list, covered: bool) -> tuple[list, list[in
     return blocks, outer
 
 
-def _generate(gmsh, cell: str) -> None:
+def _generate(gmsh, cell: str, outer: list[int]) -> None:
     """Mesh the model in 2D; a quad mesh must hold quads only."""
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # 8 (quads) crashes in gmsh 4.8
     gmsh.option.setNumber("Mesh.RecombinationAlgorithm", 1)
+    if cell == "quad" and outer:
+        _even_boundaries(gmsh, outer)
     gmsh.model.mesh.generate(2)
     types = set(gmsh.model.mesh.getElementTypes(2))
     if cell == "quad" and types != {3}:
         raise MeshError(
-            "gmsh's recombination left triangles in a quad mesh (an unstructured piece outside the "
-            "band has an odd number of edges on its boundary): try another coarse size (--coarse of "
-            "meshes/rectangle.py), another band width or outline, or triangles (cell='tri')"
+            "gmsh's recombination left triangles in a quad mesh of the unstructured part outside "
+            "the band (each piece of it with an outline edge of its own was given an even number "
+            "of boundary edges; the recombination can still fail): try another coarse size "
+            "(--coarse of meshes/rectangle.py), another band width or outline, or triangles "
+            "(cell='tri')"
         )
+
+
+def _even_boundaries(gmsh, outer: list[int]) -> None:
+    """Give every unstructured piece an even number of mesh edges on its boundary.
+
+    A quad-only recombination needs it; the grid blocks fix the counts on their curves, the
+    size field the others, so notches and holes outside the band often left one piece odd (a
+    fresh user found no coarse size or band width that meshed a 4 dx notch in quads). An odd
+    piece gets one more edge on the outline curve that is its own and whose edges are the most
+    even in length (that curve is then divided evenly).
+    """
+    mesh = gmsh.model.mesh
+    mesh.generate(1)
+    owners: dict[int, list[int]] = {}  # curve -> the surfaces it bounds (blocks too: their curves stay)
+    for _, t in gmsh.model.getEntities(2):
+        for _, c in gmsh.model.getBoundary([(2, t)], oriented=False):
+            owners.setdefault(abs(c), []).append(t)
+    edges, spread = {}, {}
+    for c in owners:
+        _, tags, nodes = mesh.getElements(1, c)
+        edges[c] = len(tags[0]) if len(tags) else 0
+        if edges[c]:
+            xyz = np.array([mesh.getNode(int(n))[0] for n in np.asarray(nodes[0])]).reshape(-1, 2, 3)
+            h = np.linalg.norm(xyz[:, 1] - xyz[:, 0], axis=1)
+            spread[c] = h.max() / max(h.min(), 1e-300)
+    fixed = set()
+    for t in outer:
+        curves = [abs(c) for _, c in gmsh.model.getBoundary([(2, t)], oriented=False)]
+        if sum(edges[c] for c in curves) % 2 == 0:
+            continue
+        own = [c for c in curves if len(owners[c]) == 1 and c in spread and c not in fixed]
+        if own:
+            c = min(own, key=lambda c: (spread[c], -edges[c]))
+            edges[c] += 1
+            fixed.add(c)
+            mesh.setTransfiniteCurve(c, edges[c] + 1)
+    mesh.clear()
 
 
 def _is_rectangle(outline) -> bool:

@@ -117,27 +117,33 @@ def test_case_list_covers_the_issue():
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("corner", [False, True])
-def test_pd_zone_against_rollers_is_named(corner):
+@pytest.mark.parametrize("case", ["interior", "rollers", "point supports"])
+def test_pd_zone_against_rollers_is_named(case):
     """A quarter model's symmetry planes are rollers; PD families stop there as at a free edge, so a
     PD zone against them misses the uniform field (fresh user, no word said): a warning names the
-    rollers. The same zone inside the plate is exact and says nothing."""
-    box = (0.0, 0.0, 0.01, 0.008) if corner else (0.01, 0.006, 0.02, 0.014)
+    rollers. The same zone inside the plate is exact and says nothing; in the corner of a plate on
+    two point supports it sees free edges (the same error), and no roller is named."""
+    box = (0.01, 0.006, 0.02, 0.014) if case == "interior" else (0.0, 0.0, 0.01, 0.008)
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "rectangle.py", COMM, length=0.03, height=0.02, dx=1e-3, pd_box=box, band=3e-3
     )
     model = pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD")
+    loads = [pdc.Traction("right", (1e-3, 0.0))]
     bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet("bottom", uy=0.0)]
+    if case == "point supports":
+        at = lambda x0: lambda x: np.isclose(x[0], x0) & np.isclose(x[1], 0.0)  # noqa: E731
+        bcs = [pdc.Dirichlet(at(0.0), ux=0.0, uy=0.0, name="pin"), pdc.Dirichlet(at(0.03), uy=0.0)]
+        loads.append(pdc.Traction("left", (-1e-3, 0.0)))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
+        with pdc.LinearProblem(model, bcs, loads) as problem:
             u = problem.solve()
             n = model.nodes.n_owned
             x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
     exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
     error = COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) / (1e-3 * 0.03)
     texts = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
-    assert (error > 1e-3) == corner and (error < 1e-12) != corner, error
-    assert len(texts) == (corner and COMM.rank == 0), texts
+    assert (error < 1e-12) if case == "interior" else (error > 1e-3), error
+    assert len(texts) == (case == "rollers" and COMM.rank == 0), texts
     if texts:
         assert "of the rollers 'left' (ux = 0 along x = 0), 'bottom' (uy = 0 along y = 0)" in texts[0]

@@ -1,0 +1,47 @@
+"""gmshtools.grid_body meshes what a user draws: here a narrow edge notch in quadrilaterals.
+
+This file is also the gmsh script of its meshes (``build``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import pdcouple as pdc
+
+COMM = MPI.COMM_WORLD
+L, DX = 0.05, 5e-4
+
+
+def build(gmsh, width, coarse=None, band=2e-3):
+    """Square [0, L]^2 with an edge notch from the left at mid-height, `width` wide, 10 mm deep;
+    a PD strip from just before the notch tip to the right edge, its band partly unstructured."""
+    from pdcouple.gmshtools import grid_body, rectangle_curves
+
+    y, a = 0.5 * L, 0.01
+    outline = [(0, 0), (L, 0), (L, L), (0, L), (0, y + width / 2), (a, y + width / 2), (a, y - width / 2)]
+    outline.append((0, y - width / 2))
+    box = (a - 4 * DX, y - 0.005, L, y + 0.005)
+    sides = rectangle_curves((0, 0, L, L), 1e-9)
+    grid_body(gmsh, outline, DX, [box], band, "quad", coarse=coarse, curves=sides)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    "width, coarse, band", [(1e-3, None, 2e-3), (1e-3, 1.5e-3, 3e-3), (2e-3, 4e-3, 1.5e-3)]
+)
+def test_a_narrow_notch_meshes_in_quadrilaterals(width, coarse, band):
+    """The unstructured piece around a 2 dx notch had an odd number of boundary edges for every
+    coarse size and band width a fresh user tried (refused: triangles left); it is evened out."""
+    domain = pdc.mesh_from_script(Path(__file__), COMM, width=width, coarse=coarse, band=band)
+    assert domain.cell_type == "quadrilateral"
+    model = pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD")  # the PD grid is checked
+    columns, rows = round((L - 0.01) / DX) + 5, round(0.01 / DX) + 1  # the PD box, x 8 to 50 mm
+    assert model.n_pd == columns * rows - 4 * (round(width / DX) - 1)  # less the notch's inner nodes
+    x = model.nodes.x[: model.nodes.n_owned]
+    in_notch = (x[:, 0] < 0.01 - 1e-9) & (np.abs(x[:, 1] - 0.5 * L) < 0.5 * width - 1e-9)
+    assert COMM.allreduce(int(np.count_nonzero(in_notch))) == 0
