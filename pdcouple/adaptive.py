@@ -43,7 +43,7 @@ from .io import to_builtin
 from .laws import BondLaw, BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import Run, RunResult, curve_columns, run_steps
+from .runner import FINGERPRINT_KEYS, Run, RunResult, check_fingerprint, curve_columns, run_steps
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -500,6 +500,7 @@ def run_adaptive(
         stops=(ConvergenceError, OutsideRegionError),
         announced=(OutsideRegionError,),
     )
+    check_fingerprint(problem.comm, fingerprint, ("growth", "zone", *FINGERPRINT_KEYS))
     fp = {"growth": problem.growth.parameters(), "zone": problem.zone_fingerprint(), **(fingerprint or {})}
     return run_steps(problem, control, out, fingerprint=fp, load_unit=load_unit, driver=driver, **options)
 

@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
 from .errors import BoundaryConditionError, raise_on_all
+from .nodes import _fmt
 
 Where = str | int | Callable[[np.ndarray], np.ndarray]
 Value = float | Callable[[np.ndarray], np.ndarray] | None
@@ -216,11 +217,11 @@ def pd_against_rollers(model, cons: Constraints) -> str | None:
     count = comm.allreduce(int(np.count_nonzero(near)))
     if count == 0:
         return None
-    mine = tuple(round(v / tol) * tol + 0.0 for v in pd_x[np.flatnonzero(near)[0]]) if near.any() else None
+    mine = tuple(pd_x[np.flatnonzero(near)[0]]) if near.any() else None
     first = next(f for f in comm.allgather(mine) if f is not None)
     return (
         f"{count} PD nodes lie within one horizon of the roller{'s' * (len(rollers) > 1)} "
-        f"{', '.join(rollers)} (the first at ({first[0]:.6g}, {first[1]:.6g})): PD families stop "
+        f"{', '.join(rollers)} (the first at {_fmt(first)}): PD families stop "
         "there as at a free edge, so these nodes show PD's surface effect (not even a uniform field "
         "is reproduced); PD does not model a symmetry plane. Model the body across it, or keep the "
         "PD zone a horizon away from it"

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .errors import PdcoupleError
+from .nodes import _fmt
 
 PLACEHOLDER = "inspection uses a placeholder material E = 1, nu = 1/3 (check_poisson=False): counts, "
 PLACEHOLDER += "sizes and the family check do not depend on it"
@@ -120,7 +121,7 @@ def inspect(args, comm) -> int:
     )
     if model.grid is not None:
         g = model.grid
-        out.row("PD grid", f"dx = {g.dx:.6g} m from origin ({g.origin[0]:.6g}, {g.origin[1]:.6g})")
+        out.row("PD grid", f"dx = {g.dx:.6g} m from origin {_fmt(g.origin)}")
         out.row(
             "horizon",
             f"delta = {model.horizon:.6g} m = {model.horizon_factor:g} dx, "

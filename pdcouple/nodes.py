@@ -218,4 +218,7 @@ def _min_op():
 
 
 def _fmt(x) -> str:
+    """A point as "(x, y)"; a coordinate that is round-off of zero (5.55e-22 beside 0.00027) as 0."""
+    x = np.asarray(x, dtype=float)
+    x = np.where(np.abs(x) <= max(1e-12 * float(np.abs(x).max(initial=0.0)), 1e-15), 0.0, x)
     return "(" + ", ".join(f"{float(v):.6g}" for v in x) + ")"

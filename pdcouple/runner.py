@@ -33,7 +33,7 @@ import numpy as np
 
 from .checkpoint import FILE as CHECKPOINT_FILE
 from .checkpoint import Checkpoint, problem_fingerprint
-from .errors import ConvergenceError, PdcoupleError, check_integer, on_every_rank
+from .errors import ConvergenceError, PdcoupleError, check_integer, on_every_rank, raise_on_all
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
 from .lock import take as take_lock
@@ -103,12 +103,15 @@ def run_steps(
         reaction: Dirichlet label whose reaction is the curve's force.
         component: 0 (x) or 1 (y) of that reaction.
         displacement: load-point displacement at a load factor.
-        fingerprint: run description stored in (and checked against) the checkpoint.
+        fingerprint: the caller's run description (a dict), stored in (and checked against)
+            the checkpoint with pdcouple's own entries, whose keys (:data:`FINGERPRINT_KEYS`)
+            it may not use.
         restart: resume from ``out/checkpoint.npz`` if present.
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
         driver: the kind of run (:class:`Run`; :func:`pdcouple.adaptive.run_adaptive` passes its own).
     """
+    check_fingerprint(problem.comm, fingerprint, FINGERPRINT_KEYS)
     out, comm, t0 = start(out, problem.comm, fields_every)
     lock = take_lock(out, comm, restart, out / CHECKPOINT_FILE)
     try:  # until the run starts: a refusal (another run's checkpoint, say) leaves no lock
@@ -143,6 +146,27 @@ def run_steps(
     before = checkpoint.time_before  # read from the checkpoint on every rank
     lock.end()  # removed when the program exits: it writes its summary and pictures there next
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
+
+
+FINGERPRINT_KEYS = ("model", "problem", "law", "control")  # run_steps' own entries of the fingerprint
+
+
+def check_fingerprint(comm, given, reserved: tuple[str, ...]) -> None:
+    """Refuse a caller's fingerprint that is not a dict or names one of the `reserved` entries
+    (collective): it replaced the library's entry, and the restart no longer checked that part (a
+    user's {"problem": "tension"} resumed a checkpoint with another Young's modulus)."""
+    message = None
+    if given is not None and not isinstance(given, dict):
+        message = f"fingerprint must be a dict, got {type(given).__name__}"
+    elif given:
+        taken = [k for k in given if k in reserved]
+        if taken:
+            message = (
+                f"fingerprint key {taken[0]!r} is one of pdcouple's own ({', '.join(reserved)}), "
+                "which the restart checks: nest your description under another key, e.g. "
+                '{"demo": ..., "args": ...}'
+            )
+    raise_on_all(comm, message, PdcoupleError)
 
 
 def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | None) -> dict:

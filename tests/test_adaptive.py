@@ -433,6 +433,21 @@ def test_an_adaptive_checkpoint_of_another_region_or_zone_is_refused(shared_tmp,
     problem.destroy()
 
 
+@pytest.mark.parametrize("key", ["zone", "growth", "law"])
+def test_an_adaptive_run_refuses_a_fingerprint_that_would_replace_its_own(shared_tmp, key):
+    """The zone and growth entries of the fingerprint are checked on restart: a caller's key of the
+    same name would have replaced them (as run_steps' own, fresh user)."""
+    problem = _crack_problem(COMM)
+    out = shared_tmp / "fingerprint"
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: run_adaptive(problem, StepControl(steps=8), out, reaction="top", fingerprint={key: 1}),
+        f"fingerprint key {key!r} is one of pdcouple's own (growth, zone, model, problem, law, control)",
+    )
+    problem.destroy()
+    assert not out.exists()
+
+
 # --- the L-panel: the zone follows the crack from the re-entrant corner --------------------
 def test_lpanel_adaptive_zone_matches_the_fixed_zone():
     """dx = 10 mm to just past the peak: same curve as the fixed zone with far fewer PD nodes.

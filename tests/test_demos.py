@@ -47,14 +47,18 @@ def test_demo_on_two_ranks(demo, tmp_path):
 @serial_only
 def test_the_readme_library_example_runs(tmp_path):
     """The README's "Using the library" block as it stands (it read a plate.msh whose coordinates
-    were not the cantilever's, and failed on its crack), from a copy of the repository layout."""
+    were not the cantilever's, and failed on its crack), from a copy of the repository layout, to
+    the peak its comment states (a fresh user's copy, which loaded one crack face only, peaked at
+    2103 N against the README table's 1689 N)."""
     text = (ROOT / "README.md").read_text()
     start = text.index("```python", text.index("## Using the library")) + len("```python")
     code = text[start : text.index("```", start)]
-    code = code.replace("StepControl(steps=60)", "StepControl(steps=6)")  # short
+    stated = float(code.split("print(run.curve.peak())  # (", 1)[1].split(" N", 1)[0])
     (tmp_path / "meshes").symlink_to(ROOT / "meshes")
     script = tmp_path / "example.py"
     script.write_text(code)
     done = run(mpirun(2, script), timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "results" / "run" / "curve.csv").exists()
+    peak = float(done.stdout.strip().splitlines()[-1].strip("()").split(",")[0])
+    assert peak == pytest.approx(stated, abs=0.005)

@@ -301,6 +301,25 @@ def test_runner_refuses_a_checkpoint_of_another_mesh(shared_tmp):
 
 
 @pytest.mark.parametrize(
+    "given, needle",
+    [
+        ({"problem": "tension"}, "fingerprint key 'problem' is one of pdcouple's own (model, problem, law"),
+        ({"demo": "x", "law": "bilinear"}, "fingerprint key 'law' is one of pdcouple's own"),
+        ("tension", "fingerprint must be a dict, got str"),
+    ],
+)
+def test_runner_refuses_a_fingerprint_that_would_replace_its_own(shared_tmp, given, needle):
+    """A caller's {"problem": ...} replaced the runner's problem digest: a checkpoint of another
+    Young's modulus resumed without a word (fresh user). Refused before anything is written."""
+    problem = small_problem(0.02)
+    out = shared_tmp / "fingerprint"
+    run = lambda: run_steps(problem, StepControl(steps=2), out, reaction="right", fingerprint=given)  # noqa: E731
+    expect_error(PdcoupleError, run, needle)
+    problem.destroy()
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
     "change, key",
     [
         ({"crack": [(0.007, 0.0055), (0.0095, 0.0055)]}, "problem.bonds cut by the initial cracks"),
