@@ -213,7 +213,7 @@ def pictures(out, model, problem, run, crack, args) -> dict:
         "model_png": plot_model(
             model, out / "model.png", node=(crack[1][0], crack[1][1] + 0.5 * model.grid.dx)
         ),
-        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
     return {k: str(v) for k, v in files.items()}
 

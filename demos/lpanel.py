@@ -449,7 +449,7 @@ def pictures(out, model, problem, run, experiment, args) -> dict:
             model, problem.node_damage(), out / "damage.png", title=f"damage at U = {U * 1e3:.3g} mm"
         ),
         "model_png": plot_model(model, out / "model.png", node=(CORNER[0] - model.grid.dx, CORNER[1])),
-        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
     return {k: str(v) for k, v in files.items()}
 

@@ -351,7 +351,7 @@ def pictures(out, model, problem, run, g, args, sign: float) -> dict:
             title=f"damage at U = {U * 1e3:.3g} mm",
         ),
         "model_png": plot_model(model, out / "model.png", node=(g["load_x"][0], NOTCH_DEPTH)),
-        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png"),
+        "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
     return {k: str(v) for k, v in files.items()}
 

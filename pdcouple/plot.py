@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,7 @@ from .io import (
     FEM,
     HYBRID,
     PD_CELL,
+    BondData,
     MeshData,
     atomic_write,
     gather_bonds,
@@ -289,10 +291,14 @@ def _field_map(
     undeformed: bool = False,
     sci: bool = False,
     squares: bool = False,
+    broken: np.ndarray | None = None,
 ) -> Path:
     size = check_size(size)
     cracks = polylines(cracks)
-    mesh = gather_mesh(model)
+    mesh = whole = gather_mesh(model)
+    if broken is not None:  # the undeformed outline stays the body's
+        bonds = gather_bonds(model, intact=~np.asarray(broken, dtype=bool))
+        mesh = None if mesh is None else _without_cracked_cells(mesh, bonds)
     v = _node_array(model, values)
     U_all = None if U is None else _node_array(model, U)
 
@@ -320,7 +326,7 @@ def _field_map(
                 p.add_mesh(grid, scalars="values", interpolate_before_map=True, **shown)
 
         panel = Panel(title, bounds, draw)
-        entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed)
+        entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed, whole)
         options = {
             "colorbar": {"cmap": cmap, "clim": (lo, hi), "label": label, "sci": sci},
             "legend": entries,
@@ -328,6 +334,18 @@ def _field_map(
         return [panel], options
 
     return draw_on_root(model.comm, path, size, build)
+
+
+def _without_cracked_cells(mesh: MeshData, bonds: BondData) -> MeshData:
+    """The mesh without the cells that have a broken bond between two of their own nodes."""
+    n = np.int64(mesh.n_nodes)
+    ends = np.sort(np.column_stack([bonds.i, bonds.j])[~bonds.intact], axis=1)
+    cut = np.unique(ends[:, 0] * n + ends[:, 1])
+    k = mesh.cells.shape[1]
+    a, b = np.triu_indices(k, 1)
+    pairs = np.sort(np.stack([mesh.cells[:, a], mesh.cells[:, b]], axis=2), axis=2).astype(np.int64)
+    cracked = np.isin(pairs[..., 0] * n + pairs[..., 1], cut).any(axis=1)
+    return replace(mesh, cells=mesh.cells[~cracked], kind=mesh.kind[~cracked])
 
 
 def _colour_limits(v: np.ndarray, clim: tuple[float, float] | None) -> tuple[float, float]:
@@ -349,13 +367,14 @@ def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict) -> None:
     p.add_mesh(lifted, scalars="values", **{**style, "show_edges": False})
 
 
-def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool) -> list:
+def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool, whole=None) -> list:
     """Outline, zones and initial cracks over the field map (moved with the displacement);
-    their legend entries."""
+    their legend entries. The undeformed outline is that of `whole` (default: `mesh`)."""
     entries = []
     if undeformed:
         dashed = dict(linewidths=1.2, linestyles=(0, (5, 3)))
-        panel.extra.append(lines_overlay(mesh.x, boundary_edges(mesh), colors="#7a7a7a", **dashed))
+        whole = mesh if whole is None else whole
+        panel.extra.append(lines_overlay(whole.x, boundary_edges(whole), colors="#7a7a7a", **dashed))
         from matplotlib.lines import Line2D
 
         outline = dict(color="#7a7a7a", linewidth=1.2, linestyle=(0, (5, 3)), label="undeformed outline")
@@ -441,6 +460,7 @@ def plot_deformed(
     size: Size = (1200, 900),
     cmap: str = "viridis",
     edges: bool | None = None,
+    broken: np.ndarray | None = None,
 ) -> Path:
     """Deformed configuration magnified by `scale`, coloured by |u|, over the undeformed outline.
 
@@ -453,6 +473,9 @@ def plot_deformed(
         size: picture size in pixels.
         cmap: colour map of |u|.
         edges: draw element edges (default: when they are large enough to see).
+        broken: broken flag of every local bond (``problem.state.broken``): cells with a broken
+            bond between two of their own nodes are left out, so that cracks open (drawn, they
+            were stretched across the opening).
     """
     scale = auto_scale(model, u) if scale is None else float(scale)
     U = node_values(model, u) if isinstance(u, dfx.Function) else np.asarray(u, dtype=float)
@@ -470,6 +493,7 @@ def plot_deformed(
         edges=edges,
         undeformed=True,
         sci=True,
+        broken=broken,
     )
 
 

@@ -126,3 +126,43 @@ def test_bad_input_raises_on_every_rank(model, shared_tmp):
     with pytest.raises(ValueError, match="at least"):
         plot.plot_model(model, shared_tmp / "tiny.png", size=(50, 50))
     assert not any(p.name.startswith(".") for p in shared_tmp.iterdir())
+
+
+def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_tmp):
+    """Bonds across y = 0.021 (between node rows) broken where they cross it at 0.024 <= x <= 0.036:
+    exactly the cells with two of their nodes on a broken bond go (they were drawn stretched across
+    the opening); the picture is still drawn."""
+    from pdcouple.io import gather_bonds, gather_mesh
+
+    fam, y0, lo, hi = model.family, 0.021, 0.024, 0.036
+    a, b = fam.x[fam.i], fam.x[fam.j]
+    crosses = (a[:, 1] - y0) * (b[:, 1] - y0) < 0
+    t = (y0 - a[:, 1]) / np.where(crosses, b[:, 1] - a[:, 1], 1.0)
+    at = a[:, 0] + t * (b[:, 0] - a[:, 0])
+    broken = crosses & (at >= lo - 1e-12) & (at <= hi + 1e-12)
+    mesh, bonds = gather_mesh(model), gather_bonds(model, intact=~broken)
+    if COMM.rank == 0:
+        kept = plot._without_cracked_cells(mesh, bonds)
+        x = mesh.x[mesh.cells]  # (cells, k, 2): a cell goes if two of its nodes straddle y0 where
+        k = mesh.cells.shape[1]  # the segment between them crosses it in [lo, hi] (bonds join them)
+        gone = np.zeros(len(mesh.cells), bool)
+        for p, q in zip(*np.triu_indices(k, 1)):
+            ya, yb = x[:, p, 1], x[:, q, 1]
+            across = (ya - y0) * (yb - y0) < 0
+            xc = x[:, p, 0] + (y0 - ya) / np.where(across, yb - ya, 1.0) * (x[:, q, 0] - x[:, p, 0])
+            gone |= across & (xc >= lo - 1e-12) & (xc <= hi + 1e-12)
+        assert 0 < gone.sum() < len(gone)
+        assert len(kept.cells) == len(mesh.cells) - gone.sum()
+        assert np.array_equal(kept.cells, mesh.cells[~gone]) and np.array_equal(kept.kind, mesh.kind[~gone])
+    check(
+        picture(
+            plot.plot_deformed(
+                model,
+                np.zeros((model.nodes.n_local, 2)),
+                shared_tmp / "c.png",
+                scale=1.0,
+                size=SIZE,
+                broken=broken,
+            )
+        )
+    )
