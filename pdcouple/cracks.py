@@ -93,11 +93,11 @@ def _through_nodes(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     k = min(c for part in found for c in part)
     count = sum(part[k][0] for part in found if k in part)
     first = next(part[k][1] for part in found if k in part)
-    nodes_text = "the node" if count == 1 else f"{count} nodes (the first"
+    where = f"the node at {_fmt(first)}" if count == 1 else f"{count} nodes (the first at {_fmt(first)})"
     return (
-        f"initial crack {k} passes through {nodes_text} at {_fmt(np.array(first))}"
-        f"{')' * (count > 1)}: bonds that end on a crack are not cut, so the crack is bridged at such "
-        "nodes; draw it between node rows (for instance dx / 2 off the grid lines) for a clean cut"
+        f"initial crack {k} passes through {where}: bonds that end on a crack are not cut, so the "
+        "crack is bridged at such nodes; draw it between node rows (for instance dx / 2 off the grid "
+        "lines) for a clean cut"
     )
 
 

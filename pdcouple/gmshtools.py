@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from .errors import MeshError
+from .nodes import _fmt
 
 Box = tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
 
@@ -157,7 +158,7 @@ def _check_outline(outline, region: Box, dx: float) -> None:
     tol = 1e-9 * dx
     for k, a in enumerate(outline):
         b = outline[(k + 1) % len(outline)]
-        edge = f"outline edge {k} from ({a[0]:.6g}, {a[1]:.6g}) to ({b[0]:.6g}, {b[1]:.6g})"
+        edge = f"outline edge {k} from {_fmt(a)} to {_fmt(b)}"
         if abs(b[0] - a[0]) <= tol and abs(b[1] - a[1]) <= tol:
             raise MeshError(f"{edge} has zero length (a repeated vertex; a cut needs a width)")
         slanted = abs(b[0] - a[0]) > tol and abs(b[1] - a[1]) > tol
@@ -248,7 +249,7 @@ def _even_boundaries(gmsh, outer: list[int]) -> None:
 
     A quad-only recombination needs it; the grid blocks fix the counts on their curves, the
     size field the others, so notches and holes outside the band often left one piece odd (a
-    fresh user found no coarse size or band width that meshed a 4 dx notch in quads). An odd
+    fresh user found no coarse size or band width that meshed a 2 dx edge notch in quads). An odd
     piece gets one more edge on the outline curve that is its own and whose edges are the most
     even in length (that curve is then divided evenly).
     """
@@ -266,17 +267,12 @@ def _even_boundaries(gmsh, outer: list[int]) -> None:
             xyz = np.array([mesh.getNode(int(n))[0] for n in np.asarray(nodes[0])]).reshape(-1, 2, 3)
             h = np.linalg.norm(xyz[:, 1] - xyz[:, 0], axis=1)
             spread[c] = h.max() / max(h.min(), 1e-300)
-    fixed = set()
     for t in outer:
         curves = [abs(c) for _, c in gmsh.model.getBoundary([(2, t)], oriented=False)]
-        if sum(edges[c] for c in curves) % 2 == 0:
-            continue
-        own = [c for c in curves if len(owners[c]) == 1 and c in spread and c not in fixed]
-        if own:
+        own = [c for c in curves if len(owners[c]) == 1 and c in spread]  # changes no other piece
+        if sum(edges[c] for c in curves) % 2 and own:
             c = min(own, key=lambda c: (spread[c], -edges[c]))
-            edges[c] += 1
-            fixed.add(c)
-            mesh.setTransfiniteCurve(c, edges[c] + 1)
+            mesh.setTransfiniteCurve(c, edges[c] + 2)  # nodes: one more edge
     mesh.clear()
 
 
