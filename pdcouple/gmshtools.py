@@ -233,14 +233,17 @@ def _generate(gmsh, cell: str, outer: list[int]) -> None:
     if cell == "quad" and outer:
         _even_boundaries(gmsh, outer)
     gmsh.model.mesh.generate(2)
-    types = set(gmsh.model.mesh.getElementTypes(2))
-    if cell == "quad" and types != {3}:
+    if cell == "quad" and set(gmsh.model.mesh.getElementTypes(2)) != {3}:
+        # blossom left triangles (an even boundary is necessary, not sufficient): its full-quad
+        # variant splits the unstructured part's elements into quads; the grid blocks keep theirs
+        gmsh.model.mesh.clear()
+        gmsh.option.setNumber("Mesh.RecombinationAlgorithm", 3)
+        gmsh.model.mesh.generate(2)
+    if cell == "quad" and set(gmsh.model.mesh.getElementTypes(2)) != {3}:
         raise MeshError(
             "gmsh's recombination left triangles in a quad mesh of the unstructured part outside "
-            "the band (each piece of it with an outline edge of its own was given an even number "
-            "of boundary edges; the recombination can still fail): try another coarse size "
-            "(--coarse of meshes/rectangle.py), another band width or outline, or triangles "
-            "(cell='tri')"
+            "the band (also with blossom full-quad): try another coarse size (--coarse of "
+            "meshes/rectangle.py), another band width or outline, or triangles (cell='tri')"
         )
 
 

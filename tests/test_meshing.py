@@ -45,3 +45,30 @@ def test_a_narrow_notch_meshes_in_quadrilaterals(width, coarse, band):
     x = model.nodes.x[: model.nodes.n_owned]
     in_notch = (x[:, 0] < 0.01 - 1e-9) & (np.abs(x[:, 1] - 0.5 * L) < 0.5 * width - 1e-9)
     assert COMM.allreduce(int(np.count_nonzero(in_notch))) == 0
+
+
+@pytest.mark.mpi
+def test_quad_recombination_falls_back_to_full_quad_and_passes_the_patch_test():
+    """The 0.06 x 0.04 plate (dx = 2 mm, 8 mm band, default coarse size) has an even boundary,
+    yet blossom left triangles (refused); its full-quad variant meshes the unstructured part in
+    quads, the PD grid untouched, and the coupled model reproduces a uniform field."""
+    domain = pdc.mesh_from_script(
+        Path(__file__).parents[1] / "meshes" / "rectangle.py",
+        COMM,
+        length=0.06,
+        height=0.04,
+        dx=2e-3,
+        pd_box=(0.02, 0.01, 0.04, 0.03),
+        band=0.008,
+        cell="quad",
+    )
+    assert domain.cell_type == "quadrilateral"
+    model = pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD")
+    assert model.n_pd == 11 * 11
+    bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
+    with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
+        u = problem.solve()
+        n = model.nodes.n_owned
+        x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
+    exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
+    assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.06
