@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -52,18 +53,8 @@ def test_quad_recombination_falls_back_to_full_quad_and_passes_the_patch_test():
     """The 0.06 x 0.04 plate (dx = 2 mm, 8 mm band, default coarse size) has an even boundary,
     yet blossom left triangles (refused); its full-quad variant meshes the unstructured part in
     quads, the PD grid untouched, and the coupled model reproduces a uniform field."""
-    domain = pdc.mesh_from_script(
-        Path(__file__).parents[1] / "meshes" / "rectangle.py",
-        COMM,
-        length=0.06,
-        height=0.04,
-        dx=2e-3,
-        pd_box=(0.02, 0.01, 0.04, 0.03),
-        band=0.008,
-        cell="quad",
-    )
-    assert domain.cell_type == "quadrilateral"
-    model = pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="PD")
+    model = small_plate(COMM, "quad")  # default coarse size
+    assert model.domain.cell_type == "quadrilateral"
     assert model.n_pd == 11 * 11
     bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
     with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
