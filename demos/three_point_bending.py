@@ -8,7 +8,7 @@ The thesis's model, as far as it is given, and the assumptions that complete it:
 * PD strip at mid-span over the full depth, 11 node columns wide: mid-span
   x = 0.3025 m lies between node columns 60 and 61 (x = 0.300 and 0.305 m),
   so an 11-column strip cannot be symmetric about it; it takes columns 55 to
-  65 (x = 0.275 to 0.325 m), 5 columns left of mid-span and 6 right of it
+  65 (x = 0.275 to 0.325 m), 6 columns left of mid-span and 5 right of it
   (341 PD nodes, 300 PD cells); every other cell is a Q4 element
   (3330 elements, the cells touching the strip being hybrid elements);
 * bilinear bonds: E = 35.77 GPa, nu = 1/3 (PD and continuum alike, so no
@@ -98,6 +98,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -120,12 +121,25 @@ NOTCH_DEPTH = 0.075
 
 
 def geometry(dx: float = DX, strip: int = STRIP[1] - STRIP[0] + 1) -> dict:
-    """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm, 11 columns)."""
-    scale = dx / DX
-    length, height = (NX - 1) * dx, (NY - 1) * dx
+    """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm, 11 columns).
+
+    The beam is 0.605 x 0.15 m and the notch 0.075 m deep at every dx; dx must divide the beam
+    into an odd number of cells along it (so that mid-span lies between two node columns, as on
+    the thesis' grid) and a whole number across it: 5 mm, 0.605 / 363 m, ... The strip is `strip`
+    node columns, placed as the thesis' 11 (6 left of mid-span, 5 right of it).
+    """
+    length, height = (NX - 1) * DX, (NY - 1) * DX
+    along, across = length / dx, height / dx
+    if abs(along - round(along)) > 1e-6 or abs(across - round(across)) > 1e-6 or round(along) % 2 == 0:
+        raise pdc.PdcoupleError(
+            f"parameter dx = {dx!r} must divide the {length:g} x {height:g} m beam into an odd number "
+            f"of cells along it and a whole number across it (it gives {along:.6g} x {across:.6g}): "
+            f"5e-3 (the thesis), {length / 363!r}, {length / 605!r}, ..."
+        )
     mid = 0.5 * length
-    c0 = round((STRIP[0] + 0.5 * (STRIP[1] - STRIP[0] + 1 - strip)) * scale)
-    c1 = c0 + round((strip - 1) * scale)
+    left = math.floor(mid / dx + 1e-9)  # the node column left of mid-span
+    c0 = left - (STRIP[1] - STRIP[0]) // 2 + round(0.5 * (STRIP[1] - STRIP[0] + 1 - strip))
+    c1 = c0 + strip - 1
     return {
         "length": length,
         "height": height,
@@ -133,7 +147,7 @@ def geometry(dx: float = DX, strip: int = STRIP[1] - STRIP[0] + 1) -> dict:
         "mid_span": mid,
         "pd_box": (c0 * dx, 0.0, c1 * dx, height),
         "notch": [(mid, 0.0), (mid, NOTCH_DEPTH)],
-        "load_x": (np.floor(mid / dx + 1e-9) * dx, np.ceil(mid / dx - 1e-9) * dx),
+        "load_x": (left * dx, (left + 1) * dx),
     }
 
 
@@ -204,7 +218,12 @@ def parser() -> argparse.ArgumentParser:
     """The command line (tests build their cases from its defaults)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
-    p.add_argument("--dx", type=positive, default=DX, help="grid spacing (m); the thesis: 5e-3")
+    p.add_argument(
+        "--dx",
+        type=positive,
+        default=DX,
+        help="grid spacing (m): 5e-3 (the thesis), 0.605 / 363, 0.605 / 605, ...",
+    )
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--k-r", type=float, default=K_R, help="bilinear: sc / s0")
     p.add_argument(

@@ -155,6 +155,24 @@ def test_beam_counts(beam):
     assert (lo, hi) == pytest.approx((0.275, 0.325))  # columns 55..65; mid-span 0.3025 inside
 
 
+@pytest.mark.parametrize("k", [1, 3])
+def test_beam_geometry_is_the_thesis_beam_at_every_dx(k):
+    """--dx = 5 mm / k keeps the 0.605 x 0.15 m beam, its 0.075 m notch, the strip's place and
+    the loaded nodes beside mid-span (until stop 22 the beam grew with dx and the strip moved);
+    a dx that does not divide the beam is refused, naming it."""
+    dx = 5e-3 / k
+    g = tpb.geometry(dx, 11 * k)
+    assert (g["length"], g["height"]) == pytest.approx((0.605, 0.15))
+    assert g["notch"] == [(pytest.approx(0.3025), 0.0), (pytest.approx(0.3025), 0.075)]
+    assert g["load_x"] == pytest.approx((0.3025 - dx / 2, 0.3025 + dx / 2))
+    x0, _, x1, _ = g["pd_box"]
+    n = 11 * k  # (n + 1) / 2 columns left of mid-span, (n - 1) / 2 right of it, as the thesis' 11
+    assert (x0, x1) == pytest.approx((0.3025 - dx / 2 - (n - 1) / 2 * dx, 0.3025 + dx / 2 + (n - 3) / 2 * dx))
+    for bad in (10e-3, 2.5e-3):
+        with pytest.raises(pdc.PdcoupleError, match=f"parameter dx = {bad!r} must divide the 0.605 x 0.15 m"):
+            tpb.geometry(bad)
+
+
 def test_notch_cuts_the_right_bonds(beam):
     """Cut iff the bond crosses x = 0.3025 at a height y <= 0.075 (the tip touching counts)."""
     g, model, problem = beam
