@@ -36,8 +36,11 @@ class Dirichlet:
             node coordinates ``x`` of shape (2, n).
         ux, uy: value of each component (number or ``f(x)`` of shape (n,)),
             ``None`` to leave it free.
-        value: ``f(x) -> (2, n)`` giving both components at once.
-        name: label for reactions (default: the group name).
+        value: ``f(x) -> (2, n)`` giving both components at once (instead of ux, uy).
+        name: label for reactions (default: the group name; ``dirichlet_k`` for a tag or a
+            predicate, k its position in the list).
+
+    A node two conditions share (a corner) must get the same value of a component from both.
     """
 
     where: Where
@@ -159,6 +162,10 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
         message = "no Dirichlet condition: the stiffness is singular (rigid-body motions are free)"
     for k, bc in enumerate(bcs):
         label = bc.label(k)
+        if bc.value is not None and (bc.ux is not None or bc.uy is not None):
+            message = message or f"Dirichlet condition {label!r} gives value and ux/uy: give one of them"
+        elif bc.value is None and bc.ux is None and bc.uy is None:
+            message = message or f"Dirichlet condition {label!r} fixes no component: give ux, uy or value"
         sel = select_nodes(model, bc.where, f"Dirichlet condition {label!r}")
         sel = sel[sel < nodes.n_owned]
         labels.append(label)
@@ -174,11 +181,11 @@ def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
             dofs.append(2 * sel + c)
             vals.append(v)
             owner.append(np.full(len(sel), k))
-    raise_on_all(comm, message, BoundaryConditionError)
     d = np.concatenate(dofs) if dofs else np.zeros(0, np.int64)
     v = np.concatenate(vals) if vals else np.zeros(0)
     o = np.concatenate(owner) if owner else np.zeros(0, int)
-    d, first = np.unique(d, return_index=True)  # a later condition does not override an earlier one
+    raise_on_all(comm, message or _conflict(d, v, o, labels, nodes), BoundaryConditionError)
+    d, first = np.unique(d, return_index=True)  # a dof two conditions fix alike: the first's label
     cons = Constraints(d.astype(np.int64), v[first], o[first], labels)
     _check_rigid(model, cons)
     return cons
@@ -242,6 +249,23 @@ def _roller_line(comm, cons: Constraints, x: np.ndarray, k: int, tol: float):
     if len(points) < 3 or np.ptp(points[:, c]) > tol:
         return None
     return c, round(float(points[0, c]) / tol) * tol + 0.0, points  # 0, not 1e-20
+
+
+def _conflict(dofs: np.ndarray, values: np.ndarray, owner: np.ndarray, labels: list, nodes) -> str | None:
+    """Two conditions that fix one dof to different values (the first one was kept, silently)."""
+    order = np.lexsort((np.arange(len(dofs)), dofs))
+    d, v = dofs[order], values[order]
+    same = np.flatnonzero(d[1:] == d[:-1])
+    tol = 1e-12 * np.maximum(np.abs(v[same]), np.abs(v[same + 1]))
+    bad = same[np.abs(v[same] - v[same + 1]) > tol]
+    if len(bad) == 0:
+        return None
+    a, b = order[bad[0]], order[bad[0] + 1]
+    return (
+        f"Dirichlet conditions {labels[owner[a]]!r} and {labels[owner[b]]!r} both fix u{'xy'[dofs[a] % 2]} "
+        f"of the node at {_fmt(nodes.x[dofs[a] // 2])}, to {values[a]:.6g} and {values[b]:.6g}: "
+        "give that node one value (leave the component free in one of them, or use a predicate)"
+    )
 
 
 def _non_finite(values: np.ndarray, sel: np.ndarray, what: str, nodes) -> str | None:

@@ -183,6 +183,30 @@ def test_empty_dirichlet_set(model):
     )
 
 
+@pytest.mark.parametrize(
+    "bcs, needle",
+    [
+        (
+            [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("bottom", ux=1e-3)],
+            "Dirichlet conditions 'left' and 'bottom' both fix ux of the node at (0, 0), to 0 and 0.001",
+        ),
+        ([pdc.Dirichlet("left", value=lambda x: np.zeros((2, x.shape[1])), ux=0.0)], "gives value and ux/uy"),
+        ([pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right")], "'right' fixes no component"),
+    ],
+    ids=["conflict", "value-and-ux", "no-component"],
+)
+def test_dirichlet_conditions_that_say_two_things_or_nothing(model, bcs, needle):
+    """Third fresh user: the first of two conflicting conditions won at a shared corner, value= beat
+    ux=, and a condition without a component did nothing; each silently."""
+    expect_error(errors.BoundaryConditionError, lambda: pdc.LinearProblem(model, bcs), needle)
+
+
+def test_a_corner_two_conditions_fix_alike_is_accepted(model):
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("bottom", uy=0.0)]
+    with pdc.LinearProblem(model, bcs) as problem:
+        assert problem.constraints.labels == ["left", "bottom"]
+
+
 def _fails_on_rank_0(x):
     """A node predicate that works on every rank but rank 0 (raises there)."""
     if COMM.rank == 0:
