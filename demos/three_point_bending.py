@@ -260,6 +260,7 @@ def main(argv=None) -> int:
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 
+    compare = compared_run(args.compare) if args.compare else None  # before the run, not after it
     g, model, problem = build(args, comm)
     control = StepControl(steps=args.steps, min_fraction=args.min_fraction, max_broken=args.max_broken)
     run = run_steps(
@@ -317,7 +318,7 @@ def main(argv=None) -> int:
         "files": run.files,
     }
     if not args.no_pictures:
-        summary["files"].update(pictures(out, model, problem, run, g, args, sign))
+        summary["files"].update(pictures(out, model, problem, run, g, args, sign, compare))
     write_json(out / "summary.json", summary, comm)
     norm = pdc._dolfinx.function_vector(problem.u).norm()
     if comm.rank == 0:
@@ -338,20 +339,32 @@ def count_fem_elements(model) -> int:
     return int(model.comm.allreduce(int(np.count_nonzero(model.fem_cells[:n_own]))))
 
 
-def pictures(out, model, problem, run, g, args, sign: float) -> dict:
+def compared_run(directory: str) -> dict:
+    """The curve of the run in `directory` (``--compare``), labelled from its summary.json if that
+    is a three-point bending summary; refused on every rank, naming the problem."""
+    path = Path(directory)
+    try:
+        U, F = read_curve(path / "curve.csv")
+    except (OSError, ValueError, IndexError) as err:
+        why = f"{type(err).__name__}: {err}"
+        raise pdc.PdcoupleError(f"--compare {directory}: no curve.csv of a run ({why})") from None
+    name = directory
+    try:
+        s = json.loads((path / "summary.json").read_text())
+        if s.get("demo") == "three_point_bending":
+            m = s["horizon"] / s["geometry"]["dx"]
+            name = f"{s['model']}, m = {m:g} ({s.get('force', 'load')} force)"
+    except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+        pass  # no or another summary: the directory names the curve
+    return {"label": name, "x": 1e3 * U, "y": 1e-3 * np.abs(F), "style": "dashed"}
+
+
+def pictures(out, model, problem, run, g, args, sign: float, compare: dict | None) -> dict:
     cols = run.curve.columns()
     label = f"{args.model}, m = {args.m:g} ({args.force} force)"
     curves = [{"label": label, "x": 1e3 * cols["displacement"], "y": sign * 1e-3 * cols["reaction"]}]
-    if args.compare:
-        other = read_curve(Path(args.compare) / "curve.csv")
-        info = Path(args.compare) / "summary.json"
-        name = args.compare
-        if info.exists():
-            s = json.loads(info.read_text())
-            name = (
-                f"{s['model']}, m = {s['horizon'] / s['geometry']['dx']:g} ({s.get('force', 'load')} force)"
-            )
-        curves.append({"label": name, "x": 1e3 * other[0], "y": 1e-3 * np.abs(other[1]), "style": "dashed"})
+    if compare:
+        curves.append(compare)
     U = run.curve.records[-1].displacement
     files = {
         "curve_png": plot_curves(
@@ -381,7 +394,7 @@ def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     rows = [r for r in csv.reader(ln for ln in path.read_text().splitlines() if not ln.startswith("#"))]
     head = rows[0]
-    data = np.array(rows[1:], dtype=float)
+    data = np.array(rows[1:], dtype=float).reshape(len(rows) - 1, len(head))
     return data[:, head.index("displacement")], data[:, head.index("reaction")]
 
 

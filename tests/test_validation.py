@@ -233,3 +233,18 @@ def test_lpanel_crack_judgement():
     away = [p for p in level if p[0] < 0.18]  # starts 7 cm from the corner
     assert not lpanel.judge_crack(away, 0.015)["pass"]
     assert not lpanel.judge_crack([], 0.015)["pass"]
+
+
+def test_compare_directory_is_read_before_the_run(shared_tmp):
+    """--compare was read only to draw the pictures, after the whole run: a wrong path raised
+    there, with no summary.json written (third fresh user). compared_run, called first, names it."""
+    with pytest.raises(pdc.PdcoupleError, match="--compare .*missing: no curve.csv of a run"):
+        tpb.compared_run(str(shared_tmp / "missing"))
+    run = shared_tmp / "other"
+    if COMM.rank == 0:
+        run.mkdir(exist_ok=True)
+        (run / "curve.csv").write_text("# a curve\nstep,displacement,reaction\n0,0,0\n1,1e-4,-2000\n")
+        (run / "summary.json").write_text('{"demo": "cantilever"}')
+    COMM.barrier()
+    curve = tpb.compared_run(str(run))
+    assert curve["label"] == str(run) and curve["y"].tolist() == [0.0, 2.0]
