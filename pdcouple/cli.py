@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .errors import PdcoupleError
+from .figure import check_size
 from .nodes import _fmt
 
 PLACEHOLDER = "inspection uses a placeholder material E = 1, nu = 1/3 (check_poisson=False): counts, "
@@ -98,6 +99,11 @@ def inspect(args, comm) -> int:
     from . import CoupledModel, Material, read_mesh
 
     out = _Printer(comm)
+    if args.picture:  # before the report, not after it (a raw traceback there, third fresh user)
+        try:
+            check_size(args.size)
+        except ValueError as err:
+            raise PdcoupleError(f"--size: {err}") from None
     domain = read_mesh(args.mesh, comm)
     out(f"pdcouple inspect: {args.mesh} on {comm.size} rank(s)")
     out.row("physical surfaces", _groups(domain.cell_groups))

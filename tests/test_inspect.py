@@ -115,6 +115,15 @@ def test_missing_group_and_picture(meshes, capsys, shared_tmp):
     assert size == (640, 400)
 
 
+@pytest.mark.mpi
+def test_a_picture_size_too_small_is_refused_before_the_report(meshes, capsys, shared_tmp):
+    """It was checked after the whole report and died with a traceback (third fresh user)."""
+    ok, _ = meshes
+    (out, err), status = run(capsys, ok, "--picture", shared_tmp / "z.png", "--size", 0, 0)
+    assert status == 1 and "pdcouple inspect:" not in out
+    assert COMM.rank != 0 or "error: --size: picture size [0, 0] must be at least 200 x 150 pixels" in err
+
+
 @pytest.mark.skipif(COMM.size > 1, reason="starts a serial python process")
 def test_module_entry_point(meshes):
     _, narrow = meshes
