@@ -325,7 +325,7 @@ def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
     if fam.n_bonds == 0:
         return mask
     tree = cKDTree(x)
-    r = distance * (1 + 1e-9)
+    r = distance * (1 + 1e-9) + 1e-9 * model.grid.dx  # the bound is exclusive: 0 kept nothing
     for end in (fam.x[fam.i], fam.x[fam.j]):
         d, _ = tree.query(end, distance_upper_bound=r)
         mask |= np.isfinite(d)

@@ -456,6 +456,19 @@ def test_no_fail_takes_one_group_name(model):
     listed.destroy()
 
 
+def test_no_fail_distance_zero_keeps_the_bonds_of_the_selected_nodes(model):
+    """Distance 0 is accepted and meant the bonds that start or end at the nodes; the search bound
+    is exclusive, so it kept none (third fresh user)."""
+    centre = np.array([0.010, 0.006])
+    here = lambda x: np.isclose(x[0], centre[0]) & np.isclose(x[1], centre[1])  # noqa: E731
+    problem = damage_problem(model, no_fail=([here], 0.0))
+    fam = model.family
+    at = lambda ends: np.all(np.isclose(fam.x[ends], centre, rtol=0, atol=1e-9), axis=1)  # noqa: E731
+    expected = COMM.allreduce(int(np.count_nonzero(at(fam.i) | at(fam.j))))
+    assert expected > 0 and COMM.allreduce(int(problem.state.no_fail.sum())) == expected
+    problem.destroy()
+
+
 def test_break_and_solve_rounds_exhausted(model, out_dir):
     """PMB with one break-and-solve round per load level: the first level with new breaks stops the run."""
     problem = damage_problem(model)
