@@ -159,6 +159,11 @@ class Bilinear:
         """Bilinear law whose total fracture energy is G_F (sc from the area under the law)."""
         check_positive("G_F (fracture energy)", G_F)
         G0 = pmb_fracture_energy(s0, E, horizon, plane)
+        if not G_F > G0:  # k_r = G_F / G0 would be <= 1 (a value the caller never gave)
+            raise MaterialError(
+                f"parameter G_F = {G_F!r} must exceed the brittle (PMB) fracture energy of s0, "
+                f"{G0:.6g} J/m^2 here: the bilinear law's k_r = G_F / G0 must be > 1"
+            )
         return cls(s0, G_F / G0)
 
     @property

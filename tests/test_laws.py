@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pdcouple.errors import MaterialError
 from pdcouple.laws import PMB, Bilinear, BondState, pmb_fracture_energy
 from pdcouple.material import critical_stretch
 
@@ -255,3 +256,11 @@ def test_moment_correction_matches_the_fourth_moments_of_the_disc(m):
     assert w @ (ex**2 * ey**2) == pytest.approx(np.pi * m**3 / 12.0, rel=1e-12)
     plain = Template.make(m, "exact")
     assert plain.beta @ (plain.length * ex**4) != pytest.approx(np.pi * m**3 / 4.0, rel=1e-3)  # it corrects
+
+
+def test_a_fracture_energy_below_the_brittle_one_is_named():
+    """G_F below G0(s0) said "parameter k_r = 0.5 must be ... > 1", a k_r the caller never gave."""
+    G0 = pmb_fracture_energy(1e-4, 25.85e9, 0.015, "stress")
+    with pytest.raises(MaterialError, match=r"parameter G_F = 1\.0 must exceed the brittle \(PMB\) fracture"):
+        Bilinear.from_fracture_energy(1e-4, 1.0, 25.85e9, 0.015, "stress")
+    assert Bilinear.from_fracture_energy(1e-4, 2 * G0, 25.85e9, 0.015, "stress").k_r == pytest.approx(2.0)
