@@ -172,7 +172,14 @@ from pdcouple.io import gather_nodes, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int, run_steps
+from pdcouple.runner import (
+    add_output_arguments,
+    computed_arguments,
+    non_negative,
+    positive,
+    positive_int,
+    run_steps,
+)
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -322,7 +329,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
     p.add_argument("--dx", type=positive, default=5e-3, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
-    p.add_argument("--patch", type=positive, default=0.02, help="loading patch width (m)")
+    p.add_argument("--patch", type=non_negative, default=0.02, help="loading patch width (m); 0: one node")
     p.add_argument("--pd-box", type=float, nargs=4, default=PD_BOX, metavar=("X0", "Y0", "X1", "Y1"))
     p.add_argument("--coarse", type=positive, default=0.025, help="coupled: largest element size (m)")
     p.add_argument("--u-max", type=positive, default=0.8e-3, help="final load-point displacement (m)")
