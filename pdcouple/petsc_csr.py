@@ -23,7 +23,8 @@ _lib = None
 def _petsc():
     global _lib
     if _lib is None:
-        paths = sorted({line.split()[-1] for line in open("/proc/self/maps") if "libpetsc" in line})
+        with open("/proc/self/maps") as maps:  # closed (a ResourceWarning, third fresh user)
+            paths = sorted({line.split()[-1] for line in maps if "libpetsc" in line})
         if not paths:
             raise RuntimeError("libpetsc is not loaded: import petsc4py first")
         _lib = ctypes.CDLL(paths[0])
