@@ -2,8 +2,9 @@
 
 The load factor goes from 0 to ``max_load`` in ``steps`` equal increments.
 A step whose SNES solve diverges, or that breaks more than ``max_broken``
-bonds, is undone and retried with half the increment; after an easy step
-(few Newton iterations) the increment grows back towards the nominal one.
+bonds (while the increment can still be halved), is undone and retried with
+half the increment; after an easy step (few Newton iterations) the increment
+grows back towards the nominal one.
 With PMB bonds the load is held while solve -> break over-stretched bonds is
 repeated until no bond exceeds s0 (``sequential=True`` breaks only the most
 stretched bond per solve: the sequentially linear scheme).
@@ -38,7 +39,8 @@ class StepControl:
         min_fraction: smallest increment, as a fraction of the nominal one.
         growth: increment growth factor after an easy step.
         easy_iterations: Newton iterations at or below which a step is easy.
-        max_broken: undo and cut a step breaking more bonds than this (None: no limit).
+        max_broken: undo and cut a step breaking more bonds than this, down to the smallest
+            increment (`min_fraction`), where such a step is accepted (None: no limit).
         sequential: PMB only: break only the most stretched bond per solve.
         max_rounds: PMB break-and-solve rounds allowed at one load level.
         relax_overshoot: softening laws: where even the smallest step fails, the
