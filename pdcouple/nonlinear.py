@@ -129,9 +129,12 @@ class DamageProblem:
             self.cracks = crack_polylines(cracks)
             notes = [check_crack_path(model, self.cracks)]  # warnings: issued after the set-up
             self.constraints = resolve_dirichlet(model, list(bcs))
-            if not getattr(self, "_warned_rollers", False):  # once, as the warning below
+            # each warning once: an adaptive problem sets itself up again at every growth (the same
+            # on every rank)
+            self._warned = getattr(self, "_warned", set())
+            if "rollers" not in self._warned:
                 notes.append(pd_against_rollers(model, self.constraints))
-                self._warned_rollers = notes[-1] is not None
+                self._warned |= {"rollers"} if notes[-1] else set()
             self.op = CoupledOperator(model, self.constraints.dofs)
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
             self.op.A.setNearNullSpace(self._near_null)
@@ -145,11 +148,10 @@ class DamageProblem:
                 self.state.broken |= crack_cuts(model, self.cracks, check=True)
                 if no_fail is not None:
                     self.state.no_fail |= bonds_near(model, self.no_fail_nodes, no_fail[1])
-                if not isinstance(self.law, Elastic) and not getattr(self, "_warned_near_loads", False):
+                if not isinstance(self.law, Elastic) and "near loads" not in self._warned:
                     kept = self.state.no_fail | self.state.broken
                     notes.append(breakable_near_loads(model, self.constraints, kept))
-                    # once: an adaptive problem sets itself up again at every growth (the same on every rank)
-                    self._warned_near_loads = notes[-1] is not None
+                    self._warned |= {"near loads"} if notes[-1] else set()
                 self.state.damage[:] = self.state.broken
             self.initial_cut = self.state.broken.copy()  # per local bond: cut by an initial crack
             self.n_initially_cut = self.count(self.state.broken)

@@ -323,23 +323,21 @@ OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every")
 
 def positive(text: str) -> float:
     """argparse type: a finite number > 0 (``--dx 0`` ended in a ZeroDivisionError)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number > 0")
-    return value
+    return _finite_number(text, zero=False)
 
 
 def non_negative(text: str) -> float:
     """argparse type: a finite number >= 0 (a loading patch of width 0 is a point load)."""
+    return _finite_number(text, zero=True)
+
+
+def _finite_number(text: str, zero: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number >= 0")
+    if not (math.isfinite(value) and (value > 0 or zero and value == 0)):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number {'>=' if zero else '>'} 0")
     return value
 
 
