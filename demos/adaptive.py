@@ -54,7 +54,13 @@ from pdcouple.adaptive import (
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
-from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int
+from pdcouple.runner import (
+    add_output_arguments,
+    computed_arguments,
+    positive,
+    positive_int,
+    refuse_inapplicable,
+)
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -157,6 +163,7 @@ def main(argv=None) -> int:
     )
     add_output_arguments(p, "results/adaptive")
     args = p.parse_args(argv)
+    refuse_inapplicable(p, args, [("k_r", args.law == "bilinear", "with --law bilinear")])
     comm = MPI.COMM_WORLD
     out = Path(args.out)
     reference = fixed_run_summary(args.reference, comm) if args.reference else None

@@ -53,7 +53,14 @@ from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int, run_steps
+from pdcouple.runner import (
+    add_output_arguments,
+    computed_arguments,
+    positive,
+    positive_int,
+    refuse_inapplicable,
+    run_steps,
+)
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,6 +135,10 @@ def main(argv=None) -> int:
         help="SNES/KSP option under the pdcouple_ prefix, e.g. snes_monitor=",
     )
     args = p.parse_args(argv)
+    bilinear = args.law == "bilinear"
+    refuse_inapplicable(
+        p, args, [("k_r", bilinear, "with --law bilinear"), ("sequential", not bilinear, "with --law pmb")]
+    )
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 

@@ -178,6 +178,7 @@ from pdcouple.runner import (
     non_negative,
     positive,
     positive_int,
+    refuse_inapplicable,
     run_steps,
 )
 from pdcouple.stepping import StepControl
@@ -341,7 +342,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    coupled = args.model == "coupled"
+    refuse_inapplicable(p, args, [(d, coupled, "with --model coupled") for d in ("pd_box", "coarse")])
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 

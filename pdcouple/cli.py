@@ -20,6 +20,7 @@ import numpy as np
 from .errors import PdcoupleError
 from .figure import check_size
 from .nodes import _fmt
+from .runner import refuse_inapplicable
 
 PLACEHOLDER = "inspection uses a placeholder material E = 1, nu = 1/3 (check_poisson=False): counts, "
 PLACEHOLDER += "sizes and the family check do not depend on it"
@@ -67,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="estimate the LU memory from a formula instead of a trial MUMPS factorization",
     )
+    p.set_defaults(command_parser=p)  # its defaults tell which options were given
     return parser
 
 
@@ -77,6 +79,10 @@ def main(argv: Sequence[str] | None, comm) -> int:
         if comm.rank == 0:
             build_parser().print_help()
         return 2
+    drawn = "with --picture"
+    refuse_inapplicable(
+        args.command_parser, args, [("node", args.picture, drawn), ("size", args.picture, drawn)]
+    )
     try:
         return inspect(args, comm)
     except PdcoupleError as err:  # raised on every rank together

@@ -352,6 +352,24 @@ def positive_int(text: str) -> int:
     return value
 
 
+def refuse_inapplicable(parser: argparse.ArgumentParser, args, rules) -> None:
+    """Refuse options given where they have no effect (``--k-r`` with ``--law pmb``, say).
+
+    Args:
+        parser: the front that parsed `args` (its defaults tell what was given).
+        args: the parsed arguments.
+        rules: ``(dest, applies, where)`` triples: the option of ``dest`` is refused
+            when its value is not the default and ``applies`` is false; ``where``
+            says when it applies ("with --law bilinear").
+
+    Exits through ``parser.error`` (status 2) on every rank alike: the arguments are.
+    """
+    for dest, applies, where in rules:
+        if not applies and getattr(args, dest) != parser.get_default(dest):
+            option = "--" + dest.replace("_", "-")
+            parser.error(f"{option} has an effect only {where}; it would be ignored here")
+
+
 def add_output_arguments(parser, out: str) -> None:
     """The output options of a damage demo's argparse front (``OUTPUT_OPTIONS``); `out` is the default."""
     a = parser.add_argument

@@ -126,6 +126,30 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
     assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)
 
 
+@pytest.mark.parametrize(
+    "demo, options, needle",
+    [
+        ("cantilever", ["--k-r", "4"], "--k-r has an effect only with --law bilinear"),
+        (
+            "cantilever",
+            ["--law", "bilinear", "--sequential"],
+            "--sequential has an effect only with --law pmb",
+        ),
+        ("adaptive", ["--k-r", "4"], "--k-r has an effect only with --law bilinear"),
+        ("lpanel", ["--model", "pd", "--coarse", "0.05"], "--coarse has an effect only with --model coupled"),
+        ("lpanel", ["--model", "pd", "--pd-box", "0", "0.2", "0.3", "0.3"], "--pd-box has an effect only"),
+    ],
+    ids=["k_r-pmb", "sequential-bilinear", "adaptive-k_r-pmb", "lpanel-pd-coarse", "lpanel-pd-box"],
+)
+def test_demo_refuses_options_it_would_ignore(out_dir, demo, options, needle, capsys):
+    """An option that changes nothing in the chosen run was accepted silently (fresh user)."""
+    out = out_dir / "ignored"
+    with pytest.raises(SystemExit) as exit_:
+        load_demo(demo).main(["--out", str(out), *options])
+    assert exit_.value.code == 2 and needle in capsys.readouterr().err
+    assert not COMM.bcast(out.exists() if COMM.rank == 0 else None, root=0)
+
+
 # --- initial cracks ---------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "crack, leaves, element",

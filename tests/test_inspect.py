@@ -124,6 +124,17 @@ def test_a_picture_size_too_small_is_refused_before_the_report(meshes, capsys, s
     assert COMM.rank != 0 or "error: --size: picture size [0, 0] must be at least 200 x 150 pixels" in err
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("options", [("--node", 0.03, 0.02), ("--size", 640, 400)], ids=["node", "size"])
+def test_picture_options_without_a_picture_are_refused(meshes, capsys, options):
+    """They were ignored without a word (fresh user)."""
+    ok, _ = meshes
+    with pytest.raises(SystemExit) as exit_:
+        run(capsys, ok, *options)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and f"{options[0]} has an effect only with --picture" in err
+
+
 @pytest.mark.skipif(COMM.size > 1, reason="starts a serial python process")
 def test_module_entry_point(meshes):
     _, narrow = meshes
