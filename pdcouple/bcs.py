@@ -274,7 +274,7 @@ def _non_finite(values: np.ndarray, sel: np.ndarray, what: str, nodes) -> str | 
         return None
     n = sel[bad[0]]
     at = ", ".join(f"{v:.6g}" for v in nodes.x[n])
-    return f"{what} = {values[bad[0]]} at node {nodes.global_index[n]} ({at}) is not a finite number"
+    return f"{what} = {values[bad[0]]} at node {nodes.gmsh_tag[n]} ({at}) is not a finite number"
 
 
 def _check_rigid(model, cons: Constraints) -> None:

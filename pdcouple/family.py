@@ -228,7 +228,7 @@ def build_family(
         k, x_i = off[first], x_pd_all[owner[first]]
         distance = np.linalg.norm(nodes.x[k] - x_i) / dx
         message = (
-            f"node {nodes.global_index[k]} at {_fmt(nodes.x[k])} lies in a family cell of PD node at "
+            f"node {nodes.gmsh_tag[k]} at {_fmt(nodes.x[k])} lies in a family cell of PD node at "
             f"{_fmt(x_i)} ({distance:.3f} dx from it) but is not on the PD grid (dx = {dx:.6g}, origin "
             f"{_fmt(grid.origin)}): the mesh must be a regular grid over the PD zone and a band "
             f"of at least one horizon ({horizon_factor:g} dx) around it, to the farthest family cell "
@@ -237,16 +237,17 @@ def build_family(
     raise_on_all(comm, message, FamilyError)
     cand = cand[~grid.off_grid(nodes.x[cand])]  # the rest lie in no family cell: never a member
 
-    g_c, x_c, pd_c = _gather(comm, nodes.global_index[cand], nodes.x[cand], nodes.is_pd[cand])
+    g_c, x_c, pd_c, tag_c = _gather(
+        comm, nodes.global_index[cand], nodes.x[cand], nodes.is_pd[cand], nodes.gmsh_tag[cand]
+    )
     keys = _keys(grid.index(x_c))
     order = np.argsort(keys, kind="stable")
-    keys, g_c, x_c, pd_c = keys[order], g_c[order], x_c[order], pd_c[order]
+    keys, g_c, x_c, pd_c, tag_c = keys[order], g_c[order], x_c[order], pd_c[order], tag_c[order]
     dup = np.flatnonzero(keys[1:] == keys[:-1])
     message = None
     if len(dup):
-        message = (
-            f"two mesh nodes ({g_c[dup[0]]}, {g_c[dup[0] + 1]}) at the same grid position {_fmt(x_c[dup[0]])}"
-        )
+        a, b = tag_c[dup[0]], tag_c[dup[0] + 1]
+        message = f"two mesh nodes ({a}, {b}) at the same grid position {_fmt(x_c[dup[0]])}"
     raise_on_all(comm, message, FamilyError)
 
     ix = grid.index(nodes.x[pd_own])
@@ -317,7 +318,7 @@ def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | No
     k = bad[0]
     node = pd_own[mi[k]]
     return (
-        f"incomplete family: PD node {nodes.global_index[node]} at {_fmt(nodes.x[node])} has no mesh "
+        f"incomplete family: PD node {nodes.gmsh_tag[node]} at {_fmt(nodes.x[node])} has no mesh "
         f"node at grid position {_fmt(pts[k])} (offset {tuple(int(v) for v in tmpl.offsets[mt[k]])} dx), "
         f"which lies inside the body within the horizon; the mesh must be a regular grid of spacing "
         f"{grid.dx:.6g} over at least one horizon around the PD zone (band too narrow or mesh coarsened "

@@ -29,6 +29,8 @@ class Nodes:
         is_pd: (n_local,) PD label (consistent between owner and ghosts).
         cells: (n_cells_local, k) nodes of every local cell.
         range_starts: first global node of every rank (length comm.size + 1).
+        gmsh_tag: (n_local,) the node's tag in the gmsh mesh it was read from (what
+            messages name: ``global_index`` is dolfinx's numbering, not the file's).
     """
 
     x: np.ndarray
@@ -39,6 +41,7 @@ class Nodes:
     cells: np.ndarray
     range_starts: np.ndarray
     imap: object
+    gmsh_tag: np.ndarray
 
     @property
     def n_local(self) -> int:
@@ -118,7 +121,9 @@ def make_nodes(V, pd_cells: np.ndarray | None) -> Nodes:
     # dolfinx evaluates vertex coordinates cell by cell, so the copies of a shared node can differ
     # in the last bits between ranks; the outline and the bond visibility tests need one value.
     x = owner_values(imap, dfx.dof_coordinates(V))
-    return Nodes(x, n_owned, global_index, owner, is_pd, cells, starts, imap)
+    # dolfinx's gmsh reader numbers the file's nodes by tag - 1 (it checks the tags are 1..N)
+    gmsh_tag = dfx.input_node_index(V.mesh, cells) + 1
+    return Nodes(x, n_owned, global_index, owner, is_pd, cells, starts, imap, gmsh_tag)
 
 
 @dataclass(frozen=True)
@@ -185,7 +190,7 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
     message = None
     if len(off):
         message = (
-            f"PD node {nodes.global_index[off[0]]} at {_fmt(nodes.x[off[0]])} is not on the regular grid "
+            f"PD node {nodes.gmsh_tag[off[0]]} at {_fmt(nodes.x[off[0]])} is not on the regular grid "
             f"of spacing dx = {dx:.6g} from {_fmt(origin)}"
         )
     raise_on_all(comm, message, MeshError)

@@ -212,7 +212,7 @@ class AdaptiveModel(CoupledModel):
                 f"the grown PD zone is not on the grid of the initial one (dx = {prev.grid.dx:.6g} from "
                 f"{_fmt(prev.grid.origin)})"
                 + (
-                    f": node {self.nodes.global_index[off[0]]} at {_fmt(self.nodes.x[off[0]])}"
+                    f": node {self.nodes.gmsh_tag[off[0]]} at {_fmt(self.nodes.x[off[0]])}"
                     if len(off)
                     else ""
                 )

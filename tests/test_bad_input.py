@@ -481,7 +481,7 @@ def test_family_incomplete_inside_body():
     n = fem.nodes
     own = slice(0, n.n_owned)
     x_all = np.concatenate(COMM.allgather(n.x[own]))
-    g_all = np.concatenate(COMM.allgather(n.global_index[own]))
+    g_all = np.concatenate(COMM.allgather(n.gmsh_tag[own]))  # the message names the gmsh tag
     assert np.allclose(x_all[g_all == node], at, atol=1e-12)
     assert 0.004 - 1e-12 <= at[0] <= 0.008 + 1e-12
     assert 0.0 <= missing[0] <= 0.012 and 0.0 <= missing[1] <= 0.008

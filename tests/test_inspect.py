@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mpi4py import MPI
 
@@ -122,6 +123,29 @@ def test_a_picture_size_too_small_is_refused_before_the_report(meshes, capsys, s
     (out, err), status = run(capsys, ok, "--picture", shared_tmp / "z.png", "--size", 0, 0)
     assert status == 1 and "pdcouple inspect:" not in out
     assert COMM.rank != 0 or "error: --size: picture size [0, 0] must be at least 200 x 150 pixels" in err
+
+
+@pytest.mark.mpi
+def test_nodes_know_their_gmsh_tags(meshes):
+    """Messages name nodes by their tag in the .msh file (they gave dolfinx's numbering)."""
+    ok, _ = meshes
+    nodes = pdc.CoupledModel(pdc.read_mesh(ok, COMM), pdc.Material(1.0, 1 / 3), pd_zone="PD").nodes
+    by_tag = None
+    if COMM.rank == 0:
+        import gmsh
+
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        try:
+            gmsh.open(str(ok))
+            tags, xyz, _ = gmsh.model.mesh.getNodes()
+        finally:
+            gmsh.finalize()
+        by_tag = np.full((int(tags.max()) + 1, 2), np.nan)
+        by_tag[tags.astype(int)] = xyz.reshape(-1, 3)[:, :2]
+    by_tag = COMM.bcast(by_tag, root=0)
+    assert COMM.allreduce(float(np.abs(by_tag[nodes.gmsh_tag] - nodes.x).max()), op=MPI.MAX) < 1e-15
+    assert not np.array_equal(nodes.gmsh_tag - 1, nodes.global_index) or COMM.size == 1
 
 
 @pytest.mark.mpi
