@@ -58,7 +58,8 @@ class BondState:
 
 
 class Elastic:
-    """Linear bonds that never break (the linear coupled model)."""
+    """Linear bonds that never break (the linear coupled model); those cut by an initial crack
+    carry nothing."""
 
     name = "elastic"
     smooth = True
@@ -66,8 +67,10 @@ class Elastic:
     def evaluate(
         self, s, state: BondState, frozen: bool = False, rate: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Force factor s and tangent 1 of every bond (no damage; the arguments of the other laws)."""
-        return s, np.ones_like(s)
+        """Force factor s and tangent 1 of every bond but the broken ones, 0 of those (cut by an
+        initial crack: they were taken as intact); the arguments are the other laws'."""
+        intact = (~state.broken).astype(float)
+        return s * intact, intact
 
     def loading(self, s: np.ndarray, state: BondState) -> np.ndarray:
         return np.zeros(len(s), bool)

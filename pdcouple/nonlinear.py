@@ -281,13 +281,19 @@ class DamageProblem:
         bond states do not change the solution is linear in the load factor:
         the predictor ``u * load / load_old`` is then already converged and no
         Newton iteration is spent (all elastic and PMB steps without new breaks).
+        A PD node whose bonds have all broken feels no force, so Newton never
+        moves it: the predictor leaves it where it was (scaled, it drifted
+        further at every step).
         """
         self._alive("solve")
         x = dfx.function_vector(self.u)
         c = self.constraints
         old, self.load = self.load, float(load)
         if old > 0:
+            held = self._detached_dofs()
+            u_held = x.getArray()[held]
             x.scale(self.load / old)
+            x.getArray()[held] = u_held
         else:
             x.getArray()[c.dofs] = self.load * c.values
         self._cache = None
@@ -312,6 +318,16 @@ class DamageProblem:
         r = self._r.norm()
         self._converged_residual = r
         return SolveResult(reason > 0, its, r, reason)
+
+    def _detached_dofs(self) -> np.ndarray:
+        """Free dofs of the owned PD nodes that have bonds, all of them broken."""
+        fam, n = self.model.family, self.model.nodes.n_owned
+        if fam is None or not fam.n_bonds:
+            return np.zeros(0, dtype=np.int64)
+        intact = np.bincount(fam.i, ~self.state.broken, minlength=n)
+        nodes = np.flatnonzero((intact == 0) & (np.bincount(fam.i, minlength=n) > 0))
+        dofs = (2 * nodes[:, None] + np.arange(2)).ravel()
+        return dofs[~np.isin(dofs, self.constraints.dofs)]
 
     def _newton(self, x, start, fallback: bool, rtol, atol, stol, maxit) -> tuple[int, int]:
         """SNES from x; where Newton fails on a softening law, the secant iteration from `start`."""

@@ -597,3 +597,49 @@ def test_breakable_bonds_next_to_an_imposed_displacement_are_named(law, no_fail,
     assert bool(named) == (warned and COMM.rank == 0), texts
     if named:
         assert "('pull'; the first from the node at" in named[0] and "'left'" not in named[0]
+
+
+def _node_values(model, u, at):
+    """u (n_local, 2 values) at the node at `at`, from its owner, on every rank."""
+    nodes = model.nodes
+    k = np.flatnonzero(np.all(np.abs(nodes.x[: nodes.n_owned] - at) < 1e-9, axis=1))
+    found = u.x.array.reshape(-1, 2)[k[0]].copy() if len(k) else None
+    return next(v for v in COMM.allgather(found) if v is not None)
+
+
+def test_a_detached_pd_node_stays_where_it_was(model):
+    """The predictor scaled a node whose bonds had all broken, so it drifted at every step
+    (Newton never moves it: it feels no force); the rest of the field is unaffected."""
+    at = np.array([0.010, 0.006])  # inside the PD zone
+    fam = model.family
+    touching = np.all(np.abs(fam.x[fam.i] - at) < 1e-9, axis=1) | np.all(
+        np.abs(fam.x[fam.j] - at) < 1e-9, axis=1
+    )
+    assert COMM.allreduce(int(touching.sum())) > 40  # both directions of its bonds
+    problem, fresh = (damage_problem(model, law=Elastic(), cracks=()) for _ in range(2))
+    assert problem.solve(1.0).converged
+    before = _node_values(model, problem.u, at)
+    assert np.abs(before).max() > 1e-6  # it moved with the plate (ux ~ 1e-5 at the right edge)
+    problem.state.broken |= touching
+    fresh.state.broken |= touching
+    assert problem.solve(2.0).converged and fresh.solve(2.0).converged
+    assert np.array_equal(_node_values(model, problem.u, at), before)
+    others = ~np.all(np.abs(model.nodes.x - at) < 1e-9, axis=1)
+    diff = np.abs(problem.u.x.array.reshape(-1, 2)[others] - fresh.u.x.array.reshape(-1, 2)[others]).max()
+    assert COMM.allreduce(float(diff), op=MPI.MAX) < 1e-10 * 2e-5
+    for p in (problem, fresh):
+        p.destroy()
+
+
+def test_an_initial_crack_cuts_elastic_bonds_too(model):
+    """The Elastic law carried force in the bonds an initial crack cut (the crack was ignored)."""
+    fields = []
+    for law, cracks in ((Elastic(), [INSIDE]), (PMB(1.0), [INSIDE]), (Elastic(), [])):
+        problem = DamageProblem(model, law, BCS, cracks=cracks)
+        assert problem.solve(1.0).converged
+        fields.append(problem.u.x.array.copy())
+        problem.destroy()
+    scale = COMM.allreduce(float(np.abs(fields[1]).max()), op=MPI.MAX)
+    gap = lambda a, b: COMM.allreduce(float(np.abs(a - b).max()), op=MPI.MAX) / scale  # noqa: E731
+    assert gap(fields[0], fields[1]) < 1e-12  # PMB with a stretch it never reaches: the same bonds
+    assert gap(fields[0], fields[2]) > 1e-3  # the crack opens
