@@ -316,6 +316,32 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     )
 
 
+def interface_damage(model, damaged: np.ndarray) -> str | None:
+    """The warning (the same on every rank) if `damaged` bonds include bonds from PD nodes to
+    FEM nodes, else None (collective).
+
+    The coupling has no crack model on the FEM side: an element touching a PD node stays intact,
+    so once the bonds across the interface fail the elements pull on their FEM nodes with nothing
+    pulling back, the reactions stop balancing and the load rises (a review's plate pulled until
+    its crack reached the interface: 161 such bonds broke in one step, the secant stiffness rose
+    to 1.55 times the elastic one and the overall imbalance to 0.59).
+    """
+    fam = model.family
+    hit = np.flatnonzero(damaged & ~fam.is_pd[fam.j])
+    n = model.comm.allreduce(len(hit))
+    if n == 0:
+        return None
+    first = (fam.x[fam.i[hit[0]]], fam.x[fam.j[hit[0]]]) if len(hit) else None
+    i, j = next(f for f in model.comm.allgather(first) if f is not None)
+    return (
+        f"{n} bonds from PD nodes to FEM nodes are damaged (the first from the PD node at {_fmt(i)} "
+        f"to the FEM node at {_fmt(j)}): the crack has reached the PD-FEM interface, where the "
+        "elements stay intact, so the reactions no longer balance and the load is overestimated "
+        "from here on. Extend the PD zone beyond where the crack can go, or let it grow "
+        "(pdcouple.adaptive.AdaptiveProblem)"
+    )
+
+
 def bonds_near(model, own: np.ndarray, distance: float) -> np.ndarray:
     """Bonds (local) with an end within `distance` of the owned nodes `own` of any rank (collective)."""
     check_positive("no_fail distance", distance, strict=False)  # on every rank, before any gather

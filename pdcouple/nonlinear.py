@@ -41,6 +41,7 @@ from .cracks import (
     check_crack_path,
     crack_cuts,
     crack_polylines,
+    interface_damage,
     no_fail_nodes,
 )
 from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
@@ -417,6 +418,12 @@ class DamageProblem:
         """Record the converged state in the bond history; returns bonds broken now (global)."""
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
+        if "interface" not in self._warned and self.model.family is not None:
+            note = interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut)
+            if note:
+                self._warned.add("interface")  # on every rank: the note is the same on all
+                if self.comm.rank == 0:
+                    warnings.warn(note, PdcoupleWarning, stacklevel=2)
         return self.count(new)
 
     def worst_excess(self) -> float:

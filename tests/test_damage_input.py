@@ -643,3 +643,26 @@ def test_an_initial_crack_cuts_elastic_bonds_too(model):
     gap = lambda a, b: COMM.allreduce(float(np.abs(a - b).max()), op=MPI.MAX) / scale  # noqa: E731
     assert gap(fields[0], fields[1]) < 1e-12  # PMB with a stretch it never reaches: the same bonds
     assert gap(fields[0], fields[2]) > 1e-3  # the crack opens
+
+
+def test_damage_at_the_pd_fem_interface_is_named(model):
+    """Bonds from PD to FEM nodes that fail leave the elements there intact: the reactions stop
+    balancing and the load rises (a reviewer's plate: secant 1.55 times the elastic stiffness),
+    without a word. A warning names the first such bond, once."""
+    problem = damage_problem(model, law=PMB(1.0), cracks=())
+    fam = model.family
+    to_fem = np.flatnonzero(~fam.is_pd[fam.j])
+    assert COMM.allreduce(len(to_fem)) > 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert problem.solve(1.0).converged
+        problem.commit()  # nothing damaged yet
+        problem.state.broken[to_fem[:1]] = True  # one bond on each rank that has some
+        problem.commit()
+        problem.commit()
+    problem.destroy()
+    texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
+    assert len(texts) == (COMM.rank == 0)
+    counts = COMM.allgather(min(len(to_fem), 1))
+    if texts:
+        assert texts[0].startswith(f"{sum(counts)} bonds from PD nodes to FEM nodes are damaged (the first")
