@@ -418,13 +418,14 @@ class DamageProblem:
         """Record the converged state in the bond history; returns bonds broken now (global)."""
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
+        note = None
         if "interface" not in self._warned and self.model.family is not None:
             note = interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut)
-            if note:
-                self._warned.add("interface")  # on every rank: the note is the same on all
-                if self.comm.rank == 0:
-                    warnings.warn(note, PdcoupleWarning, stacklevel=2)
-        return self.count(new)
+            self._warned |= {"interface"} if note else set()  # the note is the same on every rank
+        n = self.count(new)
+        if note and self.comm.rank == 0:  # after the collective calls (an error under -W error)
+            warnings.warn(note, PdcoupleWarning, stacklevel=2)
+        return n
 
     def worst_excess(self) -> float:
         """Largest s / s0 among bonds that would break now (0 if none), over all ranks."""
