@@ -359,7 +359,8 @@ _CAUSES = {
     "Dirichlet values": " (the Dirichlet values changed)",
     "loads": " (the loads changed)",
 }
-_FIRST = ("demo", "args", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
+# "law" before its parameters: PMB -> bilinear read "law.k_r is '(missing)' there" (fresh user)
+_FIRST = ("demo", "args", "law", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
 _LAST = ("problem",)  # the digests (problem_fingerprint): other entries name a cause better
 
 

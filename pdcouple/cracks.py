@@ -17,6 +17,12 @@ from .nodes import _fmt
 def crack_polylines(cracks: Sequence) -> list[np.ndarray]:
     """Crack polylines as (n, 2) float arrays; a clear error for anything else."""
     out = []
+    flat = np.asarray(cracks, dtype=object)
+    if len(cracks) >= 2 and flat.ndim == 2 and flat.shape[1] == 2:  # [(x0, y0), (x1, y1)]: points
+        raise PdcoupleError(
+            "cracks is a list of polylines, each a list of (x, y) points; it was given points: "
+            "wrap the polyline in a list, cracks=[[(x0, y0), (x1, y1), ...]]"
+        )
     for k, line in enumerate(cracks):
         try:
             pts = np.asarray(line, dtype=float)

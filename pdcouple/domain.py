@@ -229,6 +229,7 @@ def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, *
 
     try:
         _on_root(comm, rank, build, f"gmsh script {script.name} failed")
-        return from_gmsh_model(gmsh, comm, rank, source=f"{script.name} {params}", _checked=True)
+        source = f"{script.name} {params}" if params else script.name  # not "lpanel.py {}"
+        return from_gmsh_model(gmsh, comm, rank, source=source, _checked=True)
     finally:
         _finalize(comm, rank)

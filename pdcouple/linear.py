@@ -52,6 +52,12 @@ FACTOR_KEYS = ("pc_factor_", "mat_mumps_", "mat_superlu")  # options that only a
 FACTORISATIONS = ("lu", "cholesky", "ilu", "icc")
 
 
+def ksp_reason(reason: int) -> str:
+    """PETSc's name of a KSP converged reason (-5: DIVERGED_BREAKDOWN)."""
+    names = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items() if isinstance(v, int) and k.isupper()}
+    return names.get(int(reason), "unknown")
+
+
 def user_options(prefix: str, options: dict | None) -> dict:
     """The options the user set for solvers under `prefix`: the command line's, then the dict's."""
     db = PETSc.Options().getAll()
@@ -306,7 +312,9 @@ class LinearProblem:
             reason = self._solve(A, b, x)
         b.destroy()
         if reason < 0:
-            raise ConvergenceError(f"linear solve failed ({self.solver}): KSP converged reason {reason}")
+            raise ConvergenceError(
+                f"linear solve failed ({self.solver}): KSP converged reason {reason} ({ksp_reason(reason)})"
+            )
         dfx.scatter_forward(self.u)
         self._residual = None
         return self.u

@@ -666,3 +666,29 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
     counts = COMM.allgather(min(len(to_fem), 1))
     if texts:
         assert texts[0].startswith(f"{sum(counts)} bonds from PD nodes to FEM nodes are damaged (the first")
+
+
+def test_fresh_user_messages(out_dir):
+    """Four messages a fresh user found obscure."""
+    from pdcouple.checkpoint import _first_difference
+    from pdcouple.cracks import crack_polylines
+    from pdcouple.linear import ksp_reason
+
+    # one polyline not wrapped in a list: "crack 0 must be a polyline" named the wrong thing
+    expect_error(PdcoupleError, lambda: crack_polylines([(0.0, 0.0), (1.0, 1.0)]), "it was given points")
+    assert len(crack_polylines([[(0, 0), (1, 1)], [(0, 1), (1, 2), (2, 3)]])) == 2
+    # PMB -> bilinear on restart named "law.k_r is '(missing)' there" first
+    pmb, bilinear = {"law": {"law": "pmb", "s0": 1e-3}}, {"law": {"law": "bilinear", "s0": 1e-3, "k_r": 3.0}}
+    assert _first_difference(pmb, bilinear) == ("law.law", "pmb", "bilinear")
+    assert ksp_reason(-5) == "DIVERGED_BREAKDOWN" and ksp_reason(-999) == "unknown"
+    # a script without parameters: "not found in plate.py {}"
+    script = out_dir / "plate.py"
+    if COMM.rank == 0:
+        rectangle = ROOT / "meshes" / "rectangle.py"
+        script.write_text(
+            f"import runpy\n\n\ndef build(gmsh):\n"
+            f"    runpy.run_path({str(rectangle)!r})['build'](gmsh, length=0.02, height=0.01, dx=1e-3)\n"
+        )
+    COMM.barrier()
+    domain = pdc.mesh_from_script(script, COMM)
+    expect_error(pdc.PdcoupleError, lambda: domain.cell_tag("Pd"), "not found in plate.py; groups")
