@@ -45,6 +45,7 @@ from .cracks import (
     no_fail_nodes,
 )
 from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
+from .fragments import FreeParts
 from .laws import BondLaw, BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
@@ -171,6 +172,7 @@ class DamageProblem:
             self._atol = 0.0
             self._converged_residual = 0.0
             self._lowrank = None
+            self._free_parts = None  # pdcouple.fragments.FreeParts, made at the first broken bond
             self._secant = False
             self.secant_fallback = bool(secant_fallback)
             self._rate = 1.0
@@ -178,6 +180,10 @@ class DamageProblem:
             self.relaxations = 0
             self._factorised_before = 0  # factorisations of the run before a restart
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
+            if self.n_initially_cut and "free part" not in self._warned:  # a crack across the body
+                self._free_parts = FreeParts(model, self.constraints)
+                notes.append(self._free_parts.check(self.state.broken))
+                self._warned |= {"free part"} if notes[-1] else set()
         except BaseException as err:  # refused input: the PETSc objects made so far go too
             if on_every_rank(err):
                 self.destroy()
@@ -418,12 +424,17 @@ class DamageProblem:
         """Record the converged state in the bond history; returns bonds broken now (global)."""
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
-        note = None
+        notes = []
         if "interface" not in self._warned and self.model.family is not None:
-            note = interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut)
-            self._warned |= {"interface"} if note else set()  # the note is the same on every rank
+            notes.append(interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut))
+            self._warned |= {"interface"} if notes[-1] else set()  # the same on every rank
         n = self.count(new)
-        if note and self.comm.rank == 0:  # after the collective calls (an error under -W error)
+        if n and "free part" not in self._warned:  # n: the same on every rank
+            if self._free_parts is None:  # built at the first break: a run without any pays nothing
+                self._free_parts = FreeParts(self.model, self.constraints)
+            notes.append(self._free_parts.check(self.state.broken))
+            self._warned |= {"free part"} if notes[-1] else set()
+        for note in filter(None, notes if self.comm.rank == 0 else ()):  # after the collective calls
             warnings.warn(note, PdcoupleWarning, stacklevel=2)
         return n
 

@@ -692,3 +692,77 @@ def test_fresh_user_messages(out_dir):
     COMM.barrier()
     domain = pdc.mesh_from_script(script, COMM)
     expect_error(pdc.PdcoupleError, lambda: domain.cell_tag("Pd"), "not found in plate.py; groups")
+
+
+def _strip_model():
+    """A PD strip across the whole width of a coupled plate: a crack along it cuts the plate in two."""
+    domain = pdc.mesh_from_script(
+        ROOT / "meshes" / "rectangle.py",
+        COMM,
+        length=0.02,
+        height=0.012,
+        dx=1e-3,
+        pd_box=(0, 0.004, 0.02, 0.008),
+    )
+    return pdc.CoupledModel(domain, STEEL)
+
+
+ACROSS = [(-0.001, 0.0065), (0.021, 0.0065)]
+PIN = (lambda x: (np.abs(x[0]) < 1e-9) & (np.abs(x[1]) < 1e-9), "pin")
+
+
+@pytest.mark.parametrize(
+    "top, cracks, free",
+    [
+        ({"uy": 1e-5}, [ACROSS], "x translation"),
+        ({"ux": 0.0, "uy": 1e-5}, [ACROSS], None),
+        ({"uy": 1e-5}, [INSIDE], None),
+    ],
+    ids=["slides", "held", "not-cut-through"],
+)
+def test_a_part_cut_free_is_named(top, cracks, free):
+    """A crack across a plate held by a roller and a pin left its upper half free to slide: the
+    Jacobian singular, its ux arbitrary and different on every rank count, without a word (fresh
+    user's double-edge-notched plate). Held in x as well, or not cut through: no warning."""
+    model = _strip_model()
+    bcs = [
+        pdc.Dirichlet("bottom", uy=0.0),
+        pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1]),
+        pdc.Dirichlet("top", **top),
+    ]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        problem = DamageProblem(model, PMB(1.0), bcs, cracks=cracks)
+        assert problem.solve(1.0).converged
+    problem.destroy()
+    texts = [str(w.message) for w in caught if "cut free by broken bonds" in str(w.message)]
+    assert len(texts) == int(free is not None and COMM.rank == 0), texts
+    if texts:
+        assert texts[0].startswith("1 part of the body cut free") and f"free in {free})" in texts[0]
+        n_upper = 21 * 6  # the nodes above the crack (y >= 7 mm) on the 21 x 13 grid
+        assert f"the largest: {n_upper} nodes around (0.01, 0.0095)" in texts[0]
+
+
+def test_a_part_cut_free_by_breaking_bonds_is_named():
+    """Found when the bonds break, not only at an initial crack."""
+    model = _strip_model()
+    bcs = [
+        pdc.Dirichlet("bottom", uy=0.0),
+        pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1]),
+        pdc.Dirichlet("top", uy=1e-5),
+    ]
+    problem = DamageProblem(model, PMB(1e-9), bcs)
+    assert problem.solve(1.0).converged
+    fam = model.family
+    yi, yj = fam.x[fam.i, 1], fam.x[fam.j, 1]
+    crossing = (yi - 0.0065) * (yj - 0.0065) < 0
+    # the law breaks the stretched bonds across y = 6.5 mm; those that the plate's contraction
+    # compresses are broken by hand; no other bond may break
+    problem.state.broken |= crossing & (problem.stretch() <= 1e-9)
+    problem.state.no_fail |= ~crossing
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert problem.commit() > 0
+    problem.destroy()
+    texts = [str(w.message) for w in caught if "cut free by broken bonds" in str(w.message)]
+    assert len(texts) == int(COMM.rank == 0)
