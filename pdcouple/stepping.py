@@ -297,8 +297,9 @@ class LoadStepper:
                 if self.increment < self._min_step * (1 - 1e-12):
                     raise ConvergenceError(
                         f"step {step + 1}: no convergence at load factor {target:.6g} "
-                        f"(displacement {self.displacement(target):.6g}) after {cuts} step cuts; "
-                        f"last residual norm {residual:.3e}"
+                        f"(displacement {self.displacement(target):.6g}) after {cuts} cut(s) of this "
+                        f"step, to an increment of {2 * self.increment:.6g} of the load factor (the "
+                        f"smallest allowed: {self._min_step:.6g}); last residual norm {residual:.3e}"
                     )
             step += 1
             rec = self._record(step, new, newton, solves, residual, cuts)

@@ -346,7 +346,10 @@ def test_snes_failure_stops_the_run(model, out_dir):
     assert 0 < lam < 0.125
     assert numbers_after(msg, "(displacement") == pytest.approx(2e-5 * lam, rel=1e-5)
     halvings = round(math.log2(1 / control.min_fraction))  # down to the smallest step, and one more
-    assert f"after {halvings + 1} step cuts" in msg
+    assert f"after {halvings + 1} cut(s) of this step, to an increment of " in msg
+    assert numbers_after(msg, "the smallest allowed:") == pytest.approx(
+        control.min_fraction / control.steps, rel=1e-5
+    )
     assert numbers_after(msg, "last residual norm") > 0
     curve, saved = read_curve(out / "curve.csv"), read_checkpoint(out / "checkpoint.npz")
     assert list(curve["step"]) == [0] and len(saved["meta"]["curve"]) == 1
