@@ -17,8 +17,7 @@ from .nodes import _fmt
 def crack_polylines(cracks: Sequence) -> list[np.ndarray]:
     """Crack polylines as (n, 2) float arrays; a clear error for anything else."""
     out = []
-    flat = np.asarray(cracks, dtype=object)
-    if len(cracks) >= 2 and flat.ndim == 2 and flat.shape[1] == 2:  # [(x0, y0), (x1, y1)]: points
+    if len(cracks) >= 2 and all(_is_point(p) for p in cracks):  # [(x0, y0), (x1, y1)]: points
         raise PdcoupleError(
             "cracks is a list of polylines, each a list of (x, y) points; it was given points: "
             "wrap the polyline in a list, cracks=[[(x0, y0), (x1, y1), ...]]"
@@ -31,6 +30,14 @@ def crack_polylines(cracks: Sequence) -> list[np.ndarray]:
         out.append(pts)
     _segments(out)
     return out
+
+
+def _is_point(p) -> bool:
+    """`p` is one (x, y) pair of numbers."""
+    try:
+        return len(p) == 2 and all(np.ndim(v) == 0 and np.isreal(v) for v in p)
+    except TypeError:  # a number: no len()
+        return False
 
 
 def _segments(polylines: Sequence) -> tuple[np.ndarray, np.ndarray]:
