@@ -179,6 +179,9 @@ class AdaptiveProblem(DamageProblem):
         if self.growth.strain_fraction is not None and s0 is None:
             raise MaterialError("the strain criterion needs a critical stretch: Growth(critical_stretch=...)")
         self.s0 = s0
+        # damage reaching the zone's edge grows the zone (or is reported as leaving the candidate
+        # region): DamageProblem's interface warning would come before the growth that answers it
+        self._warned = {"interface"}
         self._start(model)
         self.initial_pd_nodes = model.n_pd
 

@@ -8,6 +8,7 @@ assertion is on gathered (global) values, so it holds on every rank.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -344,7 +345,13 @@ def crack_run(comm) -> dict:
 
 
 def test_crack_run_is_the_same_on_one_and_on_all_ranks():
-    here, alone = crack_run(COMM), crack_run(MPI.COMM_SELF)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        here = crack_run(COMM)
+    # the zone grows where damage reaches its edge: DamageProblem's warning for damage at the
+    # PD-FEM interface would come before the growth (it did, in this run)
+    assert not [w for w in caught if "PD-FEM interface" in str(w.message)]
+    alone = crack_run(MPI.COMM_SELF)
     assert here["growths"] >= 2 and here["broken"][-1] > 0
     assert here["n_pd"][-1] > here["n_pd"][0]
     np.testing.assert_array_equal(here["n_pd"], alone["n_pd"])
