@@ -344,8 +344,10 @@ def interface_damage(model, damaged: np.ndarray) -> str | None:
     n = model.comm.allreduce(len(hit))
     if n == 0:
         return None
-    first = (fam.x[fam.i[hit[0]]], fam.x[fam.j[hit[0]]]) if len(hit) else None
-    i, j = next(f for f in model.comm.allgather(first) if f is not None)
+    ends = np.concatenate([fam.x[fam.i[hit]], fam.x[fam.j[hit]]], axis=1)  # (xi, yi, xj, yj)
+    first = ends[np.lexsort(ends.T[::-1])[0]] if len(hit) else None  # the same on any partition
+    first = min(tuple(f) for f in model.comm.allgather(first) if f is not None)
+    i, j = np.array(first[:2]), np.array(first[2:])
     return (
         f"{n} bonds from PD nodes to FEM nodes are damaged (the first from the PD node at {_fmt(i)} "
         f"to the FEM node at {_fmt(j)}): the crack has reached the PD-FEM interface, where the "

@@ -10,24 +10,26 @@ that motion is arbitrary and differs between rank counts.
 The parts are the connected components of the graph whose edges are the intact
 bonds and the elements (every cell that is not a PD cell: elements never
 break). The element graph does not change: its components are found once and
-each becomes one vertex, so a check handles the PD nodes and the intact bonds
-only. The graphs live on rank 0.
+each becomes one vertex, and the bonds become edges between those vertices,
+once. The graph lives on rank 0; a check gathers one bit per bond (broken or
+not) and finds the components of the intact edges.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .io import PD_CELL, element_kinds
 from .nodes import _fmt
 
 MOTIONS = ("x translation", "y translation", "rotation")
-MIN_NODES = 3  # smaller parts: a detached node or a pair, held by the Jacobian's guard
+MIN_NODES = 2  # a single node: detached, held by the Jacobian's guard (a pair is not: it slides)
 
 
 def _gather(comm, *arrays):
+    """The arrays of every rank, concatenated in rank order, on rank 0 (the local ones elsewhere)."""
     if comm.size == 1:
         return arrays
     parts = comm.gather(arrays, root=0)
@@ -39,49 +41,66 @@ def _gather(comm, *arrays):
 class FreeParts:
     """Finds the parts that the broken bonds cut free of every condition that holds them.
 
+    The graph is gathered to rank 0 once; a check sends one bit per bond.
+
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
         constraints: its resolved Dirichlet conditions (owned dofs).
     """
 
     def __init__(self, model, constraints):
-        self.model, self.comm = model, model.comm
+        self.comm = comm = model.comm
         nodes, fam = model.nodes, model.family
-        cells = nodes.cells[element_kinds(model) != PD_CELL]
         g = nodes.global_index
-        edges = np.stack([cells[:, :1].repeat(cells.shape[1] - 1, axis=1), cells[:, 1:]], axis=-1).reshape(
-            -1, 2
-        )
-        (edges,) = _gather(self.comm, g[edges])
+        cells = nodes.cells[element_kinds(model) != PD_CELL]
+        star = np.stack([cells[:, :1].repeat(cells.shape[1] - 1, axis=1), cells[:, 1:]], axis=-1)
+        (elements,) = _gather(comm, g[star.reshape(-1, 2)])
         dofs = constraints.dofs
-        cons = _gather(self.comm, g[dofs // 2], dofs % 2, nodes.x[dofs // 2])
-        self._bond_ends = (fam.global_index[fam.i], fam.global_index[fam.j]) if fam is not None else None
-        self.x = None
-        if self.comm.rank == 0:
-            n = int(self.model.n_nodes)
-            self._label = _components(n, edges)  # node -> element-graph part
-            self._cons = cons
-        (x,) = _gather(self.comm, nodes.x[: nodes.n_owned])
-        (gi,) = _gather(self.comm, g[: nodes.n_owned])
-        if self.comm.rank == 0:
-            self.x = np.empty((int(self.model.n_nodes), 2))
-            self.x[gi] = x
+        cons = _gather(comm, g[dofs // 2], dofs % 2, nodes.x[dofs // 2])
+        x, gx = _gather(comm, nodes.x[: nodes.n_owned], g[: nodes.n_owned])
+        none = np.zeros(0, dtype=np.int64)
+        ends = _gather(comm, *((fam.global_index[fam.i], fam.global_index[fam.j]) if fam else (none, none)))
+        self._n_bonds = comm.gather(fam.n_bonds if fam else 0, root=0)
+        if comm.rank != 0:
+            return
+        n = int(model.n_nodes)
+        self.x = np.empty((n, 2))
+        self.x[gx] = x
+        self._label = _components(n, elements)  # node -> part of the element graph (never breaks)
+        self._cons = cons
+        # bonds between two element-graph parts, as undirected edges between those parts; the
+        # directed bonds i -> j and j -> i of a PD pair are one edge, intact while either is
+        a, b = self._label[ends[0]], self._label[ends[1]]
+        key = np.minimum(a, b) * (n + 1) + np.maximum(a, b)
+        edges, self._edge_of = np.unique(key, return_inverse=True)  # sorted by first vertex
+        self._first, self._second = edges // (n + 1), edges % (n + 1)
+        self._n_vertices = int(self._label.max()) + 1 if n else 0
+        self._between = a != b  # bonds inside one part join nothing new
 
     def check(self, broken: np.ndarray) -> str | None:
-        """The warning if intact bonds leave a part of `MIN_NODES` nodes or more free, else None.
+        """The warning if the intact bonds leave a part of `MIN_NODES` nodes or more free, else None.
 
         Collective; the same answer on every rank.
         """
-        if self._bond_ends is None:
-            return None
-        i, j = (e[~broken] for e in self._bond_ends)
-        i, j = _gather(self.comm, i, j)
-        message = self._free(i, j) if self.comm.rank == 0 else None
+        (bits,) = _gather(self.comm, np.packbits(broken))
+        message = None
+        if self.comm.rank == 0:
+            chunks = np.split(bits, np.cumsum([-(-k // 8) for k in self._n_bonds])[:-1])
+            gone = np.concatenate(
+                [np.unpackbits(c, count=k).astype(bool) for c, k in zip(chunks, self._n_bonds)]
+            )
+            keep = self._between & ~gone
+            intact = np.bincount(self._edge_of[keep], minlength=len(self._first)) > 0
+            message = self._free(self._first[intact], self._second[intact])
         return self.comm.bcast(message, root=0)
 
-    def _free(self, i: np.ndarray, j: np.ndarray) -> str | None:
-        label = self._label
-        part = _components(int(label.max()) + 1, np.stack([label[i], label[j]], axis=1))[label]
+    def _free(self, first: np.ndarray, second: np.ndarray) -> str | None:
+        """The message for the parts that edges (first, second) between vertices leave free."""
+        label, n = self._label, self._n_vertices
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(first, minlength=n), out=indptr[1:])  # `first` is sorted
+        graph = csr_matrix((np.ones(len(second), dtype=np.int8), second, indptr), shape=(n, n))
+        part = connected_components(graph, directed=False)[1][label]
         n_parts = int(part.max()) + 1
         size = np.bincount(part, minlength=n_parts)
         node, comp, xc = self._cons
@@ -98,7 +117,12 @@ class FreeParts:
             return None
         worst = np.flatnonzero(free)[np.argmax(size[free])]
         centre = self.x[part == worst].mean(axis=0)
-        motion = MOTIONS[int(np.argmax(np.abs(vec[worst, :, 0])))]
+        loose = eig[worst] <= 1e-10 * max(eig[worst, -1], 1.0)
+        if loose.all():
+            motion = "every rigid motion (no condition on it)"
+        else:
+            named = {int(np.argmax(np.abs(vec[worst, :, k]))) for k in np.flatnonzero(loose)}
+            motion = " and ".join(MOTIONS[k] for k in sorted(named))
         many = int(free.sum())
         return (
             f"{many} part{'s' if many > 1 else ''} of the body cut free by broken bonds and not held "

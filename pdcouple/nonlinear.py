@@ -173,6 +173,7 @@ class DamageProblem:
             self._converged_residual = 0.0
             self._lowrank = None
             self._free_parts = None  # pdcouple.fragments.FreeParts, made at the first broken bond
+            self._free_checked = 0  # broken bonds at its last check
             self._secant = False
             self.secant_fallback = bool(secant_fallback)
             self._rate = 1.0
@@ -180,10 +181,8 @@ class DamageProblem:
             self.relaxations = 0
             self._factorised_before = 0  # factorisations of the run before a restart
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
-            if self.n_initially_cut and "free part" not in self._warned:  # a crack across the body
-                self._free_parts = FreeParts(model, self.constraints)
-                notes.append(self._free_parts.check(self.state.broken))
-                self._warned |= {"free part"} if notes[-1] else set()
+            if "free part" not in self._warned:  # an initial crack across the body
+                notes.append(self._check_free_parts())
         except BaseException as err:  # refused input: the PETSc objects made so far go too
             if on_every_rank(err):
                 self.destroy()
@@ -429,14 +428,27 @@ class DamageProblem:
             notes.append(interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut))
             self._warned |= {"interface"} if notes[-1] else set()  # the same on every rank
         n = self.count(new)
-        if n and "free part" not in self._warned:  # n: the same on every rank
-            if self._free_parts is None:  # built at the first break: a run without any pays nothing
-                self._free_parts = FreeParts(self.model, self.constraints)
-            notes.append(self._free_parts.check(self.state.broken))
-            self._warned |= {"free part"} if notes[-1] else set()
+        if "free part" not in self._warned:
+            notes.append(self._check_free_parts())
         for note in filter(None, notes if self.comm.rank == 0 else ()):  # after the collective calls
             warnings.warn(note, PdcoupleWarning, stacklevel=2)
         return n
+
+    def _check_free_parts(self) -> str | None:
+        """The free-part warning if the broken bonds changed since the last check (collective).
+
+        Bonds also break outside :meth:`commit` (the relaxation's rounds), and a restored
+        snapshot mends them: the count of broken bonds, not the last commit's, decides.
+        """
+        broken = self.count(self.state.broken) if self.model.family is not None else 0
+        if broken == self._free_checked:  # the same on every rank
+            return None
+        self._free_checked = broken
+        if self._free_parts is None:  # built at the first broken bond: a run without any pays nothing
+            self._free_parts = FreeParts(self.model, self.constraints)
+        note = self._free_parts.check(self.state.broken)
+        self._warned |= {"free part"} if note else set()
+        return note
 
     def worst_excess(self) -> float:
         """Largest s / s0 among bonds that would break now (0 if none), over all ranks."""

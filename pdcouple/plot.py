@@ -122,7 +122,7 @@ def plot_model(
         own = bonds.i == n
         hybrid = int((~mesh.is_pd[bonds.j[own]]).sum())
         family = Panel(
-            f"family of PD node {n} at ({mesh.x[n, 0]:.4g}, {mesh.x[n, 1]:.4g}) m: "
+            f"family of the PD node at ({mesh.x[n, 0]:.4g}, {mesh.x[n, 1]:.4g}) m: "
             f"{int(own.sum())} bonds, {hybrid} hybrid",
             zoom,
             _family_drawer(mesh, bonds, n),

@@ -656,10 +656,14 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
     fam = model.family
     to_fem = np.flatnonzero(~fam.is_pd[fam.j])
     assert COMM.allreduce(len(to_fem)) > 0
+    to_pd = np.flatnonzero(fam.is_pd[fam.j])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert problem.solve(1.0).converged
         problem.commit()  # nothing damaged yet
+        problem.state.broken[to_pd[:1]] = True  # a PD-PD bond: no interface
+        problem.commit()
+        assert not [w for w in caught if "PD-FEM interface" in str(w.message)]
         problem.state.broken[to_fem[:1]] = True  # one bond on each rank that has some
         problem.commit()
         problem.commit()
@@ -747,25 +751,49 @@ def test_a_part_cut_free_is_named(top, cracks, free):
 
 
 def test_a_part_cut_free_by_breaking_bonds_is_named():
-    """Found when the bonds break, not only at an initial crack."""
+    """Found when bonds break after the start, also where the law's commit breaks none itself
+    (the relaxation's rounds break bonds: the check followed the commit's count, a reviewer)."""
     model = _strip_model()
     bcs = [
         pdc.Dirichlet("bottom", uy=0.0),
         pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1]),
         pdc.Dirichlet("top", uy=1e-5),
     ]
-    problem = DamageProblem(model, PMB(1e-9), bcs)
+    problem = DamageProblem(model, PMB(1.0), bcs)
     assert problem.solve(1.0).converged
     fam = model.family
     yi, yj = fam.x[fam.i, 1], fam.x[fam.j, 1]
-    crossing = (yi - 0.0065) * (yj - 0.0065) < 0
-    # the law breaks the stretched bonds across y = 6.5 mm; those that the plate's contraction
-    # compresses are broken by hand; no other bond may break
-    problem.state.broken |= crossing & (problem.stretch() <= 1e-9)
-    problem.state.no_fail |= ~crossing
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert problem.commit() > 0
+        assert problem.commit() == 0  # nothing broke: no check
+        problem.state.broken |= (yi - 0.0065) * (yj - 0.0065) < 0
+        assert problem.commit() == 0  # nor by the law now, but the broken bonds changed
     problem.destroy()
     texts = [str(w.message) for w in caught if "cut free by broken bonds" in str(w.message)]
     assert len(texts) == int(COMM.rank == 0)
+    assert not texts or "the largest: 126 nodes around (0.01, 0.0095), free in x translation)" in texts[0]
+
+
+def test_a_pair_cut_free_is_named(model):
+    """Two PD nodes joined only to each other slide along their bond: the guard of each node's
+    block does not hold that motion (a reviewer); a single detached node is left alone."""
+    a, b = np.array([0.010, 0.006]), np.array([0.011, 0.006])  # inside the PD zone
+    fam = model.family
+    at = lambda x, p: np.all(np.abs(x - p) < 1e-9, axis=1)  # noqa: E731
+    ends_a = at(fam.x[fam.i], a) | at(fam.x[fam.j], a)
+    ends_b = at(fam.x[fam.i], b) | at(fam.x[fam.j], b)
+    between = (at(fam.x[fam.i], a) & at(fam.x[fam.j], b)) | (at(fam.x[fam.i], b) & at(fam.x[fam.j], a))
+    texts = []
+    for cut in (ends_a, (ends_a | ends_b) & ~between):
+        problem = damage_problem(model, law=PMB(1.0), cracks=())
+        assert problem.solve(1.0).converged
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            problem.state.broken |= cut
+            problem.commit()
+        problem.destroy()
+        texts.append([str(w.message) for w in caught if "cut free by broken bonds" in str(w.message)])
+    assert texts[0] == []  # one node: detached, no part
+    assert len(texts[1]) == int(COMM.rank == 0)
+    if texts[1]:
+        assert "the largest: 2 nodes around (0.0105, 0.006), free in every rigid motion" in texts[1][0]
