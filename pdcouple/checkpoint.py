@@ -313,6 +313,8 @@ class Checkpoint:
                 PdcoupleWarning,
                 stacklevel=2,
             )
+        if "curve" not in stored:  # written before the curve's reaction and displacement were kept
+            here = {k: v for k, v in here.items() if k != "curve"}
         diff = _first_difference(stored, here)
         if diff is None:
             return None

@@ -121,6 +121,13 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
         )
     elsewhere = other.get("host") not in (None, socket.gethostname())
     if elsewhere and not restart:
+        if checkpoint.is_file():  # removing the lock alone and starting over deleted it (fresh user)
+            return (
+                f"output directory {path.parent} is locked by a run on another host ({who}) and "
+                f"holds its checkpoint: if that run is gone (a requeued job on a new node), "
+                f"--restart resumes it (restart=True) and takes the lock over; to start over "
+                f"instead, remove {path} and {checkpoint}"
+            )
         return f"output directory {path.parent} is locked by a run on another host ({who}); {remove}"
     if checkpoint.is_file() and not restart:
         return (

@@ -119,7 +119,12 @@ def run_steps(
         progress = Progress(
             comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
         )
-        checkpoint = Checkpoint(out, _fingerprint(problem, control, fingerprint))
+        curve = {
+            "reaction": reaction,
+            "component": component,
+            "displacement": [float(displacement(lam)) for lam in (0.5 * control.max_load, control.max_load)],
+        }
+        checkpoint = Checkpoint(out, _fingerprint(problem, control, fingerprint, curve))
         checkpoint.started = t0
         stepper = driver.stepper(
             problem,
@@ -148,7 +153,13 @@ def run_steps(
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
 
 
-FINGERPRINT_KEYS = ("model", "problem", "law", "control")  # run_steps' own entries of the fingerprint
+FINGERPRINT_KEYS = (
+    "model",
+    "problem",
+    "law",
+    "control",
+    "curve",
+)  # run_steps' own entries of the fingerprint
 
 
 def check_fingerprint(comm, given, reserved: tuple[str, ...]) -> None:
@@ -169,8 +180,9 @@ def check_fingerprint(comm, given, reserved: tuple[str, ...]) -> None:
     raise_on_all(comm, message, PdcoupleError)
 
 
-def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | None) -> dict:
-    """What a checkpoint must match to be resumed: model, problem, law, control, the caller's."""
+def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | None, curve: dict) -> dict:
+    """What a checkpoint must match to be resumed: model, problem, law, control, the curve's force
+    and displacement (another reaction or scale mixed two quantities in one curve), the caller's."""
     # Node and bond keys do not depend on the partition: a run may resume on another number of ranks.
     model_fp = {k: v for k, v in problem.model.summary().items() if k != "ranks"}
     fp = {
@@ -178,6 +190,7 @@ def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | Non
         "problem": problem_fingerprint(problem),
         "law": problem.law.parameters(),
         "control": vars(control),
+        "curve": curve,
     }
     fp.update(given or {})
     return fp

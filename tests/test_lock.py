@@ -124,6 +124,23 @@ def test_a_lock_from_another_host_is_named_and_taken_over_by_a_restart(out):
     assert COMM.rank != 0 or any("another host" in str(w.message) for w in seen)
 
 
+def test_a_lock_from_another_host_over_a_checkpoint_points_to_restart(out):
+    """'remove the lock' alone, then a run without --restart, deleted the killed run's checkpoint
+    (a fresh user followed the message): with a checkpoint there it says --restart first."""
+    write_lock(out, 12345, host="another-host")
+    checkpoint = out / "checkpoint.npz"
+    if COMM.rank == 0:
+        checkpoint.write_bytes(b"")
+    COMM.barrier()
+    expect_error(
+        PdcoupleError,
+        lambda: take(out, COMM, False, checkpoint),
+        "holds its checkpoint: if that run is gone (a requeued job on a new node), --restart resumes it",
+        f"to start over instead, remove {out / LOCK} and {checkpoint}",
+    )
+    take(out, COMM, True, checkpoint).release()
+
+
 def test_a_reused_process_number_is_not_the_run(out, live_pid):
     """The lock keeps when its process started: another process with the same number since is not
     the run (a lock naming pid 1 was 'in use' for ever)."""

@@ -351,6 +351,51 @@ def test_runner_refuses_a_checkpoint_of_another_problem_on_the_same_mesh(shared_
     same.destroy()
 
 
+@pytest.mark.parametrize(
+    "change, key",
+    [
+        ({"reaction": "left"}, "curve.reaction is 'right' there but 'left' here"),
+        ({"component": 1}, "curve.component is 0 there but 1 here"),
+        ({"displacement": lambda lam: 2e-5 * lam}, "curve.displacement is [0.5, 1.0] there"),
+    ],
+    ids=["reaction", "component", "displacement"],
+)
+def test_a_restart_with_another_force_or_displacement_is_refused(shared_tmp, change, key):
+    """The curve's force went on from another reaction (its sign flipped mid-curve) or its
+    displacement with another scale (a fresh user), without a word; 1-3 ranks."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    first.destroy()
+    other = small_problem(0.02)
+    expect_error(
+        PdcoupleError,
+        lambda: run_steps(other, StepControl(steps=2), shared_tmp, restart=True, **(kw | change)),
+        f"belongs to another model or parameter set: {key}",
+    )
+    other.destroy()
+
+
+def test_a_checkpoint_from_before_the_curve_entry_resumes(shared_tmp):
+    """Checkpoints written before the curve's reaction and displacement were kept resume as before."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    first = small_problem(0.02)
+    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    first.destroy()
+    if COMM.rank == 0:  # as an older version wrote it
+        path = shared_tmp / "checkpoint.npz"
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data["meta"]))
+        del meta["fingerprint"]["curve"]
+        data["meta"] = np.array(json.dumps(meta))
+        np.savez(path, **data)
+    COMM.barrier()
+    again = small_problem(0.02)
+    assert run_steps(again, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
+    again.destroy()
+
+
 def test_a_checkpoint_from_before_the_problem_digests_resumes_with_a_warning(shared_tmp):
     """Checkpoints of stop 18 and earlier hold no problem digests: refused ('problem is (missing)
     there'), they would have had to be thrown away (review); they resume, saying what is unchecked."""
