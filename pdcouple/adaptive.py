@@ -590,7 +590,8 @@ def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:
     """Peak, PD nodes and wall time of a fixed-zone run's summary.json against an adaptive `summary`.
 
     Both summaries hold ``peak_force``, ``n_pd_nodes`` and ``wall_time_s`` (the demos
-    write them); the differences are adaptive / fixed - 1 and adaptive / fixed ratios.
+    write them); the differences are adaptive / fixed - 1 and adaptive / fixed ratios, the
+    time ratio of whole runs (``wall_time_before_restart_s`` added where a run was resumed).
     """
     ref = json.loads(Path(path).read_text())
     keys = ("peak_force", "displacement_at_peak", "n_pd_nodes", "wall_time_s", "ranks", "dx")
@@ -598,7 +599,9 @@ def compare_with_fixed(path: str | Path, summary: Mapping) -> dict:
     out["file"] = str(path)
     out["peak_difference"] = summary["peak_force"] / ref["peak_force"] - 1.0
     out["pd_node_ratio"] = summary["n_pd_nodes"] / ref["n_pd_nodes"]
-    out["time_ratio"] = summary["wall_time_s"] / ref["wall_time_s"]
+    # the whole run's: a resumed run's wall_time_s counts from its restart (a fresh user's 0.44 was 1.44)
+    total = lambda s: s["wall_time_s"] + (s.get("wall_time_before_restart_s") or 0.0)  # noqa: E731
+    out["time_ratio"] = total(summary) / total(ref)
     return out
 
 

@@ -613,3 +613,15 @@ def test_a_reference_of_another_grid_spacing_or_law_is_refused(shared_tmp):
         path.write_text(json.dumps({"dx": 1e-5, "peak_force": 1.0}))
     MPI.COMM_WORLD.barrier()
     check_reference(path, other, MPI.COMM_WORLD)
+
+
+def test_the_time_ratio_counts_whole_runs(tmp_path):
+    """A resumed run's wall_time_s counts from its restart: the ratio read 0.44 for 1.44 (fresh user)."""
+    from pdcouple.adaptive import compare_with_fixed
+
+    ref = tmp_path / "summary.json"
+    ref.write_text(json.dumps({"peak_force": 100.0, "n_pd_nodes": 50, "wall_time_s": 4.0}))
+    resumed = {"peak_force": 101.0, "n_pd_nodes": 25, "wall_time_s": 2.0, "wall_time_before_restart_s": 3.0}
+    out = compare_with_fixed(ref, resumed)
+    assert out["time_ratio"] == pytest.approx(5.0 / 4.0)
+    assert out["peak_difference"] == pytest.approx(0.01) and out["pd_node_ratio"] == 0.5
