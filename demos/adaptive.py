@@ -153,9 +153,14 @@ def main(argv=None) -> int:
     p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
     p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument(
-        "--tip-box", type=float, default=2.0, help="initial box around the crack tip: half-size in horizons"
+        "--tip-box",
+        type=positive,
+        default=2.0,
+        help="initial box around the crack tip: half-size in horizons",
     )
-    p.add_argument("--strip-rows", type=int, default=2, help="initial PD node rows on each side of the crack")
+    p.add_argument(
+        "--strip-rows", type=positive_int, default=2, help="initial PD node rows on each side of the crack"
+    )
     add_growth_arguments(p)
     p.add_argument(
         "--reference",

@@ -1,11 +1,11 @@
 """When and where an adaptive PD zone grows: the growth criterion.
 
-After a converged load step, a FEM node near the PD zone (within ``reach`` of
-a PD node) *asks* to turn PD when
+After a converged load step, a FEM node *asks* to turn PD when
 
-* the largest principal strain of the cells around it reaches
-  ``strain_fraction * s0`` (bond stretch is the strain along the bond, so
-  this is the stretch the most stretched bond would have there), or
+* it lies within ``reach`` of a PD node and the largest principal strain of
+  the cells around it reaches ``strain_fraction * s0`` (bond stretch is the
+  strain along the bond, so this is the stretch the most stretched bond
+  would have there), or
 * it lies within ``damage_distance`` of a PD node damaged by the loading
   (bonds cut by the initial cracks do not count).
 
@@ -50,8 +50,8 @@ class Growth:
         damage_threshold: a node counts as damaged above this damage (0..1).
         margin: cells with a vertex within this distance (m) of an asking node
             turn PD (``None``: one horizon).
-        reach: only FEM nodes within this distance (m) of a PD node may ask
-            (``None``: one horizon).
+        reach: the strain criterion asks only of FEM nodes within this distance (m)
+            of a PD node (``None``: one horizon; the damage criterion has its own).
         critical_stretch: s0 of the strain criterion (``None``: the law's s0).
         stop_outside: stop the run when nodes outside the candidate region ask
             (else they stay FEM, are reported, and the run goes on).
@@ -229,7 +229,7 @@ def add_growth_arguments(parser) -> None:
     a("--damage-distance", type=float, default=1.0, help="grow within this many horizons of damage (<0: off)")
     a("--damage-threshold", type=float, default=0.0, help="a node is damaged above this damage")
     a("--margin", type=float, default=0.5, help="cells within this many horizons turn PD")
-    a("--reach", type=float, default=1.0, help="nodes within this many horizons of PD may ask")
+    a("--reach", type=float, default=1.0, help="strain criterion: nodes within this many horizons of PD ask")
     a("--stop-outside", action="store_true", help="stop when the crack reaches the region edge")
 
 
