@@ -252,9 +252,12 @@ class Checkpoint:
             os.fsync(f.fileno())
 
     def remove_temporaries(self) -> None:
-        """Remove the temporary files of writes a kill interrupted (rank 0; the run holds the lock)."""
-        for tmp in self.directory.glob(f".{FILE}.*.tmp"):
-            tmp.unlink(missing_ok=True)
+        """Remove the temporary files of writes a kill interrupted (rank 0; the run holds the lock):
+        the checkpoint's and those of :func:`pdcouple.io.atomic_write` (summary, tables, pictures:
+        a killed picture write left ``.curve.*.tmp.png`` for good)."""
+        for pattern in (f".{FILE}.*.tmp", ".*.*.tmp.*"):
+            for tmp in self.directory.glob(pattern):
+                tmp.unlink(missing_ok=True)
 
     def exists(self, comm) -> bool:
         self.wait(comm)

@@ -846,3 +846,23 @@ def test_a_fresh_run_removes_the_pictures_its_predecessors_summary_lists(shared_
     left = ["damage.png", "curve.png", "mine.png"]
     left = COMM.bcast([(out / n).exists() for n in left] + [outside.exists()] if COMM.rank == 0 else None)
     assert left == [False, False, True, True]  # out/mine.png: not listed (the user's outside is)
+
+
+def test_a_run_removes_the_temporaries_of_killed_writes(shared_tmp):
+    """A picture write killed midway left .curve.<random>.tmp.png for good (a fresh user)."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    left = [
+        shared_tmp / ".curve.k3j2.tmp.png",
+        shared_tmp / ".summary.x8q1.tmp.json",
+        shared_tmp / ".checkpoint.npz.77.tmp",
+    ]
+    mine = shared_tmp / "notes.tmp.txt"  # not a temporary of pdcouple's: kept
+    if COMM.rank == 0:
+        for path in [*left, mine]:
+            path.write_bytes(b"half")
+    COMM.barrier()
+    problem = small_problem(0.02)
+    assert run_steps(problem, StepControl(steps=1), shared_tmp, **kw).ok
+    problem.destroy()
+    gone = COMM.bcast([not p.exists() for p in left] + [mine.exists()] if COMM.rank == 0 else None, root=0)
+    assert all(gone)
