@@ -22,6 +22,7 @@ from pdcouple.adaptive import AdaptiveProblem, AdaptiveStepper, OutsideRegionErr
 from pdcouple.growth import Decision, Growth
 from pdcouple.laws import PMB, Elastic
 from pdcouple.model import CoupledModel
+from pdcouple.runner import FINGERPRINT_KEYS
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -446,10 +447,11 @@ def test_an_adaptive_run_refuses_a_fingerprint_that_would_replace_its_own(shared
     same name would have replaced them (as run_steps' own, fresh user)."""
     problem = _crack_problem(COMM)
     out = shared_tmp / "fingerprint"
+    own = ", ".join(("growth", "zone", *FINGERPRINT_KEYS))
     expect_error(
         pdc.PdcoupleError,
         lambda: run_adaptive(problem, StepControl(steps=8), out, reaction="top", fingerprint={key: 1}),
-        f"fingerprint key {key!r} is one of pdcouple's own (growth, zone, model, problem, law, control)",
+        f"fingerprint key {key!r} is one of pdcouple's own ({own})",
     )
     problem.destroy()
     assert not out.exists()
