@@ -289,7 +289,10 @@ class DamageProblem:
         Newton iteration is spent (all elastic and PMB steps without new breaks).
         A PD node whose bonds have all broken feels no force, so Newton never
         moves it: the predictor leaves it where it was (scaled, it drifted
-        further at every step).
+        further at every step). Inside the PD zone nothing else sees it; a node
+        on the zone's edge is also a vertex of hybrid elements, which then pull
+        its FEM neighbours along with a position nothing determines: the crack
+        has reached the PD-FEM interface, and a warning says so.
         """
         self._alive("solve")
         x = dfx.function_vector(self.u)
