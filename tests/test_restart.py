@@ -376,21 +376,27 @@ def test_a_restart_with_another_force_or_displacement_is_refused(shared_tmp, cha
     other.destroy()
 
 
-def test_a_checkpoint_from_before_the_curve_entry_resumes(shared_tmp):
-    """Checkpoints written before the curve's reaction and displacement were kept resume as before."""
-    kw = dict(reaction="right", component=0, quiet=True)
+def _older_checkpoint(out, entry: str, **kw) -> None:
+    """A finished 2-step run's checkpoint in `out` without the fingerprint's `entry`, as an older
+    version wrote it."""
     first = small_problem(0.02)
-    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
+    assert run_steps(first, StepControl(steps=2), out, **kw).ok
     first.destroy()
-    if COMM.rank == 0:  # as an older version wrote it
-        path = shared_tmp / "checkpoint.npz"
+    if COMM.rank == 0:
+        path = out / "checkpoint.npz"
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}
         meta = json.loads(str(data["meta"]))
-        del meta["fingerprint"]["curve"]
+        del meta["fingerprint"][entry]
         data["meta"] = np.array(json.dumps(meta))
         np.savez(path, **data)
     COMM.barrier()
+
+
+def test_a_checkpoint_from_before_the_curve_entry_resumes(shared_tmp):
+    """Checkpoints written before the curve's reaction and displacement were kept resume as before."""
+    kw = dict(reaction="right", component=0, quiet=True)
+    _older_checkpoint(shared_tmp, "curve", **kw)
     again = small_problem(0.02)
     assert run_steps(again, StepControl(steps=2), shared_tmp, restart=True, **kw).resumed_from == 2
     again.destroy()
@@ -400,18 +406,7 @@ def test_a_checkpoint_from_before_the_problem_digests_resumes_with_a_warning(sha
     """Checkpoints of stop 18 and earlier hold no problem digests: refused ('problem is (missing)
     there'), they would have had to be thrown away (review); they resume, saying what is unchecked."""
     kw = dict(reaction="right", component=0, quiet=True)
-    first = small_problem(0.02)
-    assert run_steps(first, StepControl(steps=2), shared_tmp, **kw).ok
-    first.destroy()
-    if COMM.rank == 0:  # as an older version wrote it
-        path = shared_tmp / "checkpoint.npz"
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-        meta = json.loads(str(data["meta"]))
-        del meta["fingerprint"]["problem"]
-        data["meta"] = np.array(json.dumps(meta))
-        np.savez(path, **data)
-    COMM.barrier()
+    _older_checkpoint(shared_tmp, "problem", **kw)
     again = small_problem(0.02)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
