@@ -29,6 +29,7 @@ from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
+from .io import gather_arrays
 
 FILE = "checkpoint.npz"
 EXTRA = "extra_"  # prefix of the problem's own arrays in the file (checkpoint_arrays)
@@ -38,7 +39,7 @@ def _extra(comm, problem) -> dict | None:
     """The problem's own arrays (``checkpoint_arrays()``: name -> local rows), gathered on rank 0."""
     arrays = problem.checkpoint_arrays() if hasattr(problem, "checkpoint_arrays") else {}
     names = sorted(arrays)
-    gathered = _gather(comm, *(arrays[k] for k in names)) if names else ()
+    gathered = gather_arrays(comm, *(arrays[k] for k in names)) if names else ()
     return dict(zip(names, gathered)) if comm.rank == 0 else None
 
 
@@ -130,13 +131,6 @@ def node_bond_keys(problem) -> tuple[np.ndarray, np.ndarray]:
     return node_key, bond_key
 
 
-def _gather(comm, *arrays):
-    parts = comm.gather(arrays, root=0)
-    if comm.rank != 0:
-        return None
-    return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
-
-
 class Checkpoint:
     """Save and restore a :class:`~pdcouple.stepping.LoadStepper` run in `directory`.
 
@@ -168,14 +162,14 @@ class Checkpoint:
         stale = self._saved is None or any(a is not b for a, b in zip(self._saved[0], depends))
         if comm.allreduce(int(stale), op=MPI.MAX):  # the gathers below are collective
             node_key, bond_key = node_bond_keys(p)
-            keys = _gather(comm, node_key[:n_own], bond_key)
+            keys = gather_arrays(comm, node_key[:n_own], bond_key)
             order = (np.argsort(keys[0]), np.argsort(keys[1])) if comm.rank == 0 else None
             self._saved = (depends, keys, order)
         _, keys, order = self._saved
         U = dfx.function_array(p.u).reshape(-1, 2)[:n_own]
         st = p.state
-        nodes = _gather(comm, U)
-        bonds = _gather(comm, st.smax, st.broken, st.damage)
+        nodes = gather_arrays(comm, U)
+        bonds = gather_arrays(comm, st.smax, st.broken, st.damage)
         extra = _extra(comm, p)
         message = None
         if comm.rank == 0:

@@ -21,21 +21,11 @@ import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .io import PD_CELL, element_kinds
+from .io import PD_CELL, gather_arrays, gather_mesh
 from .nodes import _fmt
 
 MOTIONS = ("x translation", "y translation", "rotation")
 MIN_NODES = 2  # a single node: detached, held by the Jacobian's guard (a pair is not: it slides)
-
-
-def _gather(comm, *arrays):
-    """The arrays of every rank, concatenated in rank order, on rank 0 (the local ones elsewhere)."""
-    if comm.size == 1:
-        return arrays
-    parts = comm.gather(arrays, root=0)
-    return (
-        tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays))) if comm.rank == 0 else arrays
-    )
 
 
 class FreeParts:
@@ -51,22 +41,21 @@ class FreeParts:
     def __init__(self, model, constraints):
         self.comm = comm = model.comm
         nodes, fam = model.nodes, model.family
-        g = nodes.global_index
-        cells = nodes.cells[element_kinds(model) != PD_CELL]
-        star = np.stack([cells[:, :1].repeat(cells.shape[1] - 1, axis=1), cells[:, 1:]], axis=-1)
-        (elements,) = _gather(comm, g[star.reshape(-1, 2)])
-        dofs = constraints.dofs
-        cons = _gather(comm, g[dofs // 2], dofs % 2, nodes.x[dofs // 2])
-        x, gx = _gather(comm, nodes.x[: nodes.n_owned], g[: nodes.n_owned])
+        g, dofs = nodes.global_index, constraints.dofs
+        mesh = gather_mesh(model)
+        cons = gather_arrays(comm, g[dofs // 2], dofs % 2, nodes.x[dofs // 2])
         none = np.zeros(0, dtype=np.int64)
-        ends = _gather(comm, *((fam.global_index[fam.i], fam.global_index[fam.j]) if fam else (none, none)))
+        ends = gather_arrays(
+            comm, *((fam.global_index[fam.i], fam.global_index[fam.j]) if fam else (none, none))
+        )
         self._n_bonds = comm.gather(fam.n_bonds if fam else 0, root=0)
         if comm.rank != 0:
             return
         n = int(model.n_nodes)
-        self.x = np.empty((n, 2))
-        self.x[gx] = x
-        self._label = _components(n, elements)  # node -> part of the element graph (never breaks)
+        cells = mesh.cells[mesh.kind != PD_CELL]
+        star = np.stack([cells[:, :1].repeat(cells.shape[1] - 1, axis=1), cells[:, 1:]], axis=-1)
+        self.x = mesh.x
+        self._label = _components(n, star.reshape(-1, 2))  # node -> part of the element graph (never breaks)
         self._cons = cons
         # bonds between two element-graph parts, as undirected edges between those parts; the
         # directed bonds i -> j and j -> i of a PD pair are one edge, intact while either is
@@ -82,9 +71,10 @@ class FreeParts:
 
         Collective; the same answer on every rank.
         """
-        (bits,) = _gather(self.comm, np.packbits(broken))
+        bits = gather_arrays(self.comm, np.packbits(broken))
         message = None
         if self.comm.rank == 0:
+            bits = bits[0]
             chunks = np.split(bits, np.cumsum([-(-k // 8) for k in self._n_bonds])[:-1])
             gone = np.concatenate(
                 [np.unpackbits(c, count=k).astype(bool) for c, k in zip(chunks, self._n_bonds)]

@@ -217,6 +217,14 @@ def _owned(model, values, name: str = "values") -> np.ndarray:
     return v[: nodes.n_owned]
 
 
+def gather_arrays(comm, *arrays: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """Every rank's arrays concatenated in rank order, on rank 0 (None elsewhere; collective)."""
+    parts = comm.gather(arrays, root=0)
+    if comm.rank != 0:
+        return None
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(len(arrays)))
+
+
 def gather_nodes(model, values, root: int = 0) -> np.ndarray | None:
     """Gather a node field to `root` in global node order (collective).
 
