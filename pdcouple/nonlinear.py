@@ -443,7 +443,7 @@ class DamageProblem:
         Bonds also break outside :meth:`commit` (the relaxation's rounds), and a restored
         snapshot mends them: the count of broken bonds, not the last commit's, decides.
         """
-        broken = self.count(self.state.broken) if self.model.family is not None else 0
+        broken = self.count(self.state.broken)  # 0 without bonds: never checked
         if broken == self._free_checked:  # the same on every rank
             return None
         self._free_checked = broken

@@ -153,13 +153,8 @@ def run_steps(
     return RunResult(stepper.curve, stepper, wall_time(comm, t0), resumed, failure, files, before)
 
 
-FINGERPRINT_KEYS = (
-    "model",
-    "problem",
-    "law",
-    "control",
-    "curve",
-)  # run_steps' own entries of the fingerprint
+# run_steps' own entries of the fingerprint (a caller's may not replace them)
+FINGERPRINT_KEYS = ("model", "problem", "law", "control", "curve")
 
 
 def check_fingerprint(comm, given, reserved: tuple[str, ...]) -> None:
