@@ -1,7 +1,8 @@
 """The pay-off of coupling (issue 4): L-panel, coupled model with graded FEM against pure PD at the same dx.
 
-Pure PD and three coupled models (``VARIANTS``: the demo's PD zone, a tighter
-one, and the zone that ``demos/lpanel_adaptive.py`` grows from the corner) run
+Pure PD and four coupled models (``VARIANTS``: the demo's PD zone, a tighter
+one, the tighter one in a continuum that coarsens twice as fast, and the zone
+that ``demos/lpanel_adaptive.py`` grows from the corner) run
 over the same load history, each in its own process on one rank, so that its
 wall time and peak resident memory are its own, in turn ``repeat`` times (the
 fastest run of each counts); for each coupled variant:
@@ -47,10 +48,14 @@ PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
 # "coupled-tight": [0, 0.28] x [0.215, 0.315], 3 cm below and 5 cm above the corner (the computed
 # crack lies within 0.245 .. 0.265; the test's meets the left edge a few cm above the corner);
 # "coupled-adaptive": demos/lpanel_adaptive.py, the zone grown from the corner where strain and damage
-# ask for it (issue 8), inside the same region as the demo's zone.
+# ask for it (issue 8), inside the same region as the demo's zone; "coupled-graded": the tight zone
+# with the continuum coarsening twice as fast (--growth 0.5 instead of about 1/4: 2,240 nodes against
+# 2,563; a pure FEM model on that mesh is 1.3 % stiffer, 66.1 against 65.3 kN/mm).
+TIGHT = ("--pd-box", "0", "0.215", "0.28", "0.315")
 VARIANTS = {
     "coupled": (DEMO, "coupled", ()),
-    "coupled-tight": (DEMO, "coupled", ("--pd-box", "0", "0.215", "0.28", "0.315")),
+    "coupled-tight": (DEMO, "coupled", TIGHT),
+    "coupled-graded": (DEMO, "coupled", (*TIGHT, "--growth", "0.5")),
     "coupled-adaptive": (ADAPTIVE, None, ()),
     "pd": (DEMO, "pd", ()),
 }
@@ -174,7 +179,7 @@ def measure(quick: bool, repeat: int = 1) -> list[dict]:
         note = (
             f"{r['n_nodes']} nodes, {r['n_pd_nodes']} PD, {r['n_bonds']} bonds; {r['load_steps']} steps, "
             f"{r['newton_iterations']} Newton, {r['factorisations']} LU; peak {r['peak_force']:.0f} N "
-            f"at {r['displacement_at_peak'] * 1e3:.3f} mm; all runs "
+            f"at {r['displacement_at_peak'] * 1e3:.3f} mm; {_fem(r)}all runs "
             + ", ".join(f"{w:.1f}" for w in r["walls"])
             + " s"
         )
@@ -196,6 +201,12 @@ def measure(quick: bool, repeat: int = 1) -> list[dict]:
             continue
         out += _ratios(case, name, c, p, base)
     return out
+
+
+def _fem(r: dict) -> str:
+    """The stiffness of a pure FEM model on the run's mesh (the continuum's accuracy), if written."""
+    k = r.get("fem_stiffness_kN_per_mm")
+    return f"pure FEM on this mesh {k:.1f} kN/mm; " if k and r.get("n_pd_nodes") != r.get("n_nodes") else ""
 
 
 def _fastest(runs: list[dict]) -> dict:

@@ -30,7 +30,8 @@ Models (``--model``):
   spacing dx, triangles (right diagonals) on the grid; a structured band
   (ceil(m) + 1) dx wide around it (one horizon, plus one cell because the
   family search reaches m dx + dx / sqrt(2)), then unstructured triangles
-  growing to ``--coarse`` (default 25 mm), refined to min(dx, patch / 4) at
+  growing to ``--coarse`` (default 25 mm; ``--growth``: the size's increase per
+  unit distance, by default such that it reaches 25 mm 10 cm from the band), refined to min(dx, patch / 4) at
   the loading patch. Why this zone:
   the crack starts at the re-entrant corner (0.25, 0.25), the only stress
   concentration, and runs left across the vertical leg; in the test it meets
@@ -175,6 +176,7 @@ from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    growth_rate,
     non_negative,
     positive,
     positive_int,
@@ -234,6 +236,7 @@ def build(args, comm):
             band=(math.ceil(args.m) + 1) * dx,  # family search reach: up to m dx + dx / sqrt(2)
             cell="tri",
             coarse=args.coarse,
+            growth=args.growth,
             patch=patch,
         )
         material, zone = pdc.Material(E, NU), "PD"
@@ -333,6 +336,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--patch", type=non_negative, default=0.02, help="loading patch width (m); 0: one node")
     p.add_argument("--pd-box", type=float, nargs=4, default=PD_BOX, metavar=("X0", "Y0", "X1", "Y1"))
     p.add_argument("--coarse", type=positive, default=0.025, help="coupled: largest element size (m)")
+    p.add_argument(
+        "--growth", type=growth_rate, help="coupled: element size increase per unit distance from the band"
+    )
     p.add_argument("--u-max", type=positive, default=0.8e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=positive_int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
@@ -345,7 +351,9 @@ def main(argv=None) -> int:
     p = parser()
     args = p.parse_args(argv)
     coupled = args.model == "coupled"
-    refuse_inapplicable(p, args, [(d, coupled, "with --model coupled") for d in ("pd_box", "coarse")])
+    refuse_inapplicable(
+        p, args, [(d, coupled, "with --model coupled") for d in ("pd_box", "coarse", "growth")]
+    )
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 

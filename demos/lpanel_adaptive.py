@@ -56,7 +56,7 @@ from pdcouple.adaptive import (
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
-from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int
+from pdcouple.runner import add_output_arguments, computed_arguments, growth_rate, positive, positive_int
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -102,6 +102,7 @@ def build(args, comm):
         band=(math.ceil(args.m) + 1) * dx,  # family search reach: up to m dx + dx / sqrt(2)
         cell="tri",
         coarse=args.coarse,
+        growth=args.growth,
         patch=(lpanel.LOAD_X, args.patch),
         candidate_box=region,
     )
@@ -141,6 +142,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--start-box", type=float, default=2.0, help="initial zone: half-size in horizons")
     p.add_argument("--coarse", type=positive, default=0.025, help="largest element size (m)")
+    p.add_argument("--growth", type=growth_rate, help="element size increase per unit distance from the band")
     p.add_argument("--u-max", type=positive, default=0.8e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=positive_int, default=80)
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")

@@ -4,7 +4,8 @@ The re-entrant corner is at (0.25, 0.25); the lower face of the horizontal leg
 is y = 0.25, 0.25 <= x <= 0.5. With ``pd_box`` the PD zone is that rectangle
 (clipped to the panel), structured on the grid of spacing ``dx`` together with
 a band ``band`` wide around it; the rest of the panel is unstructured, from
-``dx`` at the band to ``coarse``. Without ``pd_box`` the whole panel is one
+``dx`` at the band to ``coarse`` (growing by ``growth`` per unit distance, see
+:func:`pdcouple.gmshtools.grid_body`). Without ``pd_box`` the whole panel is one
 regular grid (pure PD or FEM reference).
 
 ``patch=(x_c, width)`` puts outline vertices at x_c - width/2, x_c, x_c + width/2
@@ -71,6 +72,7 @@ def build(
     patch=None,
     patch_size=None,
     candidate_box=None,
+    growth=None,
 ):
     from pdcouple.gmshtools import grid_body
 
@@ -90,6 +92,7 @@ def build(
         curves(1e-6 * dx, patch),
         refine=refine,
         candidate_boxes=[tuple(candidate_box)] if candidate_box is not None else (),
+        growth=growth,
     )
 
 
@@ -102,10 +105,11 @@ if __name__ == "__main__":
     p.add_argument("--band", type=float)
     p.add_argument("--cell", choices=["quad", "tri"], default="tri")
     p.add_argument("--coarse", type=float)
+    p.add_argument("--growth", type=float)
     p.add_argument("--patch", type=float, nargs=2, metavar=("XC", "WIDTH"))
     p.add_argument("-o", "--output", default="lpanel.msh")
     a = p.parse_args()
     gmsh.initialize()
-    build(gmsh, a.dx, a.pd, a.band, a.cell, coarse=a.coarse, patch=a.patch)
+    build(gmsh, a.dx, a.pd, a.band, a.cell, coarse=a.coarse, patch=a.patch, growth=a.growth)
     gmsh.write(a.output)
     gmsh.finalize()

@@ -18,7 +18,17 @@ import argparse
 
 
 def build(
-    gmsh, length, height, dx, pd_box=None, band=None, cell="quad", diagonal="right", coarse=None, seed=0
+    gmsh,
+    length,
+    height,
+    dx,
+    pd_box=None,
+    band=None,
+    cell="quad",
+    diagonal="right",
+    coarse=None,
+    seed=0,
+    growth=None,
 ):
     from pdcouple.gmshtools import grid_body, rectangle_curves
 
@@ -34,6 +44,7 @@ def build(
         coarse,
         rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx),
         seed=seed,
+        growth=growth,
     )
 
 
@@ -49,9 +60,10 @@ if __name__ == "__main__":
     p.add_argument("--cell", choices=["quad", "tri"], default="quad")
     p.add_argument("--diagonal", choices=["right", "left", "alternate", "random"], default="right")
     p.add_argument("--coarse", type=float, help="largest element size outside the band (default: 10 dx)")
+    p.add_argument("--growth", type=float, help="element size increase per unit distance from the band")
     p.add_argument("-o", "--output", default="rectangle.msh")
     a = p.parse_args()
     gmsh.initialize()
-    build(gmsh, a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal, a.coarse)
+    build(gmsh, a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal, a.coarse, growth=a.growth)
     gmsh.write(a.output)
     gmsh.finalize()

@@ -9,7 +9,7 @@ axis-aligned polygon:
   cut into rectangles at every box edge and every outline vertex, each meshed
   transfinite on the grid;
 * the rest of the body is meshed unstructured, from ``dx`` at the band out to
-  ``coarse``;
+  ``coarse``, the element size growing by ``growth`` per unit distance;
 * physical groups: surfaces ``PD`` (PD zone), ``band`` (structured, not PD),
   ``outer`` (unstructured); boundary curves named by the caller's predicates.
 * optional candidate boxes (an adaptive PD zone may grow there, see
@@ -75,6 +75,7 @@ def grid_body(
     seed: int = 0,
     candidate_boxes: Sequence[Box] = (),
     refine: Sequence[tuple[float, float, float]] = (),
+    growth: float | None = None,
 ) -> None:
     """Create the gmsh model of a body with a structured PD zone and band.
 
@@ -96,10 +97,22 @@ def grid_body(
             ``candidate``, cells inside a PD box stay ``PD``); the band
             surrounds them as it surrounds the PD boxes.
         refine: extra points ``(x, y, size)`` of the unstructured part where the
-            element size is at most `size`, growing to `coarse` over ``4 * coarse``
+            element size is at most `size`, growing to `coarse` as from the band
             (e.g. a loading patch far from the band; put the point on the outline
             as a vertex so that a node lies there).
+        growth: increase of the element size per unit distance from the band
+            (and the `refine` points), in (0, 1]: the size is ``dx + growth * d``
+            up to `coarse`. Default: `coarse` is reached at the distance
+            ``4 * coarse`` (a growth just under 1/4). A steeper growth leaves
+            fewer nodes in the continuum and a coarser, stiffer far field.
     """
+    if growth is not None and (
+        isinstance(growth, bool) or not isinstance(growth, (int, float)) or not 0 < growth <= 1
+    ):
+        raise MeshError(
+            f"parameter growth = {growth!r} must be a number in (0, 1]: the element size's increase "
+            "per unit distance"
+        )
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)
@@ -114,7 +127,7 @@ def grid_body(
     blocks, outer = _fragment(gmsh, outline, blocks, covered)
     _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
     if outer:
-        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine)
+        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine, growth)
         if cell == "quad":
             for t in outer:
                 gmsh.model.mesh.setRecombine(2, t)
@@ -300,17 +313,17 @@ def _constrain_blocks(gmsh, blocks, dx, cell, diagonal):
             gmsh.model.mesh.setRecombine(2, tag)
 
 
-def _size_field(gmsh, blocks, dx, coarse, refine=()):
+def _size_field(gmsh, blocks, dx, coarse, refine=(), growth=None):
     curves = sorted({c for t, _ in blocks for _, c in gmsh.model.getBoundary([(2, t)], oriented=False)})
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
     f.setNumbers(dist, "CurvesList", curves)
     f.setNumber(dist, "NumPointsPerCurve", 50)  # "Sampling" in gmsh >= 4.9
-    fields = [_threshold(f, dist, dx, coarse)]
+    fields = [_threshold(f, dist, dx, coarse, growth)]
     for x, y, size in refine:
         d = f.add("MathEval")  # distance to the point, without adding a geometric entity
         f.setString(d, "F", f"Sqrt((x - ({x!r}))^2 + (y - ({y!r}))^2)")
-        fields.append(_threshold(f, d, size, coarse))
+        fields.append(_threshold(f, d, size, coarse, growth))
     if len(fields) > 1:
         both = f.add("Min")
         f.setNumbers(both, "FieldsList", fields)
@@ -321,13 +334,13 @@ def _size_field(gmsh, blocks, dx, coarse, refine=()):
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
 
 
-def _threshold(f, dist: int, size: float, coarse: float) -> int:
+def _threshold(f, dist: int, size: float, coarse: float, growth: float | None = None) -> int:
     thr = f.add("Threshold")
     f.setNumber(thr, "InField", dist)
     f.setNumber(thr, "SizeMin", size)
     f.setNumber(thr, "SizeMax", coarse)
     f.setNumber(thr, "DistMin", 0.0)
-    f.setNumber(thr, "DistMax", 4 * coarse)
+    f.setNumber(thr, "DistMax", 4 * coarse if growth is None else max(coarse - size, 0.0) / growth)
     return thr
 
 

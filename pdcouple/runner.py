@@ -349,6 +349,14 @@ def _finite_number(text: str, zero: bool) -> float:
     return value
 
 
+def growth_rate(text: str) -> float:
+    """argparse type: a number in (0, 1], a mesh's size increase per unit distance."""
+    value = _finite_number(text, zero=False)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number in (0, 1]")
+    return value
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer > 0."""
     try:

@@ -138,8 +138,18 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
         ("adaptive", ["--k-r", "4"], "--k-r has an effect only with --law bilinear"),
         ("lpanel", ["--model", "pd", "--coarse", "0.05"], "--coarse has an effect only with --model coupled"),
         ("lpanel", ["--model", "pd", "--pd-box", "0", "0.2", "0.3", "0.3"], "--pd-box has an effect only"),
+        ("lpanel", ["--model", "pd", "--growth", "0.5"], "--growth has an effect only with --model coupled"),
+        ("lpanel", ["--growth", "1.5"], "'1.5' is not a number in (0, 1]"),
     ],
-    ids=["k_r-pmb", "sequential-bilinear", "adaptive-k_r-pmb", "lpanel-pd-coarse", "lpanel-pd-box"],
+    ids=[
+        "k_r-pmb",
+        "sequential-bilinear",
+        "adaptive-k_r-pmb",
+        "lpanel-pd-coarse",
+        "lpanel-pd-box",
+        "lpanel-pd-growth",
+        "lpanel-growth-range",
+    ],
 )
 def test_demo_refuses_options_it_would_ignore(out_dir, demo, options, needle, capsys):
     """An option that changes nothing in the chosen run was accepted silently (fresh user)."""

@@ -63,3 +63,48 @@ def test_quad_recombination_falls_back_to_full_quad_and_passes_the_patch_test():
         x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
     exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
     assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.06
+
+
+def _graded_plate(growth):
+    """0.2 x 0.1 m plate, dx = 2 mm, PD square of 2 cm at its centre, 8 mm band, elements to 2 cm."""
+    return pdc.mesh_from_script(
+        Path(__file__).parents[1] / "meshes" / "rectangle.py",
+        COMM,
+        length=0.2,
+        height=0.1,
+        dx=2e-3,
+        pd_box=(0.09, 0.04, 0.11, 0.06),
+        band=0.008,
+        cell="tri",
+        coarse=0.02,
+        growth=growth,
+    )
+
+
+@pytest.mark.mpi
+def test_a_steeper_growth_leaves_fewer_nodes_and_the_patch_test_holds():
+    """`growth` (element size increase per unit distance from the band) grades the continuum:
+    growth 1 leaves fewer nodes than the default (about 1/4) and 1/2 lies between, the PD grid
+    is the same, and a uniform field is still reproduced to round-off."""
+    counts, n_pd = [], []
+    for growth in (None, 0.5, 1.0):
+        model = pdc.CoupledModel(_graded_plate(growth), pdc.Material(1.0, 1 / 3), pd_zone="PD")
+        counts.append(model.n_nodes)
+        n_pd.append(model.n_pd)
+    assert n_pd == [11 * 11] * 3
+    assert counts[0] > counts[1] > counts[2]
+    assert counts[2] < 0.8 * counts[0]
+    bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
+    with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
+        u = problem.solve()
+        n = model.nodes.n_owned
+        x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
+    exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
+    assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.2
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("growth", [0.0, -0.5, 1.5, float("nan"), True, "0.5"])
+def test_a_growth_outside_0_1_is_refused_by_name(growth):
+    with pytest.raises(pdc.PdcoupleError, match=r"parameter growth = .* must be a number in \(0, 1\]"):
+        _graded_plate(growth)
