@@ -56,7 +56,7 @@ class FreeParts:
         star = np.stack([cells[:, :1].repeat(cells.shape[1] - 1, axis=1), cells[:, 1:]], axis=-1)
         self.x = mesh.x
         self._label = _components(n, star.reshape(-1, 2))  # node -> part of the element graph (never breaks)
-        self._cons = cons
+        self._cons = cons[0], _rigid_rows(mesh.x, cons[1], cons[2])
         # bonds between two element-graph parts, as undirected edges between those parts; the
         # directed bonds i -> j and j -> i of a PD pair are one edge, intact while either is
         a, b = self._label[ends[0]], self._label[ends[1]]
@@ -94,14 +94,11 @@ class FreeParts:
         part = connected_components(graph, directed=False)[1][label]
         n_parts = int(part.max()) + 1
         size = np.bincount(part, minlength=n_parts)
-        node, comp, xc = self._cons
-        scale = max(float(np.ptp(self.x, axis=0).max()), 1e-300)
-        xc = (xc - self.x.min(axis=0)) / scale
-        rows = np.zeros((len(node), 3))
-        rows[comp == 0, 0], rows[comp == 1, 1] = 1.0, 1.0
-        rows[:, 2] = np.where(comp == 0, -xc[:, 1], xc[:, 0])
-        gram = np.zeros((n_parts, 3, 3))
-        np.add.at(gram, part[node], rows[:, :, None] * rows[:, None, :])
+        node, outer = self._cons
+        gram = np.zeros((n_parts, 3 * 3))
+        for k in range(3 * 3):  # np.add.at on (n, 3, 3) took 4 times as long
+            gram[:, k] = np.bincount(part[node], outer[:, k], minlength=n_parts)
+        gram = gram.reshape(n_parts, 3, 3)
         eig, vec = np.linalg.eigh(gram)
         free = (eig[:, 0] <= 1e-10 * np.maximum(eig[:, -1], 1.0)) & (size >= MIN_NODES)
         if not np.any(free):
@@ -123,6 +120,21 @@ class FreeParts:
             "that motion is arbitrary and differs between rank counts; hold the part with a Dirichlet "
             "condition to compare displacements"
         )
+
+
+def _rigid_rows(x: np.ndarray, comp: np.ndarray, xc: np.ndarray) -> np.ndarray:
+    """Outer products r r^T (flattened) of the constraints' rows on the rigid motions.
+
+    A constraint on component `comp` at `xc` holds the translation along it and the
+    rotation with its lever arm (positions scaled to the body's size, so that the
+    three motions weigh alike).
+    """
+    scale = max(float(np.ptp(x, axis=0).max()), 1e-300) if len(x) else 1.0
+    xc = (xc - x.min(axis=0)) / scale if len(x) else xc
+    rows = np.zeros((len(comp), 3))
+    rows[comp == 0, 0], rows[comp == 1, 1] = 1.0, 1.0
+    rows[:, 2] = np.where(comp == 0, -xc[:, 1], xc[:, 0])
+    return (rows[:, :, None] * rows[:, None, :]).reshape(-1, 3 * 3)
 
 
 def _components(n: int, edges: np.ndarray) -> np.ndarray:

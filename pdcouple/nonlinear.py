@@ -123,6 +123,8 @@ class DamageProblem:
         self.model, self.comm = model, model.comm
         check_prefix(prefix)
         self._destroyed = False
+        # per-bond constants of count(), _detached_dofs() and commit(), made at first use
+        self._pair_weight = self._bonded = self._interface = None
         dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
         try:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
@@ -333,10 +335,15 @@ class DamageProblem:
         fam, n = self.model.family, self.model.nodes.n_owned
         if fam is None or not fam.n_bonds:
             return np.zeros(0, dtype=np.int64)
+        if self._bonded is None or self._bonded[0] is not fam:  # what does not change: once
+            free = np.ones(2 * n, bool)
+            free[self.constraints.dofs] = False
+            self._bonded = fam, np.bincount(fam.i, minlength=n) > 0, free
+        _, bonded, free = self._bonded
         intact = np.bincount(fam.i, ~self.state.broken, minlength=n)
-        nodes = np.flatnonzero((intact == 0) & (np.bincount(fam.i, minlength=n) > 0))
+        nodes = np.flatnonzero((intact == 0) & bonded)
         dofs = (2 * nodes[:, None] + np.arange(2)).ravel()
-        return dofs[~np.isin(dofs, self.constraints.dofs)]
+        return dofs[free[dofs]]
 
     def _newton(self, x, start, fallback: bool, rtol, atol, stol, maxit) -> tuple[int, int]:
         """SNES from x; where Newton fails on a softening law, the secant iteration from `start`."""
@@ -427,11 +434,17 @@ class DamageProblem:
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
         notes = []
-        if "interface" not in self._warned and self.model.family is not None:
-            notes.append(interface_damage(self.model, (self.state.damage > 0) & ~self.initial_cut))
+        fam = self.model.family
+        if "interface" not in self._warned and fam is not None:
+            if self._interface is None or self._interface[0] is not fam:  # PD -> FEM bonds: once
+                self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
+            b = self._interface[1]
+            notes.append(interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]]))
             self._warned |= {"interface"} if notes[-1] else set()  # the same on every rank
         n = self.count(new)
-        if "free part" not in self._warned:
+        if "free part" not in self._warned and not (n and self.law.name == "pmb"):
+            # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
+            # breaks none holds the step's state (a part cut free in a round stays free)
             notes.append(self._check_free_parts())
         for note in filter(None, notes if self.comm.rank == 0 else ()):  # after the collective calls
             warnings.warn(note, PdcoupleWarning, stacklevel=2)
@@ -466,8 +479,9 @@ class DamageProblem:
         fam = self.model.family
         if fam is None:
             return 0
-        w = np.where(fam.is_pd[fam.j], 0.5, 1.0)
-        return int(round(self.comm.allreduce(float(w[mask].sum()))))
+        if self._pair_weight is None or self._pair_weight[0] is not fam:
+            self._pair_weight = fam, np.where(fam.is_pd[fam.j], 0.5, 1.0)
+        return int(round(self.comm.allreduce(float(self._pair_weight[1][mask].sum()))))
 
     @property
     def broken(self) -> int:

@@ -784,6 +784,38 @@ def test_a_part_cut_free_by_breaking_bonds_is_named():
     assert not texts or "the largest: 126 nodes around (0.01, 0.0095), free in x translation)" in texts[0]
 
 
+def test_pmb_checks_for_free_parts_at_the_commit_that_breaks_none():
+    """PMB bonds break in rounds, each commit followed by a solve: the check waits for the round
+    that breaks nothing (the step's state; 152 checks became 25 in the cantilever), and then names
+    the part that an earlier round cut free."""
+    model = _strip_model()
+    bcs = [
+        pdc.Dirichlet("bottom", uy=0.0),
+        pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1]),
+        pdc.Dirichlet("top", uy=1e-5),
+    ]
+    fam = model.family
+    across = (fam.x[fam.i, 1] - 0.0065) * (fam.x[fam.j, 1] - 0.0065) < 0
+
+    class Cutting(PMB):  # its commit breaks the bonds across y = 6.5 mm, as a crack would
+        def commit(self, s, state, min_ratio=1.0):
+            new = across & ~state.broken
+            state.broken |= new
+            return new
+
+    problem = DamageProblem(model, Cutting(1.0), bcs)
+    assert problem.solve(1.0).converged
+    counts = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(2):
+            n = problem.commit()  # no solve between: the second breaks nothing
+            counts.append((n, sum("cut free by broken bonds" in str(w.message) for w in caught)))
+    problem.destroy()
+    assert counts[0][0] > 0 and counts[1][0] == 0
+    assert [c for _, c in counts] == [0, int(COMM.rank == 0)]
+
+
 def test_a_pair_cut_free_is_named(model):
     """Two PD nodes joined only to each other slide along their bond: the guard of each node's
     block does not hold that motion (a reviewer); a single detached node is left alone."""
