@@ -5,11 +5,14 @@ broken, damage), the load-stepping state and the curve so far, and what the
 problem adds (an adaptive PD zone keeps its cells, :mod:`pdcouple.adaptive`).
 Nodes are keyed by their index in the mesh file and bonds by (node, family
 offset), so a run may resume on another number of ranks. The file is written
-to a temporary name and renamed, so a run killed at any moment leaves the
-previous complete checkpoint. A thread on rank 0 writes it (and syncs it to
-the disk) while the next step is computed: its cost (8 ms a step on the
-cantilever, most of it the fsync) is hidden, and a kill in that time loses one
-more step. A fingerprint of the model, the problem (digests of its bonds,
+on rank 0 at the step, to a temporary name, and renamed, so a run killed at
+any moment leaves the previous complete checkpoint. It goes to the disk
+(fsync) at most every :data:`SYNC_EVERY` seconds and at the end of the run:
+a crash of the machine, not of the run, may lose the steps since. (A thread
+that wrote and synced it during the next step made the coupled cantilever
+run 1.2-1.5 times as long on a busy machine: each write's handovers of the
+interpreter lock stalled the step, which itself hardly releases it.)
+A fingerprint of the model, the problem (digests of its bonds,
 cracks, conditions, loads and continuum: :func:`problem_fingerprint`) and the
 parameters is stored and checked: a checkpoint of another mesh, crack,
 condition, load, material or parameter set is refused.
@@ -19,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -29,9 +31,10 @@ from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import PdcoupleError, PdcoupleWarning, raise_on_all
-from .io import gather_arrays
+from .io import gather_arrays, run_on_root
 
 FILE = "checkpoint.npz"
+SYNC_EVERY = 10.0  # s: the longest a written checkpoint stays in the page cache alone
 EXTRA = "extra_"  # prefix of the problem's own arrays in the file (checkpoint_arrays)
 
 
@@ -149,7 +152,8 @@ class Checkpoint:
         self.fields_before: list[str] | None = None  # those of the run a restart resumed
         self.started: float | None = None  # perf_counter at the run's start (set by the runner)
         self.time_before = 0.0  # wall time of the run before the restart this one resumed
-        self._pending: _Background | None = None  # rank 0: the write in progress
+        self._synced = -float("inf")  # time.monotonic() of the last fsync (rank 0)
+        self._unsynced = False  # the file on rank 0 was replaced since (not on the disk yet)
         self.step: int | None = None  # the step of the last save asked for (or resumed), every rank
 
     def save(self, stepper) -> None:
@@ -173,37 +177,32 @@ class Checkpoint:
         extra = _extra(comm, p)
         message = None
         if comm.rank == 0:
-            message = self._finished()
-            try:  # the state is read now: the thread only writes
-                text = self._meta(stepper)
-                if message is None:
-                    self._pending = _Background(self._write_file, text, keys, order, nodes, bonds, extra)
-                    # set on rank 0 as soon as the write is under way (Ctrl-C may come in the bcast
-                    # below), on the others after it; before, it names the step the file still holds
-                    self.step = stepper.curve.records[-1].step
+            try:
+                self._write_file(self._meta(stepper), keys, order, nodes, bonds, extra)
+                # set on rank 0 once the file holds the step (Ctrl-C may come in the bcast below),
+                # on the others after it
+                self.step = stepper.curve.records[-1].step
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
-                message = message or f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
+                message = f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
         self.step = stepper.curve.records[-1].step
 
-    def wait(self, comm) -> None:
-        """Wait for the checkpoint being written (collective); its failure is raised on every rank."""
-        message = self._finished() if comm.rank == 0 else None
-        raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
+    def sync(self, comm) -> None:
+        """Put the last checkpoint written on the disk (collective; the end of a run)."""
 
-    def close(self) -> str | None:
-        """Join the write in progress on this rank (not collective: for error paths); what went wrong."""
-        return self._finished()
+        def work():
+            if self._unsynced and self.path.is_file():
+                fd = os.open(self.path, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+                self._synced, self._unsynced = time.monotonic(), False
 
-    def _finished(self) -> str | None:
-        """Join the write in progress (rank 0); what went wrong with it, if anything."""
-        # cleared after the join: a join that Ctrl-C interrupted leaves the write to the next one
-        err = self._pending.join() if self._pending is not None else None
-        self._pending = None
-        return None if err is None else f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
+        run_on_root(comm, work, f"cannot write checkpoint {self.path} to the disk")
 
     def _write(self, stepper, keys, order, nodes, bonds, extra=None) -> None:
-        """Write the checkpoint now (in this thread)."""
+        """Write the checkpoint of gathered arrays (rank 0)."""
         self._write_file(self._meta(stepper), keys, order, nodes, bonds, extra)
 
     def _meta(self, stepper) -> str:
@@ -221,14 +220,18 @@ class Checkpoint:
         self.directory.mkdir(parents=True, exist_ok=True)
         tmp = self.directory / f".{FILE}.{os.getpid()}.tmp"
         try:
-            self._savez(tmp, keys, order, nodes, bonds, text, extra)
+            sync = time.monotonic() >= self._synced + SYNC_EVERY
+            self._savez(tmp, keys, order, nodes, bonds, text, extra, sync)
             os.replace(tmp, self.path)
+            self._unsynced = not sync
+            if sync:
+                self._synced = time.monotonic()
         except BaseException:  # a full disk, say: no partial file left behind
             tmp.unlink(missing_ok=True)
             raise
 
     @staticmethod
-    def _savez(tmp: Path, keys, order, nodes, bonds, text: str, extra) -> None:
+    def _savez(tmp: Path, keys, order, nodes, bonds, text: str, extra, sync: bool = True) -> None:
         o, b = order
         with open(tmp, "wb") as f:
             np.savez(
@@ -243,7 +246,8 @@ class Checkpoint:
                 **{EXTRA + k: v for k, v in (extra or {}).items()},
             )
             f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                os.fsync(f.fileno())
 
     def remove_temporaries(self) -> None:
         """Remove the temporary files of writes a kill interrupted (rank 0; the run holds the lock):
@@ -254,13 +258,11 @@ class Checkpoint:
                 tmp.unlink(missing_ok=True)
 
     def exists(self, comm) -> bool:
-        self.wait(comm)
         return bool(comm.bcast(self.path.is_file(), root=0))
 
     def load(self, stepper) -> int:
         """Restore the run; returns the step it resumes after (collective)."""
         p, comm = stepper.problem, stepper.problem.comm
-        self.wait(comm)
         data, message = None, None
         if comm.rank == 0:
             try:
@@ -322,30 +324,6 @@ class Checkpoint:
             f"{there!r} there but {here!r} here; use another directory, or remove the checkpoint to "
             "start over"
         )
-
-
-class _Background:
-    """``work(*args)`` in a thread of its own; :meth:`join` returns the exception it raised, or None.
-
-    Not a daemon: the interpreter waits for it on the way out. The run driver
-    (:class:`~pdcouple.runner.Run`) joins it on every exit, also before an error
-    reaches :func:`~pdcouple.run_program`, whose abort would not wait.
-    """
-
-    def __init__(self, work, *args):
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, args=(work, args), name="pdcouple-checkpoint")
-        self._thread.start()
-
-    def _run(self, work, args) -> None:
-        try:
-            work(*args)
-        except BaseException as err:  # noqa: BLE001 - handed to the joining thread
-            self.error = err
-
-    def join(self) -> BaseException | None:
-        self._thread.join()
-        return self.error
 
 
 _MISSING = "(missing)"

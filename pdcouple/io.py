@@ -388,9 +388,15 @@ class Progress:
         self.start_load: float | None = None
         self.lines = 0
 
-    def restart(self, load: float = 0.0) -> None:
-        """Start the clock (and the load the estimate counts from)."""
-        self.start = time.perf_counter()
+    def restart(self, load: float = 0.0, before: float = 0.0) -> None:
+        """Start the clock at `load`, the load the estimate counts from.
+
+        A resumed run passes the wall time of the run before its restart (`before`, s) and the
+        load the whole run started from: the estimate then takes the mean rate of the whole run
+        (from the first step after the restart alone, which pays for the set-up and the first
+        factorisation, a resumed run with 4 s to go printed 19 minutes, fresh user).
+        """
+        self.start = time.perf_counter() - max(float(before), 0.0)
         self.start_load = float(load)
 
     def elapsed(self) -> float:

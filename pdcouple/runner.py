@@ -135,14 +135,17 @@ def run_steps(
             checkpoint=checkpoint,
         )
         resumed = _resume_or_start(stepper, checkpoint, restart, progress)
-        progress.restart(displacement(problem.load))
+        if resumed is None:
+            progress.restart(displacement(problem.load))
+        else:
+            progress.restart(displacement(0.0), before=checkpoint.time_before)
         xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, fields_every, load_unit)
     except BaseException:
         lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
     # raising, it leaves the lock: the mark of a run that did not end
     failure = None if rec is None else _step_to_end(driver, stepper, rec, progress, checkpoint)
-    checkpoint.wait(comm)  # the last checkpoint on disk when the run returns (done: a finished run's)
+    checkpoint.sync(comm)  # the last checkpoint on the disk when the run returns (done: a finished run's)
     files = {"fields": str(xdmf), "curve": str(out / "curve.csv"), "checkpoint": str(checkpoint.path)}
     if resumed is not None:
         files["fields_before_restart"] = checkpoint.fields_before
@@ -223,7 +226,6 @@ def _resume_or_start(stepper, checkpoint: Checkpoint, restart: bool, progress) -
     """Resume from the checkpoint (the step resumed after), or start afresh: the directory's earlier
     (finished) run's checkpoint and restart files go (collective)."""
     comm, out = stepper.problem.comm, checkpoint.directory
-    checkpoint.wait(comm)
     run_on_root(comm, checkpoint.remove_temporaries, f"cannot remove temporary checkpoint files in {out}")
     if restart and stepper.resume():
         resumed = stepper.curve.records[-1].step
@@ -287,12 +289,6 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
                 if not isinstance(err, driver.announced):
                     progress.note(f"stopped: {failure}", always=True)  # --quiet left only an exit status
                 rec.write_last(stepper)
-            try:
-                checkpoint.wait(comm)
-            except PdcoupleError as err:
-                if failure is None:
-                    raise
-                failure = f"{failure}; then {err}"  # the run's result and both reasons
         except BaseException as err:
             # closing is collective: after an error not raised on every rank (Ctrl-C on one rank,
             # a bug) the others are elsewhere, and run_program aborts the job; the restart
@@ -304,14 +300,8 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
                     err.add_note(f"then, closing the fields: {type(later).__name__}: {later}")  # full disk)
             raise
         rec.close(keep_index=failure is not None)
-    except BaseException as err:
-        # the last checkpoint whole before the error goes on (run_program aborts the job 2 s later);
-        # joined on rank 0 alone: the other ranks may not be here
-        lost = checkpoint.close()
-        if lost:
-            err.add_note(lost)
-        elif isinstance(err, KeyboardInterrupt):
-            err.add_note(_interrupted(checkpoint))
+    except KeyboardInterrupt as err:
+        err.add_note(_interrupted(checkpoint))
         raise
     return failure
 

@@ -379,6 +379,22 @@ def test_progress_lines_and_time_left(monkeypatch):
     assert quiet.getvalue() == ""
 
 
+def test_a_resumed_run_estimates_the_time_left_from_the_whole_run():
+    """Resumed at U = 0.9 of 1.2 after 90 s, the first step after the restart (to 0.95) took 20 s
+    (the set-up and a first factorisation): at the whole run's rate the remaining 0.25 take
+    110 s * 0.25 / 0.95 = 28.9 s; at that step's rate they took 100 s (a fresh user saw 19
+    minutes printed with 4 s to go)."""
+    p = Progress(COMM, target=1.2, quiet=True)
+    p.restart(0.0, before=90.0)
+    p.start -= 20.0  # 20 s since the restart
+    assert p.elapsed() == pytest.approx(110.0, abs=0.05)
+    assert p.time_left(0.95) == pytest.approx(110.0 * 0.25 / 0.95, rel=1e-3)
+    step_rate = Progress(COMM, target=1.2, quiet=True)
+    step_rate.restart(0.9)  # what the restart did before
+    step_rate.start -= 20.0
+    assert step_rate.time_left(0.95) == pytest.approx(100.0, rel=1e-3)
+
+
 @pytest.mark.mpi
 def test_fields_go_on_in_new_data_files_past_the_offset_limit(model, shared_tmp, monkeypatch):
     """ParaView's Xdmf3 readers take offsets as 32-bit integers: past the limit (here made small)

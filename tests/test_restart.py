@@ -17,7 +17,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -465,16 +464,15 @@ def test_fields_time_axis_increases_for_any_displacement_map(shared_tmp, displac
     assert len(times) == 4 and (time_is == "load") == (times[-1] == 1.0)
 
 
-def _failing_second_write(monkeypatch, delay: float = 0.0) -> list:
-    """On rank 0, the second checkpoint write (of step 1: step 0 is the first) fails (a full disk)
-    after `delay` seconds; the calls."""
+def _failing_second_write(monkeypatch) -> list:
+    """On rank 0, the second checkpoint write (of step 1: step 0 is the first) fails (a full disk);
+    the calls."""
     calls = []
     write = Checkpoint._write_file
 
     def failing(self, *args):
         calls.append(1)
         if len(calls) == 2:
-            time.sleep(delay)
             raise OSError("No space left on device")
         write(self, *args)
 
@@ -499,10 +497,13 @@ KW = dict(reaction="right", component=0, quiet=True)
 
 
 def test_a_failed_checkpoint_write_stops_the_run_on_every_rank(shared_tmp, monkeypatch):
-    """The checkpoint is written by a thread on rank 0 while the next step runs: its failure
-    (a full disk, here at the second write) is raised on every rank at the next save."""
+    """The checkpoint is written on rank 0 at each step: its failure (a full disk, here at the
+    second write) is raised on every rank at once, before another step is solved."""
     calls = _failing_second_write(monkeypatch)
     problem = small_problem(0.02)
+    loads = []
+    solve = problem.solve
+    problem.solve = lambda load, *a, **kw: loads.append(load) or solve(load, *a, **kw)
     expect_error(
         PdcoupleError,
         lambda: run_steps(problem, StepControl(steps=4), shared_tmp, **KW),
@@ -510,33 +511,29 @@ def test_a_failed_checkpoint_write_stops_the_run_on_every_rank(shared_tmp, monke
     )
     problem.destroy()
     assert COMM.bcast(len(calls)) == 2  # no write after the failed one
+    assert max(loads) == 0.25  # step 1's load: step 2 was never started
 
 
-def test_an_error_mid_run_waits_for_the_checkpoint_and_names_a_failed_write(shared_tmp, monkeypatch):
-    """Another error while a write is in progress: run_steps joins the write before the error goes
-    on (run_program aborts the job 2 s later, and a thread left running could put an old checkpoint
-    back), and the write's own failure comes with the error as a note."""
-    _failing_second_write(monkeypatch, delay=0.5)
+@pytest.mark.parametrize("every, expected", [(1e9, 2), (0.0, 5)], ids=["throttled", "every-step"])
+def test_the_checkpoint_goes_to_the_disk_every_sync_every_seconds_and_at_the_end(
+    shared_tmp, monkeypatch, every, expected
+):
+    """fsync at the first write, then when SYNC_EVERY seconds have passed, and once at the end of
+    the run if the last write was not synced: 2 for a 4-step run with a long interval (steps 0 and
+    the end), 5 when every write syncs (steps 0-4, none at the end). The file holds the last step."""
+    import pdcouple.checkpoint as checkpoint
+
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(checkpoint, "SYNC_EVERY", every)
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(fd) or fsync(fd))
     problem = small_problem(0.02)
-    _failing_solve(problem, RuntimeError("solver exploded"), at_load=0.3)
-    with pytest.raises(RuntimeError, match="solver exploded") as info:
-        run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
-    problem.destroy()
-    assert not [t for t in threading.enumerate() if t.name == "pdcouple-checkpoint"]
-    notes = COMM.bcast(getattr(info.value, "__notes__", []))
-    assert any("cannot write checkpoint" in n and "No space left" in n for n in notes), notes
-
-
-def test_a_failed_last_write_keeps_the_run_result(shared_tmp, monkeypatch):
-    """A run that stops on a convergence failure returns its result; a failed last checkpoint write
-    is added to the failure (it replaced the result with its own error)."""
-    _failing_second_write(monkeypatch)
-    problem = small_problem(0.02)
-    _failing_solve(problem, pdc.ConvergenceError("no convergence at 0.5"), at_load=0.3)
     run = run_steps(problem, StepControl(steps=4), shared_tmp, **KW)
     problem.destroy()
-    assert not run.ok and len(run.curve.records) == 2  # steps 0 and 1
-    assert "no convergence at 0.5" in run.failure and "cannot write checkpoint" in run.failure
+    assert run.ok
+    assert COMM.bcast(len(synced)) == expected
+    saved = read_checkpoint(shared_tmp)
+    assert [r["step"] for r in saved["meta"]["curve"]] == [0, 1, 2, 3, 4]
 
 
 def test_a_resumed_run_keeps_the_counts_of_the_whole_run(shared_tmp, monkeypatch):
@@ -770,6 +767,7 @@ write, calls = Checkpoint._write_file, []
 def stalled_last(self, *args):  # the 7th write (steps 0..6) waits: the process is killed meanwhile
     calls.append(1)
     if len(calls) == 7:
+        open({out!r} + ".stalled", "w").close()
         time.sleep(120)
     write(self, *args)
 
@@ -780,7 +778,7 @@ run_steps(T.small_problem(0.02), StepControl(steps=6), {out!r}, reaction="right"
 
 @serial_only
 def test_a_kill_between_the_last_step_and_its_checkpoint_resumes_with_each_step_once(tmp_path):
-    """Killed after the last step's fields and curve, before its checkpoint reached the disk (the
+    """Killed while the last step's checkpoint is written (before its fields and curve; the
     fields closed first until stop 20, re-attack review): the restart resumes from step 5, and
     every step is in one fields file once."""
     out = tmp_path / "out"
@@ -791,11 +789,10 @@ def test_a_kill_between_the_last_step_and_its_checkpoint_resumes_with_each_step_
         )
         t0 = time.monotonic()
         try:
-            while completed_steps(out) < 6:
+            while not Path(f"{out}.stalled").exists():
                 assert proc.poll() is None, (tmp_path / "stderr").read_text()[-2000:]
-                assert time.monotonic() - t0 < 120, "step 6 not reached"
+                assert time.monotonic() - t0 < 120, "the last checkpoint write not reached"
                 time.sleep(0.005)
-            time.sleep(0.2)  # the main thread waits for the stalled write, after the last step
         finally:
             kill_session(proc)
     problem = small_problem(0.02)
