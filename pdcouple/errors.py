@@ -86,13 +86,16 @@ def is_finite_number(value) -> bool:
     return real and math.isfinite(float(value))
 
 
-def check_positive(name: str, value: float, *, strict: bool = True) -> None:
-    """Raise if `value` is not a finite number > 0 (or >= 0)."""
+def check_positive(
+    name: str, value: float, *, strict: bool = True, error: type[Exception] | None = None
+) -> None:
+    """Raise `error` (:class:`MaterialError`, a model parameter, by default) if `value` is not a
+    finite number > 0 (or >= 0)."""
     ok = is_finite_number(value)
     ok = ok and (value > 0 if strict else value >= 0)
     if not ok:
         bound = "> 0" if strict else ">= 0"
-        raise MaterialError(f"parameter {name} = {value!r} must be a finite number {bound}")
+        raise (error or MaterialError)(f"parameter {name} = {value!r} must be a finite number {bound}")
 
 
 def check_integer(name: str, value, low: int) -> None:

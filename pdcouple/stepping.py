@@ -61,11 +61,11 @@ class StepControl:
         integer = isinstance(self.steps, (int, np.integer)) and not isinstance(self.steps, bool)
         if not (integer and self.steps > 0):
             raise PdcoupleError(f"parameter steps = {self.steps!r} (load steps) must be an integer > 0")
-        check_positive("max_load", self.max_load)
-        check_positive("min_fraction", self.min_fraction)
+        check_positive("max_load", self.max_load, error=PdcoupleError)  # not a MaterialError
+        check_positive("min_fraction", self.min_fraction, error=PdcoupleError)
         if self.min_fraction > 1.0:
             raise PdcoupleError(f"parameter min_fraction = {self.min_fraction!r} must be <= 1")
-        check_positive("relax_overshoot", self.relax_overshoot)
+        check_positive("relax_overshoot", self.relax_overshoot, error=PdcoupleError)
         check_integer("easy_iterations", self.easy_iterations, 0)
         check_integer("max_rounds", self.max_rounds, 1)
         if self.max_broken is not None:

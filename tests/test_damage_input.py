@@ -425,10 +425,16 @@ def test_failure_keeps_every_completed_step(model, out_dir):
         ({"max_rounds": 0}, "parameter max_rounds = 0 must be an integer >= 1"),
         ({"max_broken": -1}, "parameter max_broken = -1 must be an integer >= 0"),
         ({"easy_iterations": 2.5}, "parameter easy_iterations = 2.5 must be an integer >= 0"),
+        ({"max_load": -1.0}, "parameter max_load = -1.0 must be a finite number > 0"),
+        ({"min_fraction": 0.0}, "parameter min_fraction = 0.0 must be a finite number > 0"),
     ],
 )
 def test_step_control_names_a_bad_parameter(kw, needle):
+    """A load-stepping setting is no material parameter (max_load < 0 raised a MaterialError)."""
     expect_error(PdcoupleError, lambda: StepControl(**kw), needle)
+    with pytest.raises(PdcoupleError) as info:
+        StepControl(**kw)
+    assert not isinstance(info.value, pdc.MaterialError)
 
 
 def test_stepper_refuses_a_bad_reaction_component(model):
