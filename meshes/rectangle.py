@@ -5,8 +5,13 @@ Used by the patch tests, the force-controlled plate and the bending case. With
 the PD box grown by the band is structured and the rest is unstructured
 (triangles, or recombined quads for ``cell="quad"``).
 
-Boundary curves: ``left``, ``right``, ``bottom``, ``top``. Surfaces: ``PD``,
-``band``, ``outer``.
+``holes``: circles ``(x_c, y_c, radius)`` cut out of the plate, as staircases
+of grid cells where they meet the structured grid (the PD box grown by the
+band, or the whole plate without a band; :func:`pdcouple.gmshtools.staircase_circle`)
+and as 64-sided polygons elsewhere.
+
+Boundary curves: ``left``, ``right``, ``bottom``, ``top``, ``hole`` (all holes).
+Surfaces: ``PD``, ``band``, ``outer``.
 
 Standalone: ``python meshes/rectangle.py --length 0.06 --height 0.06 --dx 1e-3
 --pd 0.03 0.01 0.05 0.03 -o square.msh``.
@@ -29,10 +34,31 @@ def build(
     coarse=None,
     seed=0,
     growth=None,
+    holes=(),
 ):
-    from pdcouple.gmshtools import grid_body, rectangle_curves
+    import math
+
+    from pdcouple.gmshtools import grid_body, rectangle_curves, staircase_circle
 
     outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height)]
+    grid = (0.0, 0.0, length, height)
+    if band is not None and pd_box is not None:
+        grid = (pd_box[0] - band - dx, pd_box[1] - band - dx, pd_box[2] + band + dx, pd_box[3] + band + dx)
+    polygons, curves = [], rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx)
+    for xc, yc, r in holes:
+        meets_grid = xc + r > grid[0] and xc - r < grid[2] and yc + r > grid[1] and yc - r < grid[3]
+        if meets_grid:
+            polygons.append(staircase_circle((xc, yc), r, dx))
+        else:
+            polygons.append(
+                [
+                    (xc + r * math.cos(t), yc + r * math.sin(t))
+                    for t in [2 * math.pi * k / 64 for k in range(64)]
+                ]
+            )
+    if holes:
+        reach = [(xc, yc, r + 2 * dx) for xc, yc, r in holes]  # a staircase lies within a cell of it
+        curves["hole"] = lambda x, y: any(math.hypot(x - xc, y - yc) < r for xc, yc, r in reach)
     grid_body(
         gmsh,
         outline,
@@ -42,9 +68,10 @@ def build(
         cell,
         diagonal,
         coarse,
-        rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx),
+        curves,
         seed=seed,
         growth=growth,
+        holes=polygons,
     )
 
 

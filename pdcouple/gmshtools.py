@@ -76,6 +76,7 @@ def grid_body(
     candidate_boxes: Sequence[Box] = (),
     refine: Sequence[tuple[float, float, float]] = (),
     growth: float | None = None,
+    holes: Sequence[Sequence[tuple[float, float]]] = (),
 ) -> None:
     """Create the gmsh model of a body with a structured PD zone and band.
 
@@ -105,6 +106,11 @@ def grid_body(
             up to `coarse`. Default: `coarse` is reached at the distance
             ``4 * coarse`` (a growth just under 1/4). A steeper growth leaves
             fewer nodes in the continuum and a coarser, stiffer far field.
+        holes: polygons cut out of the body (inside the outline, not touching it).
+            Where a hole meets the structured grid its edges must follow grid
+            lines (a staircase of grid cells: :func:`staircase_circle`);
+            elsewhere any polygon (a circle as a many-sided one). Name its curves
+            with `curves`.
     """
     if growth is not None and (
         isinstance(growth, bool) or not isinstance(growth, (int, float)) or not 0 < growth <= 1
@@ -118,13 +124,18 @@ def grid_body(
     structured = list(pd_boxes) + list(candidate_boxes)
     region = _structured_region(body_box, structured, band, origin, dx)
     _check_outline(outline, region, dx)
-    xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
-    yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
-    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes)
+    holes = [list(h) for h in holes]
+    for k, hole in enumerate(holes):
+        _check_outline(hole, region, dx, f"hole {k}")
+        _check_hole(hole, k, outline, holes[:k])
+    xh, yh = _hole_breaks(holes, region, dx)
+    xb = _breaks(xs + xh + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
+    yb = _breaks(ys + yh + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes)
     covered = band is None or (
         all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)) and _is_rectangle(outline)
     )
-    blocks, outer = _fragment(gmsh, outline, blocks, covered)
+    blocks, outer = _fragment(gmsh, outline, blocks, covered, holes)
     _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
     if outer:
         _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine, growth)
@@ -162,16 +173,16 @@ def _structured_region(body_box: Box, structured: list, band: float | None, orig
     return tuple(_snap_out(v, origin[k % 2], dx, k < 2) for k, v in enumerate(region))
 
 
-def _check_outline(outline, region: Box, dx: float) -> None:
+def _check_outline(outline, region: Box, dx: float, name: str = "outline") -> None:
     """Refuse an outline gmsh cannot mesh with a grid in `region`: too few vertices, a repeated
     vertex (a zero-length edge), an edge that is not axis-aligned through the region (gmsh aborted
     the process there, fresh user)."""
     if len(outline) < 3:
-        raise MeshError(f"the outline needs at least 3 vertices, got {len(outline)}")
+        raise MeshError(f"the {name} needs at least 3 vertices, got {len(outline)}")
     tol = 1e-9 * dx
     for k, a in enumerate(outline):
         b = outline[(k + 1) % len(outline)]
-        edge = f"outline edge {k} from {_fmt(a)} to {_fmt(b)}"
+        edge = f"{name} edge {k} from {_fmt(a)} to {_fmt(b)}"
         if abs(b[0] - a[0]) <= tol and abs(b[1] - a[1]) <= tol:
             raise MeshError(f"{edge} has zero length (a repeated vertex; a cut needs a width)")
         slanted = abs(b[0] - a[0]) > tol and abs(b[1] - a[1]) > tol
@@ -182,6 +193,93 @@ def _check_outline(outline, region: Box, dx: float) -> None:
                 "edges there must follow grid lines (a slanted edge may run in the unstructured part "
                 "only; model a slanted or curved edge in the grid as a staircase)"
             )
+
+
+def _check_hole(hole, k: int, outline, before) -> None:
+    """Refuse hole `k` unless it lies inside the outline and outside the holes `before` it."""
+    for p in hole:
+        if not _inside_polygon(p, outline) or _on_polygon(p, outline):
+            raise MeshError(
+                f"hole {k} has its vertex {_fmt(p)} outside the outline or on it (a hole must lie "
+                "inside the body; a cut from the edge is a notch of the outline)"
+            )
+        for j, other in enumerate(before):
+            if _inside_polygon(p, other) or _on_polygon(p, other):
+                raise MeshError(f"holes {j} and {k} overlap (vertex {_fmt(p)} of hole {k}): join them")
+
+
+def _on_polygon(p, poly, tol: float = 1e-12) -> bool:
+    """Whether p lies on an edge of `poly` (to `tol` relative to the polygon's size)."""
+    pts = np.asarray(poly, dtype=float)
+    scale = tol * max(float(np.ptp(pts, axis=0).max()), 1e-300)
+    a, b = pts, np.roll(pts, -1, axis=0)
+    d = b - a
+    t = np.clip(
+        ((p[0] - a[:, 0]) * d[:, 0] + (p[1] - a[:, 1]) * d[:, 1]) / np.maximum((d**2).sum(1), 1e-300), 0, 1
+    )
+    near = a + t[:, None] * d
+    return bool(np.any(np.hypot(near[:, 0] - p[0], near[:, 1] - p[1]) <= scale))
+
+
+def _hole_breaks(holes, region: Box, dx: float) -> tuple[list[float], list[float]]:
+    """Grid breaks of the holes: the coordinates of their edges that meet the structured region."""
+    xs, ys = [], []
+    tol = 1e-9 * dx
+    grown = (region[0] - tol, region[1] - tol, region[2] + tol, region[3] + tol)
+    for hole in holes:
+        for k, a in enumerate(hole):
+            b = hole[(k + 1) % len(hole)]
+            if _crosses_box(a, b, grown, 0.0) or _inside_any(a, [grown]):
+                xs += [a[0], b[0]]
+                ys += [a[1], b[1]]
+    return xs, ys
+
+
+def staircase_circle(
+    centre: tuple[float, float], radius: float, dx: float, origin: tuple[float, float] = (0.0, 0.0)
+) -> list[tuple[float, float]]:
+    """The hole made of the grid cells whose centres lie within the circle, as a polygon on grid lines.
+
+    For :func:`grid_body`'s `holes` where a circular hole meets the grid (the
+    PD zone and band): the grid nodes on its edge stay, those inside go. Each
+    row of cells is one run (a disc is convex), so the polygon goes up the
+    right-hand ends of the rows and down the left-hand ones.
+    """
+    check = radius > 0 and dx > 0 and all(np.isfinite([*centre, radius, dx, *origin]))
+    if not check:
+        raise MeshError(f"staircase_circle: radius = {radius!r} and dx = {dx!r} must be finite numbers > 0")
+    cx, cy = (centre[0] - origin[0]) / dx, (centre[1] - origin[1]) / dx
+    r = radius / dx
+    rows = []
+    for j in range(int(np.floor(cy - r)) - 1, int(np.ceil(cy + r)) + 1):
+        h = r**2 - (j + 0.5 - cy) ** 2  # cell row j spans y in [j, j + 1] (grid units)
+        if h <= 0:
+            continue
+        # strictly inside: lo + 0.5 > cx - sqrt(h), hi + 0.5 < cx + sqrt(h)
+        lo, hi = int(np.floor(cx - np.sqrt(h) - 0.5)) + 1, int(np.ceil(cx + np.sqrt(h) - 0.5)) - 1
+        if lo <= hi:
+            rows.append((j, lo, hi + 1))  # cells lo..hi: x from lo to hi + 1
+    if not rows:
+        raise MeshError(
+            f"staircase_circle: the circle of radius {radius!r} at {_fmt(centre)} holds no cell centre "
+            f"of the grid of spacing {dx!r}"
+        )
+    right = [pt for j, _, x1 in rows for pt in ((x1, j), (x1, j + 1))]
+    left = [pt for j, x0, _ in reversed(rows) for pt in ((x0, j + 1), (x0, j))]
+    poly = _drop_collinear(right + left)
+    return [(origin[0] + x * dx, origin[1] + y * dx) for x, y in poly]
+
+
+def _drop_collinear(pts: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The polygon without repeated vertices and vertices in the middle of straight edges."""
+    out = [p for k, p in enumerate(pts) if p != pts[k - 1]]
+    keep = []
+    n = len(out)
+    for k, p in enumerate(out):
+        a, b = out[k - 1], out[(k + 1) % n]
+        if (p[0] - a[0]) * (b[1] - p[1]) - (p[1] - a[1]) * (b[0] - p[0]) != 0:
+            keep.append(p)
+    return keep
 
 
 def _crosses_box(a, b, box: Box, tol: float) -> bool:
@@ -203,7 +301,7 @@ def _inside_any(c: tuple[float, float], boxes: Sequence[Box]) -> bool:
     return any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in boxes)
 
 
-def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes) -> tuple[list, list[str]]:
+def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes=()) -> tuple[list, list[str]]:
     """The rectangles between the grid breaks that lie in the body: [(surface tag, box)], and
     the kind of each ("PD", "candidate" (not PD) or "band")."""
     occ = gmsh.model.occ
@@ -211,7 +309,7 @@ def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes) -> tuple[list
     for x0, x1 in zip(xb[:-1], xb[1:]):
         for y0, y1 in zip(yb[:-1], yb[1:]):
             c = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
-            if not _inside_polygon(c, outline):
+            if not _inside_polygon(c, outline) or any(_inside_polygon(c, h) for h in holes):
                 continue
             blocks.append((occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0), (x0, y0, x1, y1)))
             pd, candidate = _inside_any(c, pd_boxes), _inside_any(c, candidate_boxes)
@@ -219,15 +317,18 @@ def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes) -> tuple[list
     return blocks, kinds
 
 
-def _fragment(gmsh, outline, blocks: list, covered: bool) -> tuple[list, list[int]]:
+def _fragment(gmsh, outline, blocks: list, covered: bool, holes=()) -> tuple[list, list[int]]:
     """Make the blocks (and the rest of the body, unless the blocks cover it) one conforming
     model: the blocks' new tags, and the tags of the unstructured rest ("outer")."""
     occ = gmsh.model.occ
     outer = []
     if not covered:
-        pts = [occ.addPoint(x, y, 0.0) for x, y in outline]
-        lines = [occ.addLine(pts[k], pts[(k + 1) % len(pts)]) for k in range(len(pts))]
-        body = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+
+        def loop(polygon):
+            pts = [occ.addPoint(x, y, 0.0) for x, y in polygon]
+            return occ.addCurveLoop([occ.addLine(pts[k], pts[(k + 1) % len(pts)]) for k in range(len(pts))])
+
+        body = occ.addPlaneSurface([loop(outline)] + [loop(h) for h in holes])
         _, out_map = occ.fragment([(2, body)], [(2, t) for t, _ in blocks])
         block_tags = {t for m in out_map[1:] for _, t in m}
         outer = [t for _, t in out_map[0] if t not in block_tags]
@@ -251,6 +352,7 @@ def _generate(gmsh, cell: str, outer: list[int]) -> None:
         # variant splits the unstructured part's elements into quads; the grid blocks keep theirs
         gmsh.model.mesh.clear()
         gmsh.option.setNumber("Mesh.RecombinationAlgorithm", 3)
+        _even_curves(gmsh, outer)  # else gmsh 4.8 may abort the process ("cannot be divided by 2")
         gmsh.model.mesh.generate(2)
     if cell == "quad" and set(gmsh.model.mesh.getElementTypes(2)) != {3}:
         raise MeshError(
@@ -289,6 +391,24 @@ def _even_boundaries(gmsh, outer: list[int]) -> None:
         if sum(edges[c] for c in curves) % 2 and own:
             c = min(own, key=lambda c: (spread[c], -edges[c]))
             mesh.setTransfiniteCurve(c, edges[c] + 2)  # nodes: one more edge
+    mesh.clear()
+
+
+def _even_curves(gmsh, outer: list[int]) -> None:
+    """An even number of mesh edges on every curve that bounds unstructured pieces only (the grid
+    blocks' curves keep theirs): blossom full-quad aborted the process on a plate with a polygonal
+    hole outside the band ("1D mesh cannot be divided by 2", a C++ exception Python cannot catch)."""
+    mesh, pieces = gmsh.model.mesh, set(outer)
+    owners: dict[int, set[int]] = {}
+    for _, t in gmsh.model.getEntities(2):
+        for _, c in gmsh.model.getBoundary([(2, t)], oriented=False):
+            owners.setdefault(abs(c), set()).add(t)
+    mesh.generate(1)
+    for c, by in owners.items():
+        _, tags, _ = mesh.getElements(1, c)
+        n = len(tags[0]) if len(tags) else 0
+        if by <= pieces and n % 2:
+            mesh.setTransfiniteCurve(c, n + 2)  # nodes: one more edge
     mesh.clear()
 
 

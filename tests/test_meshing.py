@@ -108,3 +108,96 @@ def test_a_steeper_growth_leaves_fewer_nodes_and_the_patch_test_holds():
 def test_a_growth_outside_0_1_is_refused_by_name(growth):
     with pytest.raises(pdc.PdcoupleError, match=r"parameter growth = .* must be a number in \(0, 1\]"):
         _graded_plate(growth)
+
+
+def test_staircase_circle_is_the_grid_cells_whose_centres_lie_in_the_circle():
+    """Its area is the count of those cells (counted independently), its vertices lie on the grid
+    and none sits in the middle of a straight edge."""
+    from pdcouple.gmshtools import staircase_circle
+
+    dx, origin = 1e-3, (0.0005, -0.002)
+    for centre, r in [((0.1, 0.05), 0.01), ((0.1003, 0.0498), 0.0071), ((0.0, 0.0), 0.0025)]:
+        poly = np.array(staircase_circle(centre, r, dx, origin))
+        x, y = poly[:, 0], poly[:, 1]
+        area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        i = np.arange(-200, 200)
+        cx, cy = origin[0] + (i + 0.5) * dx, origin[1] + (i + 0.5) * dx
+        cells = int((np.hypot(cx[:, None] - centre[0], cy[None, :] - centre[1]) < r).sum())
+        assert area == pytest.approx(cells * dx**2, rel=1e-9)
+        k = (poly - origin) / dx
+        assert np.allclose(k, np.round(k), atol=1e-9)
+        d_in, d_out = poly - np.roll(poly, 1, axis=0), np.roll(poly, -1, axis=0) - poly
+        assert np.all(np.abs(d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]) > 0)  # true corners
+    with pytest.raises(pdc.PdcoupleError, match="holds no cell centre"):
+        staircase_circle((0.0, 0.0), 1e-4, dx)  # the nearest cell centres lie 0.7 mm away
+
+
+def _holed_plate(holes, cell="quad"):
+    return pdc.mesh_from_script(
+        Path(__file__).parents[1] / "meshes" / "rectangle.py",
+        COMM,
+        length=0.2,
+        height=0.1,
+        dx=1e-3,
+        pd_box=(0.08, 0.03, 0.12, 0.07),
+        band=4e-3,
+        cell=cell,
+        coarse=5e-3,
+        holes=holes,
+    )
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    "hole, cell",
+    [((0.1, 0.05, 0.01), "quad"), ((0.1, 0.05, 0.01), "tri"), ((0.04, 0.05, 0.01), "quad")],
+    ids=["in-the-pd-zone", "in-the-pd-zone-tri", "outside-the-band-quad"],
+)
+def test_a_plate_with_a_hole_meshes_and_its_bonds_go_round_it(hole, cell):
+    """A circular hole: a staircase of grid cells in the PD zone (the grid nodes inside it gone,
+    no bond through it), a 64-sided polygon outside the band (in quads gmsh's full-quad fallback
+    aborted the process there, fresh user). The coupled plate pulled in x is as stiff as a pure
+    FEM model of the same mesh to 0.1 % (fresh user: 342.52 against 342.64 N) and balances."""
+    domain = _holed_plate([hole], cell)
+    model = pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone="PD", thickness=1e-3)
+    xc, yc, r = hole
+    inside = 0
+    if hole[0] > 0.07:  # the staircase: the PD grid less the nodes strictly inside the hole
+        from pdcouple.gmshtools import _inside_polygon, _on_polygon, staircase_circle
+
+        poly = staircase_circle((xc, yc), r, 1e-3)
+        gx, gy = np.meshgrid(np.arange(80, 121) * 1e-3, np.arange(30, 71) * 1e-3)
+        pts = np.column_stack([gx.ravel(), gy.ravel()])
+        inside = sum(_inside_polygon(p, poly) and not _on_polygon(p, poly) for p in pts)
+    assert model.n_pd == 41 * 41 - inside
+    fam = model.family
+    a, b = fam.x[fam.i], fam.x[fam.j]
+    t = np.linspace(0.0, 1.0, 21)[1:-1]
+    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    through = np.hypot(pts[..., 0] - xc, pts[..., 1] - yc) < r - 1.5e-3  # well inside the staircase
+    assert COMM.allreduce(int(through.any(axis=1).sum())) == 0
+    pin = pdc.Dirichlet(lambda x: np.isclose(x[0], 0.0) & np.isclose(x[1], 0.05), uy=0.0, name="pin")
+    bcs = [pdc.Dirichlet("left", ux=0.0), pin, pdc.Dirichlet("right", ux=1e-5)]
+    forces = []
+    for m in (model, pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), pd_zone=None, thickness=1e-3)):
+        with pdc.LinearProblem(m, bcs) as problem:
+            problem.solve()
+            R = problem.reactions()
+        forces.append(R["right"][0])
+        assert abs(R["right"][0] + R["left"][0]) < 2e-3 * R["right"][0]
+    assert forces[0] == pytest.approx(forces[1], rel=1e-3)
+    assert 300 < forces[1] < 345  # 0.2 x 0.1 x 1 mm plate at 5e-5 strain: 360 N without the hole
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    "holes, needle",
+    [
+        ([(0.195, 0.05, 0.01)], r"hole 0 has its vertex \(.*\) outside the outline or on it"),
+        ([(0.03, 0.05, 0.01), (0.035, 0.05, 0.01)], "holes 0 and 1 overlap"),
+    ],
+    ids=["outside", "overlapping"],
+)
+def test_a_hole_outside_the_body_or_over_another_is_refused_by_name(holes, needle):
+    with pytest.raises(pdc.PdcoupleError, match=needle):
+        _holed_plate(holes)
