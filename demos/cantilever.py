@@ -173,6 +173,7 @@ def main(argv=None) -> int:
         "solves": run.stepper.solves_total,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
+        "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "dx": g["dx"],

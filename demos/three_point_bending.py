@@ -305,6 +305,7 @@ def main(argv=None) -> int:
         "secant_solves": problem.secant_solves,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
+        "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "horizon": model.horizon,

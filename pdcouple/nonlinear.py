@@ -125,6 +125,9 @@ class DamageProblem:
         self._destroyed = False
         # per-bond constants of count(), _detached_dofs() and commit(), made at first use
         self._pair_weight = self._bonded = self._interface = None
+        # load factor of the first commit with a damaged PD -> FEM bond (the curve beyond it
+        # overestimates the load: the elements there never break), None if none yet
+        self.interface_load: float | None = getattr(self, "interface_load", None)
         dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
         try:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
@@ -441,6 +444,8 @@ class DamageProblem:
             b = self._interface[1]
             notes.append(interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]]))
             self._warned |= {"interface"} if notes[-1] else set()  # the same on every rank
+            if notes[-1] and self.interface_load is None:
+                self.interface_load = self.load
         n = self.count(new)
         if "free part" not in self._warned and not (n and self.law.name == "pmb"):
             # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
@@ -509,12 +514,14 @@ class DamageProblem:
             "relaxations": self.relaxations,
             "secant_solves": self.secant_solves,
             "factorisations": self.factorisations,
+            "interface_load": self.interface_load,
         }
 
     def load_state_dict(self, d: dict) -> None:
         self.load, self._converged_residual, self._scale = d["load"], d["converged_residual"], d["scale"]
         # a resumed run reports the counts of the whole run (checkpoints before stop 18 lack them)
         self.relaxations, self.secant_solves = d.get("relaxations", 0), d.get("secant_solves", 0)
+        self.interface_load = d.get("interface_load", self.interface_load)
         done = d.get("factorisations")  # a resumed run said 1 where the whole run made 2
         if done is not None and self._lowrank is not None:
             self._factorised_before = done - self._lowrank.factorisations

@@ -59,6 +59,13 @@ class RunResult:
     def ok(self) -> bool:
         return self.failure is None
 
+    @property
+    def interface_displacement(self) -> float | None:
+        """The displacement at which a bond from a PD node to a FEM node was first damaged (the
+        crack reached the PD-FEM interface: beyond it the curve overestimates the load), or None."""
+        lam = getattr(self.stepper.problem, "interface_load", None)
+        return None if lam is None else float(self.stepper.displacement(lam))
+
 
 @dataclass(frozen=True)
 class Run:

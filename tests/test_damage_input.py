@@ -680,9 +680,15 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
         problem.state.broken[to_pd[:1]] = True  # a PD-PD bond: no interface
         problem.commit()
         assert not [w for w in caught if "PD-FEM interface" in str(w.message)]
+        assert problem.interface_load is None
         problem.state.broken[to_fem[:1]] = True  # one bond on each rank that has some
         problem.commit()
+        # kept for the summary: a fresh user's summary gave as the peak the load of the last step,
+        # 2.1 times the failure load, with only a warning on stderr to say why
+        assert problem.interface_load == 1.0
+        assert problem.solve(1.5).converged
         problem.commit()
+        assert problem.interface_load == 1.0 and problem.state_dict()["interface_load"] == 1.0
     problem.destroy()
     texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
     assert len(texts) == (COMM.rank == 0)

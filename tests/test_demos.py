@@ -35,6 +35,10 @@ def test_demo_on_two_ranks(demo, tmp_path):
     assert "|u| =" in done.stdout, done.stdout[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ranks"] == 2
+    if demo in ("three_point_bending", "lpanel"):  # short runs: no crack at the interface
+        assert summary["interface_damage_at_displacement"] is None
+    if demo == "cantilever":  # at dx = 3e-5 its crack reaches the interface (a warning says so)
+        assert 0 < summary["interface_damage_at_displacement"] <= 1.2e-6
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert "damage.png" in pngs, pngs
     assert (out / "curve.csv").stat().st_size > 0 and (out / "fields.xdmf").exists()
