@@ -8,6 +8,8 @@ spelling where it differs.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import signal
 import threading
 
@@ -103,18 +105,40 @@ def tag_arrays(tags) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- spaces and dofs ----------------------------------------------------------------
+@contextlib.contextmanager
+def _quiet_jit():
+    """Keep the JIT's compiler log out of the output (elements and forms are compiled once).
+
+    FFCx's C compile goes through distutils, which sets the root logger to INFO
+    (its handler comes from ``logging.basicConfig()`` in ``ffcx/__init__``): every
+    first compile printed ``INFO:root:`` lines with gcc command lines, and the root
+    logger stayed at INFO afterwards (fresh user).
+    """
+    root, disabled = logging.getLogger(), logging.root.manager.disable
+    level = root.level
+    logging.disable(logging.INFO)
+    try:
+        yield
+    finally:
+        logging.disable(disabled)
+        root.setLevel(level)
+
+
 def vector_space(mesh: Mesh) -> FunctionSpace:
-    return dolfinx.fem.VectorFunctionSpace(
-        mesh, ("CG", 1)
-    )  # 0.9+: functionspace(mesh, ("Lagrange", 1, (2,)))
+    with _quiet_jit():
+        return dolfinx.fem.VectorFunctionSpace(
+            mesh, ("CG", 1)
+        )  # 0.9+: functionspace(mesh, ("Lagrange", 1, (2,)))
 
 
 def scalar_space(mesh: Mesh) -> FunctionSpace:
-    return dolfinx.fem.FunctionSpace(mesh, ("CG", 1))
+    with _quiet_jit():
+        return dolfinx.fem.FunctionSpace(mesh, ("CG", 1))
 
 
 def cell_space(mesh: Mesh) -> FunctionSpace:
-    return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
+    with _quiet_jit():
+        return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
 
 
 def cell_dofs(V: FunctionSpace) -> np.ndarray:
@@ -185,7 +209,8 @@ def ghosted_vector(imap, bs: int) -> PETSc.Vec:
 
 # --- forms, patterns, matrices ------------------------------------------------------
 def form(expr):
-    return dolfinx.fem.form(expr)
+    with _quiet_jit():
+        return dolfinx.fem.form(expr)
 
 
 def measure(kind: str, mesh: Mesh, tags=None):

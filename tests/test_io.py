@@ -474,3 +474,27 @@ def test_a_failed_step_leaves_the_writer_as_it_was(model, shared_tmp):
         times == [1.0] and np.abs(steps[0]["point"]["displacement"][:, :2] - steps[0]["points"]).max() < 1e-15
     )
     assert sorted(steps[0]["point"]) == ["displacement", "is_pd"] and "element_kind" in steps[0]["cell"]
+
+
+def test_the_jit_compiler_log_stays_out_of_the_output(caplog):
+    """distutils sets the root logger to INFO inside FFCx's compile: its gcc lines came out as
+    INFO:root: lines on the first compile of every form and element (fresh user), and the root
+    logger stayed at INFO. Inside _quiet_jit nothing below WARNING is logged; after it the root
+    level and logging's disable threshold are as they were."""
+    import logging
+
+    from pdcouple._dolfinx import _quiet_jit
+
+    root = logging.getLogger()
+    before = root.level
+    with caplog.at_level(logging.WARNING):
+        level = root.level
+        with _quiet_jit():
+            root.setLevel(logging.INFO)  # what distutils does
+            logging.info("gcc -c libffcx_forms_x.c")
+            logging.warning("a real warning")
+        assert root.level == level and logging.root.manager.disable == 0
+        logging.info("after")
+    texts = [r.getMessage() for r in caplog.records]
+    assert texts == ["a real warning"], texts
+    assert root.level == before
