@@ -181,6 +181,7 @@ from pdcouple.runner import (
     positive,
     positive_int,
     refuse_inapplicable,
+    refuse_inverted_boxes,
     run_steps,
 )
 from pdcouple.stepping import StepControl
@@ -350,6 +351,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = parser()
     args = p.parse_args(argv)
+    refuse_inverted_boxes(p, args, ["pd_box"])
     coupled = args.model == "coupled"
     refuse_inapplicable(
         p, args, [(d, coupled, "with --model coupled") for d in ("pd_box", "coarse", "growth")]

@@ -56,7 +56,14 @@ from pdcouple.adaptive import (
 from pdcouple.growth import add_growth_arguments, growth_from_arguments
 from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
-from pdcouple.runner import add_output_arguments, computed_arguments, growth_rate, positive, positive_int
+from pdcouple.runner import (
+    add_output_arguments,
+    computed_arguments,
+    growth_rate,
+    positive,
+    positive_int,
+    refuse_inverted_boxes,
+)
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
 
@@ -155,7 +162,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    refuse_inverted_boxes(p, args, ["candidate"])
     comm = MPI.COMM_WORLD
     out = Path(args.out)
     reference = fixed_run_summary(args.reference, comm) if args.reference else None

@@ -138,7 +138,9 @@ def geometry(dx: float = DX, strip: int = STRIP[1] - STRIP[0] + 1) -> dict:
         )
     mid = 0.5 * length
     left = math.floor(mid / dx + 1e-9)  # the node column left of mid-span
-    c0 = left - (STRIP[1] - STRIP[0]) // 2 + round(0.5 * (STRIP[1] - STRIP[0] + 1 - strip))
+    # ceil(strip / 2) columns up to mid-span, the rest beyond (thesis: 6 + 5); Python's round(4.5) = 4
+    # put a 2-column strip beside the notch, not across it (fresh user)
+    c0 = left - (strip + 1) // 2 + 1
     c1 = c0 + strip - 1
     return {
         "length": length,
@@ -238,7 +240,7 @@ def parser() -> argparse.ArgumentParser:
         help="partial-volume rule of the bonds (pdcouple.family)",
     )
     p.add_argument(
-        "--strip", type=int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
+        "--strip", type=positive_int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
     )
     p.add_argument("--u-max", type=positive, default=0.4e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=positive_int, default=80)

@@ -141,6 +141,10 @@ class AdaptiveProblem(DamageProblem):
         events: one dict per growth (load, nodes and cells added, PD nodes after).
     """
 
+    # damage reaching the zone's edge grows the zone: the interface is checked after the growth
+    # (AdaptiveStepper), at the commit it would come before the growth that answers it
+    _interface_at_commit = False
+
     def __init__(
         self,
         model: AdaptiveModel,
@@ -179,9 +183,6 @@ class AdaptiveProblem(DamageProblem):
         if self.growth.strain_fraction is not None and s0 is None:
             raise MaterialError("the strain criterion needs a critical stretch: Growth(critical_stretch=...)")
         self.s0 = s0
-        # damage reaching the zone's edge grows the zone (or is reported as leaving the candidate
-        # region): DamageProblem's interface warning would come before the growth that answers it
-        self._warned = {"interface"}
         self._start(model)
         self.initial_pd_nodes = model.n_pd
 
@@ -419,6 +420,8 @@ class AdaptiveStepper(LoadStepper):
                 self.on_grow(self, event)
             ok, n2, it2, s2, residual = super()._hold(target)
             new, newton, solves = new + n2, newton + it2, solves + s2
+        if ok:  # after the growth: damage at the zone's edge it could not answer (stopped, not let)
+            p.check_interface()
         return ok, new, newton, solves, residual
 
     def _check_outside(self, decision: Decision, target: float) -> None:
@@ -620,6 +623,7 @@ def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
         "solves": run.stepper.solves_total,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
+        "interface_damage_at_displacement": run.interface_displacement,  # growth did not answer it
         "growth_events": problem.events,
         "outside_region": run.stepper.outside,
         "wall_time_s": run.wall_time,

@@ -119,6 +119,12 @@ def grid_body(
             f"parameter growth = {growth!r} must be a number in (0, 1]: the element size's increase "
             "per unit distance"
         )
+    _check_boxes(pd_boxes, "PD box", dx)
+    _check_boxes(candidate_boxes, "candidate box", dx)
+    if coarse is not None and not (isinstance(coarse, (int, float)) and coarse >= dx):
+        raise MeshError(
+            f"parameter coarse = {coarse!r} must be a number >= dx = {dx!r} (the largest element size)"
+        )
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)
@@ -156,6 +162,18 @@ def grid_body(
     _name_curves(gmsh, curves or {})
     if cell == "tri" and diagonal == "random":
         _randomise_diagonals(gmsh, tags, np.random.default_rng(seed))
+
+
+def _check_boxes(boxes, name: str, dx: float) -> None:
+    """Refuse a box that is not (x0, y0, x1, y1) with x0 < x1 and y0 < y1 (given as x0 y0 x1 y1 with
+    x0 > x1, gmsh aborted the process: a C++ exception Python cannot catch, fresh user)."""
+    for k, box in enumerate(boxes):
+        ok = len(box) == 4 and all(isinstance(v, (int, float)) and np.isfinite(v) for v in box)
+        if not (ok and box[2] - box[0] > 1e-9 * dx and box[3] - box[1] > 1e-9 * dx):
+            raise MeshError(
+                f"{name} {k} = {tuple(box)!r} must be (x0, y0, x1, y1) with x0 < x1 and y0 < y1 "
+                "(its lower left corner first)"
+            )
 
 
 def _structured_region(body_box: Box, structured: list, band: float | None, origin, dx: float) -> Box:

@@ -106,6 +106,8 @@ class DamageProblem:
         initial_cut: per local bond, cut by an initial crack.
     """
 
+    _interface_at_commit = True  # commit() checks the PD-FEM interface (an adaptive zone: its stepper)
+
     def __init__(
         self,
         model: CoupledModel,
@@ -437,15 +439,8 @@ class DamageProblem:
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
         notes = []
-        fam = self.model.family
-        if "interface" not in self._warned and fam is not None:
-            if self._interface is None or self._interface[0] is not fam:  # PD -> FEM bonds: once
-                self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
-            b = self._interface[1]
-            notes.append(interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]]))
-            self._warned |= {"interface"} if notes[-1] else set()  # the same on every rank
-            if notes[-1] and self.interface_load is None:
-                self.interface_load = self.load
+        if self._interface_at_commit:
+            notes.append(self._interface_note())
         n = self.count(new)
         if "free part" not in self._warned and not (n and self.law.name == "pmb"):
             # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
@@ -454,6 +449,30 @@ class DamageProblem:
         for note in filter(None, notes if self.comm.rank == 0 else ()):  # after the collective calls
             warnings.warn(note, PdcoupleWarning, stacklevel=2)
         return n
+
+    def check_interface(self) -> None:
+        """Warn (once, on rank 0) if a bond from a PD node to a FEM node is damaged (collective).
+
+        :meth:`commit` does it itself; an adaptive problem's stepper does it after the zone's
+        growth in a step (a damaged bond at the zone's edge asks the zone to grow first).
+        """
+        note = self._interface_note()
+        if note and self.comm.rank == 0:
+            warnings.warn(note, PdcoupleWarning, stacklevel=2)
+
+    def _interface_note(self) -> str | None:
+        """The interface warning the first time bonds from PD to FEM nodes are damaged (collective)."""
+        fam = self.model.family
+        if "interface" in self._warned or fam is None:
+            return None
+        if self._interface is None or self._interface[0] is not fam:  # PD -> FEM bonds: once
+            self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
+        b = self._interface[1]
+        note = interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]])
+        if note:  # the same on every rank
+            self._warned |= {"interface"}
+            self.interface_load = self.load if self.interface_load is None else self.interface_load
+        return note
 
     def _check_free_parts(self) -> str | None:
         """The free-part warning if the broken bonds changed since the last check (collective).

@@ -354,6 +354,20 @@ def growth_rate(text: str) -> float:
     return value
 
 
+def refuse_inverted_boxes(parser: argparse.ArgumentParser, args, names: list[str]) -> None:
+    """Refuse box options ``X0 Y0 X1 Y1`` (argparse ``nargs=4``) without X0 < X1 and Y0 < Y1.
+
+    Given upper right corner first, gmsh aborted the process with a C++ exception (fresh user).
+    """
+    for name in names:
+        box = getattr(args, name)
+        if box is not None and not (box[0] < box[2] and box[1] < box[3]):
+            flag = "--" + name.replace("_", "-")
+            parser.error(
+                f"{flag} {' '.join(f'{v:g}' for v in box)}: give X0 Y0 X1 Y1 with X0 < X1 and Y0 < Y1"
+            )
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer > 0."""
     try:

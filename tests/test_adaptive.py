@@ -340,6 +340,8 @@ def crack_run(comm) -> dict:
         "n_pd": np.array(stepper.pd_nodes),
         "zone": pd_set(problem.model),
         "growths": len(problem.events),
+        "interface_load": problem.interface_load,
+        "outside_loads": [o["load"] for o in stepper.outside],
     }
     problem.destroy()
     return out
@@ -349,9 +351,12 @@ def test_crack_run_is_the_same_on_one_and_on_all_ranks():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         here = crack_run(COMM)
-    # the zone grows where damage reaches its edge: DamageProblem's warning for damage at the
-    # PD-FEM interface would come before the growth (it did, in this run)
-    assert not [w for w in caught if "PD-FEM interface" in str(w.message)]
+    # the zone grows where damage reaches its edge, so the interface is checked after the growth
+    # (at the commit, the warning came before the growth that answers it): here it comes once the
+    # crack reaches the candidate region's edge (FEM nodes outside it asked to turn PD and stay FEM)
+    texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
+    assert len(texts) == int(COMM.rank == 0)
+    assert here["outside_loads"] and here["interface_load"] >= min(here["outside_loads"])
     alone = crack_run(MPI.COMM_SELF)
     assert here["growths"] >= 2 and here["broken"][-1] > 0
     assert here["n_pd"][-1] > here["n_pd"][0]
@@ -627,3 +632,23 @@ def test_the_time_ratio_counts_whole_runs(tmp_path):
     out = compare_with_fixed(ref, resumed)
     assert out["time_ratio"] == pytest.approx(5.0 / 4.0)
     assert out["peak_difference"] == pytest.approx(0.01) and out["pd_node_ratio"] == 0.5
+
+
+def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_interface(shared_tmp):
+    """With growth switched off (no damage criterion, an unreachable strain one) the crack runs
+    out of the starting zone: the load climbed back to 2078 N at the last step (the fixed zone's
+    peak is 1689 N) without a word, the adaptive problem having switched the interface warning
+    off (fresh user). It is checked after the growth now: the warning, and the summary's place."""
+    from _support import load_demo
+
+    main = load_demo("adaptive").main
+    out = shared_tmp / "still"
+    argv = ["--damage-distance", "-1", "--strain-fraction", "10", "--quiet", "--no-pictures"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main([*argv, "--out", str(out)]) == 0
+    texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
+    assert len(texts) == int(COMM.rank == 0)
+    summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
+    assert summary["growth_events"] == [] and summary["n_pd_nodes"] == 250
+    assert 0 < summary["interface_damage_at_displacement"] < summary["displacement_at_peak"]

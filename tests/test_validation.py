@@ -248,3 +248,15 @@ def test_compare_directory_is_read_before_the_run(shared_tmp):
     COMM.barrier()
     curve = tpb.compared_run(str(run))
     assert curve["label"] == str(run) and curve["y"].tolist() == [0.0, 2.0]
+
+
+@pytest.mark.parametrize(
+    "strip, box",
+    [(11, (0.275, 0.325)), (2, (0.300, 0.305)), (6, (0.290, 0.315)), (21, (0.250, 0.350)), (1, (0.3, 0.3))],
+)
+def test_three_point_bending_strip_takes_ceil_half_of_its_columns_up_to_mid_span(strip, box):
+    """ceil(strip / 2) node columns up to x = 0.300 m (mid-span is 0.3025), the rest beyond, as the
+    thesis' 6 + 5: a 2-column strip lay at 0.295-0.300 m beside the notch (round(4.5) = 4), and its
+    run stopped on a crack leaving the PD zone (fresh user)."""
+    x0, _, x1, _ = tpb.geometry(strip=strip)["pd_box"]
+    assert (x0, x1) == pytest.approx(box, abs=1e-12)
