@@ -140,6 +140,8 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
         ("lpanel", ["--model", "pd", "--pd-box", "0", "0.2", "0.3", "0.3"], "--pd-box has an effect only"),
         ("lpanel", ["--model", "pd", "--growth", "0.5"], "--growth has an effect only with --model coupled"),
         ("lpanel", ["--growth", "1.5"], "'1.5' is not a number in (0, 1]"),
+        ("lpanel", ["--pd-box", "0.3", "0.2", "0.1", "0.35"], "give X0 Y0 X1 Y1 with X0 < X1 and Y0 < Y1"),
+        ("lpanel_adaptive", ["--candidate", "0.28", "0.2", "0", "0.35"], "--candidate 0.28 0.2 0 0.35: give"),
     ],
     ids=[
         "k_r-pmb",
@@ -149,6 +151,8 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
         "lpanel-pd-box",
         "lpanel-pd-growth",
         "lpanel-growth-range",
+        "lpanel-inverted-box",
+        "lpanel-adaptive-inverted-box",
     ],
 )
 def test_demo_refuses_options_it_would_ignore(out_dir, demo, options, needle, capsys):
