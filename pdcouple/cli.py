@@ -259,8 +259,8 @@ def _trial_factorization(A, comm) -> dict:
             "factor_entries": float(entries),
             "factor_bytes": float(used_total) * 2**20,
             "factor_estimated_bytes": float(est_total) * 2**20,
-            "how_factor": f"used by a trial MUMPS factorization; largest rank {used_max} MB, "
-            f"analysis estimate {est_total} MB",
+            "how_factor": f"MUMPS memory (factors and work space, whole MB per rank, summed) in a "
+            f"trial factorization; largest rank {used_max} MB, analysis estimate {est_total} MB",
         }
     finally:
         ksp.destroy()

@@ -542,7 +542,8 @@ def _header(unit: str) -> list[str]:
         f"load history of a pdcouple run; displacement in {unit}, reaction in N,",
         "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,",
         "imbalance = |sum of internal forces| / load scale (overall equilibrium, 0 if conservative),",
-        "new_broken = bonds broken in the step, load = load factor, solves = linear solves of the step,",
+        "new_broken = bonds broken in the step, load = load factor, solves = equilibrium (Newton) solves",
+        "of the step (PMB: one per round of breaking bonds; each Newton iteration solves a linear system),",
         "residual = last residual norm (N), cuts = halvings of the step, elapsed = s since the run started",
     ]
 

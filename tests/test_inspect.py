@@ -86,7 +86,7 @@ def test_counts_match_the_model_summary(meshes, capsys):
     assert fem + hyb + pd_cells == s["n_cells"] and pd_cells == 200  # 10 x 10 grid squares, 2 triangles each
     assert "family check       passed" in out
     assert number(r"LU factors\s+([0-9.e+]+) entries", out) > number(r"([0-9.e+]+) nonzeros", out)
-    assert "trial MUMPS factorization" in out
+    assert "trial factorization" in out
 
 
 @pytest.mark.mpi
