@@ -134,7 +134,24 @@ def check_model(gmsh) -> None:
     if not types <= _LINEAR_CELLS.keys():
         name = gmsh.model.mesh.getElementProperties(types.pop())[0]
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
+    _check_plane(gmsh)
     _check_curve_groups(gmsh)
+
+
+def _check_plane(gmsh) -> None:
+    """Refuse nodes off the plane z = 0: dolfinx keeps x and y only (a mesh drawn in the x-z plane
+    became a line of zero-area elements, read as 'not a regular grid, dx = 0', fresh user)."""
+    tags, xyz, _ = gmsh.model.mesh.getNodes()
+    if len(tags) == 0:
+        return
+    xyz = np.asarray(xyz).reshape(-1, 3)
+    size = max(float(np.ptp(xyz[:, :2], axis=0).max()), 1e-300)
+    k = int(np.argmax(np.abs(xyz[:, 2])))
+    if abs(xyz[k, 2]) > 1e-9 * size:
+        raise MeshError(
+            f"its node {int(tags[k])} lies at z = {xyz[k, 2]:.6g}, off the plane z = 0: pdcouple is 2D and "
+            "reads x and y only; draw the body in the x-y plane"
+        )
 
 
 def _check_curve_groups(gmsh) -> None:

@@ -15,6 +15,7 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``untagged``: two surfaces, only the left one in a physical group;
 * ``quadratic``: one grid of 6-node triangles;
 * ``rotated``: one regular grid of quadrilaterals, all PD, rotated by 30 degrees;
+* ``xz_plane``: the same grid turned into the x-z plane (about the x axis);
 * ``slanted``: ``grid_body`` with an outline edge at 45 degrees through the PD box's band;
 * ``repeated_vertex``: ``grid_body`` with the first outline vertex repeated at the end.
 """
@@ -31,6 +32,7 @@ KINDS = (
     "untagged",
     "quadratic",
     "rotated",
+    "xz_plane",
     "slanted",
     "repeated_vertex",
 )
@@ -43,8 +45,8 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         return _perturbed(gmsh, length, height, dx)
     if kind == "unstructured":
         return _unstructured(gmsh, length, height, dx)
-    if kind == "rotated":
-        return _rotated(gmsh, length, height, dx)
+    if kind in ("rotated", "xz_plane"):
+        return _rotated(gmsh, length, height, dx, about_x=kind == "xz_plane")
     if kind in ("slanted", "repeated_vertex"):
         return _outline(gmsh, kind, length, height, dx)
     x0, x1 = (length / 3, 2 * length / 3)
@@ -138,12 +140,15 @@ def _unstructured(gmsh, length, height, dx):
     _name_sides(gmsh, (0.0, 0.0, length, height))
 
 
-def _rotated(gmsh, length, height, dx):
+def _rotated(gmsh, length, height, dx, about_x=False):
     import math
 
     occ = gmsh.model.occ
     s = occ.addRectangle(0.0, 0.0, 0.0, length, height)
-    occ.rotate([(2, s)], 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, math.pi / 6)
+    if about_x:
+        occ.rotate([(2, s)], 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, math.pi / 2)
+    else:
+        occ.rotate([(2, s)], 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, math.pi / 6)
     occ.synchronize()
     mesh = gmsh.model.mesh
     for _, c in gmsh.model.getBoundary([(2, s)], oriented=False):

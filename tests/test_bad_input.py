@@ -113,6 +113,7 @@ def test_file_that_is_not_a_mesh(shared_dir, name, data):
         ("quadratic", "Triangle 6"),
         ("slanted", "outline edge 3 from (0.006, 0.008) to (0, 0.004) is not axis-aligned"),
         ("repeated_vertex", "outline edge 4 from (0, 0) to (0, 0) has zero length"),
+        ("xz_plane", "lies at z = 0.008, off the plane z = 0: pdcouple is 2D"),
     ],
 )
 def test_mesh_dolfinx_cannot_take(kind, needle):
