@@ -22,12 +22,13 @@ picked geometrically), so it does not depend on the number of ranks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import MaterialError, check_positive
+from .errors import MaterialError, PdcoupleError, check_positive
 from .family import _gather
 from .nodes import ghost_reduce
 
@@ -235,6 +236,11 @@ def add_growth_arguments(parser) -> None:
 
 def growth_from_arguments(args, horizon: float) -> Growth:
     """The :class:`Growth` of options added by :func:`add_growth_arguments` (distances in m)."""
+    for flag, value, low in (("--margin", args.margin, 0.0), ("--reach", args.reach, 0.0)):
+        if not (math.isfinite(value) and value >= low):  # named as given, in horizons (fresh user)
+            raise PdcoupleError(f"{flag} {value:g}: must be a number >= 0 (in horizons)")
+    if not math.isfinite(args.strain_fraction):
+        raise PdcoupleError(f"--strain-fraction {args.strain_fraction:g}: must be a finite number")
     off = args.damage_distance is None or args.damage_distance < 0
     return Growth(
         strain_fraction=args.strain_fraction,

@@ -652,3 +652,17 @@ def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_inte
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
     assert summary["growth_events"] == [] and summary["n_pd_nodes"] == 250
     assert 0 < summary["interface_damage_at_displacement"] < summary["displacement_at_peak"]
+
+
+@pytest.mark.parametrize("flag, value", [("--reach", "-1"), ("--margin", "nan")])
+def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value):
+    """--reach -1 said 'MaterialError: parameter reach = -3.0000000000000004e-05' (converted to
+    metres and called a material parameter, fresh user)."""
+    from _support import load_demo
+
+    main = load_demo("adaptive").main
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: main([flag, value, "--quiet", "--out", str(shared_tmp / "bad")]),
+        f"{flag} {value}: must be a number >= 0 (in horizons)",
+    )
