@@ -10,8 +10,9 @@ any moment leaves the previous complete checkpoint. It goes to the disk
 (fsync) at most every :data:`SYNC_EVERY` seconds and at the end of the run:
 a crash of the machine, not of the run, may lose the steps since. (A thread
 that wrote and synced it during the next step made the coupled cantilever
-run 1.2-1.5 times as long on a busy machine: each write's handovers of the
-interpreter lock stalled the step, which itself hardly releases it.)
+run 1.2-1.5 times as long on a busy machine, about 4 % longer on a quiet one:
+each write's handovers of the interpreter lock stalled the step, which itself
+hardly releases it.)
 A fingerprint of the model, the problem (digests of its bonds,
 cracks, conditions, loads and continuum: :func:`problem_fingerprint`) and the
 parameters is stored and checked: a checkpoint of another mesh, crack,
