@@ -50,7 +50,7 @@ PEAK_TOLERANCE, TIME_TARGET = 0.05, 0.25
 # "coupled-adaptive": demos/lpanel_adaptive.py, the zone grown from the corner where strain and damage
 # ask for it (issue 8), inside the same region as the demo's zone; "coupled-graded": the tight zone
 # with the continuum coarsening twice as fast (--growth 0.5 instead of about 1/4: 2,240 nodes against
-# 2,563; a pure FEM model on that mesh is 1.3 % stiffer, 66.1 against 65.3 kN/mm).
+# 2,563; a pure FEM model on that mesh is 1.2 % stiffer, 66.1 against 65.3 kN/mm).
 TIGHT = ("--pd-box", "0", "0.215", "0.28", "0.315")
 VARIANTS = {
     "coupled": (DEMO, "coupled", ()),

@@ -149,7 +149,7 @@ Grading (``--growth``, the element size's increase per unit distance from the
 band; by default it reaches 25 mm 10 cm out, a growth just under 1/4): with
 the tight zone [0, 0.28] x [0.215, 0.315] and ``--growth 0.5`` the coupled
 model has 2,240 nodes (2,563 at the default grading, 3,128 with the demo's
-zone), a pure FEM model on that mesh is 1.3 % stiffer (66.1 kN/mm), and the
+zone), a pure FEM model on that mesh is 1.2 % stiffer (66.1 against 65.3 kN/mm), and the
 peak is 9390 N, 2.1 % above pure PD (``bench/payoff.py``, variant
 ``coupled-graded``: 0.31 of the pure PD time at stop 24). Steeper gradings
 stiffen the far field more (growth 1 and 5 cm elements: 68.4 kN/mm, +4.8 %).
