@@ -121,10 +121,6 @@ def grid_body(
         )
     _check_boxes(pd_boxes, "PD box", dx)
     _check_boxes(candidate_boxes, "candidate box", dx)
-    if coarse is not None and not (isinstance(coarse, (int, float)) and coarse >= dx):
-        raise MeshError(
-            f"parameter coarse = {coarse!r} must be a number >= dx = {dx!r} (the largest element size)"
-        )
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)

@@ -212,13 +212,12 @@ def test_a_hole_outside_the_body_or_over_another_is_refused_by_name(holes, needl
             r"PD box 0 = \(0.12, 0.03, 0.08, 0.07\) must be \(x0, y0, x1, y1\)",
         ),
         ({"pd_box": (0.08, 0.03, 0.08, 0.07)}, "with x0 < x1 and y0 < y1"),
-        ({"coarse": 1e-4}, "parameter coarse = 0.0001 must be a number >= dx = 0.001"),
     ],
-    ids=["inverted", "zero-width", "coarse-below-dx"],
+    ids=["inverted", "zero-width"],
 )
-def test_an_inverted_box_or_a_coarse_size_below_dx_is_refused_by_name(mesh, needle):
-    """Upper corner first, gmsh aborted the whole process (a C++ exception, fresh user); a
-    coarse size below dx ran for minutes."""
+def test_an_inverted_box_is_refused_by_name(mesh, needle):
+    """Upper corner first, gmsh aborted the whole process (a C++ exception, fresh user). (A coarse
+    size below dx is allowed: finer elements beyond the band, test_bad_input.)"""
     kw = dict(length=0.2, height=0.1, dx=1e-3, pd_box=(0.08, 0.03, 0.12, 0.07), band=4e-3, cell="tri")
     with pytest.raises(pdc.PdcoupleError, match=needle):
         pdc.mesh_from_script(Path(__file__).parents[1] / "meshes" / "rectangle.py", COMM, **{**kw, **mesh})
