@@ -176,7 +176,14 @@ def main(argv=None) -> int:
     g, boxes, model, problem, crack = build(args, comm)
     if reference:  # a fixed-zone run of this one's grid, horizon and law
         law = problem.law.parameters()
-        expect = {"demo": "cantilever", "dx": g["dx"], "horizon": model.horizon, "law": law}
+        # and the load history: another --steps compared peaks of other paths (fresh user)
+        expect = {
+            "demo": "cantilever",
+            "dx": g["dx"],
+            "horizon": model.horizon,
+            "law": law,
+            "steps": args.steps,
+        }
         check_reference(reference, expect, comm)
     control = StepControl(steps=args.steps)
     U = cantilever.U_MAX

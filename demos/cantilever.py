@@ -168,6 +168,7 @@ def main(argv=None) -> int:
         "n_bonds": info["n_bonds"],
         "bonds_cut_by_initial_crack": problem.n_initially_cut,
         "bonds_broken": problem.broken,
+        "steps": args.steps,  # the nominal load history (load_steps: those taken, cuts included)
         "load_steps": len(run.curve.records) - 1,
         "newton_iterations": run.stepper.newton_total,
         "solves": run.stepper.solves_total,

@@ -622,6 +622,22 @@ def test_a_reference_of_another_grid_spacing_or_law_is_refused(shared_tmp):
     check_reference(path, other, MPI.COMM_WORLD)
 
 
+def test_a_reference_of_another_load_history_is_refused(shared_tmp):
+    """adaptive.py --steps 20 compared itself with a 60-step fixed-zone run without a word (fresh
+    user): the cantilever's summary holds its nominal steps, and another number is refused."""
+    from _support import load_demo
+
+    fixed = shared_tmp / "fixed"
+    quick = ["--dx", "3e-5", "--quiet", "--no-pictures"]
+    assert load_demo("cantilever").main([*quick, "--steps", "3", "--out", str(fixed)]) == 0
+    main = load_demo("adaptive").main
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: main([*quick, "--steps", "2", "--out", str(shared_tmp / "a"), "--reference", str(fixed)]),
+        "its steps is 3, this run's 2",
+    )
+
+
 def test_the_time_ratio_counts_whole_runs(tmp_path):
     """A resumed run's wall_time_s counts from its restart: the ratio read 0.44 for 1.44 (fresh user)."""
     from pdcouple.adaptive import compare_with_fixed
