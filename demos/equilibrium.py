@@ -89,6 +89,8 @@ def main(argv=None) -> int:
     p.add_argument("--m", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0])
     p.add_argument("--out", default="results/equilibrium")
     args = p.parse_args(argv)
+    if len(set(args.m)) < len(args.m):  # a repeated m was run twice and counted twice in the norm
+        p.error(f"--m {' '.join(f'{m:g}' for m in args.m)}: give each horizon factor once")
     comm = MPI.COMM_WORLD
     out = Path(args.out)
     rows = []
