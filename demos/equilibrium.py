@@ -130,6 +130,7 @@ def main(argv=None) -> int:
         title="overall equilibrium of the coupled cantilever",
         comm=comm,
         csv=False,
+        yscale="log",  # the corrected models' 1e-8 lay on zero next to the others' 1e-2
     )
     keys = [
         "model",

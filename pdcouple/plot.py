@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _dolfinx as dfx
+from .errors import PdcoupleError
 from .figure import (
     BOND_COLOUR,
     CHOSEN_COLOUR,
@@ -557,6 +558,7 @@ def plot_curves(
     comm=None,
     size: Size = (1000, 700),
     csv: bool = True,
+    yscale: str = "linear",
 ) -> Path:
     """x-y curves with matplotlib as PNG, and their data as CSV beside it (``<name>_data.csv``).
 
@@ -571,8 +573,11 @@ def plot_curves(
         size: picture size in pixels.
         csv: also write the CSV (columns ``<label>: <xlabel>``, ``<label>: <ylabel>``); named
             ``curve_data.csv`` for ``curve.png``, so that it never replaces a run's ``curve.csv``.
+        yscale: ``"linear"`` or ``"log"`` (values spanning decades: the out-of-balance forces).
     """
     size = check_size(size)
+    if yscale not in ("linear", "log"):
+        raise PdcoupleError(f"yscale = {yscale!r} must be 'linear' or 'log'")
     path = Path(path)
     curves = [_curve(k, c) for k, c in enumerate(curves)]
 
@@ -595,7 +600,10 @@ def plot_curves(
             if title:
                 ax.set_title(title, fontsize=14)
             ax.grid(True, color="#dddddd", linewidth=0.8)
-            ax.ticklabel_format(axis="both", style="sci", scilimits=(-3, 4), useMathText=True)
+            ax.set_yscale(yscale)
+            ax.ticklabel_format(
+                axis="x" if yscale == "log" else "both", style="sci", scilimits=(-3, 4), useMathText=True
+            )
             ax.legend(frameon=False, fontsize=12)
             atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=DPI, format="png"))
         finally:
