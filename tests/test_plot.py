@@ -9,6 +9,7 @@ from mpi4py import MPI
 
 from pdcouple import _dolfinx as dfx
 from pdcouple import plot
+from pdcouple.errors import PdcoupleError
 
 COMM = MPI.COMM_WORLD
 SIZE = (640, 400)
@@ -125,7 +126,19 @@ def test_bad_input_raises_on_every_rank(model, shared_tmp):
         plot.plot_curves(shared_tmp / "c.png", [{"x": [0], "y": [0], "style": "zigzag"}], "x", "y", comm=COMM)
     with pytest.raises(ValueError, match="at least"):
         plot.plot_model(model, shared_tmp / "tiny.png", size=(50, 50))
+    with pytest.raises(PdcoupleError, match="yscale = 'symlog' must be 'linear' or 'log'"):
+        plot.plot_curves(shared_tmp / "c.png", [{"x": [0], "y": [1]}], "x", "y", comm=COMM, yscale="symlog")
     assert not any(p.name.startswith(".") for p in shared_tmp.iterdir())
+
+
+def test_plot_curves_on_a_log_axis(shared_tmp):
+    """Values spanning decades (the equilibrium demo: 1e-9 against 0.5) on a log y axis."""
+    curves = [
+        {"label": "a", "x": [2, 3, 4], "y": [0.5, 0.2, 0.05]},
+        {"label": "b", "x": [2, 3, 4], "y": [5e-8, 1e-8, 2e-9]},
+    ]
+    path = plot.plot_curves(shared_tmp / "log.png", curves, "m", "ratio", comm=COMM, csv=False, yscale="log")
+    assert COMM.bcast(path.stat().st_size > 10_000 if COMM.rank == 0 else None)
 
 
 def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_tmp):
