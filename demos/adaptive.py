@@ -254,6 +254,7 @@ def pictures(out, problem, run, crack, g) -> dict:
         "zone_png": plot_model(
             model,
             out / "zone.png",
+            broken=problem.state.broken,
             node=tip,
             title=f"final PD zone at U = {U:.3g} m: {model.n_pd} PD nodes "
             f"(candidate region {model.region_nodes})",

@@ -262,6 +262,7 @@ def pictures(out, problem, run, phi, args) -> dict:
         "zone_png": plot_model(
             model,
             out / "zone.png",
+            broken=problem.state.broken,
             node=lpanel.CORNER,
             title=f"final PD zone at U = {1e3 * U:.3g} mm: {model.n_pd} PD nodes "
             f"(candidate region {model.region_nodes})",

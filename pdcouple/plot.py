@@ -90,6 +90,7 @@ def plot_model(
     *,
     size: Size = (1800, 800),
     title: str | None = None,
+    broken: np.ndarray | None = None,
 ) -> Path:
     """Draw the model and the family of one PD node (thesis Figs 3.10-3.11).
 
@@ -105,9 +106,13 @@ def plot_model(
             the most hybrid bonds (the interface is where the coupling acts).
         size: picture size in pixels (width, height).
         title: title of the overview (default: the counts).
+        broken: broken flag of every local bond (``problem.state.broken``): the family shows its
+            intact bonds and counts the broken ones (a damaged run's picture drew the bonds the
+            crack had cut, fresh user).
     """
     size = check_size(size)
-    mesh, bonds, summary = gather_mesh(model), gather_bonds(model), model.summary()
+    intact = None if broken is None else ~np.asarray(broken, dtype=bool)
+    mesh, bonds, summary = gather_mesh(model), gather_bonds(model, intact=intact), model.summary()
 
     def build():
         has_pd = bool(mesh.is_pd.any())
@@ -120,13 +125,15 @@ def plot_model(
         entries += [("patch", PD_CELL_COLOUR, "PD zone"), ("point", PD_NODE_COLOUR, "PD node")]
         n = _choose_node(mesh, bonds, node)
         zoom = _zoom_box(mesh, n)
-        own = bonds.i == n
-        hybrid = int((~mesh.is_pd[bonds.j[own]]).sum())
+        cut = int(((bonds.i == n) & ~bonds.intact).sum())
+        shown = BondData(bonds.i[bonds.intact], bonds.j[bonds.intact], bonds.intact[bonds.intact])
+        own = shown.i == n
+        hybrid = int((~mesh.is_pd[shown.j[own]]).sum())
         family = Panel(
             f"family of the PD node at ({mesh.x[n, 0]:.4g}, {mesh.x[n, 1]:.4g}) m: "
-            f"{int(own.sum())} bonds, {hybrid} hybrid",
+            f"{int(own.sum())} bonds, {hybrid} hybrid" + (f", {cut} broken (not drawn)" if cut else ""),
             zoom,
-            _family_drawer(mesh, bonds, n),
+            _family_drawer(mesh, shown, n),
             margin=0.0,
         )
         overview.extra.append(lambda ax: _zoom_frame(ax, family.view))

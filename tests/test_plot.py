@@ -60,6 +60,26 @@ def test_plot_model(model, shared_tmp):
         picture(plot.plot_model(model, shared_tmp / "node.png", node=(0.03, 0.02), size=(800, 500))),
         (800, 500),
     )
+    # a damaged state: the family draws its intact bonds (it drew those a crack had cut)
+    fam = model.family
+    broken = fam.x[fam.i, 1] > fam.x[fam.j, 1]  # every bond pointing down
+    cut = plot.plot_model(model, shared_tmp / "cut.png", node=(0.03, 0.02), size=(800, 500), broken=broken)
+    check(picture(cut), (800, 500))
+    drawn = COMM.bcast([_bond_pixels(p) for p in (shared_tmp / "node.png", cut)] if COMM.rank == 0 else None)
+    assert 0 < drawn[1] < 0.8 * drawn[0], drawn
+
+
+def _bond_pixels(path) -> int:
+    """Pixels of the PD-PD bond colour in a PNG."""
+    from matplotlib.colors import to_rgb
+    from PIL import Image
+
+    from pdcouple.figure import BOND_COLOUR
+
+    with Image.open(path) as im:
+        rgb = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
+    target = np.round(np.array(to_rgb(BOND_COLOUR)) * 255).astype(int)
+    return int(np.sum(np.all(np.abs(rgb - target) <= 12, axis=1)))
 
 
 @pytest.mark.mpi
