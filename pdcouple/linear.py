@@ -8,6 +8,8 @@ over ranks; a multigrid solve that does not converge is done again by LU.
 
 from __future__ import annotations
 
+import functools
+import os
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -123,6 +125,7 @@ class Options:
         check_prefix(prefix)
         self.prefix, self.db = prefix, PETSc.Options()
         user = user or {}
+        self._given, self._read = set(user), set()  # the user's keys, and those PETSc has read
         # defaults the command line has not set, then the user's values (which win over both)
         self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in user}
         self.values.update(user)
@@ -137,10 +140,16 @@ class Options:
             self.db.setValue(self.prefix + key, value)
 
     def restore(self) -> None:
+        self._read |= {k for k in self._given - self._read if _petsc_used(self.prefix + k)}
         for key in self.values:
             self.db.delValue(self.prefix + key)
         for key, value in self._command_line.items():
             self.db.setValue(self.prefix + key, value)
+
+    def unused(self) -> list[str]:
+        """The user's options that no solver has read so far (misspelt, or for a solver not used);
+        [] where PETSc cannot be asked."""
+        return [] if _options_used_function() is None else sorted(self._given - self._read)
 
     def __enter__(self) -> Options:
         self.apply()
@@ -157,6 +166,58 @@ def refused_options(prefix: str, given: dict, err: PETSc.Error) -> PdcoupleError
     return PdcoupleError(
         f"PETSc refused the solver options ({listed}): {err}; PETSc's message above names the value "
         "(an unknown type, a number that does not parse)"
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def _options_used_function():
+    """libpetsc's PetscOptionsUsed through ctypes (petsc4py 3.18 does not offer it), or None."""
+    import ctypes
+    import ctypes.util
+
+    import petsc4py
+
+    names = [
+        os.path.join(petsc4py.get_config().get("PETSC_DIR", ""), "lib", n)
+        for n in ("libpetsc_real.so", "libpetsc.so")
+    ]
+    names += [
+        "libpetsc_real.so.3.18",
+        ctypes.util.find_library("petsc_real"),
+        ctypes.util.find_library("petsc"),
+    ]
+    for name in filter(None, names):
+        try:
+            f = ctypes.CDLL(name).PetscOptionsUsed
+        except (OSError, AttributeError):
+            continue
+        f.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int)]
+        f.restype = ctypes.c_int
+        return f
+    return None
+
+
+def _petsc_used(name: str) -> bool | None:
+    """Whether PETSc has read option `name` (without '-') in the global database; None if unknown."""
+    import ctypes
+
+    f = _options_used_function()
+    if f is None:
+        return None
+    flag = ctypes.c_int(0)
+    if f(None, name.lstrip("-").encode(), ctypes.byref(flag)) != 0:
+        return None
+    return bool(flag.value)
+
+
+def unused_options_note(options: Options) -> str | None:
+    """The warning for the user's PETSc options that the solver did not read in its first solve."""
+    unused = options.unused()
+    if not unused:
+        return None
+    return (
+        f"PETSc options given but not read by the solver: {', '.join(options.prefix + k for k in unused)} "
+        "(misspelt, or for a solver this problem does not use); they change nothing"
     )
 
 
@@ -271,6 +332,7 @@ class LinearProblem:
         self.fallbacks = 0
         defaults = SOLVERS[self.solver] if self.solver in SOLVERS else ksp_defaults(prefix, petsc_options)
         self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options, defaults)
+        self._options_checked = False
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
         self._residual = None
@@ -317,7 +379,17 @@ class LinearProblem:
             )
         dfx.scatter_forward(self.u)
         self._residual = None
+        self._check_options()
         return self.u
+
+    def _check_options(self) -> None:
+        """After the first solve: warn (rank 0) of the user's PETSc options no solver read."""
+        if self._options_checked:
+            return
+        self._options_checked = True
+        note = unused_options_note(self._options)
+        if note and self.model.comm.rank == 0:
+            warnings.warn(note, PdcoupleWarning, stacklevel=3)
 
     def _solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> int:
         self.ksp.setOperators(A)
