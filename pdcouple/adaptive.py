@@ -322,7 +322,7 @@ class AdaptiveProblem(DamageProblem):
         generation, keys, pd_old = snap[-3:]
         if generation == self.model.generation:
             return super().restore(tuple(snap[:-3]))
-        u, state, load, residual = snap[:4]
+        u, state, load, residual, interface_load = snap[:5]
         dfx.assign(self.u, u)
         fresh = BondState.intact(len(self._keys))
         if self.model.family is not None:
@@ -332,7 +332,7 @@ class AdaptiveProblem(DamageProblem):
         carry_history(self.model, self._keys, fresh, keys, state, pd_old)
         st = self.state
         st.smax[:], st.broken[:], st.damage[:] = fresh.smax, fresh.broken, fresh.damage
-        self.load, self._converged_residual = load, residual
+        self.load, self._converged_residual, self.interface_load = load, residual, interface_load
         self._cache = None
         snap[:] = self.snapshot()
 

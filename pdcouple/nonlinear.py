@@ -470,16 +470,17 @@ class DamageProblem:
     def _interface_note(self) -> str | None:
         """The interface warning the first time bonds from PD to FEM nodes are damaged (collective)."""
         fam = self.model.family
-        if "interface" in self._warned or fam is None:
+        warned = "interface" in self._warned
+        if fam is None or (warned and self.interface_load is not None):
             return None
         if self._interface is None or self._interface[0] is not fam:  # PD -> FEM bonds: once
             self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
         b = self._interface[1]
         note = interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]])
-        if note:  # the same on every rank
-            self._warned |= {"interface"}
+        if note:  # the same on every rank; the load again after a rejected try (restore), once warned
             self.interface_load = self.load if self.interface_load is None else self.interface_load
-        return note
+            self._warned |= {"interface"}
+        return None if warned else note
 
     def _check_free_parts(self) -> str | None:
         """The free-part warning if the broken bonds changed since the last check (collective).
@@ -520,15 +521,17 @@ class DamageProblem:
         return self.count(self.state.broken)
 
     def snapshot(self) -> tuple:
-        """The state a failed step goes back to: displacement, bond state, load, converged residual."""
-        return dfx.function_array(self.u).copy(), self.state.copy(), self.load, self._converged_residual
+        """The state a failed step goes back to: displacement, bond state, load, converged residual
+        and where the crack first reached the PD-FEM interface (a rejected try's does not count)."""
+        u, s = dfx.function_array(self.u).copy(), self.state.copy()
+        return u, s, self.load, self._converged_residual, self.interface_load
 
     def restore(self, snap: tuple) -> None:
         """Go back to a :meth:`snapshot`."""
         dfx.assign(self.u, snap[0])
         s = snap[1]
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
-        self.load, self._converged_residual = snap[2], snap[3]
+        self.load, self._converged_residual, self.interface_load = snap[2], snap[3], snap[4]
         self._cache = None
 
     def state_dict(self) -> dict:

@@ -855,3 +855,40 @@ def test_a_pair_cut_free_is_named(model):
     assert len(texts[1]) == int(COMM.rank == 0)
     if texts[1]:
         assert "the largest: 2 nodes around (0.0105, 0.006), free in every rigid motion" in texts[1][0]
+
+
+def test_the_interface_load_of_a_rejected_try_does_not_count():
+    """A PMB round damaged a PD -> FEM bond, its re-solve failed and the step was cut: the
+    problem went back to the snapshot, but interface_load kept the rejected load (review), so
+    the summary's interface_damage_at_displacement named a state that never was accepted."""
+    model = rectangle_model()
+    fam = model.family
+    to_fem = np.flatnonzero(~fam.is_pd[fam.j])
+
+    class Law(PMB):  # from load 0.9 on, its commit damages a PD -> FEM bond
+        def commit(self, s, state, min_ratio=1.0):
+            new = np.zeros(len(state.broken), bool)
+            if problem.load >= 0.9:
+                new[to_fem[:1]] = ~state.broken[to_fem[:1]]
+                state.broken |= new
+                state.damage[new] = 1.0
+            return new
+
+    problem = DamageProblem(model, Law(1.0), BCS, cracks=[])
+    solve = problem.solve
+
+    def failing(load, *a, **kw):  # once that bond broke, the re-solve never converges
+        res = solve(load, *a, **kw)
+        cut = problem.state.broken[to_fem[:1]].any()
+        return SolveResult(False, res.iterations, res.residual, -5) if load >= 0.9 and cut else res
+
+    problem.solve = failing
+    stepper = LoadStepper(problem, StepControl(steps=2, min_fraction=0.2), reaction="right", component=0)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        with pytest.raises(pdc.ConvergenceError):
+            stepper.run()
+    assert [r.load for r in stepper.curve.records] == [0.0, 0.5, 0.75, 0.875]
+    assert COMM.allreduce(int((problem.state.damage[to_fem] > 0).sum())) == 0
+    assert problem.interface_load is None
+    problem.destroy()
