@@ -210,16 +210,45 @@ def _check_outline(outline, region: Box, dx: float, name: str = "outline") -> No
 
 
 def _check_hole(hole, k: int, outline, before) -> None:
-    """Refuse hole `k` unless it lies inside the outline and outside the holes `before` it."""
+    """Refuse hole `k` unless it lies inside the outline and apart from the holes `before` it
+    (gmsh aborted the process on crossing holes and on a hole crossing a re-entrant outline)."""
     for p in hole:
         if not _inside_polygon(p, outline) or _on_polygon(p, outline):
             raise MeshError(
                 f"hole {k} has its vertex {_fmt(p)} outside the outline or on it (a hole must lie "
                 "inside the body; a cut from the edge is a notch of the outline)"
             )
-        for j, other in enumerate(before):
-            if _inside_polygon(p, other) or _on_polygon(p, other):
-                raise MeshError(f"holes {j} and {k} overlap (vertex {_fmt(p)} of hole {k}): join them")
+    if _edges_meet(hole, outline):
+        raise MeshError(f"hole {k} crosses the outline (a hole must lie inside the body)")
+    for j, other in enumerate(before):
+        inside = _inside_polygon(hole[0], other) or _inside_polygon(other[0], hole)
+        if inside or _edges_meet(hole, other):
+            raise MeshError(f"holes {j} and {k} overlap, one inside the other or crossing: join them")
+
+
+def _edges_meet(a, b) -> bool:
+    """Whether an edge of polygon `a` meets (crosses or touches) an edge of polygon `b`."""
+    p, q = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    p0, p1 = p[:, None, :], np.roll(p, -1, axis=0)[:, None, :]
+    q0, q1 = q[None, :, :], np.roll(q, -1, axis=0)[None, :, :]
+
+    def cross(o, u, v):
+        return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (
+            v[..., 0] - o[..., 0]
+        )
+
+    scale = max(float(np.ptp(np.vstack([p, q]), axis=0).max()), 1e-300) ** 2 * 1e-12
+    d1, d2 = cross(q0, q1, p0), cross(q0, q1, p1)
+    d3, d4 = cross(p0, p1, q0), cross(p0, p1, q1)
+    proper = (d1 * d2 < 0) & (d3 * d4 < 0)
+    touch = (np.abs(d1) <= scale) | (np.abs(d2) <= scale) | (np.abs(d3) <= scale) | (np.abs(d4) <= scale)
+    if not touch.any():
+        return bool(proper.any())
+    # a touching pair counts where the touching end lies on the other segment
+    lo_p, hi_p = np.minimum(p0, p1), np.maximum(p0, p1)
+    lo_q, hi_q = np.minimum(q0, q1), np.maximum(q0, q1)
+    overlap = np.all((lo_p <= hi_q + 1e-12) & (lo_q <= hi_p + 1e-12), axis=-1)
+    return bool(proper.any() or (touch & overlap).any())
 
 
 def _on_polygon(p, poly, tol: float = 1e-12) -> bool:
@@ -421,8 +450,17 @@ def _even_curves(gmsh, outer: list[int]) -> None:
     for c, by in owners.items():
         _, tags, _ = mesh.getElements(1, c)
         n = len(tags[0]) if len(tags) else 0
-        if by <= pieces and n % 2:
+        if n % 2 and by <= pieces:
             mesh.setTransfiniteCurve(c, n + 2)  # nodes: one more edge
+        elif n % 2 and by & pieces:  # a grid curve the unstructured part meets: its count is the grid's
+            a, b = (gmsh.model.getValue(0, abs(t), [])[:2] for _, t in gmsh.model.getBoundary([(1, c)]))
+            mesh.clear()
+            raise MeshError(
+                f"quadrilaterals: gmsh's recombination left triangles, and its full-quad fallback needs "
+                f"an even number of grid cells along every edge the unstructured part meets; the edge "
+                f"from {_fmt(a)} to {_fmt(b)} has {n}: give the PD box and band an even "
+                "number of cells there, or use triangles (cell='tri')"
+            )
     mesh.clear()
 
 

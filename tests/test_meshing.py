@@ -221,3 +221,62 @@ def test_an_inverted_box_is_refused_by_name(mesh, needle):
     kw = dict(length=0.2, height=0.1, dx=1e-3, pd_box=(0.08, 0.03, 0.12, 0.07), band=4e-3, cell="tri")
     with pytest.raises(pdc.PdcoupleError, match=needle):
         pdc.mesh_from_script(Path(__file__).parents[1] / "meshes" / "rectangle.py", COMM, **{**kw, **mesh})
+
+
+@pytest.mark.parametrize(
+    "outline, holes, needle",
+    [
+        (  # a plus sign: no vertex of one inside the other
+            [(0, 0), (0.2, 0), (0.2, 0.1), (0, 0.1)],
+            [
+                [(0.03, 0.045), (0.05, 0.045), (0.05, 0.055), (0.03, 0.055)],
+                [(0.035, 0.04), (0.045, 0.04), (0.045, 0.06), (0.035, 0.06)],
+            ],
+            "holes 0 and 1 overlap",
+        ),
+        (  # the smaller one first, inside the other
+            [(0, 0), (0.2, 0), (0.2, 0.1), (0, 0.1)],
+            [
+                [(0.035, 0.045), (0.045, 0.045), (0.045, 0.055), (0.035, 0.055)],
+                [(0.03, 0.04), (0.05, 0.04), (0.05, 0.06), (0.03, 0.06)],
+            ],
+            "holes 0 and 1 overlap",
+        ),
+        (  # every vertex inside an L-shaped body, an edge across its missing quadrant
+            [(0, 0), (0.2, 0), (0.2, 0.05), (0.1, 0.05), (0.1, 0.1), (0, 0.1)],
+            [[(0.05, 0.02), (0.15, 0.02), (0.15, 0.04), (0.09, 0.09), (0.05, 0.09)]],
+            "hole 0 crosses the outline",
+        ),
+    ],
+    ids=["crossing", "nested", "across-a-re-entrant-corner"],
+)
+def test_holes_that_cross_or_nest_are_refused_before_gmsh_meshes(outline, holes, needle):
+    """gmsh aborted the process (a C++ exception) on crossing holes and on a hole crossing a
+    re-entrant outline; a hole inside another failed later with a misleading message (review)."""
+    import gmsh
+
+    from pdcouple.gmshtools import grid_body
+
+    gmsh.initialize()
+    try:
+        with pytest.raises(pdc.PdcoupleError, match=needle):
+            grid_body(gmsh, outline, 1e-3, [(0.16, 0.01, 0.18, 0.03)], 4e-3, "tri", coarse=5e-3, holes=holes)
+    finally:
+        gmsh.finalize()
+
+
+@pytest.mark.mpi
+def test_a_quad_mesh_gmsh_cannot_recombine_is_refused_with_the_grid_edge_to_change():
+    """An odd count of grid cells on an edge the unstructured part meets (a 41-cell PD box) with a
+    64-sided hole outside the band: blossom leaves triangles and the full-quad fallback aborted
+    the process (review). Refused now, naming the edge and its count."""
+    kw = dict(
+        length=0.2, height=0.1, dx=1e-3, band=4e-3, cell="quad", coarse=5e-3, holes=[(0.04, 0.05, 0.01)]
+    )
+    with pytest.raises(pdc.PdcoupleError, match=r"the edge from \(0.08, 0.026\) to \(0.121, 0.026\) has 41"):
+        pdc.mesh_from_script(
+            Path(__file__).parents[1] / "meshes" / "rectangle.py",
+            COMM,
+            pd_box=(0.08, 0.03, 0.121, 0.07),
+            **kw,
+        )
