@@ -179,14 +179,24 @@ class Checkpoint:
         message = None
         if comm.rank == 0:
             try:
-                self._write_file(self._meta(stepper), keys, order, nodes, bonds, extra)
-                # set on rank 0 once the file holds the step (Ctrl-C may come in the bcast below),
-                # on the others after it
-                self.step = stepper.curve.records[-1].step
+                # self.step is set on rank 0 as the file is renamed (Ctrl-C may come in the bcast
+                # below), on the others after it
+                step = stepper.curve.records[-1].step
+                self._write_file(self._meta(stepper), keys, order, nodes, bonds, extra, step)
             except Exception as err:  # any failure on rank 0 must reach every rank (no hang)
                 message = f"cannot write checkpoint {self.path}: {type(err).__name__}: {err}"
         raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
         self.step = stepper.curve.records[-1].step
+
+    def saved_step(self) -> int | None:
+        """The step the file holds, read from it (this process, not collective; for the Ctrl-C
+        note: a signal between the rename and the bookkeeping left ``step`` one behind)."""
+        try:
+            with np.load(self.path) as z:
+                curve = json.loads(str(z["meta"]))["curve"]
+            return int(curve[-1]["step"]) if curve else None
+        except Exception:  # noqa: BLE001 - no file, or one being written: the bookkeeping's step
+            return self.step
 
     def sync(self, comm) -> None:
         """Put the last checkpoint written on the disk (collective; the end of a run)."""
@@ -217,13 +227,15 @@ class Checkpoint:
         # The curve grows by one record per step: its JSON comes encoded record by record.
         return json.dumps(meta, default=float)[:-1] + ', "curve": ' + stepper.curve.to_json() + "}"
 
-    def _write_file(self, text: str, keys, order, nodes, bonds, extra=None) -> None:
+    def _write_file(self, text: str, keys, order, nodes, bonds, extra=None, step: int | None = None) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
         tmp = self.directory / f".{FILE}.{os.getpid()}.tmp"
         try:
             sync = time.monotonic() >= self._synced + SYNC_EVERY
             self._savez(tmp, keys, order, nodes, bonds, text, extra, sync)
             os.replace(tmp, self.path)
+            if step is not None:
+                self.step = step
             self._unsynced = not sync
             if sync:
                 self._synced = time.monotonic()
@@ -369,7 +381,10 @@ def _first_difference(a, b, path: str = "") -> tuple[str, object, object] | None
         rank = {k: n for n, k in enumerate(_FIRST)} | {k: len(_FIRST) + 1 for k in _LAST}
         keys = sorted(set(a) | set(b), key=lambda k: (rank.get(k, len(_FIRST)), k))
         for k in keys:
-            d = _first_difference(a.get(k, _MISSING), b.get(k, _MISSING), f"{path}.{k}" if path else k)
+            there, here = a.get(k, _MISSING), b.get(k, _MISSING)
+            if there is _MISSING and here is None and path.endswith("args"):
+                continue  # an option added since, left at its default None: the same run (review)
+            d = _first_difference(there, here, f"{path}.{k}" if path else k)
             if d is not None:
                 return d
     return path or "the fingerprint", a, b

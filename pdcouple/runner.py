@@ -315,9 +315,9 @@ def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:
 
 def _interrupted(checkpoint: Checkpoint) -> str:
     """What an interrupted run (Ctrl-C) left: the step its checkpoint holds, and how to resume."""
-    if checkpoint.step is None:
+    step = checkpoint.saved_step()
+    if step is None:
         return f"no step was finished: nothing to resume in {checkpoint.directory}"
-    step = checkpoint.step
     return f"{checkpoint.path} holds step {step}: run again with --restart (restart=True) to resume"
 
 

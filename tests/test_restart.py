@@ -858,3 +858,40 @@ def test_a_run_removes_the_temporaries_of_killed_writes(shared_tmp):
     problem.destroy()
     gone = COMM.bcast([not p.exists() for p in left] + [mine.exists()] if COMM.rank == 0 else None, root=0)
     assert all(gone)
+
+
+@serial_only
+def test_ctrl_c_right_after_the_checkpoint_rename_names_the_step_the_file_holds(shared_tmp, monkeypatch):
+    """A signal delivered as the rename returns (before the bookkeeping) named the step before
+    the one in the file (review): the note reads the step from the file."""
+    import pdcouple.checkpoint as checkpoint
+
+    real, calls = os.replace, []
+
+    def replace(a, b):  # step 2's checkpoint is in place when Ctrl-C comes
+        real(a, b)
+        calls.append(str(b).endswith("checkpoint.npz"))
+        if sum(calls) == 3 and calls[-1]:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.os, "replace", replace)
+    problem = small_problem(0.02)
+    with pytest.raises(KeyboardInterrupt) as info:
+        run_steps(problem, StepControl(steps=6), shared_tmp, **KW)
+    problem.destroy()
+    assert read_checkpoint(shared_tmp)["meta"]["curve"][-1]["step"] == 2
+    assert any("holds step 2: run again with --restart" in n for n in info.value.__notes__)
+
+
+def test_an_option_added_since_at_its_default_does_not_refuse_an_older_checkpoint():
+    """The L-panel demos' new --growth (default None) made every earlier checkpoint 'another
+    parameter set' (review): a missing argument that is None here compares equal, a set one not."""
+    from pdcouple.checkpoint import _first_difference
+
+    stored = {"args": {"dx": 0.005}, "model": {"n": 3}}
+    assert _first_difference(stored, {"args": {"dx": 0.005, "growth": None}, "model": {"n": 3}}) is None
+    assert (
+        _first_difference(stored, {"args": {"dx": 0.005, "growth": 0.5}, "model": {"n": 3}})[0]
+        == "args.growth"
+    )
+    assert _first_difference(stored, {"args": {"dx": 0.005}, "model": {"n": 3, "m": None}})[0] == "model.m"
