@@ -387,6 +387,7 @@ def _first_difference(a, b, path: str = "") -> tuple[str, object, object] | None
             d = _first_difference(there, here, f"{path}.{k}" if path else k)
             if d is not None:
                 return d
+        return None
     return path or "the fingerprint", a, b
 
 
