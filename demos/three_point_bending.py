@@ -120,6 +120,16 @@ STRIP = (55, 65)  # first and last PD node column
 NOTCH_DEPTH = 0.075
 
 
+def strip_width(text: str) -> int:
+    """argparse type: a strip of at least 2 node columns (the notch lies between two of them)."""
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the strip needs 2 node columns or more (the notch lies between two)"
+        )
+    return value
+
+
 def geometry(dx: float = DX, strip: int = STRIP[1] - STRIP[0] + 1) -> dict:
     """Beam, strip, notch and load nodes on the grid of spacing dx (thesis: dx = 5 mm, 11 columns).
 
@@ -240,7 +250,10 @@ def parser() -> argparse.ArgumentParser:
         help="partial-volume rule of the bonds (pdcouple.family)",
     )
     p.add_argument(
-        "--strip", type=positive_int, default=STRIP[1] - STRIP[0] + 1, help="PD strip width in node columns"
+        "--strip",
+        type=strip_width,
+        default=STRIP[1] - STRIP[0] + 1,
+        help="PD strip width in node columns (>= 2)",
     )
     p.add_argument("--u-max", type=positive, default=0.4e-3, help="final load-point displacement (m)")
     p.add_argument("--steps", type=positive_int, default=80)

@@ -58,7 +58,11 @@ def build(
             )
     if holes:
         reach = [(xc, yc, r + 2 * dx) for xc, yc, r in holes]  # a staircase lies within a cell of it
-        curves["hole"] = lambda x, y: any(math.hypot(x - xc, y - yc) < r for xc, yc, r in reach)
+        sides = dict(curves)  # a hole near the edge: the plate's sides stay theirs (review)
+        curves["hole"] = lambda x, y: (
+            not any(f(x, y) for f in sides.values())
+            and any(math.hypot(x - xc, y - yc) < r for xc, yc, r in reach)
+        )
     grid_body(
         gmsh,
         outline,

@@ -8,7 +8,9 @@ offset), so a run may resume on another number of ranks. The file is written
 on rank 0 at the step, to a temporary name, and renamed, so a run killed at
 any moment leaves the previous complete checkpoint. It goes to the disk
 (fsync) at most every :data:`SYNC_EVERY` seconds and at the end of the run:
-a crash of the machine, not of the run, may lose the steps since. (A thread
+a crash of the machine, not of the run, may lose the steps since (ext4, by
+default, writes a file renamed over another before the rename; a filesystem
+that does not, XFS say, may leave an empty checkpoint after a power loss). (A thread
 that wrote and synced it during the next step made the coupled cantilever
 run 1.2-1.5 times as long on a busy machine, about 4 % longer on a quiet one:
 each write's handovers of the interpreter lock stalled the step, which itself

@@ -236,11 +236,19 @@ def add_growth_arguments(parser) -> None:
 
 def growth_from_arguments(args, horizon: float) -> Growth:
     """The :class:`Growth` of options added by :func:`add_growth_arguments` (distances in m)."""
-    for flag, value, low in (("--margin", args.margin, 0.0), ("--reach", args.reach, 0.0)):
-        if not (math.isfinite(value) and value >= low):  # named as given, in horizons (fresh user)
-            raise PdcoupleError(f"{flag} {value:g}: must be a number >= 0 (in horizons)")
-    if not math.isfinite(args.strain_fraction):
-        raise PdcoupleError(f"--strain-fraction {args.strain_fraction:g}: must be a finite number")
+    checks = [
+        ("--margin", args.margin, "a number >= 0 (in horizons)", lambda v: v >= 0),
+        ("--reach", args.reach, "a number >= 0 (in horizons)", lambda v: v >= 0),
+        ("--strain-fraction", args.strain_fraction, "a number > 0", lambda v: v > 0),
+        ("--damage-threshold", args.damage_threshold, "a number in [0, 1)", lambda v: 0 <= v < 1),
+    ]
+    if args.damage_distance is not None:
+        checks.append(
+            ("--damage-distance", args.damage_distance, "a finite number (< 0: off)", lambda v: True)
+        )
+    for flag, value, what, ok in checks:  # named as given, in horizons (fresh user, review)
+        if not (math.isfinite(value) and ok(value)):
+            raise PdcoupleError(f"{flag} {value:g}: must be {what}")
     off = args.damage_distance is None or args.damage_distance < 0
     return Growth(
         strain_fraction=args.strain_fraction,

@@ -670,8 +670,17 @@ def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_inte
     assert 0 < summary["interface_damage_at_displacement"] < summary["displacement_at_peak"]
 
 
-@pytest.mark.parametrize("flag, value", [("--reach", "-1"), ("--margin", "nan")])
-def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value):
+@pytest.mark.parametrize(
+    "flag, value, what",
+    [
+        ("--reach", "-1", "a number >= 0 (in horizons)"),
+        ("--margin", "nan", "a number >= 0 (in horizons)"),
+        ("--damage-distance", "inf", "a finite number (< 0: off)"),
+        ("--strain-fraction", "-1", "a number > 0"),
+        ("--damage-threshold", "nan", "a number in [0, 1)"),
+    ],
+)
+def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value, what):
     """--reach -1 said 'MaterialError: parameter reach = -3.0000000000000004e-05' (converted to
     metres and called a material parameter, fresh user)."""
     from _support import load_demo
@@ -680,5 +689,5 @@ def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value):
     expect_error(
         pdc.PdcoupleError,
         lambda: main([flag, value, "--quiet", "--out", str(shared_tmp / "bad")]),
-        f"{flag} {value}: must be a number >= 0 (in horizons)",
+        f"{flag} {value}: must be {what}",
     )

@@ -109,8 +109,8 @@ def test_killed_run_resumes_to_the_same_answer(
     out = tmp_path / "out"
     shutil.copytree(killed(killed_ranks), out)
     stopped = read_checkpoint(out)["meta"]["curve"][-1]["step"]
-    # the checkpoint may be a step behind the curve (its thread was still writing at the kill)
-    assert KILL_AT - 1 <= stopped < 30, f"the kill was not mid-way (checkpoint after step {stopped})"
+    # a step's checkpoint is written before its curve row: at least the step the curve showed
+    assert KILL_AT <= stopped < 30, f"the kill was not mid-way (checkpoint after step {stopped})"
     proc = run(demo_command(restart_ranks, out, *COARSE_CASES["pd"], "--restart"), timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
