@@ -833,3 +833,39 @@ def test_factor_options_reach_the_factorisation():
     # and nothing is left behind for the next solver under the same prefix
     assert not PETSc.Options().hasName("pdcouple_lu_mat_mumps_icntl_7")
     assert not PETSc.Options().hasName("pdcouple_mat_mumps_icntl_7")
+
+
+@pytest.mark.parametrize("kind", ["linear", "damage"])
+def test_options_no_solver_reads_are_named_after_the_first_solve(kind):
+    """A misspelt option (snes_rtoll, ksp_rtoll) was accepted and ignored without a word (fresh
+    user): after the first solve a warning names the user's options PETSc did not read, and only
+    those (the low-rank solver's own and the factorisation's count as read)."""
+    import warnings
+
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-6)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if kind == "linear":
+            # (ksp_rtol would be named too: a preonly KSP around LU does not read it)
+            options = {"ksp_rtoll": 1e-3, "mat_mumps_icntl_14": 40}
+            problem = pdc.LinearProblem(model, bcs, petsc_options=options)
+            problem.solve()
+            problem.solve()
+            wrong = "pdcouple_ksp_rtoll"
+        else:
+            options = {
+                "snes_rtoll": 1e-3,
+                "snes_rtol": 1e-9,
+                "lowrank_max_rank": 50,
+                "mat_mumps_icntl_14": 40,
+            }
+            problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options)
+            assert problem.solve(1.0).converged
+            assert problem.solve(2.0).converged
+            wrong = "pdcouple_snes_rtoll"
+        problem.destroy()
+    texts = [str(w.message) for w in caught if "not read by the solver" in str(w.message)]
+    assert len(texts) == int(comm.rank == 0), texts
+    if texts:
+        assert texts[0].startswith(f"PETSc options given but not read by the solver: {wrong} (")
