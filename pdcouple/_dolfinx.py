@@ -25,6 +25,9 @@ from dolfinx.io import gmshio
 from petsc4py import PETSc
 
 VERSION = dolfinx.__version__
+# FFCx (imported with dolfinx) routes every warning of the process into logging, printed as
+# "WARNING:py.warnings:file:line: ..." with the source line: Python's own printing comes back
+logging.captureWarnings(False)
 
 
 def _python_sigint_back() -> None:

@@ -15,6 +15,7 @@ import signal
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -45,6 +46,17 @@ class BoundaryConditionError(PdcoupleError):
 
 class PdcoupleWarning(UserWarning):
     """Input that runs but probably does not do what was meant (issued on rank 0)."""
+
+
+def _format_warning(message, category, filename, lineno, line=None, _default=warnings.formatwarning):
+    """A PdcoupleWarning as its message alone: the file, line and source line it was issued from
+    are pdcouple's internals (fresh user: 'stepping.py:233: ... n = p.commit(...)')."""
+    if issubclass(category, PdcoupleWarning):
+        return f"{category.__name__}: {message}\n"
+    return _default(message, category, filename, lineno, line)
+
+
+warnings.formatwarning = _format_warning
 
 
 class ConvergenceError(RuntimeError):

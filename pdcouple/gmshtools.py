@@ -112,6 +112,8 @@ def grid_body(
             elsewhere any polygon (a circle as a many-sided one). Name its curves
             with `curves`.
     """
+    if growth is not None and band is None:
+        raise MeshError("parameter growth has no effect without a band: the whole body is one grid")
     if growth is not None and (
         isinstance(growth, bool) or not isinstance(growth, (int, float)) or not 0 < growth <= 1
     ):
@@ -458,8 +460,9 @@ def _even_curves(gmsh, outer: list[int]) -> None:
             raise MeshError(
                 f"quadrilaterals: gmsh's recombination left triangles, and its full-quad fallback needs "
                 f"an even number of grid cells along every edge the unstructured part meets; the edge "
-                f"from {_fmt(a)} to {_fmt(b)} has {n}: give the PD box and band an even "
-                "number of cells there, or use triangles (cell='tri')"
+                f"from {_fmt(a)} to {_fmt(b)} has {n}: use triangles (cell='tri'), or place the PD box, "
+                "band and holes so that the grid's edges facing the unstructured part hold even numbers "
+                "of cells (a hole's staircase and the box's corners cut those edges into pieces)"
             )
     mesh.clear()
 

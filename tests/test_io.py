@@ -498,3 +498,19 @@ def test_the_jit_compiler_log_stays_out_of_the_output(caplog):
     texts = [r.getMessage() for r in caplog.records]
     assert texts == ["a real warning"], texts
     assert root.level == before
+
+
+def test_a_pdcouple_warning_prints_as_its_message_alone():
+    """Every warning came out as 'WARNING:py.warnings:/.../stepping.py:233: PdcoupleWarning: ...'
+    and the source line that issued it (FFCx routes warnings into logging; fresh user). Now a
+    PdcoupleWarning prints as 'PdcoupleWarning: <message>', other warnings as Python prints them."""
+    import logging
+    import warnings
+
+    import pdcouple
+
+    assert logging._warnings_showwarning is None  # not captured into logging
+    text = warnings.formatwarning("the crack has reached the interface", pdcouple.PdcoupleWarning, "x.py", 3)
+    assert text == "PdcoupleWarning: the crack has reached the interface\n"
+    other = warnings.formatwarning("deprecated", DeprecationWarning, "x.py", 3, line="f()")
+    assert other.startswith("x.py:3: DeprecationWarning: deprecated")

@@ -110,6 +110,20 @@ def test_a_growth_outside_0_1_is_refused_by_name(growth):
         _graded_plate(growth)
 
 
+@pytest.mark.mpi
+def test_a_growth_without_a_band_is_refused():
+    """The whole body one grid: growth changed nothing, silently (fresh user)."""
+    with pytest.raises(pdc.PdcoupleError, match="growth has no effect without a band"):
+        pdc.mesh_from_script(
+            Path(__file__).parents[1] / "meshes" / "rectangle.py",
+            COMM,
+            length=0.02,
+            height=0.01,
+            dx=1e-3,
+            growth=0.5,
+        )
+
+
 def test_staircase_circle_is_the_grid_cells_whose_centres_lie_in_the_circle():
     """Its area is the count of those cells (counted independently), its vertices lie on the grid
     and none sits in the middle of a straight edge."""
