@@ -57,6 +57,7 @@ from pdcouple.laws import PMB, Bilinear
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    interface_note,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
                 f"wall {ref['wall_time_s']:.1f} s"
             )
         print(
-            f"peak {peak:.6g} N at {at:.6g} m; {summary['n_pd_nodes']} PD nodes "
+            f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; {summary['n_pd_nodes']} PD nodes "
             f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths); "
             f"{summary['bonds_broken']} bonds broken; "
             f"wall {run.wall_time:.2f} s{extra}; |u| = {norm:.12e}"

@@ -56,6 +56,7 @@ from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    interface_note,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -175,6 +176,7 @@ def main(argv=None) -> int:
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
+        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "dx": g["dx"],
@@ -193,7 +195,8 @@ def main(argv=None) -> int:
     norm = dfx_norm(problem)
     if comm.rank == 0:
         print(
-            f"peak {peak:.6g} N at {at:.6g} m; {summary['bonds_broken']} bonds broken; "
+            f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; "
+            f"{summary['bonds_broken']} bonds broken; "
             f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}"
         )
     problem.destroy()

@@ -186,6 +186,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     growth_rate,
+    interface_note,
     non_negative,
     positive,
     positive_int,
@@ -418,6 +419,7 @@ def main(argv=None) -> int:
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
+        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "dx": args.dx,
@@ -444,7 +446,8 @@ def main(argv=None) -> int:
     write_json(out / "summary.json", summary, comm)
     if comm.rank == 0:
         print(
-            f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N); "
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N)"
+            f"{interface_note(summary, 1e3, 'mm')}; "
             f"k0 {k0 * 1e-6:.1f} kN/mm; crack {'ok' if crack['pass'] else 'NOT ok'}; "
             f"wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
         )

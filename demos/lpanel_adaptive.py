@@ -60,6 +60,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     growth_rate,
+    interface_note,
     positive,
     positive_int,
     refuse_inverted_boxes,
@@ -217,7 +218,8 @@ def main(argv=None) -> int:
                 f"{ref['n_pd_nodes']} PD nodes, wall {ref['wall_time_s']:.1f} s"
             )
         print(
-            f"peak {peak:.6g} N at {at * 1e3:.4g} mm; {summary['n_pd_nodes']} PD nodes "
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm{interface_note(summary, 1e3, 'mm')}; "
+            f"{summary['n_pd_nodes']} PD nodes "
             f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths, "
             f"region {summary['region_nodes']}); "
             f"crack {'ok' if summary['crack']['pass'] else 'NOT ok'}; "

@@ -110,7 +110,14 @@ from pdcouple.io import gather_nodes, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
-from pdcouple.runner import add_output_arguments, computed_arguments, positive, positive_int, run_steps
+from pdcouple.runner import (
+    add_output_arguments,
+    computed_arguments,
+    interface_note,
+    positive,
+    positive_int,
+    run_steps,
+)
 from pdcouple.stepping import StepControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -321,6 +328,7 @@ def main(argv=None) -> int:
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
+        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "horizon": model.horizon,
@@ -339,7 +347,7 @@ def main(argv=None) -> int:
     norm = pdc._dolfinx.function_vector(problem.u).norm()
     if comm.rank == 0:
         print(
-            f"peak {peak:.6g} N at {at * 1e3:.4g} mm; "
+            f"peak {peak:.6g} N at {at * 1e3:.4g} mm{interface_note(summary, 1e3, 'mm')}; "
             f"lowest post-peak {100 * (lowest or 0):.0f} % of the peak; "
             f"{summary['bonds_broken']} bonds broken; wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
         )

@@ -624,6 +624,7 @@ def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
         "interface_damage_at_displacement": run.interface_displacement,  # growth did not answer it
+        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
         "growth_events": problem.events,
         "outside_region": run.stepper.outside,
         "wall_time_s": run.wall_time,

@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -65,6 +66,13 @@ class RunResult:
         crack reached the PD-FEM interface: beyond it the curve overestimates the load), or None."""
         lam = getattr(self.stepper.problem, "interface_load", None)
         return None if lam is None else float(self.stepper.displacement(lam))
+
+    @property
+    def peak_before_interface(self) -> tuple[float, float] | None:
+        """(peak reaction, displacement) of the steps before the crack reached the PD-FEM interface,
+        or None if it never did (then ``curve.peak()`` is the model's peak)."""
+        lam = getattr(self.stepper.problem, "interface_load", None)
+        return None if lam is None else self.curve.peak(before_load=lam)
 
 
 @dataclass(frozen=True)
@@ -352,6 +360,18 @@ def growth_rate(text: str) -> float:
     if value > 1.0:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number in (0, 1]")
     return value
+
+
+def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str:
+    """What a demo's last line adds when the crack reached the PD-FEM interface (from its summary:
+    ``interface_damage_at_displacement``, ``peak_before_interface``), displacements times `scale`."""
+    at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
+    if at is None or before is None:
+        return ""
+    return (
+        f" (past the PD-FEM interface, reached at {at * scale:.4g} {unit}; "
+        f"before it: {before[0]:.6g} N at {before[1] * scale:.4g} {unit})"
+    )
 
 
 def refuse_inverted_boxes(parser: argparse.ArgumentParser, args, names: list[str]) -> None:

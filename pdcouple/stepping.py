@@ -125,13 +125,16 @@ class Curve:
         names = list(StepRecord.__dataclass_fields__)
         return {n: self.column(n) for n in names}
 
-    def peak(self) -> tuple[float, float]:
-        """(peak reaction, displacement at the peak)."""
-        if not self.records:
+    def peak(self, before_load: float | None = None) -> tuple[float, float]:
+        """(peak reaction, displacement at the peak), of the steps below load factor `before_load`
+        if given (the crack reaching the PD-FEM interface, say: the load beyond it is not the model's)."""
+        records = self.records
+        if before_load is not None:
+            records = [r for r in records if r.load < before_load * (1 - 1e-12)]
+        if not records:
             return 0.0, 0.0
-        R = np.abs(self.column("reaction"))
-        k = int(np.argmax(R))
-        return float(self.records[k].reaction), float(self.records[k].displacement)
+        k = int(np.argmax([abs(r.reaction) for r in records]))
+        return float(records[k].reaction), float(records[k].displacement)
 
     def as_dicts(self) -> list[dict]:
         return [dict(vars(r)) for r in self.records]

@@ -20,6 +20,7 @@ import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple.adaptive import AdaptiveProblem, AdaptiveStepper, OutsideRegionError, bond_keys, run_adaptive
 from pdcouple.growth import Decision, Growth
+from pdcouple.io import read_csv
 from pdcouple.laws import PMB, Elastic
 from pdcouple.model import CoupledModel
 from pdcouple.runner import FINGERPRINT_KEYS
@@ -668,6 +669,12 @@ def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_inte
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
     assert summary["growth_events"] == [] and summary["n_pd_nodes"] == 250
     assert 0 < summary["interface_damage_at_displacement"] < summary["displacement_at_peak"]
+    # the peak before it is the model's: the curve's largest load below that displacement
+    force, at = summary["peak_before_interface"]
+    assert at < summary["interface_damage_at_displacement"] and force < summary["peak_force"]
+    curve = COMM.bcast(read_csv(out / "curve.csv") if COMM.rank == 0 else None)
+    below = curve["displacement"] < summary["interface_damage_at_displacement"]
+    assert force == pytest.approx(np.abs(curve["reaction"][below]).max(), rel=1e-12)
 
 
 @pytest.mark.parametrize(
