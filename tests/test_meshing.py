@@ -65,20 +65,18 @@ def test_quad_recombination_falls_back_to_full_quad_and_passes_the_patch_test():
     assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.06
 
 
+RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
+
+
+def _plate(**mesh):
+    """A 0.2 x 0.1 m plate of meshes/rectangle.py."""
+    return pdc.mesh_from_script(RECTANGLE, COMM, **{"length": 0.2, "height": 0.1, **mesh})
+
+
 def _graded_plate(growth):
-    """0.2 x 0.1 m plate, dx = 2 mm, PD square of 2 cm at its centre, 8 mm band, elements to 2 cm."""
-    return pdc.mesh_from_script(
-        Path(__file__).parents[1] / "meshes" / "rectangle.py",
-        COMM,
-        length=0.2,
-        height=0.1,
-        dx=2e-3,
-        pd_box=(0.09, 0.04, 0.11, 0.06),
-        band=0.008,
-        cell="tri",
-        coarse=0.02,
-        growth=growth,
-    )
+    """dx = 2 mm, PD square of 2 cm at its centre, 8 mm band, elements to 2 cm."""
+    kw = dict(dx=2e-3, pd_box=(0.09, 0.04, 0.11, 0.06), band=0.008, cell="tri", coarse=0.02)
+    return _plate(**kw, growth=growth)
 
 
 @pytest.mark.mpi
@@ -115,7 +113,7 @@ def test_a_growth_without_a_band_is_refused():
     """The whole body one grid: growth changed nothing, silently (fresh user)."""
     with pytest.raises(pdc.PdcoupleError, match="growth has no effect without a band"):
         pdc.mesh_from_script(
-            Path(__file__).parents[1] / "meshes" / "rectangle.py",
+            RECTANGLE,
             COMM,
             length=0.02,
             height=0.01,
@@ -147,18 +145,8 @@ def test_staircase_circle_is_the_grid_cells_whose_centres_lie_in_the_circle():
 
 
 def _holed_plate(holes, cell="quad"):
-    return pdc.mesh_from_script(
-        Path(__file__).parents[1] / "meshes" / "rectangle.py",
-        COMM,
-        length=0.2,
-        height=0.1,
-        dx=1e-3,
-        pd_box=(0.08, 0.03, 0.12, 0.07),
-        band=4e-3,
-        cell=cell,
-        coarse=5e-3,
-        holes=holes,
-    )
+    """dx = 1 mm, PD square of 4 cm at the centre, 4 mm band, elements to 5 mm."""
+    return _plate(dx=1e-3, pd_box=(0.08, 0.03, 0.12, 0.07), band=4e-3, cell=cell, coarse=5e-3, holes=holes)
 
 
 @pytest.mark.mpi
@@ -234,7 +222,7 @@ def test_an_inverted_box_is_refused_by_name(mesh, needle):
     size below dx is allowed: finer elements beyond the band, test_bad_input.)"""
     kw = dict(length=0.2, height=0.1, dx=1e-3, pd_box=(0.08, 0.03, 0.12, 0.07), band=4e-3, cell="tri")
     with pytest.raises(pdc.PdcoupleError, match=needle):
-        pdc.mesh_from_script(Path(__file__).parents[1] / "meshes" / "rectangle.py", COMM, **{**kw, **mesh})
+        pdc.mesh_from_script(RECTANGLE, COMM, **{**kw, **mesh})
 
 
 @pytest.mark.parametrize(
@@ -289,7 +277,7 @@ def test_a_quad_mesh_gmsh_cannot_recombine_is_refused_with_the_grid_edge_to_chan
     )
     with pytest.raises(pdc.PdcoupleError, match=r"the edge from \(0.08, 0.026\) to \(0.121, 0.026\) has 41"):
         pdc.mesh_from_script(
-            Path(__file__).parents[1] / "meshes" / "rectangle.py",
+            RECTANGLE,
             COMM,
             pd_box=(0.08, 0.03, 0.121, 0.07),
             **kw,
