@@ -56,13 +56,18 @@ def test_quad_recombination_falls_back_to_full_quad_and_passes_the_patch_test():
     model = small_plate(COMM, "quad")  # default coarse size
     assert model.domain.cell_type == "quadrilateral"
     assert model.n_pd == 11 * 11
+    assert_uniform_tension(model, 0.06)
+
+
+def assert_uniform_tension(model, length: float) -> None:
+    """A traction 1e-3 on the right side (E = 1, nu = 1/3): u = (1e-3 x, -1e-3 y / 3) to round-off."""
     bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
     with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
         u = problem.solve()
         n = model.nodes.n_owned
         x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
     exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
-    assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.06
+    assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * length
 
 
 RECTANGLE = Path(__file__).parents[1] / "meshes" / "rectangle.py"
@@ -92,13 +97,7 @@ def test_a_steeper_growth_leaves_fewer_nodes_and_the_patch_test_holds():
     assert n_pd == [11 * 11] * 3
     assert counts[0] > counts[1] > counts[2]
     assert counts[2] < 0.8 * counts[0]
-    bcs = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet(lambda x: np.isclose(x[1], 0.0), uy=0.0)]
-    with pdc.LinearProblem(model, bcs, [pdc.Traction("right", (1e-3, 0.0))]) as problem:
-        u = problem.solve()
-        n = model.nodes.n_owned
-        x, U = model.nodes.x[:n], u.x.array.reshape(-1, 2)[:n]
-    exact = np.column_stack([1e-3 * x[:, 0], -1e-3 / 3 * x[:, 1]])
-    assert COMM.allreduce(float(np.abs(U - exact).max(initial=0.0)), op=MPI.MAX) < 1e-12 * 1e-3 * 0.2
+    assert_uniform_tension(model, 0.2)
 
 
 @pytest.mark.mpi
