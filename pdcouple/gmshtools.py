@@ -229,28 +229,20 @@ def _check_hole(hole, k: int, outline, before) -> None:
 
 
 def _edges_meet(a, b) -> bool:
-    """Whether an edge of polygon `a` meets (crosses or touches) an edge of polygon `b`."""
+    """Whether an edge of polygon `a` meets (crosses or touches) an edge of polygon `b`: two edges
+    cross properly, or a vertex of one lies on the other (touching and overlapping edges)."""
     p, q = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     p0, p1 = p[:, None, :], np.roll(p, -1, axis=0)[:, None, :]
     q0, q1 = q[None, :, :], np.roll(q, -1, axis=0)[None, :, :]
 
-    def cross(o, u, v):
-        return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (
-            v[..., 0] - o[..., 0]
+    def side(o, u, v):  # sign of the turn o -> u -> v
+        return np.sign(
+            (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1])
+            - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
         )
 
-    scale = max(float(np.ptp(np.vstack([p, q]), axis=0).max()), 1e-300) ** 2 * 1e-12
-    d1, d2 = cross(q0, q1, p0), cross(q0, q1, p1)
-    d3, d4 = cross(p0, p1, q0), cross(p0, p1, q1)
-    proper = (d1 * d2 < 0) & (d3 * d4 < 0)
-    touch = (np.abs(d1) <= scale) | (np.abs(d2) <= scale) | (np.abs(d3) <= scale) | (np.abs(d4) <= scale)
-    if not touch.any():
-        return bool(proper.any())
-    # a touching pair counts where the touching end lies on the other segment
-    lo_p, hi_p = np.minimum(p0, p1), np.maximum(p0, p1)
-    lo_q, hi_q = np.minimum(q0, q1), np.maximum(q0, q1)
-    overlap = np.all((lo_p <= hi_q + 1e-12) & (lo_q <= hi_p + 1e-12), axis=-1)
-    return bool(proper.any() or (touch & overlap).any())
+    proper = (side(q0, q1, p0) * side(q0, q1, p1) < 0) & (side(p0, p1, q0) * side(p0, p1, q1) < 0)
+    return bool(proper.any() or any(_on_polygon(v, b) for v in p) or any(_on_polygon(v, a) for v in q))
 
 
 def _on_polygon(p, poly, tol: float = 1e-12) -> bool:
@@ -418,10 +410,7 @@ def _even_boundaries(gmsh, outer: list[int]) -> None:
     """
     mesh = gmsh.model.mesh
     mesh.generate(1)
-    owners: dict[int, list[int]] = {}  # curve -> the surfaces it bounds (blocks too: their curves stay)
-    for _, t in gmsh.model.getEntities(2):
-        for _, c in gmsh.model.getBoundary([(2, t)], oriented=False):
-            owners.setdefault(abs(c), []).append(t)
+    owners = _curve_owners(gmsh)
     edges, spread = {}, {}
     for c in owners:
         _, tags, nodes = mesh.getElements(1, c)
@@ -444,10 +433,7 @@ def _even_curves(gmsh, outer: list[int]) -> None:
     blocks' curves keep theirs): blossom full-quad aborted the process on a plate with a polygonal
     hole outside the band ("1D mesh cannot be divided by 2", a C++ exception Python cannot catch)."""
     mesh, pieces = gmsh.model.mesh, set(outer)
-    owners: dict[int, set[int]] = {}
-    for _, t in gmsh.model.getEntities(2):
-        for _, c in gmsh.model.getBoundary([(2, t)], oriented=False):
-            owners.setdefault(abs(c), set()).add(t)
+    owners = _curve_owners(gmsh)
     mesh.generate(1)
     for c, by in owners.items():
         _, tags, _ = mesh.getElements(1, c)
@@ -465,6 +451,15 @@ def _even_curves(gmsh, outer: list[int]) -> None:
                 "of cells (a hole's staircase and the box's corners cut those edges into pieces)"
             )
     mesh.clear()
+
+
+def _curve_owners(gmsh) -> dict[int, set[int]]:
+    """Curve -> the surfaces it bounds (grid blocks and unstructured pieces alike)."""
+    owners: dict[int, set[int]] = {}
+    for _, t in gmsh.model.getEntities(2):
+        for _, c in gmsh.model.getBoundary([(2, t)], oriented=False):
+            owners.setdefault(abs(c), set()).add(t)
+    return owners
 
 
 def _is_rectangle(outline) -> bool:
