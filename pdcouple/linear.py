@@ -126,6 +126,7 @@ class Options:
         self.prefix, self.db = prefix, PETSc.Options()
         user = user or {}
         self._given, self._read = set(user), set()  # the user's keys, and those PETSc has read
+        self._warned = False
         # defaults the command line has not set, then the user's values (which win over both)
         self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in user}
         self.values.update(user)
@@ -150,6 +151,20 @@ class Options:
         """The user's options that no solver has read so far (misspelt, or for a solver not used);
         [] where PETSc cannot be asked."""
         return [] if _options_used_function() is None else sorted(self._given - self._read)
+
+    def warn_unused(self, comm) -> None:
+        """Once, after the first solve: a warning on rank 0 naming the user's options no solver read."""
+        if self._warned:
+            return
+        self._warned = True
+        unused = ", ".join(self.prefix + k for k in self.unused())
+        if unused and comm.rank == 0:
+            warnings.warn(
+                f"PETSc options given but not read by the solver: {unused} "
+                "(misspelt, or for a solver this problem does not use); they change nothing",
+                PdcoupleWarning,
+                stacklevel=4,
+            )
 
     def __enter__(self) -> Options:
         self.apply()
@@ -208,17 +223,6 @@ def _petsc_used(name: str) -> bool | None:
     if f(None, name.lstrip("-").encode(), ctypes.byref(flag)) != 0:
         return None
     return bool(flag.value)
-
-
-def unused_options_note(options: Options) -> str | None:
-    """The warning for the user's PETSc options that the solver did not read in its first solve."""
-    unused = options.unused()
-    if not unused:
-        return None
-    return (
-        f"PETSc options given but not read by the solver: {', '.join(options.prefix + k for k in unused)} "
-        "(misspelt, or for a solver this problem does not use); they change nothing"
-    )
 
 
 def make_ksp(
@@ -332,7 +336,6 @@ class LinearProblem:
         self.fallbacks = 0
         defaults = SOLVERS[self.solver] if self.solver in SOLVERS else ksp_defaults(prefix, petsc_options)
         self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options, defaults)
-        self._options_checked = False
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
         self._residual = None
@@ -379,17 +382,8 @@ class LinearProblem:
             )
         dfx.scatter_forward(self.u)
         self._residual = None
-        self._check_options()
+        self._options.warn_unused(self.model.comm)
         return self.u
-
-    def _check_options(self) -> None:
-        """After the first solve: warn (rank 0) of the user's PETSc options no solver read."""
-        if self._options_checked:
-            return
-        self._options_checked = True
-        note = unused_options_note(self._options)
-        if note and self.model.comm.rank == 0:
-            warnings.warn(note, PdcoupleWarning, stacklevel=3)
 
     def _solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> int:
         self.ksp.setOperators(A)

@@ -57,7 +57,6 @@ from .linear import (
     refused_options,
     rigid_body_modes,
     same_options,
-    unused_options_note,
     user_options,
 )
 from .nodes import ghost_reduce
@@ -240,7 +239,6 @@ class DamageProblem:
         finally:  # the database as it was (see linear.make_ksp)
             opts.restore()
         self._options = opts  # applied again around every SNES solve (see linear.Options)
-        self._options_checked = False
         return snes
 
     def _alive(self, what: str) -> None:
@@ -356,11 +354,7 @@ class DamageProblem:
         """SNES from x; where Newton fails on a softening law, the secant iteration from `start`."""
         with self._options:
             self.snes.solve(None, x)
-        if not self._options_checked:  # the first solve has read every option it will
-            self._options_checked = True
-            note = unused_options_note(self._options)
-            if note and self.comm.rank == 0:
-                warnings.warn(note, PdcoupleWarning, stacklevel=4)
+        self._options.warn_unused(self.comm)  # the first solve has read every option it will
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         self._after_failure(reason)
