@@ -368,6 +368,8 @@ def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str
     at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
     if at is None or before is None:
         return ""
+    if abs(before[0]) >= abs(summary.get("peak_force", 0.0)):  # the peak came first: it stands
+        return f" (the crack reached the PD-FEM interface after it, at {at * scale:.4g} {unit})"
     return (
         f" (past the PD-FEM interface, reached at {at * scale:.4g} {unit}; "
         f"before it: {before[0]:.6g} N at {before[1] * scale:.4g} {unit})"

@@ -514,3 +514,26 @@ def test_a_pdcouple_warning_prints_as_its_message_alone():
     assert text == "PdcoupleWarning: the crack has reached the interface\n"
     other = warnings.formatwarning("deprecated", DeprecationWarning, "x.py", 3, line="f()")
     assert other.startswith("x.py:3: DeprecationWarning: deprecated")
+
+
+def test_the_last_line_says_whether_the_peak_came_before_the_crack_reached_the_interface():
+    """A coarse cantilever peaked at 8e-7 m and reached the interface at 1.2e-6 m: its line read
+    'past the PD-FEM interface ... before it: 1294.42 N', the peak itself (second read)."""
+    from pdcouple.runner import interface_note
+
+    first = {
+        "peak_force": 1294.42,
+        "interface_damage_at_displacement": 1.2e-6,
+        "peak_before_interface": [1294.42, 8e-7],
+    }
+    assert interface_note(first) == " (the crack reached the PD-FEM interface after it, at 1.2e-06 m)"
+    past = {
+        "peak_force": 2078.1,
+        "interface_damage_at_displacement": 7.4e-7,
+        "peak_before_interface": [1730.0, 6e-7],
+    }
+    assert (
+        interface_note(past)
+        == " (past the PD-FEM interface, reached at 7.4e-07 m; before it: 1730 N at 6e-07 m)"
+    )
+    assert interface_note({"peak_force": 1.0, "interface_damage_at_displacement": None}) == ""
