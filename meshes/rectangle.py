@@ -50,12 +50,8 @@ def build(
         if meets_grid:
             polygons.append(staircase_circle((xc, yc), r, dx))
         else:
-            polygons.append(
-                [
-                    (xc + r * math.cos(t), yc + r * math.sin(t))
-                    for t in [2 * math.pi * k / 64 for k in range(64)]
-                ]
-            )
+            angles = [2 * math.pi * k / 64 for k in range(64)]
+            polygons.append([(xc + r * math.cos(t), yc + r * math.sin(t)) for t in angles])
     if holes:
         reach = [(xc, yc, r + 2 * dx) for xc, yc, r in holes]  # a staircase lies within a cell of it
         sides = dict(curves)  # a hole near the edge: the plate's sides stay theirs (review)

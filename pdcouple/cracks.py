@@ -330,8 +330,8 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
 
 
 def interface_damage(model, damaged: np.ndarray) -> str | None:
-    """The warning (the same on every rank) if `damaged` bonds (a mask, or local bond indices)
-    include bonds from PD nodes to FEM nodes, else None (collective).
+    """The warning (the same on every rank) if the `damaged` bonds (local bond indices) include
+    bonds from PD nodes to FEM nodes, else None (collective).
 
     The coupling has no crack model on the FEM side: an element touching a PD node stays intact,
     so once the bonds across the interface fail the elements pull on their FEM nodes with nothing
@@ -340,7 +340,7 @@ def interface_damage(model, damaged: np.ndarray) -> str | None:
     to 1.55 times the elastic one and the overall imbalance to 0.59).
     """
     fam = model.family
-    bonds = np.flatnonzero(damaged) if damaged.dtype == bool else np.asarray(damaged)
+    bonds = np.asarray(damaged, dtype=np.int64)
     hit = bonds[~fam.is_pd[fam.j[bonds]]]
     n = model.comm.allreduce(len(hit))
     if n == 0:
