@@ -57,6 +57,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     interface_note,
+    interface_summary,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -175,8 +176,7 @@ def main(argv=None) -> int:
         "solves": run.stepper.solves_total,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
-        "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
-        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
+        **interface_summary(run),
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "dx": g["dx"],

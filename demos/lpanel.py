@@ -187,6 +187,7 @@ from pdcouple.runner import (
     computed_arguments,
     growth_rate,
     interface_note,
+    interface_summary,
     non_negative,
     positive,
     positive_int,
@@ -418,8 +419,7 @@ def main(argv=None) -> int:
         "secant_solves": problem.secant_solves,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
-        "interface_damage_at_displacement": run.interface_displacement,  # None: the crack stayed in PD
-        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
+        **interface_summary(run),
         "wall_time_s": run.wall_time,
         "ranks": comm.size,
         "dx": args.dx,

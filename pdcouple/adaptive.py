@@ -43,7 +43,15 @@ from .io import to_builtin
 from .laws import BondLaw, BondState
 from .linear import DEFAULT_PREFIX
 from .nonlinear import DamageProblem
-from .runner import FINGERPRINT_KEYS, Run, RunResult, check_fingerprint, curve_columns, run_steps
+from .runner import (
+    FINGERPRINT_KEYS,
+    Run,
+    RunResult,
+    check_fingerprint,
+    curve_columns,
+    interface_summary,
+    run_steps,
+)
 from .stepping import LoadStepper
 from .zone import AdaptiveModel
 
@@ -623,8 +631,7 @@ def run_summary(problem: AdaptiveProblem, run: RunResult) -> dict:
         "solves": run.stepper.solves_total,
         "factorisations": problem.factorisations,
         "relaxations": problem.relaxations,
-        "interface_damage_at_displacement": run.interface_displacement,  # growth did not answer it
-        "peak_before_interface": run.peak_before_interface,  # [force, displacement] or None
+        **interface_summary(run),
         "growth_events": problem.events,
         "outside_region": run.stepper.outside,
         "wall_time_s": run.wall_time,

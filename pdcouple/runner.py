@@ -362,6 +362,15 @@ def growth_rate(text: str) -> float:
     return value
 
 
+def interface_summary(run: RunResult) -> dict:
+    """summary.json's record of the crack reaching the PD-FEM interface (None, None if it did not):
+    where, and the peak (force, displacement) before it."""
+    return {
+        "interface_damage_at_displacement": run.interface_displacement,
+        "peak_before_interface": run.peak_before_interface,
+    }
+
+
 def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str:
     """What a demo's last line adds when the crack reached the PD-FEM interface (from its summary:
     ``interface_damage_at_displacement``, ``peak_before_interface``), displacements times `scale`."""
