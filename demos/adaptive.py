@@ -151,7 +151,7 @@ def main(argv=None) -> int:
     p.add_argument("--dx", type=positive, default=1e-5, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
-    p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
+    p.add_argument("--k-r", type=float, help=f"bilinear: sc / s0 (default {cantilever.K_R:g})")
     p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument(
         "--tip-box",
@@ -170,6 +170,7 @@ def main(argv=None) -> int:
     add_output_arguments(p, "results/adaptive")
     args = p.parse_args(argv)
     refuse_inapplicable(p, args, [("k_r", args.law == "bilinear", "with --law bilinear")])
+    args.k_r = cantilever.K_R if args.k_r is None else args.k_r  # None: given or not is known
     comm = MPI.COMM_WORLD
     out = Path(args.out)
     reference = fixed_run_summary(args.reference, comm) if args.reference else None

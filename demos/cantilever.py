@@ -70,6 +70,7 @@ E, NU, G0, THICKNESS = 72e9, 1.0 / 3.0, 5.0, 1.0
 U_MAX = 1.2e-6
 CRACK_TIP = 2.3e-4
 THESIS_PEAK = (6.5e-7, 1650.0)
+K_R = 3.0  # bilinear: sc / s0
 
 
 def geometry(dx: float) -> dict:
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
     p.add_argument("--dx", type=positive, default=1e-5, help="grid spacing (m)")
     p.add_argument("--m", type=float, default=3.0, help="horizon factor: delta = m dx")
     p.add_argument("--law", choices=["pmb", "bilinear"], default="pmb")
-    p.add_argument("--k-r", type=float, default=3.0, help="bilinear: sc / s0")
+    p.add_argument("--k-r", type=float, help=f"bilinear: sc / s0 (default {K_R:g})")
     p.add_argument("--G0", type=float, default=G0, help="fracture energy giving s0 (J/m^2)")
     p.add_argument("--steps", type=positive_int, default=60)
     p.add_argument("--sequential", action="store_true", help="PMB: break one bond (pair) per solve")
@@ -141,6 +142,7 @@ def main(argv=None) -> int:
     refuse_inapplicable(
         p, args, [("k_r", bilinear, "with --law bilinear"), ("sequential", not bilinear, "with --law pmb")]
     )
+    args.k_r = K_R if args.k_r is None else args.k_r  # None: given or not is known (refused with PMB)
     comm = MPI.COMM_WORLD
     out = Path(args.out)
 

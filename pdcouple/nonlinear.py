@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -141,6 +142,7 @@ class DamageProblem:
             # each warning once: an adaptive problem sets itself up again at every growth (the same
             # on every rank)
             self._warned = getattr(self, "_warned", set())
+            self._held = getattr(self, "_held", None)  # see notes_held (kept across a zone's growth)
             if "rollers" not in self._warned:
                 notes.append(pd_against_rollers(model, self.constraints))
                 self._warned |= {"rollers"} if notes[-1] else set()
@@ -190,6 +192,7 @@ class DamageProblem:
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
             if "free part" not in self._warned:  # an initial crack across the body
                 notes.append(self._check_free_parts())
+                self._warned |= {"free part"} if notes[-1] else set()
         except BaseException as err:  # refused input: the PETSc objects made so far go too
             if on_every_rank(err):
                 self.destroy()
@@ -439,17 +442,47 @@ class DamageProblem:
         """Record the converged state in the bond history; returns bonds broken now (global)."""
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
-        notes = []
+        notes = {}
         if self._interface_at_commit:
-            notes.append(self._interface_note())
+            notes["interface"] = self._interface_note()
         n = self.count(new)
         if "free part" not in self._warned and not (n and self.law.name == "pmb"):
             # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
             # breaks none holds the step's state (a part cut free in a round stays free)
-            notes.append(self._check_free_parts())
-        for note in filter(None, notes if self.comm.rank == 0 else ()):  # after the collective calls
-            warnings.warn(note, PdcoupleWarning, stacklevel=2)
+            notes["free part"] = self._check_free_parts()
+        self._post(notes)
         return n
+
+    @contextmanager
+    def notes_held(self):
+        """Inside, :meth:`commit`'s warnings wait for :meth:`release_notes`, and a :meth:`restore`
+        drops them: a load stepper releases them when it accepts the step, so that a try it
+        rejects (too many bonds broken, a later round that fails) warns of nothing."""
+        self._held = {}
+        try:
+            yield
+        finally:
+            self._held = None
+
+    def release_notes(self) -> None:
+        """Give the warnings held since the last release (or restore); not collective."""
+        if self._held is None:  # not inside notes_held: commit has warned already
+            return
+        held, self._held = self._held, None
+        try:
+            self._post(held)
+        finally:
+            self._held = {}
+
+    def _post(self, notes: dict) -> None:
+        """Warn (rank 0) of each kind of note once a run, or hold it (:meth:`notes_held`)."""
+        notes = {k: v for k, v in notes.items() if v and k not in self._warned}
+        if self._held is not None:
+            self._held.update({k: v for k, v in notes.items() if k not in self._held})
+            return
+        self._warned |= set(notes)
+        for note in notes.values() if self.comm.rank == 0 else ():
+            warnings.warn(note, PdcoupleWarning, stacklevel=3)
 
     def check_interface(self) -> None:
         """Warn (once, on rank 0) if a bond from a PD node to a FEM node is damaged (collective).
@@ -457,9 +490,7 @@ class DamageProblem:
         :meth:`commit` does it itself; an adaptive problem's stepper does it after the zone's
         growth in a step (a damaged bond at the zone's edge asks the zone to grow first).
         """
-        note = self._interface_note()
-        if note and self.comm.rank == 0:
-            warnings.warn(note, PdcoupleWarning, stacklevel=2)
+        self._post({"interface": self._interface_note()})
 
     def _interface_note(self) -> str | None:
         """The interface warning the first time bonds from PD to FEM nodes are damaged (collective)."""
@@ -473,7 +504,6 @@ class DamageProblem:
         note = interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]])
         if note:  # the same on every rank; the load again after a rejected try (restore), once warned
             self.interface_load = self.load if self.interface_load is None else self.interface_load
-            self._warned |= {"interface"}
         return None if warned else note
 
     def _check_free_parts(self) -> str | None:
@@ -488,9 +518,7 @@ class DamageProblem:
         self._free_checked = broken
         if self._free_parts is None:  # built at the first broken bond: a run without any pays nothing
             self._free_parts = FreeParts(self.model, self.constraints)
-        note = self._free_parts.check(self.state.broken)
-        self._warned |= {"free part"} if note else set()
-        return note
+        return self._free_parts.check(self.state.broken)
 
     def worst_excess(self) -> float:
         """Largest s / s0 among bonds that would break now (0 if none), over all ranks."""
@@ -527,6 +555,8 @@ class DamageProblem:
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
         self.load, self._converged_residual, self.interface_load = snap[2], snap[3], snap[4]
         self._cache = None
+        if self._held is not None:  # the rejected try's warnings
+            self._held.clear()
 
     def state_dict(self) -> dict:
         """Scalars of the solver state and its counts (arrays are checkpointed separately)."""

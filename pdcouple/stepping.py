@@ -259,7 +259,15 @@ class LoadStepper:
         return limit is not None and new > limit and can_cut
 
     def run(self) -> Curve:
-        """Step to the final load; raises ConvergenceError (after on_step of the last good step)."""
+        """Step to the final load; raises ConvergenceError (after on_step of the last good step).
+
+        A step's warnings (the crack at the PD-FEM interface, a part cut free) are given when the
+        step is accepted: a rejected try warns of nothing.
+        """
+        with self.problem.notes_held():
+            return self._run()
+
+    def _run(self) -> Curve:
         p, c = self.problem, self.control
         if not self.curve.records:
             rec = self._record(0, 0, 0, 0, 0.0, 0)
@@ -305,6 +313,7 @@ class LoadStepper:
                         f"smallest allowed: {self._min_step:.6g}); last residual norm {residual:.3e}"
                     )
             step += 1
+            p.release_notes()
             rec = self._record(step, new, newton, solves, residual, cuts)
             if cuts == 0 and newton <= c.easy_iterations * solves:
                 self.increment = min(self.increment * c.growth, self.nominal)

@@ -135,7 +135,9 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
             ["--law", "bilinear", "--sequential"],
             "--sequential has an effect only with --law pmb",
         ),
+        ("cantilever", ["--k-r", "3"], "--k-r has an effect only with --law bilinear"),  # the default
         ("adaptive", ["--k-r", "4"], "--k-r has an effect only with --law bilinear"),
+        ("adaptive", ["--k-r", "3"], "--k-r has an effect only with --law bilinear"),
         ("lpanel", ["--model", "pd", "--coarse", "0.05"], "--coarse has an effect only with --model coupled"),
         ("lpanel", ["--model", "pd", "--pd-box", "0", "0.2", "0.3", "0.3"], "--pd-box has an effect only"),
         ("lpanel", ["--model", "pd", "--growth", "0.5"], "--growth has an effect only with --model coupled"),
@@ -146,7 +148,9 @@ def test_demo_refuses_arguments_as_it_parses_them(out_dir, options, needle, caps
     ids=[
         "k_r-pmb",
         "sequential-bilinear",
+        "k_r-pmb-at-default",
         "adaptive-k_r-pmb",
+        "adaptive-k_r-pmb-at-default",
         "lpanel-pd-coarse",
         "lpanel-pd-box",
         "lpanel-pd-growth",
@@ -860,7 +864,9 @@ def test_a_pair_cut_free_is_named(model):
 def test_the_interface_load_of_a_rejected_try_does_not_count():
     """A PMB round damaged a PD -> FEM bond, its re-solve failed and the step was cut: the
     problem went back to the snapshot, but interface_load kept the rejected load (review), so
-    the summary's interface_damage_at_displacement named a state that never was accepted."""
+    the summary's interface_damage_at_displacement named a state that never was accepted; and
+    the interface warning was given for that rejected try (a step's warnings now wait for its
+    acceptance)."""
     model = rectangle_model()
     fam = model.family
     to_fem = np.flatnonzero(~fam.is_pd[fam.j])
@@ -884,10 +890,11 @@ def test_the_interface_load_of_a_rejected_try_does_not_count():
 
     problem.solve = failing
     stepper = LoadStepper(problem, StepControl(steps=2, min_fraction=0.2), reaction="right", component=0)
-    with warnings.catch_warnings(record=True):
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         with pytest.raises(pdc.ConvergenceError):
             stepper.run()
+    assert not [w for w in caught if "PD-FEM interface" in str(w.message)]
     assert [r.load for r in stepper.curve.records] == [0.0, 0.5, 0.75, 0.875]
     assert COMM.allreduce(int((problem.state.damage[to_fem] > 0).sum())) == 0
     assert problem.interface_load is None
