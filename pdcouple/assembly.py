@@ -127,12 +127,8 @@ class CoupledOperator:
         k_ref[k_ref == 0] = k_mean * len(model.family.template.beta)
         self._k_ref = k_ref
         # Sparse kinematics: stretch = S u (n_bonds x 2 n_ext), PD force = G (k L phi).
-        nb, n_ext = self.n_bonds, fam.n_ext
-        b4 = np.repeat(np.arange(nb), 4)
-        cols4 = np.column_stack([2 * fam.j, 2 * fam.j + 1, 2 * fam.i, 2 * fam.i + 1]).ravel()
-        ve = e / fam.length[:, None]
-        vals4 = np.column_stack([ve, -ve]).ravel()
-        self._S = sp.csr_matrix((vals4, (b4, cols4)), shape=(nb, 2 * n_ext))
+        self._S = _stretch_matrix(fam, e)
+        nb = self.n_bonds
         rows2 = np.column_stack([2 * fam.i, 2 * fam.i + 1]).ravel()
         self._G = sp.csr_matrix(
             (-e.ravel(), (rows2, np.repeat(np.arange(nb), 2))), shape=(2 * self.n_owned, nb)
@@ -289,3 +285,25 @@ def _scalar_csr(ptr: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:
     return (2 * np.asarray(nodes, dtype=np.int64)[:, None] + np.arange(2)).ravel()
+
+
+def _stretch_matrix(fam, e: np.ndarray) -> sp.csr_matrix:
+    """S with stretch = S u: row b holds e_b / L_b at node j's dofs and -e_b / L_b at node i's.
+
+    Each row's four entries are stored (and so summed) in the order of the two nodes' global
+    numbers: i -> j and j -> i of a PD-PD pair then sum the same four products in the same order
+    and their stretches are equal to the last bit on any partition. Summed in the order of the
+    local dofs (CSR's sorted columns), a pair split between two ranks came out 1 ulp apart in a
+    third of the cases: sequential PMB broke one direction of it and went on (review).
+    """
+    nb = fam.n_bonds
+    ve = e / fam.length[:, None]
+    near = np.column_stack([2 * fam.i, 2 * fam.i + 1])
+    far = np.column_stack([2 * fam.j, 2 * fam.j + 1])
+    first = (fam.global_index[fam.i] < fam.global_index[fam.j])[:, None]
+    cols = np.where(first, np.hstack([near, far]), np.hstack([far, near]))
+    vals = np.where(first, np.hstack([-ve, ve]), np.hstack([ve, -ve]))
+    indptr = 4 * np.arange(nb + 1, dtype=np.int64)
+    S = sp.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(nb, 2 * fam.n_ext))
+    S.has_sorted_indices = False  # the order is the point: nothing may sort it
+    return S

@@ -344,15 +344,16 @@ class Checkpoint:
 _MISSING = "(missing)"
 # what changed, where a digest of problem_fingerprint differs and the mesh counts do not
 _CAUSES = {
-    "continuum stiffness": " (the node coordinates, the material or the thickness changed)",
+    "continuum stiffness": " (the nodes, the cells joining them, the material or the thickness changed)",
     "bond stiffness": " (the node coordinates, the material, the horizon or the partial volumes changed)",
     "bonds cut by the initial cracks": " (the initial cracks changed)",
     "Dirichlet dofs": " (the Dirichlet conditions select other nodes)",
     "Dirichlet values": " (the Dirichlet values changed)",
     "loads": " (the loads changed)",
 }
-# "law" before its parameters: PMB -> bilinear read "law.k_r is '(missing)' there" (fresh user)
-_FIRST = ("demo", "args", "law", "model", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
+# "law" before its parameters: PMB -> bilinear read "law.k_r is '(missing)' there" (fresh user);
+# "model" before "law": another horizon read "law.s0 is ... there" (a fresh user's m)
+_FIRST = ("demo", "args", "model", "law", "n_cells", "n_nodes", "n_pd_nodes", "n_bonds")
 _LAST = ("problem",)  # the digests (problem_fingerprint): other entries name a cause better
 
 

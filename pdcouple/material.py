@@ -163,7 +163,8 @@ def poisson_band(
             f"{nu[wrong[0]]:.6g}, but bond-based PD in plane {plane} has nu = {nu_pd:.6g}; the coupling "
             f"needs nu = {nu_pd:.6g} there (else bending comes out several times too stiff). Pass "
             f"band_poisson=True to give those elements nu = {nu_pd:.6g}, or check_poisson=False to "
-            f"override this check"
+            "override this check (an element with a vertex at one horizon or closer counts as "
+            "within: those beyond a band exactly one horizon wide do)"
         )
     raise_on_all(comm, message, MaterialError)
     return nu

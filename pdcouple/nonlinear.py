@@ -446,6 +446,8 @@ class DamageProblem:
         if self._interface_at_commit:
             notes["interface"] = self._interface_note()
         n = self.count(new)
+        if n == 0 and self.comm.allreduce(int(new.any()), op=MPI.MAX):
+            n = 1  # one direction of a PD-PD pair, half a bond: it broke (rounded, "nothing broke")
         if "free part" not in self._warned and not (n and self.law.name == "pmb"):
             # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
             # breaks none holds the step's state (a part cut free in a round stays free)

@@ -20,6 +20,7 @@ from _support import read_curve as read_csv_columns
 from mpi4py import MPI
 
 import pdcouple as pdc
+from pdcouple.assembly import _partners
 from pdcouple.checkpoint import node_bond_keys
 from pdcouple.errors import MaterialError, PdcoupleError
 from pdcouple.laws import PMB, Bilinear, Elastic
@@ -717,6 +718,10 @@ def test_fresh_user_messages(out_dir):
     # PMB -> bilinear on restart named "law.k_r is '(missing)' there" first
     pmb, bilinear = {"law": {"law": "pmb", "s0": 1e-3}}, {"law": {"law": "bilinear", "s0": 1e-3, "k_r": 3.0}}
     assert _first_difference(pmb, bilinear) == ("law.law", "pmb", "bilinear")
+    # another horizon named "law.s0" (s0 follows from it) before the horizon itself
+    m3 = {"law": {"law": "pmb", "s0": 1e-3}, "model": {"horizon": 3e-3}}
+    m4 = {"law": {"law": "pmb", "s0": 8.7e-4}, "model": {"horizon": 4e-3}}
+    assert _first_difference(m3, m4) == ("model.horizon", 3e-3, 4e-3)
     assert ksp_reason(-5) == "DIVERGED_BREAKDOWN" and ksp_reason(-999) == "unknown"
     # a script without parameters: "not found in plate.py {}"
     script = out_dir / "plate.py"
@@ -859,6 +864,31 @@ def test_a_pair_cut_free_is_named(model):
     assert len(texts[1]) == int(COMM.rank == 0)
     if texts[1]:
         assert "the largest: 2 nodes around (0.0105, 0.006), free in every rigid motion" in texts[1][0]
+
+
+def test_a_half_broken_pair_breaks_something(model):
+    """A commit that broke one direction of a PD-PD pair only counted it as 0.5 bonds, rounded to
+    none: sequential PMB took the round for "nothing broke" and accepted the step with the other
+    direction past s0 (a review's 2-rank run, where the two directions' stretches differed by 1 ulp)."""
+    fam = model.family
+    pairs = np.flatnonzero(fam.is_pd[fam.j] & (_partners(fam) >= 0))
+    mine = COMM.rank == next(r for r, k in enumerate(COMM.allgather(len(pairs))) if k)
+
+    class Half(PMB):  # breaks one direction of one pair, on one rank, once
+        def commit(self, s, state, min_ratio=1.0):
+            new = np.zeros(len(state.broken), bool)
+            if mine and not state.broken[pairs[0]]:
+                new[pairs[0]] = True
+                state.broken |= new
+                state.damage[new] = 1.0
+            return new
+
+    problem = DamageProblem(model, Half(1.0), BCS, cracks=[])
+    assert problem.solve(1.0).converged
+    assert problem.commit() == 1  # half a bond: something broke, solve again
+    assert problem.count(problem.state.broken) == 0  # the tally of whole bonds
+    assert problem.commit() == 0
+    problem.destroy()
 
 
 def test_the_interface_load_of_a_rejected_try_does_not_count():

@@ -115,6 +115,29 @@ def test_bonds_cross_ranks_beyond_the_ghost_layer():
         assert extra == 0
 
 
+def test_both_directions_of_a_bond_have_one_stretch():
+    """i -> j and j -> i of a PD-PD pair: equal stretches to the last bit on every partition.
+    Summed in the order of each rank's local dofs, a pair split between ranks came out 1 ulp
+    apart (128 of 354 such pairs on 2 ranks), and sequential PMB broke one direction only (review)."""
+    model = pdc.CoupledModel(
+        pdc.mesh_from_script(RECTANGLE, COMM, **SQUARE), pdc.Material(2e11, 1 / 3), thickness=1.0
+    )
+    from pdcouple.assembly import CoupledOperator
+
+    op = CoupledOperator(model, np.zeros(0, dtype=np.int64))
+    fam = model.family
+    x = fam.x
+    U = np.column_stack([np.sin(37.0 * x[:, 0] + 11.0 * x[:, 1]), np.cos(23.0 * x[:, 1] - 7.0 * x[:, 0])])
+    s = op.stretch(1e-3 * U)
+    pd = fam.is_pd[fam.j]
+    gi, gj, s = _gather(fam.global_index[fam.i][pd], fam.global_index[fam.j][pd], s[pd])
+    forward = dict(zip(zip(gi.tolist(), gj.tolist()), s.tolist()))
+    mates = [forward[(j, i)] for i, j in zip(gi.tolist(), gj.tolist())]
+    assert len(forward) == len(gi) > 0
+    assert np.array_equal(np.array(mates), s)
+    op.destroy()
+
+
 # --- every rank count of this run -----------------------------------------------------------
 def solve_on_first(k: int, model_kind: str, mesh: str):
     """Solve on the first k ranks of this run; (x, U, reactions, owned nodes per rank) on every rank."""

@@ -53,7 +53,9 @@ def test_refusal_names_the_offending_group():
     g = patch.SQUARE
     size = dict(length=g.length, height=g.height, dx=g.dx, pd_box=g.pd_box)
     narrow = pdc.mesh_from_script(patch.RECTANGLE, COMM, cell="tri", band=3 * g.dx, coarse=4 * g.dx, **size)
-    assert "group 'outer'" in refusal(narrow, mats)
+    message = refusal(narrow, mats)
+    assert "group 'outer'" in message
+    assert "those beyond a band exactly one horizon wide do" in message  # a fresh user's band = delta
     wide = patch.make_domain("uniaxial", "gmsh-TRI", COMM)  # band 5 dx
     assert pdc.CoupledModel(wide, mats).n_pd == 441
 
