@@ -330,7 +330,7 @@ class AdaptiveProblem(DamageProblem):
         generation, keys, pd_old = snap[-3:]
         if generation == self.model.generation:
             return super().restore(tuple(snap[:-3]))
-        u, state, load, residual, interface_load = snap[:5]
+        u, state = snap[:2]
         dfx.assign(self.u, u)
         fresh = BondState.intact(len(self._keys))
         if self.model.family is not None:
@@ -340,8 +340,7 @@ class AdaptiveProblem(DamageProblem):
         carry_history(self.model, self._keys, fresh, keys, state, pd_old)
         st = self.state
         st.smax[:], st.broken[:], st.damage[:] = fresh.smax, fresh.broken, fresh.damage
-        self.load, self._converged_residual, self.interface_load = load, residual, interface_load
-        self._cache = None
+        self._restore_scalars(snap)
         snap[:] = self.snapshot()
 
     def summary(self) -> dict:

@@ -95,7 +95,9 @@ class DamageProblem:
             cross is broken from the start. They must run through the PD zone.
         no_fail: ``(selectors, distance)``: bonds with an end within `distance`
             of the selected nodes never break.
-        petsc_options: SNES/KSP options without the prefix.
+        petsc_options: SNES/KSP options without the prefix. Newton's absolute tolerance is
+            1e-10 of the largest residual or external force norm seen (the scale of the
+            problem), unless ``snes_atol`` is given: then that.
         prefix: PETSc options prefix.
         reuse_factorisation: keep one LU factorisation while bonds change and
             correct it exactly (:mod:`pdcouple.solvers`), unless the options
@@ -242,6 +244,8 @@ class DamageProblem:
         finally:  # the database as it was (see linear.make_ksp)
             opts.restore()
         self._options = opts  # applied again around every SNES solve (see linear.Options)
+        # a user's snes_atol replaces the scaled one (it was overridden at every solve: review)
+        self._user_atol = snes.getTolerances()[1] if "snes_atol" in chosen else None
         return snes
 
     def _alive(self, what: str) -> None:
@@ -319,7 +323,7 @@ class DamageProblem:
         self._residual(None, x, self._r)
         r0 = self._r.norm()
         self._scale = max(self._scale, r0, abs(self.load) * self.f_ext.norm())
-        atol = self._atol = 1e-10 * self._scale
+        atol = self._atol = 1e-10 * self._scale if self._user_atol is None else self._user_atol
         if old > 0 and r0 <= max(atol, 1.01 * abs(self.load / old) * self._converged_residual):
             self._converged_residual = r0
             dfx.scatter_forward(self.u)
@@ -545,19 +549,24 @@ class DamageProblem:
         return self.count(self.state.broken)
 
     def snapshot(self) -> tuple:
-        """The state a failed step goes back to: displacement, bond state, load, converged residual
-        and where the crack first reached the PD-FEM interface (a rejected try's does not count)."""
+        """The state a failed step goes back to: displacement, bond state, load, converged residual,
+        where the crack first reached the PD-FEM interface (a rejected try's does not count) and
+        the residual scale (a rejected try's raised the later solves' tolerance)."""
         u, s = dfx.function_array(self.u).copy(), self.state.copy()
-        return u, s, self.load, self._converged_residual, self.interface_load
+        return u, s, self.load, self._converged_residual, self.interface_load, self._scale
 
     def restore(self, snap: tuple) -> None:
         """Go back to a :meth:`snapshot`."""
         dfx.assign(self.u, snap[0])
         s = snap[1]
         self.state.smax[:], self.state.broken[:], self.state.damage[:] = s.smax, s.broken, s.damage
-        self.load, self._converged_residual, self.interface_load = snap[2], snap[3], snap[4]
+        self._restore_scalars(snap)
+
+    def _restore_scalars(self, snap) -> None:
+        """The snapshot's scalars; the rejected try's held warnings go."""
+        self.load, self._converged_residual, self.interface_load, self._scale = snap[2:6]
         self._cache = None
-        if self._held is not None:  # the rejected try's warnings
+        if self._held is not None:
             self._held.clear()
 
     def state_dict(self) -> dict:
@@ -570,6 +579,7 @@ class DamageProblem:
             "secant_solves": self.secant_solves,
             "factorisations": self.factorisations,
             "interface_load": self.interface_load,
+            "warned": sorted(self._warned),  # a resumed run does not warn of the same again (review)
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -577,6 +587,7 @@ class DamageProblem:
         # a resumed run reports the counts of the whole run (checkpoints before stop 18 lack them)
         self.relaxations, self.secant_solves = d.get("relaxations", 0), d.get("secant_solves", 0)
         self.interface_load = d.get("interface_load", self.interface_load)
+        self._warned |= set(d.get("warned", ()))
         done = d.get("factorisations")  # a resumed run said 1 where the whole run made 2
         if done is not None and self._lowrank is not None:
             self._factorised_before = done - self._lowrank.factorisations

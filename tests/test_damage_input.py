@@ -24,6 +24,7 @@ from pdcouple.assembly import _partners
 from pdcouple.checkpoint import node_bond_keys
 from pdcouple.errors import MaterialError, PdcoupleError
 from pdcouple.laws import PMB, Bilinear, Elastic
+from pdcouple.material import critical_stretch
 from pdcouple.nonlinear import DamageProblem, SolveResult
 from pdcouple.runner import run_steps
 from pdcouple.stepping import LoadStepper, StepControl
@@ -698,9 +699,20 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
         assert problem.solve(1.5).converged
         problem.commit()
         assert problem.interface_load == 1.0 and problem.state_dict()["interface_load"] == 1.0
+    saved = problem.state_dict()
     problem.destroy()
     texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
     assert len(texts) == (COMM.rank == 0)
+    # a run resumed from that state does not warn again (a review's restart warned twice)
+    resumed = damage_problem(model, law=PMB(1.0), cracks=())
+    resumed.load_state_dict(saved)
+    with warnings.catch_warnings(record=True) as again:
+        warnings.simplefilter("always")
+        resumed.state.broken[to_fem[:1]] = True
+        resumed.commit()
+    assert resumed.interface_load == 1.0
+    assert not [w for w in again if "PD-FEM interface" in str(w.message)]
+    resumed.destroy()
     counts = COMM.allgather(min(len(to_fem), 1))
     if texts:
         assert texts[0].startswith(f"{sum(counts)} bonds from PD nodes to FEM nodes are damaged (the first")
@@ -864,6 +876,42 @@ def test_a_pair_cut_free_is_named(model):
     assert len(texts[1]) == int(COMM.rank == 0)
     if texts[1]:
         assert "the largest: 2 nodes around (0.0105, 0.006), free in every rigid motion" in texts[1][0]
+
+
+def test_a_users_snes_atol_is_the_tolerance(model):
+    """snes_atol was read by SNES (so no "unused option" warning) and then replaced by 1e-10 of the
+    problem's scale at every solve (review): 1e-30 still converged on the absolute tolerance."""
+    results = {}
+    for atol in (None, 1e30, 1e-30):
+        options = {} if atol is None else {"snes_atol": atol, "snes_rtol": 1e-30, "snes_max_it": 3}
+        problem = DamageProblem(model, PMB(1.0), BCS, cracks=[], petsc_options=options)
+        results[atol] = problem.solve(1.0)
+        problem.destroy()
+    assert results[None].converged and results[None].iterations >= 1
+    assert results[1e30].converged and results[1e30].iterations == 0
+    assert not results[1e-30].converged and results[1e-30].iterations == 3
+
+
+def test_a_rejected_try_leaves_the_tolerance_alone(model):
+    """The residual scale (Newton's absolute tolerance) was not in the snapshot: a rejected try at
+    a large load raised the tolerance of every later solve (review: 3.06e6 -> 4.55e6)."""
+    fields, s0 = [], critical_stretch(100.0, 2e11, model.horizon, model.plane)
+    for rejected in (False, True):
+        problem = damage_problem(model, law=Bilinear(s0, 4.0))
+        assert problem.solve(0.2).converged
+        problem.commit()
+        snap, scale = problem.snapshot(), problem._scale
+        if rejected:
+            problem.solve(60.0)  # far into softening: a large residual
+            assert problem._scale > 1.2 * scale
+            problem.restore(snap)
+            assert problem._scale == scale
+        assert problem.solve(0.4).converged
+        fields.append(problem.u.x.array.copy())
+        problem.destroy()
+    # the same up to round-off (the rejected try left other low-rank columns behind)
+    gap = COMM.allreduce(float(np.abs(fields[0] - fields[1]).max()), op=MPI.MAX)
+    assert gap <= 1e-12 * COMM.allreduce(float(np.abs(fields[0]).max()), op=MPI.MAX)
 
 
 def test_a_half_broken_pair_breaks_something(model):
