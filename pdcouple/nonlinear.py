@@ -550,10 +550,12 @@ class DamageProblem:
 
     def snapshot(self) -> tuple:
         """The state a failed step goes back to: displacement, bond state, load, converged residual,
-        where the crack first reached the PD-FEM interface (a rejected try's does not count) and
-        the residual scale (a rejected try's raised the later solves' tolerance)."""
+        where the crack first reached the PD-FEM interface (a rejected try's does not count), the
+        residual scale (a rejected try's raised the later solves' tolerance) and the warnings
+        given (one a try gave by its commit, outside a stepper, is given again when it recurs)."""
         u, s = dfx.function_array(self.u).copy(), self.state.copy()
-        return u, s, self.load, self._converged_residual, self.interface_load, self._scale
+        scalars = self.load, self._converged_residual, self.interface_load, self._scale
+        return u, s, *scalars, set(self._warned)
 
     def restore(self, snap: tuple) -> None:
         """Go back to a :meth:`snapshot`."""
@@ -565,6 +567,7 @@ class DamageProblem:
     def _restore_scalars(self, snap) -> None:
         """The snapshot's scalars; the rejected try's held warnings go."""
         self.load, self._converged_residual, self.interface_load, self._scale = snap[2:6]
+        self._warned = set(snap[6])
         self._cache = None
         if self._held is not None:
             self._held.clear()

@@ -703,6 +703,20 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
     problem.destroy()
     texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
     assert len(texts) == (COMM.rank == 0)
+    # outside a stepper: a try's commit warned, the try was restored, and the accepted state that
+    # reached the interface later was never warned of (review); now it is, again
+    manual = damage_problem(model, law=PMB(1.0), cracks=())
+    assert manual.solve(1.0).converged
+    with warnings.catch_warnings(record=True) as twice:
+        warnings.simplefilter("always")
+        snap = manual.snapshot()
+        manual.state.broken[to_fem[:1]] = True
+        manual.commit()
+        manual.restore(snap)
+        manual.state.broken[to_fem[:1]] = True
+        manual.commit()
+    assert len([w for w in twice if "PD-FEM interface" in str(w.message)]) == 2 * (COMM.rank == 0)
+    manual.destroy()
     # a run resumed from that state does not warn again (a review's restart warned twice)
     resumed = damage_problem(model, law=PMB(1.0), cracks=())
     resumed.load_state_dict(saved)
