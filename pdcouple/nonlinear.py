@@ -628,14 +628,20 @@ class DamageProblem:
         applied = self.load * self.f_ext.getArray(readonly=True)
         return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
 
-    def node_damage(self) -> np.ndarray:
-        """phi = 1 - intact beta V / all beta V of each local node's family (0 for FEM nodes)."""
+    def node_damage(self, softening: bool = False) -> np.ndarray:
+        """phi = 1 - intact beta V / all beta V of each local node's family (0 for FEM nodes).
+
+        With `softening`, each bond counts by what is left of it, 1 - d (d: its damage, 1 once
+        broken) instead of broken or not: the process zone of a softening law, where few bonds
+        have broken yet (a fresh user's bilinear plate showed 11 broken bonds at its peak).
+        """
         nodes, fam = self.model.nodes, self.model.family
         phi = np.zeros(nodes.n_local)
         if fam is not None and fam.n_bonds:
             beta = fam.beta
             total = np.bincount(fam.i, beta, minlength=nodes.n_owned)
-            intact = np.bincount(fam.i, beta * ~self.state.broken, minlength=nodes.n_owned)
+            left = 1.0 - self.state.damage if softening else ~self.state.broken
+            intact = np.bincount(fam.i, beta * left, minlength=nodes.n_owned)
             with np.errstate(invalid="ignore", divide="ignore"):
                 phi[: nodes.n_owned] = np.where(total > 0, 1.0 - intact / total, 0.0)
         phi[nodes.n_owned :] = 0.0

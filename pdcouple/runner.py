@@ -5,7 +5,8 @@
 
 * writes a checkpoint after every accepted step and resumes from it with
   ``restart=True`` (same model and parameters only);
-* writes displacement, node damage and node label as one XDMF time series
+* writes displacement, node damage (and with a softening law the softened share of each
+  family, ``softening``) and node label as one XDMF time series
   (``fields.xdmf``; a resumed run continues in ``fields_from_step<N>.xdmf``,
   from the resumed step N on, and first finishes the file the stopped run
   left open, every step that reached the disk, see
@@ -541,7 +542,10 @@ class Recorder:
     def write_fields(self, rec) -> None:
         p = self.problem
         t = rec.displacement if self.time_is_displacement else rec.load
-        self.writer.write(t, u=p.u, fields={"damage": p.node_damage()})
+        fields = {"damage": p.node_damage()}
+        if not p.law.smooth:  # a softening law: its process zone too
+            fields["softening"] = p.node_damage(softening=True)
+        self.writer.write(t, u=p.u, fields=fields)
         self.written = rec.step
 
     def on_step(self, stepper, rec) -> None:

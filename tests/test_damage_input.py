@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import ROOT, expect_error, load_demo, mpirun, rank_streams, run, serial_only
+from _support import ROOT, expect_error, load_demo, mpirun, rank_streams, read_xdmf, run, serial_only
 from _support import read_curve as read_csv_columns
 from mpi4py import MPI
 
@@ -890,6 +890,33 @@ def test_a_pair_cut_free_is_named(model):
     assert len(texts[1]) == int(COMM.rank == 0)
     if texts[1]:
         assert "the largest: 2 nodes around (0.0105, 0.006), free in every rigid motion" in texts[1][0]
+
+
+def test_a_softening_run_writes_its_process_zone(model, out_dir):
+    """Node damage counts broken bonds only: a bilinear plate at its peak had 11 broken and showed
+    nothing of its softening zone (fresh user). ``softening`` counts each bond by what is left of it."""
+    s0 = critical_stretch(100.0, 2e11, model.horizon, model.plane)
+    problem = damage_problem(model, law=Bilinear(s0, 4.0))
+    problem.state.damage[problem.state.damage == 0] = 0.25  # every bond the crack left: a quarter gone
+    phi, soft = problem.node_damage(), problem.node_damage(softening=True)
+    pd = model.nodes.is_pd[: model.nodes.n_owned]
+    cut = phi[: len(pd)] > 0
+    assert np.all(soft[: len(pd)][pd] >= 0.25 - 1e-12) and np.all(soft[: len(pd)][~pd] == 0.0)
+    assert np.allclose(soft[: len(pd)][pd & ~cut], 0.25, rtol=0, atol=1e-12)
+    assert np.allclose(soft[: len(pd)][cut], 0.25 + 0.75 * phi[: len(pd)][cut], rtol=0, atol=1e-12)
+    problem.destroy()
+    for law, name in ((Bilinear(s0, 4.0), "bilinear"), (PMB(s0), "pmb")):
+        problem = damage_problem(model, law=law)
+        out = out_dir / f"process_zone_{name}"
+        result = run_steps(problem, StepControl(steps=3), out, reaction="right", component=0, quiet=True)
+        problem.destroy()
+        assert result.ok
+        if COMM.rank == 0:
+            last = read_xdmf(out / "fields.xdmf")[1][-1]["point"]
+            assert ("softening" in last) == (name == "bilinear")
+            if name == "bilinear":
+                assert np.all(last["softening"] >= last["damage"] - 1e-12)
+                assert last["softening"].max() > last["damage"].max()  # bonds soften before they break
 
 
 def test_a_users_snes_atol_is_the_tolerance(model):
