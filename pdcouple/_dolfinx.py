@@ -152,7 +152,15 @@ def cell_dofs(V: FunctionSpace) -> np.ndarray:
 
 
 def dof_coordinates(V: FunctionSpace) -> np.ndarray:
-    return V.tabulate_dof_coordinates()[:, :2].copy()
+    """(n_local, 2) coordinates of the P1/Q1 nodes as the mesh holds them (its geometry nodes,
+    through the two dofmaps, whose column k is vertex k): the same bits on any partition.
+    ``tabulate_dof_coordinates`` evaluates them cell by cell, and the last bits then depended on
+    which cells a rank held (51 of a mesh's nodes off by up to 7e-18, dx 1 ulp apart on 3 ranks)."""
+    cells = cell_dofs(V)
+    imap = V.dofmap.index_map
+    x = np.empty((imap.size_local + imap.num_ghosts, 2))
+    x[cells.ravel()] = geometry_x(V.mesh)[geometry_dofmap(V.mesh, len(cells)).ravel()]
+    return x
 
 
 def index_map(V: FunctionSpace):

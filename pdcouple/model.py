@@ -9,6 +9,7 @@ and ``pd_zone="all"`` pure PD: the two limits of the same code path.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -97,6 +98,13 @@ class CoupledModel:
         self.thickness = float(thickness)
         self.horizon_factor = float(horizon_factor)
         self.partial_volume = choose("partial_volume", partial_volume, RULES)
+        if self.partial_volume == "none" and horizon_factor < math.sqrt(2.0) - 1e-12:
+            # within delta, a node's nearest diagonal neighbours are sqrt(2) dx away
+            raise MaterialError(
+                f"partial_volume='none' with horizon_factor = {horizon_factor!r} < sqrt(2) bonds each "
+                "node to its 4 axial neighbours only: such a lattice has no shear stiffness (the "
+                "matrix is singular); use horizon_factor >= sqrt(2) or another partial-volume rule"
+            )
         self.moment_correction = bool(moment_correction)
         mesh = domain.mesh
         self.V = dfx.vector_space(mesh)

@@ -7,6 +7,7 @@ rank that did not raise fails the test everywhere instead of hanging.
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -302,10 +303,10 @@ def test_enough_dirichlet_is_accepted(model):
 
 
 def test_dirichlet_value_function_failing_on_some_ranks(model):
-    """ux(x) that fails where a rank holds none of the selected nodes (x[1].max() of nothing): every
+    """ux(x) that fails where a rank holds none of the selected nodes (x[0].max() of nothing): every
     rank raises, naming the condition (the others waited in a collective call before)."""
     corner = pdc.Dirichlet(lambda x: np.isclose(x[0], 0.02) & np.isclose(x[1], 0.0), name="corner", ux=1e-6)
-    corner.ux = lambda x: x[1] / x[1].max() + 1e-6
+    corner.ux = lambda x: 1e-6 * x[0] / x[0].max()  # x[0] = 0.02 where it holds the node
     n = pdc.bcs.select_nodes(model, corner.where)
     some_without = COMM.allreduce(int(np.count_nonzero(n < model.nodes.n_owned) == 0), op=MPI.MAX)
     make = lambda: pdc.LinearProblem(model, FIXED + [corner])  # noqa: E731
@@ -526,6 +527,24 @@ def test_numpy_scalars_are_numbers():
 )
 def test_model_parameter_out_of_range(domain, option, value, needle):
     expect_error(errors.MaterialError, lambda: pdc.CoupledModel(domain, STEEL, **{option: value}), needle)
+
+
+def test_nearest_neighbour_lattice_is_refused(domain):
+    """partial_volume='none' with m < sqrt(2): only the 4 axial bonds, no shear stiffness; pure PD
+    under a body force gave max |u| = 2e9 m without a word, with the moment correction a raw
+    LinAlgError (review). m = sqrt(2) takes the diagonals in."""
+    for m, correct in ((1.2, False), (1.2, True), (1.0, False)):
+        expect_error(
+            errors.MaterialError,
+            lambda m=m, correct=correct: pdc.CoupledModel(
+                domain, STEEL, horizon_factor=m, partial_volume="none", moment_correction=correct
+            ),
+            f"partial_volume='none' with horizon_factor = {m!r} < sqrt(2)",
+            "no shear stiffness",
+        )
+    model = pdc.CoupledModel(domain, STEEL, horizon_factor=math.sqrt(2.0), partial_volume="none")
+    assert COMM.allreduce(model.family.n_bonds) > 0
+    assert pdc.CoupledModel(domain, STEEL, horizon_factor=1.2).n_bonds > 0  # the exact rule: diagonals
 
 
 @pytest.mark.parametrize("G0", [0.0, -10.0, np.nan, np.inf])

@@ -45,6 +45,23 @@ def test_shared_nodes_have_one_coordinate():
     assert not np.any(x[1:][same] != x[:-1][same])
 
 
+@pytest.mark.parametrize("cell", ["quad", "tri"])
+def test_node_coordinates_do_not_depend_on_the_partition(cell):
+    """Coordinates, dx and the micromodulus bitwise as on one rank: from the mesh's geometry, not
+    evaluated cell by cell (whose last bits followed the cells a rank held: dx and every PD row's
+    entries differed by 1 ulp between 1 and 3 ranks, review)."""
+    size = dict(length=0.06, height=0.04, dx=0.01 / 3, pd_box=(0.02, 0.01, 0.04, 0.03), cell=cell)
+    models = [
+        pdc.CoupledModel(pdc.mesh_from_script(RECTANGLE, comm, **size), pdc.Material(2e11, 1 / 3))
+        for comm in (COMM, MPI.COMM_SELF)
+    ]
+    here, alone = models[0].nodes, models[1].nodes
+    tag, x = _gather(here.gmsh_tag[: here.n_owned], here.x[: here.n_owned])
+    tag1, x1 = alone.gmsh_tag[: alone.n_owned], alone.x[: alone.n_owned]
+    assert np.array_equal(x[np.argsort(tag)], x1[np.argsort(tag1)])
+    assert models[0].grid.dx == models[1].grid.dx and models[0].micromodulus == models[1].micromodulus
+
+
 @pytest.mark.parametrize("m", [1.5, 2.0, 3.0])
 def test_bonds_do_not_depend_on_the_partition(m):
     """No interior bond is lost to a visibility test on a partitioned outline."""
