@@ -14,6 +14,7 @@ import argparse
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -110,6 +111,8 @@ def inspect(args, comm) -> int:
             check_size(args.size)
         except ValueError as err:
             raise PdcoupleError(f"--size: {err}") from None
+        if Path(args.picture).suffix.lower() != ".png":  # it wrote PNG data under a .jpg name
+            raise PdcoupleError(f"--picture {args.picture}: the picture is a PNG; give a .png file name")
     domain = read_mesh(args.mesh, comm)
     out(f"pdcouple inspect: {args.mesh} on {comm.size} rank(s)")
     out.row("physical surfaces", _groups(domain.cell_groups))

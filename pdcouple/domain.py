@@ -115,6 +115,10 @@ def check_model(gmsh) -> None:
     anything else would be dropped silently (or crash), so it is an error here.
     """
     groups = gmsh.model.getPhysicalGroups(2)
+    if gmsh.model.getPhysicalGroups(3) or any(
+        len(gmsh.model.mesh.getElementTypes(3, v)) for _, v in gmsh.model.getEntities(3)
+    ):
+        raise MeshError("it is a 3D mesh (volume elements): pdcouple models plane (2D) bodies")
     if not groups:
         raise MeshError("it defines no physical surface group (PD zone / materials)")
     tagged = {int(e) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
@@ -214,6 +218,13 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
     """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it."""
     path = Path(path)
     _check_source(comm, rank, path, f"mesh file {str(path)!r} does not exist")
+    if path.suffix.lower() not in (".msh", ".geo"):  # the same on every rank
+        hint = (
+            ": a mesh script (pdcouple.mesh_from_script; run standalone it writes a .msh)"
+            if path.suffix == ".py"
+            else ""
+        )
+        raise MeshError(f"{str(path)!r} is not a gmsh .msh or .geo file{hint}")
     import gmsh
 
     def load():

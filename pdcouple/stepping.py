@@ -127,13 +127,20 @@ class Curve:
 
     def peak(self, before_load: float | None = None) -> tuple[float, float]:
         """(peak reaction, displacement at the peak), of the steps below load factor `before_load`
-        if given (the crack reaching the PD-FEM interface, say: the load beyond it is not the model's)."""
+        if given (the crack reaching the PD-FEM interface, say: the load beyond it is not the model's).
+
+        The peak is the largest reaction in the direction of the first one (the elastic response):
+        a reaction that later reverses (a fresh user's beam, past the PD-FEM interface: -1561 N at
+        its peak, +1875 N later) is not a larger peak."""
         records = self.records
         if before_load is not None:
             records = [r for r in records if r.load < before_load * (1 - 1e-12)]
         if not records:
             return 0.0, 0.0
-        k = int(np.argmax([abs(r.reaction) for r in records]))
+        R = np.array([r.reaction for r in records], dtype=float)
+        first = np.flatnonzero(np.abs(R) > 1e-12 * np.abs(R).max())
+        sign = np.sign(R[first[0]]) if len(first) else 1.0
+        k = int(np.argmax(sign * R))
         return float(records[k].reaction), float(records[k].displacement)
 
     def as_dicts(self) -> list[dict]:

@@ -171,3 +171,33 @@ def test_module_entry_point(meshes):
     )
     assert r.returncode == 1, r.stdout + r.stderr
     assert "error: " in r.stderr and "not on the PD grid" in r.stderr
+
+
+@pytest.mark.mpi
+def test_what_is_not_a_2d_mesh_is_named(meshes, capsys, shared_tmp):
+    """A mesh script, a 3D mesh and a .jpg picture: each said something beside the point (a fresh
+    user: 'it defines no physical surface group'; the .jpg got PNG data)."""
+    ok, _ = meshes
+    (_, err), status = run(capsys, RECTANGLE)
+    assert status == 1
+    assert (
+        COMM.rank != 0 or "is not a gmsh .msh or .geo file: a mesh script (pdcouple.mesh_from_script" in err
+    )
+    cube = shared_tmp / "cube.msh"
+    if COMM.rank == 0:
+        import gmsh
+
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.occ.addBox(0, 0, 0, 1, 1, 1)
+        gmsh.model.occ.synchronize()
+        gmsh.model.addPhysicalGroup(3, [1])
+        gmsh.model.mesh.generate(3)
+        gmsh.write(str(cube))
+        gmsh.finalize()
+    COMM.barrier()
+    (_, err), status = run(capsys, cube)
+    assert status == 1 and (COMM.rank != 0 or "it is a 3D mesh (volume elements)" in err)
+    (out, err), status = run(capsys, ok, "--picture", shared_tmp / "model.jpg")
+    assert status == 1 and "pdcouple inspect:" not in out
+    assert COMM.rank != 0 or "the picture is a PNG; give a .png file name" in err

@@ -665,6 +665,18 @@ def test_checkpoint_file_is_never_partial(tmp_path):
     assert mid_write >= 5, f"only {mid_write} of 40 kills landed inside a write: the test did not test much"
 
 
+def test_the_peak_is_in_the_direction_of_the_first_reaction():
+    """Past the PD-FEM interface a fresh user's beam reversed its reaction (-1561 N at the peak,
+    +1875 N later): the largest |reaction| gave +1989 N as the peak."""
+    R = [0.0, -500.0, -1561.0, -900.0, 300.0, 1875.0]
+    rec = lambda k: StepRecord(k, 0.1 * k, 1e-5 * k, R[k], 0, 0, 1, 1, 0.0, 0, 0.0)  # noqa: E731
+    curve = Curve([rec(k) for k in range(len(R))])
+    assert curve.peak() == (-1561.0, 2e-5)
+    assert Curve([rec(0)]).peak() == (0.0, 0.0)
+    R[1:] = [500.0, 1561.0, 900.0, -300.0, -1875.0]
+    assert Curve([rec(k) for k in range(len(R))]).peak() == (1561.0, 2e-5)
+
+
 def test_curve_columns_and_json_follow_the_records():
     """The curve's cached columns and JSON equal a fresh conversion after appends and a replacement."""
     rec = lambda k: StepRecord(k, 0.1 * k, 1e-7 * k, 10.0 * k, np.int64(k), 1, 2, 3, 1e-9, 0, 0.5 * k)  # noqa: E731
