@@ -133,9 +133,13 @@ def grid_body(
         _check_outline(hole, region, dx, f"hole {k}")
         _check_hole(hole, k, outline, holes[:k])
     xh, yh = _hole_breaks(holes, region, dx)
-    xb = _breaks(xs + xh + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
-    yb = _breaks(ys + yh + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
-    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes)
+    xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
+    yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+    local = (
+        _breaks(xh, region[0], region[2], origin[0], dx),
+        _breaks(yh, region[1], region[3], origin[1], dx),
+    )
+    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes, local)
     covered = band is None or (
         all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)) and _is_rectangle(outline)
     )
@@ -338,20 +342,45 @@ def _inside_any(c: tuple[float, float], boxes: Sequence[Box]) -> bool:
     return any(b[0] <= c[0] <= b[2] and b[1] <= c[1] <= b[3] for b in boxes)
 
 
-def _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes=()) -> tuple[list, list[str]]:
+def _grid_blocks(
+    gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes=(), hole_breaks=((), ())
+) -> tuple[list, list[str]]:
     """The rectangles between the grid breaks that lie in the body: [(surface tag, box)], and
-    the kind of each ("PD", "candidate" (not PD) or "band")."""
+    the kind of each ("PD", "candidate" (not PD) or "band").
+
+    A rectangle that a hole reaches into is divided further at the holes' `hole_breaks`, and
+    only it: carried across the whole grid they cut the grid's outer edges into pieces, and an
+    odd piece facing the unstructured part stopped quadrilaterals (a fresh user's L-plate with
+    a hole inside the PD zone: an edge of 7 cells, 1 cell on moving the box).
+    """
     occ = gmsh.model.occ
     blocks, kinds = [], []
     for x0, x1 in zip(xb[:-1], xb[1:]):
         for y0, y1 in zip(yb[:-1], yb[1:]):
-            c = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
-            if not _inside_polygon(c, outline) or any(_inside_polygon(c, h) for h in holes):
-                continue
-            blocks.append((occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0), (x0, y0, x1, y1)))
-            pd, candidate = _inside_any(c, pd_boxes), _inside_any(c, candidate_boxes)
-            kinds.append("PD" if pd else "candidate" if candidate else "band")
+            if _hole_reaches(holes, (x0, y0, x1, y1)):
+                xs = [x0, *(v for v in hole_breaks[0] if x0 < v < x1), x1]
+                ys = [y0, *(v for v in hole_breaks[1] if y0 < v < y1), y1]
+            else:
+                xs, ys = [x0, x1], [y0, y1]
+            for a0, a1 in zip(xs[:-1], xs[1:]):
+                for b0, b1 in zip(ys[:-1], ys[1:]):
+                    c = (0.5 * (a0 + a1), 0.5 * (b0 + b1))
+                    if not _inside_polygon(c, outline) or any(_inside_polygon(c, h) for h in holes):
+                        continue
+                    blocks.append((occ.addRectangle(a0, b0, 0.0, a1 - a0, b1 - b0), (a0, b0, a1, b1)))
+                    pd, candidate = _inside_any(c, pd_boxes), _inside_any(c, candidate_boxes)
+                    kinds.append("PD" if pd else "candidate" if candidate else "band")
     return blocks, kinds
+
+
+def _hole_reaches(holes, box: Box) -> bool:
+    """A hole's edge meets the interior of `box`, or one of its vertices lies inside it."""
+    inside = lambda p: box[0] < p[0] < box[2] and box[1] < p[1] < box[3]  # noqa: E731
+    return any(
+        inside(a) or _crosses_box(a, hole[(k + 1) % len(hole)], box, 0.0)
+        for hole in holes
+        for k, a in enumerate(hole)
+    )
 
 
 def _fragment(gmsh, outline, blocks: list, covered: bool, holes=()) -> tuple[list, list[int]]:
@@ -447,8 +476,9 @@ def _even_curves(gmsh, outer: list[int]) -> None:
                 f"quadrilaterals: gmsh's recombination left triangles, and its full-quad fallback needs "
                 f"an even number of grid cells along every edge the unstructured part meets; the edge "
                 f"from {_fmt(a)} to {_fmt(b)} has {n}: use triangles (cell='tri'), or place the PD box, "
-                "band and holes so that the grid's edges facing the unstructured part hold even numbers "
-                "of cells (a hole's staircase and the box's corners cut those edges into pieces)"
+                "band so that the grid's edges facing the unstructured part hold even numbers of cells "
+                "(the corners of the outline and of the PD boxes cut those edges into pieces, and a hole "
+                "in the outermost grid blocks)"
             )
     mesh.clear()
 

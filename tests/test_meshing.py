@@ -190,6 +190,41 @@ def test_a_plate_with_a_hole_meshes_and_its_bonds_go_round_it(hole, cell):
     assert 300 < forces[1] < 345  # 0.2 x 0.1 x 1 mm plate at 5e-5 strain: 360 N without the hole
 
 
+L_PLATE = """
+import math
+
+from pdcouple.gmshtools import grid_body
+
+OUTLINE = [(0.0, 0.0), (0.1, 0.0), (0.1, 0.05), (0.05, 0.05), (0.05, 0.1), (0.0, 0.1)]
+
+
+def build(gmsh, square=(0.024, 0.024, 0.035, 0.036)):
+    x0, y0, x1, y1 = square
+    hole = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    far = [(0.085 + 0.005 * math.cos(math.pi * k / 32), 0.02 + 0.005 * math.sin(math.pi * k / 32))
+           for k in range(64)]  # a round hole in the unstructured part
+    grid_body(gmsh, OUTLINE, 1e-3, [(0.016, 0.016, 0.064, 0.064)], 4e-3, "quad", coarse=5e-3,
+              growth=0.3, holes=[hole, far])
+"""
+
+
+@pytest.mark.mpi
+def test_a_hole_in_the_pd_zone_leaves_the_grid_edges_whole(tmp_path_factory):
+    """A fresh user's L-plate, Q4, an 11 x 12 cell square hole in the PD zone: the hole's
+    coordinates were carried across the whole grid and cut the band's outer edges into pieces,
+    an 11-cell one facing the unstructured part, which stopped quadrilaterals ("edge ... has 11").
+    Only the grid blocks the hole reaches are divided now: it meshes, in quads."""
+    d = Path(COMM.bcast(str(tmp_path_factory.mktemp("lplate")) if COMM.rank == 0 else None, root=0))
+    if COMM.rank == 0:
+        (d / "lplate.py").write_text(L_PLATE)
+    COMM.barrier()
+    domain = pdc.mesh_from_script(d / "lplate.py", COMM)
+    assert domain.mesh.topology.cell_name() == "quadrilateral"
+    model = pdc.CoupledModel(domain, pdc.Material(72e9, 1 / 3), band_poisson=True)
+    # the PD grid less the quadrant the L cuts away (x, y > 0.05) and the nodes inside the hole
+    assert model.n_pd == 49 * 49 - 14 * 14 - 10 * 11
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize(
     "holes, needle",
