@@ -67,6 +67,7 @@ if __name__ == "__main__":
     p.add_argument("-o", "--output", default="adaptive.msh")
     a = p.parse_args()
     gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)  # its Info lines flooded the terminal
     build(gmsh, a.length, a.height, a.dx, a.pd, a.candidate, a.band, a.cell)
     gmsh.write(a.output)
     gmsh.finalize()

@@ -110,6 +110,7 @@ if __name__ == "__main__":
     p.add_argument("-o", "--output", default="lpanel.msh")
     a = p.parse_args()
     gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)  # its Info lines flooded the terminal
     build(gmsh, a.dx, a.pd, a.band, a.cell, coarse=a.coarse, patch=a.patch, growth=a.growth)
     gmsh.write(a.output)
     gmsh.finalize()

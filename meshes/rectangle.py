@@ -91,6 +91,7 @@ if __name__ == "__main__":
     p.add_argument("-o", "--output", default="rectangle.msh")
     a = p.parse_args()
     gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)  # its Info lines flooded the terminal
     build(gmsh, a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal, a.coarse, growth=a.growth)
     gmsh.write(a.output)
     gmsh.finalize()
