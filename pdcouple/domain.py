@@ -218,19 +218,17 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
     """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it."""
     path = Path(path)
     _check_source(comm, rank, path, f"mesh file {str(path)!r} does not exist")
-    if path.suffix.lower() not in (".msh", ".geo"):  # the same on every rank
-        hint = (
-            ": a mesh script (pdcouple.mesh_from_script; run standalone it writes a .msh)"
-            if path.suffix == ".py"
-            else ""
+    if path.suffix.lower() == ".py":  # the same on every rank; other formats gmsh reads go to it
+        raise MeshError(
+            f"{str(path)!r} is a mesh script, not a mesh: pdcouple.mesh_from_script builds it (run "
+            "standalone it writes a .msh)"
         )
-        raise MeshError(f"{str(path)!r} is not a gmsh .msh or .geo file{hint}")
     import gmsh
 
     def load():
         gmsh.model.add(path.stem)
         gmsh.merge(str(path))
-        if path.suffix == ".geo":
+        if path.suffix.lower() == ".geo":
             gmsh.model.mesh.generate(2)
         check_model(gmsh)
 

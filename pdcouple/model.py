@@ -98,13 +98,6 @@ class CoupledModel:
         self.thickness = float(thickness)
         self.horizon_factor = float(horizon_factor)
         self.partial_volume = choose("partial_volume", partial_volume, RULES)
-        if self.partial_volume == "none" and horizon_factor < math.sqrt(2.0) - 1e-12:
-            # within delta, a node's nearest diagonal neighbours are sqrt(2) dx away
-            raise MaterialError(
-                f"partial_volume='none' with horizon_factor = {horizon_factor!r} < sqrt(2) bonds each "
-                "node to its 4 axial neighbours only: such a lattice has no shear stiffness (the "
-                "matrix is singular); use horizon_factor >= sqrt(2) or another partial-volume rule"
-            )
         self.moment_correction = bool(moment_correction)
         mesh = domain.mesh
         self.V = dfx.vector_space(mesh)
@@ -112,6 +105,14 @@ class CoupledModel:
         self.nodes: Nodes = make_nodes(self.V, pd_cells)
         self.n_nodes = self.V.dofmap.index_map.size_global
         self.n_pd = self.comm.allreduce(int(np.count_nonzero(self.nodes.is_pd[: self.nodes.n_owned])))
+        if self.n_pd and self.partial_volume == "none" and horizon_factor < math.sqrt(2.0) - 1e-12:
+            # within delta, a node's nearest diagonal neighbours are sqrt(2) dx away (no PD zone:
+            # no bonds, nothing to refuse)
+            raise MaterialError(
+                f"partial_volume='none' with horizon_factor = {horizon_factor!r} < sqrt(2) bonds each "
+                "node to its 4 axial neighbours only: such a lattice has no shear stiffness (the "
+                "matrix is singular); use horizon_factor >= sqrt(2) or another partial-volume rule"
+            )
         self.n_cells = self.comm.allreduce(dfx.num_owned(mesh, 2))
         E, nu = cell_materials(domain, material, self.comm)
         n_cells = len(self.nodes.cells)

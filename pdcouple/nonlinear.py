@@ -66,6 +66,7 @@ if TYPE_CHECKING:
     from .model import CoupledModel
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
+COMMIT_NOTES = {"interface", "free part"}  # the warnings commit() gives (the others: at set-up)
 SNES_DEFAULTS = {
     "snes_type": "newtonls",
     "snes_rtol": 1e-9,
@@ -567,7 +568,8 @@ class DamageProblem:
     def _restore_scalars(self, snap) -> None:
         """The snapshot's scalars; the rejected try's held warnings go."""
         self.load, self._converged_residual, self.interface_load, self._scale = snap[2:6]
-        self._warned = set(snap[6])
+        # the commits' warnings as they were (the set-up's stay: an adaptive zone kept its growth)
+        self._warned = (self._warned - COMMIT_NOTES) | (set(snap[6]) & COMMIT_NOTES)
         self._cache = None
         if self._held is not None:
             self._held.clear()

@@ -138,7 +138,7 @@ class Curve:
         if not records:
             return 0.0, 0.0
         R = np.array([r.reaction for r in records], dtype=float)
-        first = np.flatnonzero(np.abs(R) > 1e-12 * np.abs(R).max())
+        first = np.flatnonzero(np.abs(R) >= 1e-3 * np.abs(R).max())  # not a round-off's sign
         sign = np.sign(R[first[0]]) if len(first) else 1.0
         k = int(np.argmax(sign * R))
         return float(records[k].reaction), float(records[k].displacement)

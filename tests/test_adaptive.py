@@ -698,3 +698,42 @@ def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value, what):
         lambda: main([flag, value, "--quiet", "--out", str(shared_tmp / "bad")]),
         f"{flag} {value}: must be {what}",
     )
+
+
+def test_a_rejected_try_does_not_repeat_the_set_up_warnings_of_its_growth():
+    """A try's growth gave the rollers warning; the try was rejected, the restore kept the grown
+    zone but put back the warnings given before it, and the next growth gave it again (review)."""
+    domain = pdc.mesh_from_script(
+        MESH,
+        COMM,
+        length=0.04,
+        height=0.024,
+        dx=0.002,
+        pd_boxes=[(0.016, 0.010, 0.024, 0.014)],
+        candidate_boxes=[(0.006, 0.0, 0.034, 0.018)],
+    )
+    model = AdaptiveModel(domain, pdc.Material(2e11, 1 / 3))
+    bcs = [
+        pdc.Dirichlet("left", ux=0.0, uy=0.0),
+        pdc.Dirichlet("bottom", uy=0.0),
+        pdc.Dirichlet("right", ux=1e-6),
+    ]
+    problem = AdaptiveProblem(model, Elastic(), bcs, growth=Growth(critical_stretch=1.0))
+
+    def near_the_roller(k):  # local cells of the region below y = 4 mm, not PD yet
+        cells = problem.model.nodes.cells
+        centre = problem.model.nodes.x[cells].mean(axis=1)
+        pick = (
+            problem.model.region[: len(cells)] & (centre[:, 1] < 0.004) & ~problem.model.pd_cell[: len(cells)]
+        )
+        return np.flatnonzero(pick)[k : k + 10]
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        snap = problem.snapshot()  # a try starts
+        problem._grow_to(near_the_roller(0))  # its growth reaches the roller
+        problem.restore(snap)  # the try is rejected; the zone stays grown
+        problem._grow_to(near_the_roller(0))  # the next try grows again
+    rollers = [w for w in caught if "within one horizon of the roller" in str(w.message)]
+    assert len(rollers) == int(COMM.rank == 0)
+    problem.destroy()

@@ -545,6 +545,8 @@ def test_nearest_neighbour_lattice_is_refused(domain):
     model = pdc.CoupledModel(domain, STEEL, horizon_factor=math.sqrt(2.0), partial_volume="none")
     assert COMM.allreduce(model.family.n_bonds) > 0
     assert pdc.CoupledModel(domain, STEEL, horizon_factor=1.2).n_bonds > 0  # the exact rule: diagonals
+    # no PD zone, no bonds: nothing to refuse (review)
+    assert pdc.CoupledModel(domain, STEEL, pd_zone=None, horizon_factor=1.2, partial_volume="none").n_pd == 0
 
 
 @pytest.mark.parametrize("G0", [0.0, -10.0, np.nan, np.inf])

@@ -180,9 +180,7 @@ def test_what_is_not_a_2d_mesh_is_named(meshes, capsys, shared_tmp):
     ok, _ = meshes
     (_, err), status = run(capsys, RECTANGLE)
     assert status == 1
-    assert (
-        COMM.rank != 0 or "is not a gmsh .msh or .geo file: a mesh script (pdcouple.mesh_from_script" in err
-    )
+    assert COMM.rank != 0 or "is a mesh script, not a mesh: pdcouple.mesh_from_script builds it" in err
     cube = shared_tmp / "cube.msh"
     if COMM.rank == 0:
         import gmsh

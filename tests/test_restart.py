@@ -675,6 +675,8 @@ def test_the_peak_is_in_the_direction_of_the_first_reaction():
     assert Curve([rec(0)]).peak() == (0.0, 0.0)
     R[1:] = [500.0, 1561.0, 900.0, -300.0, -1875.0]
     assert Curve([rec(k) for k in range(len(R))]).peak() == (1561.0, 2e-5)
+    R[1:] = [1e-6, -800.0, -1561.0, -900.0, 0.0]  # a round-off first (review): not its sign
+    assert Curve([rec(k) for k in range(len(R))]).peak() == (-1561.0, 1e-5 * 3)
 
 
 def test_curve_columns_and_json_follow_the_records():
