@@ -83,8 +83,11 @@ initial stiffness             68.0 kN/mm         64.7 kN/mm         40.4 kN/mm
 crack (damage ridge)          corner -> x = 3 cm, y = 0.245 .. 0.265 m
 ============================  =================  =================  ============
 
-The crack starts at the corner and runs left, rising by 1.5 cm across the leg,
-as in the test; the peak is 30 % high. Why: with s0 = f_t / E the bond-based
+The crack starts at the corner and runs left, rising by 1.5 cm, as in the
+test, but stops 3 cm short of the leg's left edge by U = 0.8 mm (pure PD 3.5
+cm; the check asks for three quarters of the width), and the load rises again
+over the last steps (1057 to 1132 N from 0.63 to 0.80 mm; the test's keeps
+falling; not studied). The peak is 30 % high. Why: with s0 = f_t / E the bond-based
 bilinear material is stronger than f_t. Only the bonds along the principal
 stress reach s0 first; the others keep loading while those soften slowly
 (sc = 21.5 s0), so homogeneous uniaxial tension peaks at 1.25 f_t for
@@ -93,25 +96,25 @@ directions with the lateral stress kept zero). The peak error follows this
 factor: it falls as the horizon grows (k_r = G_F / G0(s0) falls with delta)
 and barely depends on anything else. Study (coupled; every peak lies before 0.2 mm):
 
-=====  ===  ======  =====  =========  ======  =======
-dx mm   m   delta   k_r    patch mm   peak N  vs test
-=====  ===  ======  =====  =========  ======  =======
- 10     2    20     16.1     20        9439   +30.7 %
- 10     3    30     10.7     20        9119   +26.3 %
- 10     4    40      8.05    20        8930   +23.7 %
- 10     3    30     10.7     40        9903   +37.2 %
- 10     3    30     10.7     10        8806   +22.0 %
- 10     3    30     10.7      5        8791   +21.8 %
- 10     3    30     10.7      0        8693   +20.4 %
- 10     4    40      8.05     0        8550   +18.4 %
- 10     5    50      6.44     0        8426   +16.7 %
- 10     6    60      5.36     0        8316   +15.2 %
- 10     7    70      4.60     0        8265   +14.5 %
- 10     7    70      4.60     5        8292   +14.9 %
-  5     3    15     21.5      0        8941   +23.8 %
-  5     4    20     16.1      0        8869   +22.9 %
-  5    14    70      4.60     5        8226   +13.9 %
-=====  ===  ======  =====  =========  ======  =======
+=====  ===  ======  =====  =========  ======  =======  ==========================
+dx mm   m   delta   k_r    patch mm   peak N  vs test  PD-FEM interface reached
+=====  ===  ======  =====  =========  ======  =======  ==========================
+ 10     2    20     16.1     20        9439   +30.7 %  no
+ 10     3    30     10.7     20        9119   +26.3 %  no
+ 10     4    40      8.05    20        8930   +23.7 %  no
+ 10     3    30     10.7     40        9903   +37.2 %  no
+ 10     3    30     10.7     10        8806   +22.0 %  no
+ 10     3    30     10.7      5        8791   +21.8 %  no
+ 10     3    30     10.7      0        8693   +20.4 %  no
+ 10     4    40      8.05     0        8550   +18.4 %  no
+ 10     5    50      6.44     0        8426   +16.7 %  0.13 mm (7161 N before it)
+ 10     6    60      5.36     0        8316   +15.2 %  0.09 mm (4811 N before it)
+ 10     7    70      4.60     0        8265   +14.5 %  0.09 mm (4729 N before it)
+ 10     7    70      4.60     5        8292   +14.9 %  0.09 mm (4742 N before it)
+  5     3    15     21.5      0        8941   +23.8 %  no
+  5     4    20     16.1      0        8869   +22.9 %  no
+  5    14    70      4.60     5        8226   +13.9 %  0.08 mm
+=====  ===  ======  =====  =========  ======  =======  ==========================
 
 (patch 0 = a point load on one node; every row re-run at stop 14 with the cp
 line search, to 0.3 mm in the demo's 0.01 mm steps.) Pure PD at
@@ -122,27 +125,30 @@ patch adds up to 14 % more (it also keeps the loaded face from rotating, a
 clamping moment that a hinged load does not apply); a point load or a 5 mm
 patch is the lower limit. The peak follows the horizon, not the grid: delta =
 70 mm gives +13.9 % at dx = 5 mm (m = 14) and +14.9 % at dx = 10 mm (m = 7).
-The second sits on the edge: with smaller load steps it gives +15.0 % (160
-steps) and +15.1 % (240 steps), where dx = 5 mm, m = 14 stays at +14.0 % (steps
-of half the size; measured with the bt line search, cp gives the same at 80 and
-240 steps); near the peak the softening problem has more than one
-equilibrium and the path decides which is found (DEVELOPERS.md, line search).
-So the 15 % of the issue is met with delta = 70 mm (a little over a quarter of
-the leg's width) and a small patch, with margin at dx = 5 mm (about 3 minutes
-on one rank: ``--dx 5e-3 --m 14 --patch 5e-3``), just at dx = 10 mm::
-
-    .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 --patch 5e-3 --out results/lpanel_m7
-
-(17.6 s on one rank on a busy machine, 42 factorisations; the crack starts at
-the corner and crosses the leg at y = 0.24 .. 0.25 m). At the issue's dx = 5 mm
-and m = 3 the answer is 24 % (point load) to 30 % (20 mm patch) high. The other way to the test would be a
+But those peaks are not the model's: from delta = 50 mm on, bonds from the
+corner's PD nodes to FEM nodes below the demo's zone (sized for 15 mm) soften
+before the peak (the last column, stop 25, a fresh user's finding), and past
+that the elements, which never break, overestimate the load. A zone reaching
+two horizons below and above the corner and one into the horizontal leg
+([0, 0.32] x [0.11, 0.39]) only delays it (0.13 mm at dx = 10 mm, m = 7: 8239 N
+after it, 6876 N before), and one reaching the support fails there first (its
+bonds next to the fixed edge break: 3060 N, the crack elsewhere). So no coupled
+run of this study meets the 15 % of the issue within its PD zone: the best
+valid one is +18.4 % (delta = 40 mm, point load). The valid delta = 70 mm
+figure is pure PD's, 8014 N (+11.0 %), whose bonds near the support are kept
+from breaking. At the issue's dx = 5 mm and m = 3 the coupled answer is 24 %
+(point load) to 30 % (20 mm patch) high. The other way to the test would be a
 critical stretch calibrated to the PD material's strength (s0 about
 f_t / (1.25 E)): a change of the material data, not made here.
 
 Initial stiffness: 68.0 kN/mm coupled, 65.3 kN/mm pure FEM (nu = 0.18) on the
-same mesh, 64.7 kN/mm pure PD, 40.4 kN/mm measured. The coupled model is 3 %
-stiffer than FEM with the same Poisson ratios (the PD zone holds the
-re-entrant corner, where FEM is singular and PD is not); the rigid 20 mm
+same mesh, 64.7 kN/mm pure PD, 40.4 kN/mm measured. The coupled 68.0 kN/mm is
+the load patch's reaction; the same elastic solve's support reaction gives
+65.6 kN/mm, 0.5 % above pure FEM, and a horizontal support force of 4.9 % of
+the load that nothing applies: the 3 % between the two is the coupling's
+momentum imbalance (out-of-balance 6.0e-2 of the load; README "Overall
+equilibrium", and three-point bending), not a stiffer corner (a fresh user's
+reading, stop 25). The curve is the load patch's force. The rigid 20 mm
 patch adds 8 % over a point load (64.9 kN/mm at dx = 10 mm, patch 0).
 
 Grading (``--growth``, the element size's increase per unit distance from the
