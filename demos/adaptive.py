@@ -57,6 +57,7 @@ from pdcouple.laws import PMB, Bilinear
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    interface_marks,
     interface_note,
     positive,
     positive_int,
@@ -250,6 +251,7 @@ def pictures(out, problem, run, crack, g) -> dict:
             "load-point displacement U (m)",
             "reaction at the top loaded nodes (N)",
             title="pre-cracked cantilever, adaptive PD zone",
+            marks=interface_marks(run),
             comm=model.comm,
             csv=False,  # the run's curve.csv holds these data
         ),

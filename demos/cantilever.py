@@ -56,6 +56,7 @@ from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    interface_marks,
     interface_note,
     interface_summary,
     positive,
@@ -218,6 +219,7 @@ def pictures(out, model, problem, run, crack, args) -> dict:
             "load-point displacement U (m)",
             "reaction at the top loaded nodes (N)",
             title="pre-cracked cantilever",
+            marks=interface_marks(run),
             comm=model.comm,
             csv=False,
         ),  # curve.csv is the run's own history

@@ -192,6 +192,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     growth_rate,
+    interface_marks,
     interface_note,
     interface_summary,
     non_negative,
@@ -483,6 +484,7 @@ def pictures(out, model, problem, run, experiment, args) -> dict:
             "load-point displacement (mm)",
             "load (kN)",
             title="L-shaped panel",
+            marks=interface_marks(run, 1e3),
             comm=model.comm,
         ),
         "damage_png": plot_damage(

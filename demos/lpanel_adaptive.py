@@ -60,6 +60,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     growth_rate,
+    interface_marks,
     interface_note,
     positive,
     positive_int,
@@ -258,6 +259,7 @@ def pictures(out, problem, run, phi, args) -> dict:
             "load-point displacement (mm)",
             "load (N)",
             title="L-panel, adaptive PD zone",
+            marks=interface_marks(run, 1e3),
             comm=model.comm,
             csv=False,  # the run's curve.csv holds these data
         ),

@@ -113,6 +113,7 @@ from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
+    interface_marks,
     interface_note,
     interface_summary,
     positive,
@@ -397,6 +398,7 @@ def pictures(out, model, problem, run, g, args, sign: float, compare: dict | Non
             "load-point deflection (mm)",
             "load (kN)",
             title="notched beam, three-point bending",
+            marks=interface_marks(run, 1e3),
             comm=model.comm,
         ),
         "damage_png": plot_damage(

@@ -546,6 +546,7 @@ def plot_error(
 
 
 # --- curves ---------------------------------------------------------------------------
+MARK_COLOUR = "#7f7f7f"  # plot_curves' vertical marks
 _STYLES = {
     "line": {"linestyle": "-", "marker": None},
     "markers": {"linestyle": "none", "marker": "o"},
@@ -566,6 +567,7 @@ def plot_curves(
     size: Size = (1000, 700),
     csv: bool = True,
     yscale: str = "linear",
+    marks: Sequence[tuple[float, str]] = (),
 ) -> Path:
     """x-y curves with matplotlib as PNG, and their data as CSV beside it (``<name>_data.csv``).
 
@@ -581,6 +583,8 @@ def plot_curves(
         csv: also write the CSV (columns ``<label>: <xlabel>``, ``<label>: <ylabel>``); named
             ``curve_data.csv`` for ``curve.png``, so that it never replaces a run's ``curve.csv``.
         yscale: ``"linear"`` or ``"log"`` (values spanning decades: the out-of-balance forces).
+        marks: ``(x, label)`` pairs drawn as labelled vertical dashed lines (where the crack
+            reached the PD-FEM interface, say: :func:`pdcouple.runner.interface_marks`).
     """
     size = check_size(size)
     if yscale not in ("linear", "log"):
@@ -601,6 +605,8 @@ def plot_curves(
                 if style["marker"]:
                     style.update(markersize=6, markerfacecolor="none", markeredgewidth=1.4)
                 ax.plot(c["x"], c["y"], label=c["label"], color=c["color"], linewidth=1.8, **style)
+            for x, label in marks:
+                ax.axvline(float(x), color=MARK_COLOUR, linestyle="--", linewidth=1.4, label=label)
             ax.set_xlabel(xlabel, fontsize=13)
             ax.set_ylabel(ylabel, fontsize=13)
             ax.tick_params(labelsize=11)

@@ -372,6 +372,14 @@ def interface_summary(run: RunResult) -> dict:
     }
 
 
+def interface_marks(run: RunResult, scale: float = 1.0) -> list[tuple[float, str]]:
+    """plot_curves' mark where the crack reached the PD-FEM interface (displacement times
+    `scale`), none if it did not: beyond it the curve overestimates the load (a fresh user
+    wished to see it on the curve, not only in the summary)."""
+    at = run.interface_displacement
+    return [] if at is None else [(scale * at, "crack reached the PD-FEM interface")]
+
+
 def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str:
     """What a demo's last line adds when the crack reached the PD-FEM interface (from its summary:
     ``interface_damage_at_displacement``, ``peak_before_interface``), displacements times `scale`."""

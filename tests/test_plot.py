@@ -161,6 +161,32 @@ def test_plot_curves_on_a_log_axis(shared_tmp):
     assert COMM.bcast(path.stat().st_size > 10_000 if COMM.rank == 0 else None)
 
 
+def test_plot_curves_marks_where_the_crack_reached_the_interface(shared_tmp):
+    """A labelled vertical line at each mark (the demos: where the crack reached the PD-FEM
+    interface, beyond which the load is overestimated; a fresh user wished to see it)."""
+    from types import SimpleNamespace
+
+    from pdcouple.runner import interface_marks
+
+    curves = [{"label": "run", "x": [0.0, 1.0, 2.0, 3.0], "y": [0.0, 2.0, 3.0, 1.0]}]
+    grey = tuple(int(plot.MARK_COLOUR[k : k + 2], 16) for k in (1, 3, 5))
+
+    def greys(marks) -> int:
+        path = plot.plot_curves(shared_tmp / "marks.png", curves, "U", "F", comm=COMM, csv=False, marks=marks)
+        if COMM.rank != 0:
+            return COMM.bcast(None, root=0)
+        from PIL import Image
+
+        with Image.open(path) as im:
+            rgb = np.asarray(im.convert("RGB")).reshape(-1, 3)
+        return COMM.bcast(int(np.all(np.abs(rgb.astype(int) - grey) <= 8, axis=1).sum()), root=0)
+
+    assert interface_marks(SimpleNamespace(interface_displacement=None)) == []
+    marks = interface_marks(SimpleNamespace(interface_displacement=1.5e-3), 1e3)
+    assert marks == [(1.5, "crack reached the PD-FEM interface")]
+    assert greys(marks) > greys([]) + 200  # the dashed line, and its legend entry
+
+
 def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_tmp):
     """Bonds across y = 0.021 (between node rows) broken where they cross it at 0.024 <= x <= 0.036:
     exactly the cells with two of their nodes on a broken bond go (they were drawn stretched across
