@@ -473,23 +473,23 @@ class DamageProblem:
 
     def release_notes(self) -> None:
         """Give the warnings held since the last release (or restore); not collective."""
-        if self._held is None:  # not inside notes_held: commit has warned already
-            return
-        held, self._held = self._held, None
-        try:
-            self._post(held)
-        finally:
-            self._held = {}
+        if self._held is not None:  # else not inside notes_held: commit has warned already
+            held, self._held = self._held, {}
+            self._warn(held)
 
     def _post(self, notes: dict) -> None:
         """Warn (rank 0) of each kind of note once a run, or hold it (:meth:`notes_held`)."""
         notes = {k: v for k, v in notes.items() if v and k not in self._warned}
-        if self._held is not None:
+        if self._held is None:
+            self._warn(notes)
+        else:
             self._held.update({k: v for k, v in notes.items() if k not in self._held})
-            return
+
+    def _warn(self, notes: dict) -> None:
+        notes = {k: v for k, v in notes.items() if k not in self._warned}
         self._warned |= set(notes)
         for note in notes.values() if self.comm.rank == 0 else ():
-            warnings.warn(note, PdcoupleWarning, stacklevel=3)
+            warnings.warn(note, PdcoupleWarning, stacklevel=4)
 
     def check_interface(self) -> None:
         """Warn (once, on rank 0) if a bond from a PD node to a FEM node is damaged (collective).
