@@ -44,9 +44,12 @@ Models (``--model``):
   zone, where it has the PD value 1/3 (``band_poisson``; required by the
   coupling, see DEVELOPERS.md).
 * ``pd``: the whole panel is one regular grid of PD nodes (Q4 cells, used only
-  to number the nodes); bond-based PD fixes nu = 1/3 everywhere. Bonds within
-  one horizon of the loaded nodes and of the support never break (else they
-  fail next to the imposed displacements).
+  to number the nodes); bond-based PD fixes nu = 1/3 everywhere.
+
+In both models the bonds within one horizon of the loaded nodes and of the
+support never break (else they fail next to the imposed displacements). The
+demo's zone stays clear of both, so there this keeps nothing in the coupled
+model; a zone reaching the support needs it (the study below).
 
 The horizon is delta = m dx (``--m``, default 3). Initial stiffness: a linear
 elastic solve of the same model (intact bonds) gives F/U; ``fem_stiffness``
@@ -131,13 +134,34 @@ before the peak (the last column, stop 25, a fresh user's finding), and past
 that the elements, which never break, overestimate the load. A zone reaching
 two horizons below and above the corner and one into the horizontal leg
 ([0, 0.32] x [0.11, 0.39]) only delays it (0.13 mm at dx = 10 mm, m = 7: 8239 N
-after it, 6876 N before), and one reaching the support fails there first (its
-bonds next to the fixed edge break: 3060 N, the crack elsewhere). So no coupled
-run of this study meets the 15 % of the issue within its PD zone: the best
-valid one is +18.4 % (delta = 40 mm, point load). The valid delta = 70 mm
-figure is pure PD's, 8014 N (+11.0 %), whose bonds near the support are kept
-from breaking. At the issue's dx = 5 mm and m = 3 the coupled answer is 24 %
-(point load) to 30 % (20 mm patch) high. The other way to the test would be a
+after it, 6876 N before), and so does one reaching down to 8 cm above the
+support ([0, 0.08, 0.32, 0.39]: 0.13 mm, 6880 N before; the first damaged
+PD-FEM bond runs from (0.25, 0.08) to (0.25, 0.01), next to the end of the
+fixed edge, where the bending of the leg concentrates the stress). The
+zone has to reach the support, whose bonds are then kept from breaking as in
+pure PD (before stop 26 the coupled model did not keep them, and such a zone
+failed there first: 3060 N, the crack elsewhere). Then the interface is never
+reached, to U = 0.8 mm:
+
+=====  ===  ======  =====  ==================  ======  =======  ===========  ======
+dx mm   m   delta   k_r    PD zone (m)         peak N  vs test  k0 kN/mm     wall s
+=====  ===  ======  =====  ==================  ======  =======  ===========  ======
+ 10     7    70     4.60   [0, 0, 0.32, 0.39]   8209   +13.7 %  48.7         11.5
+ 10     7    70     4.60   [0, 0, 0.30, 0.36]   8236   +14.1 %  49.0         11.7
+=====  ===  ======  =====  ==================  ======  =======  ===========  ======
+
+(5 mm patch; 1,145 and 1,022 of 1,939 and 1,822 nodes are PD; the crack runs
+left at y = 0.24-0.25 m to 4 cm from the left edge; the same figures on 2 ranks.
+Pure PD on the same grid: 8014 N, +11.0 %, 18.5 s. The initial stiffness lies
+between pure PD's 39.2 and the smaller zones' 57-59 kN/mm: the zone holds the
+leg's free edges over its whole height, where PD is softer.) These are the coupled runs within the 15 % of the
+issue::
+
+    mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 \
+        --patch 5e-3 --pd-box 0 0 0.32 0.39 --out results/lpanel_m7
+
+At the issue's dx = 5 mm and m = 3 the coupled answer is 24 % (point load) to
+30 % (20 mm patch) high. The other way to the test would be a
 critical stretch calibrated to the PD material's strength (s0 about
 f_t / (1.25 E)): a change of the material data, not made here.
 
@@ -278,7 +302,7 @@ def build(args, comm):
         pdc.Dirichlet(on_patch, uy=args.u_max, name="load"),
     ]
     law = Bilinear.from_fracture_energy(FT / E, GF, E, model.horizon, model.plane)
-    no_fail = None if coupled else ([on_patch, "support"], model.horizon)
+    no_fail = ([on_patch, "support"], model.horizon)  # both models alike (see the docstring)
     problem = DamageProblem(model, law, bcs, no_fail=no_fail)
     return model, problem, bcs, box
 

@@ -111,6 +111,32 @@ def test_lpanel_elastic_stiffness_against_fem(lpanel_coupled):
     assert k == pytest.approx(k_fem, rel=0.06)
 
 
+def support_bonds(model) -> np.ndarray:
+    """Bonds with an end within one horizon of the support (y = 0, x <= 0.25)."""
+    fam, near = model.family, np.zeros(model.family.n_bonds, bool)
+    for end in (fam.x[fam.i], fam.x[fam.j]):
+        near |= (end[:, 1] <= model.horizon + 1e-9) & (end[:, 0] <= 0.25 + 1e-9)
+    return near
+
+
+def test_lpanel_coupled_zone_at_the_support_keeps_its_bonds(lpanel_coupled):
+    """A PD zone reaching the support keeps the bonds there from breaking, as pure PD does (they
+    broke first: 3060 N, the crack elsewhere); the demo's zone, clear of it, keeps none."""
+    assert total(np.count_nonzero(lpanel_coupled[2].state.no_fail)) == 0
+    args = args_of(lpanel, "--model", "coupled", "--dx", "2.5e-2", "--pd-box", "0", "0", "0.3", "0.35")
+    model, problem, _, _ = lpanel.build(args, COMM)
+    try:
+        sup = support_bonds(model)
+        assert total(np.count_nonzero(sup)) > 100
+        assert total(np.count_nonzero(sup & ~problem.state.no_fail)) == 0
+        far = np.zeros(model.family.n_bonds, bool)
+        for end in (model.family.x[model.family.i], model.family.x[model.family.j]):
+            far |= end[:, 1] > 2 * model.horizon + 1e-6  # the patch (y = 0.25, x = 0.47) is FEM here
+        assert total(np.count_nonzero(far & problem.state.no_fail)) == 0
+    finally:
+        problem.destroy()
+
+
 def test_lpanel_pure_pd_no_fail_zones():
     args = args_of(lpanel, "--model", "pd", "--dx", "2.5e-2")
     model, problem, bcs, _ = lpanel.build(args, COMM)
