@@ -22,9 +22,11 @@ further communication. V^T W reads W only at bond ends; where those are few
 among the nodes (a small PD zone in a large mesh) W is stored at the bond ends
 only, and W z is applied as A0^{-1} (U z), one more triangular solve.
 
-A new factorisation is made when the rank would pass ``max_rank``, or when a
-node's singularity guard switches. The result is exact up to round-off:
-Newton sees its true Jacobian.
+A new factorisation is made when the rank would pass ``max_rank``, when a
+node's singularity guard switches, or when C is ill-conditioned (a reference
+factorisation made while part of the body hung by bonds of nearly zero
+tangent: the corrections would lose digits, :data:`RCOND_MIN`). The result is
+exact up to round-off: Newton sees its true Jacobian.
 
 Used as a PETSc ``python`` preconditioner under KSP ``preonly``.
 """
@@ -41,6 +43,11 @@ from petsc4py import PETSc
 # of the time at 322,000 dofs); below it the memory saved is not worth one more solve per application
 ROWS_BUDGET = 512 * 2**20
 ROWS = ("auto", "all", "bond-ends")  # the choices of LowRankLU's `rows`
+# smallest reciprocal condition number of the capacitance matrix C before a refactorisation: the
+# corrections lose about log10(1 / rcond) digits (1e-10 of the solution at 1e-8, 6e-7 at 2.4e-13, when
+# the reference factorisation had a part hanging by bonds of tangent 1e-12); the damage runs of
+# the demos stay above 1.9e-6
+RCOND_MIN = 1e-8
 
 
 class LowRankLU:
@@ -78,7 +85,7 @@ class LowRankLU:
         self._failed = False  # the last factorisation failed (singular matrix): redo it from scratch
         self.failed_factorisations = 0
         self.factorisations = 0
-        self.reasons = {"guard": 0, "split": 0, "rank": 0}
+        self.reasons = {"guard": 0, "split": 0, "rank": 0, "conditioning": 0}
         self.n_dof = 2 * operator.n_owned
         # W = A0^{-1} U on every local node incl. ghosts (or at the bond ends only, `_row_of`), in
         # pages of `chunk` columns: a batch of new
@@ -148,6 +155,9 @@ class LowRankLU:
             C = self.d[:, None] * self.C
             C[np.diag_indices_from(C)] += 1.0
             self.C_lu = sla.lu_factor(C, check_finite=False)
+            if self._ill_conditioned(C):
+                self.reasons["conditioning"] += 1
+                return self._refactor()
 
     def apply(self, pc, b: PETSc.Vec, x: PETSc.Vec) -> None:
         self.lu.solve(b, x)
@@ -181,6 +191,15 @@ class LowRankLU:
         x.axpy(-1.0, self._t)
 
     # --- internals --------------------------------------------------------------------
+    def _ill_conditioned(self, C: np.ndarray) -> bool:
+        """C's reciprocal condition number (LAPACK's estimate from its LU) below :data:`RCOND_MIN`.
+
+        C is the same on every rank (built from gathered columns); the minimum over the
+        ranks makes the decision collective all the same.
+        """
+        rcond, _ = sla.lapack.dgecon(self.C_lu[0], np.abs(C).sum(axis=0).max(), norm="1")
+        return self.comm.allreduce(rcond, op=MPI.MIN) < RCOND_MIN
+
     def _vt(self, X: np.ndarray) -> np.ndarray:
         """V^T of nodal fields X (n_ext, 2[, m]) for the columns, in global column order."""
         fam = self.op.model.family

@@ -88,6 +88,48 @@ def test_lowrank_equals_fresh_lu(chunk, rows):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("eps, refactorised", [(1e-6, False), (1e-12, True)])
+def test_lowrank_refactorises_when_the_capacitance_is_ill_conditioned(eps, refactorised):
+    """A reference factorisation made while the right part of a pure PD plate hung by bonds of
+    tangent eps (no node's block near zero, so no guard) and then corrected back to intact bonds:
+    at eps = 1e-12 the capacitance matrix has rcond 2.4e-13 and the corrected solve was 6e-7 off a
+    fresh LU; now it refactorises instead. At 1e-6 (rcond 2.4e-7) the corrections stay."""
+    model = small_model(pd_zone="all")
+    left = np.flatnonzero(model.nodes.x[: model.nodes.n_owned, 0] < 1e-9)
+    op = CoupledOperator(model, (2 * left[:, None] + np.arange(2)).ravel())
+    fam = model.family
+    cross = (fam.x[fam.i][:, 0] - 1.55e-4) * (fam.x[fam.j][:, 0] - 1.55e-4) < 0
+    t = np.where(cross, eps, 1.0)
+    op.jacobian(t)
+    lr = LowRankLU(op, "test_rcond_", max_rank=100000)
+    ref = PETSc.KSP().create(comm)
+    try:
+        lr.setUp(None)
+        op.jacobian(np.ones(op.n_bonds))
+        lr.setUp(None)
+        assert lr.factorisations == 1 + refactorised
+        assert lr.reasons["conditioning"] == int(refactorised)
+        assert (lr.rank == 0) == refactorised
+        b = op.A.createVecLeft()
+        b.setArray(np.random.default_rng(1 + comm.rank).random(b.getLocalSize()))
+        x, xr = b.duplicate(), b.duplicate()
+        lr.apply(None, b, x)
+        ref.setType("preonly")
+        ref.getPC().setType("lu")
+        ref.getPC().setFactorSolverType("mumps")
+        ref.setOperators(op.A)
+        ref.solve(b, xr)
+        xr.axpy(-1.0, x)
+        assert xr.norm() <= 1e-11 * x.norm()
+        for v in (b, x, xr):
+            v.destroy()
+    finally:
+        ref.destroy()
+        lr.destroy()
+        op.destroy()
+
+
+@pytest.mark.mpi
 def test_max_rank_counts_columns_not_bonds():
     """A PD-PD pair broken together is one column: 10 pairs fill max_rank = 10 without a new
     factorisation (the pairs counted twice and forced one, here and wherever a batch was large)."""
