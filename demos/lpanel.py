@@ -188,6 +188,11 @@ Run::
 
     mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 5e-3 --out results/lpanel
 
+``summary.json`` ``validation`` records the pass of issue 4 (the peak within
+15 % of the test's, reached before the crack reached the PD-FEM interface, and
+the crack path); ``--check`` makes a completed run that misses it exit with
+status 3.
+
 Writes ``summary.json``, ``curve.csv`` (displacement in m, reaction in N,
 broken bonds), ``fields.xdmf`` (displacement, damage, node label per step),
 ``curve_vs_experiment.png`` (computed curve over the experimental points,
@@ -236,6 +241,7 @@ LOAD_X = 0.47
 PD_BOX = (0.0, 0.20, 0.28, 0.35)
 EXPERIMENT_PEAK = (0.208e-3, 7219.0)  # m, N
 PEAK_TOLERANCE = 0.15
+CHECK_FAILED = 3  # --check: the exit status of a completed run that misses the validation
 ACROSS, LEVEL = 0.75, 0.05  # crack check: across 3/4 of the leg width, within 5 cm of the corner's level
 
 
@@ -370,6 +376,19 @@ def judge_crack(path, horizon: float) -> dict:
     }
 
 
+def validation(summary: dict) -> dict:
+    """Issue 4's pass: the peak within 15 % of the test's, the model's own (reached before the
+    crack reached the PD-FEM interface, whose elements never break), and the crack path."""
+    at, before = summary["interface_damage_at_displacement"], summary["peak_before_interface"]
+    own = at is None or (before is not None and abs(before[0]) >= abs(summary["peak_force"]))
+    checks = {
+        f"peak within {100 * PEAK_TOLERANCE:.0f} % of {EXPERIMENT_PEAK[1]:.0f} N": summary["peak_pass"],
+        "peak before the crack reached the PD-FEM interface": bool(own),
+        "crack from the corner across the leg": summary["crack"]["pass"],
+    }
+    return {"pass": all(checks.values()), "checks": checks}
+
+
 def parser() -> argparse.ArgumentParser:
     """The command line (tests build their cases from its defaults)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -387,6 +406,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--min-fraction", type=float, default=1.0 / 64, help="smallest step / nominal step")
     p.add_argument("--max-broken", type=int, default=None, help="cut a step breaking more bonds")
     add_output_arguments(p, "results/lpanel")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help=f"exit with status {CHECK_FAILED} if the run misses issue 4's pass (summary.json 'validation')",
+    )
     return p
 
 
@@ -410,7 +434,7 @@ def main(argv=None) -> int:
         out,
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={"demo": "lpanel", "args": computed_arguments(args)},
+        fingerprint={"demo": "lpanel", "args": computed_arguments(args, "check")},
         restart=args.restart,
         quiet=args.quiet,
         fields_every=args.fields_every,
@@ -474,15 +498,20 @@ def main(argv=None) -> int:
     k0, k_fem = stiffness(model, bcs), fem_stiffness(model, bcs)
     summary["initial_stiffness_kN_per_mm"] = k0 * 1e-6
     summary["fem_stiffness_kN_per_mm"] = k_fem * 1e-6
+    summary["validation"] = check = validation(summary)
     write_json(out / "summary.json", summary, comm)
     if comm.rank == 0:
+        missed = [name for name, ok in check["checks"].items() if not ok]
+        print(f"validation (issue 4): {'pass' if check['pass'] else 'missed: ' + '; '.join(missed)}")
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N)"
             f"{interface_note(summary, 1e3, 'mm')}; "
             f"k0 {k0 * 1e-6:.1f} kN/mm; crack {'ok' if crack['pass'] else 'NOT ok'}; "
             f"wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
         )
-    return 0 if run.ok else 1
+    if not run.ok:
+        return 1
+    return CHECK_FAILED if args.check and not check["pass"] else 0
 
 
 def pictures(out, model, problem, run, experiment, args) -> dict:

@@ -12,9 +12,11 @@ demos/three_point_bending.py and bench/payoff.py).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
-from _support import load_demo
+from _support import load_demo, serial_only
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -135,6 +137,37 @@ def test_lpanel_coupled_zone_at_the_support_keeps_its_bonds(lpanel_coupled):
         assert total(np.count_nonzero(far & problem.state.no_fail)) == 0
     finally:
         problem.destroy()
+
+
+@serial_only
+def test_lpanel_coupled_m7_zone_down_to_the_support_peaks_within_15_percent(tmp_path):
+    """Issue 4's pass by a coupled model (README's command, to just past the peak): within 15 % of
+    the test's 7219 N (8209 N measured) and before any damage at the PD-FEM interface (the crack
+    has not crossed the leg yet at 0.25 mm). A short run that misses the pass exits with
+    CHECK_FAILED under --check, 0 without."""
+    argv = ["--dx", "10e-3", "--m", "7", "--patch", "5e-3", "--pd-box", "0", "0", "0.32", "0.39"]
+    out = tmp_path / "m7"
+    common = ["--quiet", "--no-pictures"]
+    assert lpanel.main([*argv, "--u-max", "0.25e-3", "--steps", "25", *common, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["peak_force"] == pytest.approx(8208.84, rel=1e-3)
+    assert summary["interface_damage_at_displacement"] is None
+    checks = summary["validation"]["checks"]
+    assert all(ok for name, ok in checks.items() if not name.startswith("crack"))
+    short = ["--dx", "10e-3", "--u-max", "0.02e-3", "--steps", "2", "--quiet", "--no-pictures"]
+    assert lpanel.main([*short, "--check", "--out", str(tmp_path / "a")]) == lpanel.CHECK_FAILED
+    assert lpanel.main([*short, "--out", str(tmp_path / "b")]) == 0
+
+
+def test_lpanel_validation_refuses_a_peak_past_the_interface():
+    base = {"peak_force": 8292.0, "peak_pass": True, "crack": {"pass": True}}
+    ok = {**base, "interface_damage_at_displacement": None, "peak_before_interface": None}
+    assert lpanel.validation(ok)["pass"]
+    past = {**base, "interface_damage_at_displacement": 9e-5, "peak_before_interface": [4742.0, 8e-5]}
+    check = lpanel.validation(past)
+    assert not check["pass"] and not check["checks"]["peak before the crack reached the PD-FEM interface"]
+    after = {**base, "interface_damage_at_displacement": 3e-4, "peak_before_interface": [8292.0, 2e-4]}
+    assert lpanel.validation(after)["pass"]  # the crack reached it after the peak: the peak stands
 
 
 def test_lpanel_pure_pd_no_fail_zones():
