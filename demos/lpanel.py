@@ -154,11 +154,11 @@ dx mm   m   delta   k_r    PD zone (m)         peak N  vs test  k0 kN/mm     wal
 left at y = 0.24-0.25 m to 4 cm from the left edge; the same figures on 2 ranks.
 Pure PD on the same grid: 8014 N, +11.0 %, 18.5 s. The initial stiffness lies
 between pure PD's 39.2 and the smaller zones' 57-59 kN/mm: the zone holds the
-leg's free edges over its whole height, where PD is softer.) These are the coupled runs within the 15 % of the
-issue::
+leg's free edges over its whole height, where PD is softer.) These are the
+coupled runs within the 15 % of the issue::
 
     mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 \
-        --patch 5e-3 --pd-box 0 0 0.32 0.39 --out results/lpanel_m7
+        --patch 5e-3 --pd-box 0 0 0.32 0.39 --check --out results/lpanel_m7
 
 At the issue's dx = 5 mm and m = 3 the coupled answer is 24 % (point load) to
 30 % (20 mm patch) high. The other way to the test would be a
