@@ -51,7 +51,14 @@ SOLVERS = {"lu": KSP_DEFAULTS, "iterative": ITERATIVE_DEFAULTS}
 # at a million both take 20 s, GMRES + GAMG in 0.4 of the memory and 1.4 times faster on two ranks).
 ITERATIVE_FROM = 500_000
 FACTOR_KEYS = ("pc_factor_", "mat_mumps_", "mat_superlu")  # options that only a factorisation reads
-FACTORISATIONS = ("lu", "cholesky", "ilu", "icc")
+# preconditioners that solve exactly (preonly is right around them); ILU and ICC are incomplete: GMRES
+FACTORISATIONS = ("lu",)
+# refused: the matrix is never symmetric (the coupling, and the Dirichlet rows are replaced by identity
+# rows with their columns kept), so a Cholesky factor solved another system and preonly reported success
+NOT_SYMMETRIC = ("cholesky",)
+# the backward error |b - A x| / (|A| |x| + |b|) (infinity norms) above which a preonly solve is refused
+# as not a solve: MUMPS' LU leaves round-off, an ILU or Jacobi application under preonly 0.1 to 0.3
+PREONLY_RESIDUAL = 1e-8
 
 
 def ksp_reason(reason: int) -> str:
@@ -95,7 +102,14 @@ def ksp_defaults(prefix: str, options: dict | None) -> dict:
     ``preonly`` a multigrid ``pc_type`` alone would apply one cycle and report success.
     """
     chosen = user_options(prefix, options)
-    if chosen.get("pc_type", "lu") not in FACTORISATIONS and "ksp_type" not in chosen:
+    pc = str(chosen.get("pc_type", "lu")).strip()
+    if pc in NOT_SYMMETRIC:  # the same options on every rank (same_options): raised on every rank
+        raise PdcoupleError(
+            f"PETSc option {prefix}pc_type = {pc!r}: the matrix is not symmetric (a PD-FEM bond writes "
+            "its PD row only, and the Dirichlet rows are identity rows), so a symmetric factorisation "
+            "solves another system; use pc_type lu"
+        )
+    if pc not in FACTORISATIONS and "ksp_type" not in chosen:
         return dict(ITERATIVE_KSP)
     return dict(KSP_DEFAULTS)
 
@@ -365,17 +379,19 @@ class LinearProblem:
         b = self.f_ext.copy()
         b.getArray()[self.constraints.dofs] = self.constraints.values
         x = dfx.function_vector(self.u)
-        reason = self._solve(A, b, x)
-        if reason < 0 and self._may_fall_back:
-            # GMRES stalled: the LU answer is exact, at LU's price in time and memory.
-            self.fallbacks += 1
-            self.ksp.destroy()
-            self.solver, self._may_fall_back = "lu", False
-            self.ksp, self._options = make_ksp(
-                self.model.comm, A, self._prefix, self._petsc_options, KSP_DEFAULTS
-            )
+        try:
             reason = self._solve(A, b, x)
-        b.destroy()
+            if reason < 0 and self._may_fall_back:
+                # GMRES stalled: the LU answer is exact, at LU's price in time and memory.
+                self.fallbacks += 1
+                self.ksp.destroy()
+                self.solver, self._may_fall_back = "lu", False
+                self.ksp, self._options = make_ksp(
+                    self.model.comm, A, self._prefix, self._petsc_options, KSP_DEFAULTS
+                )
+                reason = self._solve(A, b, x)
+        finally:
+            b.destroy()
         if reason < 0:
             raise ConvergenceError(
                 f"linear solve failed ({self.solver}): KSP converged reason {reason} ({ksp_reason(reason)})"
@@ -387,9 +403,36 @@ class LinearProblem:
 
     def _solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> int:
         self.ksp.setOperators(A)
-        with self._options:  # the factorisation (or multigrid set-up) reads its options now
-            self.ksp.solve(b, x)
-        return self.ksp.getConvergedReason()
+        try:
+            with self._options:  # the factorisation (or multigrid set-up) reads its options now
+                self.ksp.solve(b, x)
+        except PETSc.Error as err:  # error 92 of an ILU on 2 ranks said nothing of the options
+            given = user_options(self._prefix, self._petsc_options)
+            raise refused_options(self._prefix, given, err) from err
+        reason = self.ksp.getConvergedReason()
+        if reason > 0 and self.ksp.getType() == "preonly":
+            self._check_exact(A, b, x)
+        return reason
+
+    def _check_exact(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> None:
+        """A preonly solve has no convergence test: its residual must be round-off (collective)."""
+        r, inf = b.duplicate(), PETSc.NormType.INFINITY
+        try:
+            A.mult(x, r)
+            r.aypx(-1.0, b)
+            # the normwise backward error: round-off of an exact solve, whatever the scales of A and b
+            # (|b| alone can be tiny against the terms of A x that cancel in it)
+            scale = A.norm(inf) * x.norm(inf) + b.norm(inf)
+            ratio = r.norm(inf) / max(scale, 1e-300)
+        finally:
+            r.destroy()
+        if ratio > PREONLY_RESIDUAL:
+            pc = self.ksp.getPC().getType()
+            raise ConvergenceError(
+                f"linear solve by ksp_type preonly with pc_type {pc!r} left a backward error |b - A x| / "
+                f"(|A| |x| + |b|) of {ratio:.3g}: that preconditioner does not solve the system exactly; "
+                "use pc_type lu, or a Krylov ksp_type around it"
+            )
 
     def residual(self) -> np.ndarray:
         """Internal minus external force at the owned dofs of the current solution."""

@@ -210,8 +210,6 @@ class DamageProblem:
         chosen = user_options(prefix, options)  # the same on every rank (same_options)
         if reuse and "pc_type" not in chosen and self.op.has_bonds:
             options = inner_lu_options(prefix, options, chosen)
-        snes = PETSc.SNES().create(self.comm)
-        snes.setOptionsPrefix(prefix)
         defaults = dict(SNES_DEFAULTS)
         # Softening laws: the step length where the residual is orthogonal to the Newton step
         # ("cp", a secant on F(x + l dx) . dx). Backtracking on the residual norm ("bt") crept on
@@ -219,8 +217,10 @@ class DamageProblem:
         # full steps ("basic") cycled where many bonds switch state. Measured in DEVELOPERS.md.
         defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "cp"
         user_pc = "pc_type" in user_options(prefix, options)
-        if user_pc:
+        if user_pc:  # a refused pc_type raises here, before any PETSc object is made
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
+        snes = PETSc.SNES().create(self.comm)
+        snes.setOptionsPrefix(prefix)
         opts = Options(prefix, options, defaults)
         try:
             snes.setFunction(self._residual, self._r)

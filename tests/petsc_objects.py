@@ -88,6 +88,16 @@ def refused(make):
     raise AssertionError("not refused")
 
 
+def not_exact(m):
+    """A preonly solve that is not one: refused after the solve, inside the `with` block."""
+    try:
+        with pdc.LinearProblem(m, BCS, petsc_options={"ksp_type": "preonly", "pc_type": "jacobi"}) as p:
+            p.solve()
+    except pdc.ConvergenceError:
+        return
+    raise AssertionError("not refused")
+
+
 CASES = {
     "linear": linear,
     "damage": damage,
@@ -100,6 +110,13 @@ CASES = {
     "refused crack": lambda m: refused(
         lambda: DamageProblem(m, None, BCS, cracks=[[(1.0, 1.0), (2.0, 1.0)]])
     ),
+    "refused cholesky": lambda m: refused(
+        lambda: pdc.LinearProblem(m, BCS, petsc_options={"pc_type": "cholesky"})
+    ),
+    "refused cholesky (damage)": lambda m: refused(
+        lambda: DamageProblem(m, None, BCS, petsc_options={"pc_type": "cholesky"})
+    ),
+    "inexact preonly": lambda m: not_exact(m),
     "refused nodal force": lambda m: refused(
         lambda: pdc.LinearProblem(m, BCS, loads=[pdc.NodalForce(lambda x: x[0] > 1.0, (1.0, 0.0))])
     ),

@@ -63,6 +63,6 @@ def test_no_petsc_object_is_left_behind():
     proc = run([sys.executable, str(HERE / "petsc_objects.py")], timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert len(cases) == 6
+    assert len(cases) == 9
     for case in cases:
         assert case["after"] == case["before"], case

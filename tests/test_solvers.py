@@ -672,6 +672,45 @@ def test_algebraic_multigrid_solves_the_coupled_patch_test():
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("kind", ["linear", "damage"])
+def test_a_cholesky_factorisation_is_refused(kind):
+    """The matrix is never symmetric: pc_type cholesky under preonly solved another system and
+    reported success (a reviewer's plate: reactions -1552 N for 100 N applied)."""
+    options = {"pc_type": "cholesky"}
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
+    with pytest.raises(pdc.PdcoupleError, match="not symmetric"):
+        if kind == "linear":
+            pdc.LinearProblem(model, bcs, petsc_options=options, prefix="chol_")
+        else:
+            DamageProblem(model, PMB(1.0), bcs, petsc_options=options, prefix="chol_")
+
+
+@pytest.mark.mpi
+def test_incomplete_factorisations_get_a_krylov_method_and_preonly_is_checked():
+    """pc_type ilu gets GMRES around it (it was one ILU application under preonly: 0.864 off LU,
+    with "converged"); a preonly solve whose residual is not round-off raises."""
+    patch, model, loading, exact = _patch_problem()
+    u_lu = exact.solve().x.array.copy()
+    exact.destroy()
+    if comm.size == 1:  # PETSc's own ILU is serial
+        _, _, _, ilu = _patch_problem({"pc_type": "ilu"})
+        assert ilu.ksp.getType() == "gmres"
+        u = ilu.solve().x.array
+        assert np.abs(u - u_lu).max() <= 1e-9 * np.abs(u_lu).max()
+        ilu.destroy()
+    else:  # not available in parallel: PETSc's refusal, with the options named, on every rank
+        _, _, _, ilu = _patch_problem({"pc_type": "ilu"})
+        with pytest.raises(pdc.PdcoupleError, match="pdcouple_pc_type=ilu"):
+            ilu.solve()
+        ilu.destroy()
+    _, _, _, jacobi = _patch_problem({"ksp_type": "preonly", "pc_type": "jacobi"})
+    with pytest.raises(pdc.ConvergenceError, match="does not solve the system exactly"):
+        jacobi.solve()
+    jacobi.destroy()
+
+
+@pytest.mark.mpi
 def test_auto_solver_takes_multigrid_from_the_size_threshold(monkeypatch):
     """solver="auto": LU below ITERATIVE_FROM dofs, GMRES + GAMG from there; both to round-off."""
     from pdcouple import linear
