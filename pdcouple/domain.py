@@ -55,7 +55,7 @@ class Domain:
 
     def cells_of(self, names) -> np.ndarray:
         """Local cells (owned and ghost) in the physical surface group(s) `names`."""
-        names = [names] if isinstance(names, (str, int)) else list(names)
+        names = [names] if isinstance(names, (str, numbers.Integral)) else list(names)
         tags = [self.cell_tag(n) for n in names]
         idx, val = dfx.tag_arrays(self.cell_tags)
         return idx[np.isin(val, tags)]
@@ -94,6 +94,7 @@ def from_gmsh_model(
         try:
             if not _checked:  # read_mesh and mesh_from_script checked it, naming the file
                 check_model(gmsh)
+            _contiguous_nodes(gmsh)
             groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
         except Exception as err:  # noqa: BLE001 - reported to every rank below
             groups = f"{source}: {err}"
@@ -121,6 +122,8 @@ def check_model(gmsh) -> None:
         raise MeshError("it is a 3D mesh (volume elements): pdcouple models plane (2D) bodies")
     if not groups:
         raise MeshError("it defines no physical surface group (PD zone / materials)")
+    _check_one_group_each(gmsh, 2, "surface")
+    _check_one_group_each(gmsh, 1, "curve")
     tagged = {int(e) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
     types = set()
     for _, s in gmsh.model.getEntities(2):
@@ -129,6 +132,13 @@ def check_model(gmsh) -> None:
             raise MeshError(
                 f"gmsh surface {s} holds elements but belongs to no physical surface group "
                 "(dolfinx would drop them)"
+            )
+        if not here and s not in tagged:  # a .msh 4 file keeps the entity of a surface left out
+            raise MeshError(
+                f"gmsh surface {s} has no elements and belongs to no physical surface group: it was "
+                "left out of the physical groups when the mesh was written (gmsh then writes the "
+                "elements of physical groups only, so this part of the body is missing); put every "
+                "surface in a physical surface group"
             )
         types.update(here)
     if not types:
@@ -140,6 +150,38 @@ def check_model(gmsh) -> None:
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
     _check_plane(gmsh)
     _check_curve_groups(gmsh)
+
+
+UNION = {  # how to select two groups together without a third one overlapping them
+    "surface": "pass a list of group names instead (pd_zone=['a', 'b'], a material per group)",
+    "curve": "give one condition or load per group instead, or a predicate f(x)",
+}
+
+
+def _check_one_group_each(gmsh, dim: int, kind: str) -> None:
+    """Refuse an entity in two physical groups of dimension `dim`: dolfinx's tags hold one value per
+    cell or facet (a surface in two groups crashed the process in create_mesh, a curve in two lost
+    its facets from one of them)."""
+    owner: dict[int, str] = {}
+    for d, tag in gmsh.model.getPhysicalGroups(dim):
+        name = gmsh.model.getPhysicalName(d, tag) or str(tag)
+        for entity in gmsh.model.getEntitiesForPhysicalGroup(d, tag):
+            entity = int(entity)
+            if entity in owner:
+                raise MeshError(
+                    f"gmsh {kind} {entity} belongs to two physical {kind} groups, '{owner[entity]}' and "
+                    f"'{name}': each {kind} may be in one group only (dolfinx tags each cell or facet "
+                    f"with one value); {UNION[kind]}"
+                )
+            owner[entity] = name
+
+
+def _contiguous_nodes(gmsh) -> None:
+    """Renumber the nodes 1..N where their tags have gaps: dolfinx's reader asserts that they have none
+    (a file with gaps in its node numbering stopped on a bare assertion)."""
+    tags = np.asarray(gmsh.model.mesh.getNodes()[0])
+    if len(tags) and (tags.min() != 1 or tags.max() != len(tags)):
+        gmsh.model.mesh.renumberNodes()
 
 
 def _check_plane(gmsh) -> None:

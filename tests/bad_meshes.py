@@ -17,7 +17,9 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``rotated``: one regular grid of quadrilaterals, all PD, rotated by 30 degrees;
 * ``xz_plane``: the same grid turned into the x-z plane (about the x axis);
 * ``slanted``: ``grid_body`` with an outline edge at 45 degrees through the PD box's band;
-* ``repeated_vertex``: ``grid_body`` with the first outline vertex repeated at the end.
+* ``repeated_vertex``: ``grid_body`` with the first outline vertex repeated at the end;
+* ``two_surface_groups``: the ``PD`` surface also in a group ``plate``;
+* ``two_curve_groups``: the ``left`` and ``right`` curves also in a group ``edges``.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ KINDS = (
     "xz_plane",
     "slanted",
     "repeated_vertex",
+    "two_surface_groups",
+    "two_curve_groups",
 )
 
 
@@ -64,9 +68,22 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), dx, None, True)]
     elif kind == "quadratic":
         blocks = [((0.0, length), dx, "PD", False)]
+    elif kind in ("two_surface_groups", "two_curve_groups"):
+        blocks = [((0.0, length), dx, "PD", True)]
     else:  # no_groups
         blocks = [((0.0, length), dx, None, True)]
     _blocks(gmsh, blocks, height, dx, tag_curves=kind != "no_groups")
+    if kind == "two_surface_groups":
+        gmsh.model.setPhysicalName(
+            2, gmsh.model.addPhysicalGroup(2, [s for _, s in gmsh.model.getEntities(2)]), "plate"
+        )
+    if kind == "two_curve_groups":
+        sides = {
+            gmsh.model.getPhysicalName(d, t): gmsh.model.getEntitiesForPhysicalGroup(d, t)
+            for d, t in gmsh.model.getPhysicalGroups(1)
+        }
+        edges = [int(c) for c in (*sides["left"], *sides["right"])]
+        gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, edges), "edges")
     if kind == "quadratic":
         gmsh.model.mesh.setOrder(2)
 

@@ -115,12 +115,74 @@ def test_file_that_is_not_a_mesh(shared_dir, name, data):
         ("slanted", "outline edge 3 from (0.006, 0.008) to (0, 0.004) is not axis-aligned"),
         ("repeated_vertex", "outline edge 4 from (0, 0) to (0, 0) has zero length"),
         ("xz_plane", "lies at z = 0.008, off the plane z = 0: pdcouple is 2D"),
+        # a surface in two groups crashed the process in dolfinx (malloc abort), a curve in two
+        # silently lost its facets from one group (reviewer)
+        ("two_surface_groups", "belongs to two physical surface groups, 'PD' and 'plate'"),
+        ("two_curve_groups", "belongs to two physical curve groups, 'right' and 'edges'"),
     ],
 )
 def test_mesh_dolfinx_cannot_take(kind, needle):
     expect_error(
         errors.MeshError, lambda: pdc.mesh_from_script(BAD_MESHES, COMM, kind=kind), "bad_meshes.py", needle
     )
+
+
+def _written_rectangle(path: Path, version: float, drop: str | None = None, shift: int = 0) -> Path:
+    """meshes/rectangle.py's plate written as a .msh file on rank 0: without the surface group
+    `drop`, and (format 2.2) with the node tags above 10 moved up by `shift`, a gap in the numbering."""
+    failure = None
+    if COMM.rank == 0:
+        import runpy
+
+        import gmsh
+
+        gmsh.initialize()
+        try:
+            gmsh.option.setNumber("General.Terminal", 0)
+            build = runpy.run_path(str(HERE.parent / "meshes" / "rectangle.py"))["build"]
+            build(gmsh, length=0.04, height=0.02, dx=1e-3, pd_box=(0.015, 0.007, 0.025, 0.013), band=0.004)
+            for d, t in gmsh.model.getPhysicalGroups(2):
+                if gmsh.model.getPhysicalName(d, t) == drop:
+                    gmsh.model.removePhysicalGroups([(d, t)])
+            gmsh.option.setNumber("Mesh.MshFileVersion", version)
+            gmsh.write(str(path))
+            if shift:
+                path.write_text(_shifted_tags(path.read_text(), shift))
+        except Exception as err:  # noqa: BLE001 - on every rank below (a hang under mpirun otherwise)
+            failure = repr(err)
+        finally:
+            gmsh.finalize()
+    failure = COMM.bcast(failure, root=0)
+    assert failure is None, failure
+    return path
+
+
+def _shifted_tags(text: str, shift: int) -> str:
+    """A MSH 2.2 file's node tags above 10 moved up by `shift`, in $Nodes and $Elements."""
+    out, section = [], None
+    move = lambda t: str(int(t) + shift if int(t) > 10 else int(t))  # noqa: E731
+    for line in text.splitlines():
+        if line.startswith("$"):
+            section = None if line.startswith("$End") else line
+        else:
+            f = line.split()
+            if section == "$Nodes" and len(f) == 4:
+                f[0] = move(f[0])
+            elif section == "$Elements" and len(f) > 3:
+                head = 3 + int(f[2])
+                f = f[:head] + [move(v) for v in f[head:]]
+            line = " ".join(f)
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def test_node_tags_with_gaps_are_renumbered(shared_dir):
+    """dolfinx's reader asserts node tags 1..N: a mesh numbered with a gap reads as the same mesh."""
+    plain = pdc.read_mesh(_written_rectangle(shared_dir / "plain.msh", 2.2), COMM)
+    gap = pdc.read_mesh(_written_rectangle(shared_dir / "gap.msh", 2.2, shift=100), COMM)
+    sizes = [d.mesh.topology.index_map(k).size_global for d in (plain, gap) for k in (0, 2)]
+    assert sizes[:2] == sizes[2:]
+    assert gap.cell_groups == plain.cell_groups and gap.facet_groups == plain.facet_groups
 
 
 def test_a_gmsh_model_of_ones_own_is_checked_on_every_rank():
@@ -406,24 +468,33 @@ def test_a_pd_grid_not_along_x_and_y_is_named():
     expect_error(errors.MeshError, lambda: pdc.CoupledModel(domain, STEEL), "aligned with the x and y axes")
 
 
-def test_a_mesh_file_without_one_of_its_surfaces_is_refused(shared_dir):
+@pytest.mark.parametrize(
+    "version, needles",
+    [
+        # format 4 keeps the left-out surface as an entity without elements (a plate with the
+        # 'outer' group left out stopped on a bare AssertionError in dolfinx, and hung under MPI)
+        (4.1, ("gmsh surface 2 has no elements", "left out of the physical groups")),
+        # format 2.2 keeps only its boundary curves' elements, and dolfinx crashed on them (segfault)
+        (2.2, ("physical curve group", "in no 2D element")),
+    ],
+)
+def test_a_mesh_file_without_one_of_its_surfaces_is_refused(shared_dir, version, needles):
     """gmsh writes the elements of physical groups only: a .msh whose right half is in no physical
-    surface keeps the right half's boundary curves, and dolfinx crashed on their nodes (segfault)."""
+    surface is missing that half."""
     import runpy
 
     import gmsh
 
-    path = shared_dir / "half.msh"
+    path = shared_dir / f"half{version}.msh"
     if COMM.rank == 0:
         gmsh.initialize()
         gmsh.option.setNumber("General.Terminal", 0)
         runpy.run_path(str(BAD_MESHES))["build"](gmsh, kind="untagged")
+        gmsh.option.setNumber("Mesh.MshFileVersion", version)
         gmsh.write(str(path))
         gmsh.finalize()
     COMM.barrier()
-    expect_error(
-        errors.MeshError, lambda: pdc.read_mesh(path, COMM), "physical curve group", "in no 2D element"
-    )
+    expect_error(errors.MeshError, lambda: pdc.read_mesh(path, COMM), *needles)
 
 
 @pytest.mark.parametrize("cell", ["quad", "tri"])
