@@ -10,7 +10,7 @@ minus the external ones at those dofs.
 from __future__ import annotations
 
 import numbers
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +20,7 @@ from petsc4py import PETSc
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .errors import BoundaryConditionError, raise_on_all
+from .errors import BoundaryConditionError, raise_on_all, same_on_every_rank
 from .nodes import _fmt
 
 Where = str | int | Callable[[np.ndarray], np.ndarray]
@@ -40,7 +40,8 @@ class Dirichlet:
         name: label for reactions (default: the group name; ``dirichlet_k`` for a tag or a
             predicate, k its position in the list).
 
-    A node two conditions share (a corner) must get the same value of a component from both.
+    A node two conditions share (a corner) must get the same value of a component from both;
+    its reaction is reported under the first of them in the list.
     """
 
     where: Where
@@ -128,7 +129,50 @@ def _components(bc: Dirichlet, x: np.ndarray) -> list[tuple[int, np.ndarray]]:
         both = np.broadcast_to(column, (2, len(x)))
         return [(0, both[0].copy()), (1, both[1].copy())]
     specs = [(c, spec) for c, spec in ((0, bc.ux), (1, bc.uy)) if spec is not None]
-    return [(c, spec if isinstance(spec, np.ndarray) else _values(spec, x)) for c, spec in specs]
+    return [(c, _values(spec, x)) for c, spec in specs]
+
+
+def _bad_spec(bc: Dirichlet, label: str) -> str | None:
+    """The message if ux or uy is neither None, a number nor a function (an array gave a raw
+    IndexError on the ranks holding nodes of the condition, and a hang under MPI)."""
+    for c, spec in (("ux", bc.ux), ("uy", bc.uy)):
+        number = isinstance(spec, numbers.Real) and not isinstance(spec, bool)  # NaN: named at its node
+        if not (spec is None or callable(spec) or number):
+            return (
+                f"Dirichlet condition {label!r}: {c} = {spec!r} is not a number or a function "
+                "f(x) of the node coordinates x (2, n) giving n values"
+            )
+    if bc.value is not None and not callable(bc.value):
+        return f"Dirichlet condition {label!r}: value = {bc.value!r} must be a function f(x) giving (2, n)"
+    return None
+
+
+def _signature(item) -> tuple:
+    """What must be the same on every rank of a condition or load: its kind, where (a predicate by
+    kind only), and its values when they are numbers."""
+
+    def plain(v):
+        if callable(v):
+            return "a function"
+        try:
+            return repr(np.asarray(v, dtype=object).tolist())
+        except Exception:  # noqa: BLE001 - any value has a repr
+            return repr(v)
+
+    where = getattr(item, "where", None)
+    fields = [plain(getattr(item, f)) for f in ("ux", "uy", "value", "name") if hasattr(item, f)]
+    return (type(item).__name__, "a predicate" if callable(where) else repr(where), *fields)
+
+
+def as_list(items, what: str, kinds) -> list:
+    """`items` as a list; a single condition or load given bare is refused with its fix (it was a
+    raw "object is not iterable"). The same input on every rank: raised on all."""
+    if isinstance(items, kinds) or isinstance(items, (str, bytes)):
+        raise BoundaryConditionError(f"{what} = {items!r} must be a list (or tuple): put it in [...]")
+    try:
+        return list(items)
+    except TypeError:
+        raise BoundaryConditionError(f"{what} = {items!r} must be a list (or tuple)") from None
 
 
 def _values(spec: Value, x: np.ndarray) -> np.ndarray:
@@ -150,18 +194,23 @@ class Constraints:
     labels: list[str]
 
 
-def resolve_dirichlet(model, bcs: list[Dirichlet]) -> Constraints:
+def resolve_dirichlet(model, bcs: Sequence[Dirichlet]) -> Constraints:
     """Dofs and values of the Dirichlet conditions; checks they fix the model.
 
     Raises on every rank if a condition selects no node, if none is given, or
     if together they leave a rigid-body motion free.
     """
     comm, nodes = model.comm, model.nodes
+    bcs = as_list(bcs, "bcs", Dirichlet)
+    same_on_every_rank(
+        comm, "the Dirichlet conditions", [_signature(bc) for bc in bcs], BoundaryConditionError
+    )
     dofs, vals, owner, labels, message = [], [], [], [], None
     if not bcs:
         message = "no Dirichlet condition: the stiffness is singular (rigid-body motions are free)"
     for k, bc in enumerate(bcs):
         label = bc.label(k)
+        message = message or _bad_spec(bc, label)
         if bc.value is not None and (bc.ux is not None or bc.uy is not None):
             message = message or f"Dirichlet condition {label!r} gives value and ux/uy: give one of them"
         elif bc.value is None and bc.ux is None and bc.uy is None:
@@ -299,24 +348,22 @@ def _check_rigid(model, cons: Constraints) -> None:
         )
 
 
-def external_force(model, loads: list) -> PETSc.Vec:
+def external_force(model, loads: Sequence) -> PETSc.Vec:
     """Assembled external force vector of tractions, body and nodal forces."""
     V, h = model.V, model.thickness
     v = ufl.TestFunction(V)
     mesh = model.domain.mesh
+    loads = as_list(loads, "loads", (Traction, BodyForce, NodalForce))
+    same_on_every_rank(model.comm, "the loads", [_signature(load) for load in loads], BoundaryConditionError)
+    raise_on_all(model.comm, _bad_loads(model, loads), BoundaryConditionError)
     terms = []
     for load in loads:
-        value = getattr(load, "value", None)
-        if value is not None and not (np.shape(value) == (2,) and np.all(np.isfinite(value))):
-            raise BoundaryConditionError(f"{type(load).__name__} value {value!r} must be two finite numbers")
         if isinstance(load, Traction):
             ds = dfx.measure("ds", mesh, model.domain.facet_tags)(model.domain.facet_tag(load.where))
             terms.append(h * ufl.inner(dfx.Constant(mesh, np.asarray(load.value, float)), v) * ds)
         elif isinstance(load, BodyForce):
             dx = dfx.measure("dx", mesh)
             terms.append(h * ufl.inner(dfx.Constant(mesh, np.asarray(load.value, float)), v) * dx)
-        elif not isinstance(load, NodalForce):
-            raise BoundaryConditionError(f"unknown load {load!r}")
     f = dfx.ghosted_vector(dfx.index_map(V), 2)
     try:
         _assemble_loads(model, loads, terms, f)
@@ -324,6 +371,40 @@ def external_force(model, loads: list) -> PETSc.Vec:
         f.destroy()
         raise
     return f
+
+
+def _bad_loads(model, loads: list) -> str | None:
+    """The first problem of `loads` (collective: a traction's facets are counted on every rank)."""
+    for k, load in enumerate(loads):
+        if not isinstance(load, (Traction, BodyForce, NodalForce)):
+            return f"load {k} = {load!r} is not a Traction, BodyForce or NodalForce"
+        try:
+            value = np.asarray(load.value, dtype=float)
+            ok = value.shape == (2,) and bool(np.all(np.isfinite(value)))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            name = f"{type(load).__name__} {_load_name(load, k)}"
+            return f"{name}: value {load.value!r} must be two finite numbers"
+    for k, load in enumerate(loads):
+        if isinstance(load, Traction):
+            facets = model.domain.facets_of(load.where)  # an unknown group: MeshError on every rank
+            mesh = model.domain.mesh
+            owned = facets[facets < dfx.num_owned(mesh, 1)]
+            inside = model.comm.allreduce(int(np.count_nonzero(~np.isin(owned, dfx.boundary_facets(mesh)))))
+            if inside:
+                return (
+                    f"Traction {_load_name(load, k)}: {inside} of its facets lie inside the body (between "
+                    "two cells), where a traction applies no force; a traction acts on the boundary (use a "
+                    "NodalForce for a force along a line inside the body)"
+                )
+    return None
+
+
+def _load_name(load, k: int) -> str:
+    """A load in messages: its group, else its position in the list."""
+    where = getattr(load, "where", None)
+    return f"on {where!r}" if isinstance(where, (str, numbers.Integral)) else f"{k} (a predicate)"
 
 
 def _assemble_loads(model, loads, terms: list, f: PETSc.Vec) -> None:
@@ -338,16 +419,13 @@ def _assemble_loads(model, loads, terms: list, f: PETSc.Vec) -> None:
         f.getArray()[:] = b.getArray(readonly=True)
         b.destroy()
     F = f.getArray().reshape(-1, 2)
-    for load in loads:
+    for k, load in enumerate(loads):
         if isinstance(load, NodalForce):
-            sel = select_nodes(model, load.where, f"nodal force at {load.where!r}")
+            name = f"NodalForce {_load_name(load, k)}"
+            sel = select_nodes(model, load.where, name)
             sel = sel[sel < model.nodes.n_owned]
             n = model.comm.allreduce(len(sel))
-            raise_on_all(
-                model.comm,
-                None if n else f"nodal force at {load.where!r} selects no node",
-                BoundaryConditionError,
-            )
+            raise_on_all(model.comm, None if n else f"{name} selects no node", BoundaryConditionError)
             F[sel] += np.asarray(load.value, float) / n
 
 

@@ -92,6 +92,21 @@ def raise_on_all(comm: MPI.Comm, message: str | None, kind: type[Exception] = Pd
         raise kind(bad[0] + extra)
 
 
+def same_on_every_rank(comm: MPI.Comm, what: str, value, kind: type[Exception] = PdcoupleError) -> None:
+    """Refuse input that differs between ranks, on every rank (collective): the ranks would take
+    different collective calls and mpirun would hang (a NaN traction on one rank did). `value`:
+    what must agree, comparable with ``==`` (reprs of the input, say)."""
+    if comm.size == 1:
+        return
+    everyone = comm.allgather(value)
+    r = next((r for r, other in enumerate(everyone) if other != everyone[0]), None)
+    if r is not None:
+        raise kind(
+            f"{what} differ between ranks: rank 0 has {everyone[0]}, rank {r} has {everyone[r]}; "
+            "give every rank the same"
+        )
+
+
 def is_finite_number(value) -> bool:
     """A finite real number: Python or numpy scalar (np.float32, np.int64, ...), not a bool."""
     real = isinstance(value, numbers.Real) and not isinstance(value, bool)

@@ -339,11 +339,11 @@ class LinearProblem:
 
     def _build(self, bcs, loads, petsc_options, prefix: str, solver: str) -> None:
         model = self.model
-        self.constraints = resolve_dirichlet(model, list(bcs))
+        self.constraints = resolve_dirichlet(model, bcs)
         self.operator = CoupledOperator(model, self.constraints.dofs)
         self._near_null = rigid_body_modes(model, self.operator.A)
         self.operator.A.setNearNullSpace(self._near_null)
-        self.f_ext = external_force(model, list(loads))
+        self.f_ext = external_force(model, loads)
         self._prefix, self._petsc_options = prefix, petsc_options
         self.solver = self._choose(solver, same_options(model.comm, prefix, petsc_options))
         self._may_fall_back = solver == "auto" and self.solver == "iterative"

@@ -18,7 +18,7 @@ from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .domain import Domain
-from .errors import MaterialError, MeshError, check_positive, choose, raise_on_all
+from .errors import MaterialError, MeshError, check_positive, choose, raise_on_all, same_on_every_rank
 from .family import RULES, Family, _gather, build_family
 from .geometry import Boundary
 from .material import (
@@ -90,6 +90,17 @@ class CoupledModel:
     ):
         self.domain = domain
         self.comm = domain.comm
+        given = dict(
+            pd_zone=pd_zone,
+            plane=plane,
+            thickness=thickness,
+            horizon_factor=horizon_factor,
+            partial_volume=partial_volume,
+            band_poisson=band_poisson,
+            check_poisson=check_poisson,
+            moment_correction=moment_correction,
+        )
+        same_on_every_rank(self.comm, "the model's parameters", repr(given), MaterialError)
         self.plane = choose("plane", plane, PLANES)
         check_positive("thickness", thickness)
         check_positive("horizon_factor", horizon_factor)

@@ -141,7 +141,7 @@ class DamageProblem:
             self.law = law if law is not None else Elastic()
             self.cracks = crack_polylines(cracks)
             notes = [check_crack_path(model, self.cracks)]  # warnings: issued after the set-up
-            self.constraints = resolve_dirichlet(model, list(bcs))
+            self.constraints = resolve_dirichlet(model, bcs)
             # each warning once: an adaptive problem sets itself up again at every growth (the same
             # on every rank)
             self._warned = getattr(self, "_warned", set())
@@ -152,7 +152,7 @@ class DamageProblem:
             self.op = CoupledOperator(model, self.constraints.dofs)
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
             self.op.A.setNearNullSpace(self._near_null)
-            self.f_ext = external_force(model, list(loads))
+            self.f_ext = external_force(model, loads)
             n = self.op.n_bonds
             self.state = BondState.intact(n)
             self.no_fail = no_fail  # (selectors, distance)

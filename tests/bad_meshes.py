@@ -19,7 +19,9 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``slanted``: ``grid_body`` with an outline edge at 45 degrees through the PD box's band;
 * ``repeated_vertex``: ``grid_body`` with the first outline vertex repeated at the end;
 * ``two_surface_groups``: the ``PD`` surface also in a group ``plate``;
-* ``two_curve_groups``: the ``left`` and ``right`` curves also in a group ``edges``.
+* ``two_curve_groups``: the ``left`` and ``right`` curves also in a group ``edges``;
+* ``interior_curve``: two PD blocks side by side, the curve between them in a group ``mid``
+  (a valid mesh: a traction there is what is refused).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ KINDS = (
     "repeated_vertex",
     "two_surface_groups",
     "two_curve_groups",
+    "interior_curve",
 )
 
 
@@ -68,11 +71,16 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), dx, None, True)]
     elif kind == "quadratic":
         blocks = [((0.0, length), dx, "PD", False)]
+    elif kind == "interior_curve":
+        blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), dx, "PD", True)]
     elif kind in ("two_surface_groups", "two_curve_groups"):
         blocks = [((0.0, length), dx, "PD", True)]
     else:  # no_groups
         blocks = [((0.0, length), dx, None, True)]
     _blocks(gmsh, blocks, height, dx, tag_curves=kind != "no_groups")
+    if kind == "interior_curve":
+        mid = [c for _, c in gmsh.model.getEntities(1) if _is_at_x(gmsh, c, 0.5 * length)]
+        gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, mid), "mid")
     if kind == "two_surface_groups":
         gmsh.model.setPhysicalName(
             2, gmsh.model.addPhysicalGroup(2, [s for _, s in gmsh.model.getEntities(2)]), "plate"
@@ -115,6 +123,13 @@ def _blocks(gmsh, blocks, height, dy, tag_curves=True):
         gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, members), name)
     if tag_curves:
         _name_sides(gmsh, (0.0, 0.0, max(b[0][1] for b in blocks), height))
+
+
+def _is_at_x(gmsh, curve: int, x: float) -> bool:
+    """Whether `curve` is the vertical line at x."""
+    bb = gmsh.model.getBoundingBox(1, curve)
+    tol = 1e-6  # gmsh pads bounding boxes by 1e-7
+    return abs(bb[0] - x) < tol and abs(bb[3] - x) < tol
 
 
 def _name_sides(gmsh, box):

@@ -295,7 +295,7 @@ def test_a_node_predicate_failing_on_one_rank_is_raised_on_every_rank(model, pre
     elif where == "NodalForce":
         load = pdc.NodalForce(predicate, (1.0, 0.0))
         make = lambda: pdc.LinearProblem(model, FIXED, loads=[load])  # noqa: E731
-        names = "nodal force at"
+        names = "NodalForce 0 (a predicate)"  # its position, not a function repr (reviewer)
     else:
         make = lambda: DamageProblem(model, PMB(1e-3), FIXED, no_fail=([predicate], 3 * DX))  # noqa: E731
         names = "no-fail zone"
@@ -420,12 +420,75 @@ def test_non_finite_dirichlet_value(model, value):
     assert np.isclose(numbers_in(msg.split("at node")[1])[1], 0.02)  # the node is on the right edge
 
 
-def test_non_finite_traction(model):
+@pytest.mark.parametrize("value", [(np.nan, 0.0), ("a", 0.0), (None, 0.0), (1.0, 2.0, 3.0)])
+def test_load_values_that_are_not_two_numbers(model, value):
+    """A string or None gave numpy's "ufunc 'isfinite' not supported" TypeError, which named no
+    load and leaked the operator's PETSc objects on 2 ranks (reviewer)."""
     expect_error(
         errors.BoundaryConditionError,
-        lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.Traction("right", (np.nan, 0.0))]),
-        "Traction value",
-        "finite",
+        lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.Traction("right", value)]),
+        "Traction on 'right': value",
+        "must be two finite numbers",
+    )
+
+
+@pytest.mark.parametrize("value", [np.array([0.0]), np.array(1e-6), np.array([1e-6] * 3), "0"])
+def test_dirichlet_values_are_numbers_or_functions(model, value):
+    """An array was taken as per-node values unchecked: an IndexError on the ranks holding nodes of
+    the condition, and a hang under MPI on the others (reviewer)."""
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, [pdc.Dirichlet("left", ux=value, uy=0.0)]),
+        "Dirichlet condition 'left': ux",
+        "is not a number or a function",
+    )
+
+
+@pytest.mark.parametrize("what", ["bcs", "loads"])
+def test_a_condition_or_load_given_bare_is_refused(model, what):
+    bare = {"bcs": (FIXED[0], []), "loads": (FIXED, pdc.Traction("right", (1.0, 0.0)))}[what]
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, bare[0], loads=bare[1]),
+        f"{what} =",
+        "must be a list",
+    )
+
+
+def test_a_traction_inside_the_body_is_refused():
+    """A traction on a curve between two cells applied no force at all (ds integrates over the
+    boundary only); NodalForce and Dirichlet on such a curve work."""
+    domain = pdc.mesh_from_script(BAD_MESHES, COMM, kind="interior_curve")
+    model = pdc.CoupledModel(domain, STEEL)
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, FIXED, loads=[pdc.Traction("mid", (1e6, 0.0))]),
+        "Traction on 'mid'",
+        "of its facets lie inside the body",
+    )
+    with pdc.LinearProblem(model, FIXED, loads=[pdc.NodalForce("mid", (1.0, 0.0))]) as p:
+        assert p.applied_load() == pytest.approx([1.0, 0.0])
+
+
+@pytest.mark.skipif(COMM.size == 1, reason="input that differs between ranks")
+@pytest.mark.parametrize("case", ["traction value", "traction group", "conditions", "thickness"])
+def test_input_that_differs_between_ranks_is_refused_on_every_rank(domain, model, case):
+    """A NaN traction, a misspelt group or one more condition on one rank, a negative thickness on
+    one rank: that rank raised and the others went on into a collective call (mpirun hung)."""
+    odd = COMM.rank == COMM.size - 1
+    loads = [pdc.Traction("rihgt" if odd and case == "traction group" else "right", (1e6, 0.0))]
+    if odd and case == "traction value":
+        loads = [pdc.Traction("right", (np.nan, 0.0))]
+    bcs = FIXED + ([pdc.Dirichlet("right", uy=0.0)] if odd and case == "conditions" else [])
+    if case == "thickness":
+        make = lambda: pdc.CoupledModel(domain, STEEL, thickness=-1.0 if odd else 0.01)  # noqa: E731
+        expect_error(errors.MaterialError, make, "the model's parameters differ between ranks")
+        return
+    expect_error(
+        errors.BoundaryConditionError,
+        lambda: pdc.LinearProblem(model, bcs, loads=loads),
+        "differ between ranks",
+        f"rank {COMM.size - 1} has",
     )
 
 
