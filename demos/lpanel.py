@@ -134,14 +134,16 @@ before the peak (the last column, stop 25, a fresh user's finding), and past
 that the elements, which never break, overestimate the load. A zone reaching
 two horizons below and above the corner and one into the horizontal leg
 ([0, 0.32] x [0.11, 0.39]) only delays it (0.13 mm at dx = 10 mm, m = 7: 8239 N
-after it, 6876 N before), and so does one reaching down to 8 cm above the
-support ([0, 0.08, 0.32, 0.39]: 0.13 mm, 6880 N before; the first damaged
-PD-FEM bond runs from (0.25, 0.08) to (0.25, 0.01), next to the end of the
-fixed edge, where the bending of the leg concentrates the stress). The
-zone has to reach the support, whose bonds are then kept from breaking as in
-pure PD (before stop 26 the coupled model did not keep them, and such a zone
-failed there first: 3060 N, the crack elsewhere). Then the interface is never
-reached, to U = 0.8 mm:
+after it, 6876 N before; [0, 0.16, 0.32, 0.39]: 0.14 mm, 7375 N before).
+The first damaged PD-FEM bonds run down to FEM nodes near the end of the
+fixed edge, where the bending of the leg concentrates the stress. The zone
+has to reach to within a horizon of the support, whose bonds within one
+horizon are kept from breaking in both models (the coupled model did not keep
+them before stop 26: a zone reaching the support failed there first, 3060 N,
+the crack elsewhere, and so does pure PD without them, 3011 N). Then the
+interface is never reached, to U = 0.8 mm: [0, 0.08, 0.32, 0.39] gives 8237 N
+and [0, 0.04, 0.32, 0.39] 8211 N (a fresh user's runs), and the zones down to
+the support:
 
 =====  ===  ======  =====  ==================  ======  =======  ===========  ======
 dx mm   m   delta   k_r    PD zone (m)         peak N  vs test  k0 kN/mm     wall s
@@ -151,11 +153,17 @@ dx mm   m   delta   k_r    PD zone (m)         peak N  vs test  k0 kN/mm     wal
 =====  ===  ======  =====  ==================  ======  =======  ===========  ======
 
 (5 mm patch; 1,145 and 1,022 of 1,939 and 1,822 nodes are PD; the crack runs
-left at y = 0.24-0.25 m to 4 cm from the left edge; the same figures on 2 ranks.
-Pure PD on the same grid: 8014 N, +11.0 %, 18.5 s. The initial stiffness lies
-between pure PD's 39.2 and the smaller zones' 57-59 kN/mm: the zone holds the
-leg's free edges over its whole height, where PD is softer.) These are the
-coupled runs within the 15 % of the issue::
+left at y = 0.24-0.25 m to 2-4 cm from the left edge; the same figures on 2
+ranks. Pure PD on the same grid: 8014 N, +11.0 %, 18.5 s. The initial
+stiffness lies between pure PD's 39.2 and the smaller zones' 57-59 kN/mm: the
+zone holds the leg's free edges over its whole height, where PD is softer.)
+The interface check counts the bonds that can break: bonds within a horizon of
+the support are held in both models alike (at the peak 1,154 of them are past
+s0, the worst 11.7 s0 at the end of the fixed edge; with the zone ending 8 cm
+above the support, 94 PD-FEM bonds among them, up to 1.11 s0), and the peak
+does not depend on that radius (35, 70 and 140 mm: 8214, 8209 and 8202 N
+coupled, 8013, 8014 and 8013 N pure PD). These are the coupled runs within the
+15 % of the issue::
 
     mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 \
         --patch 5e-3 --pd-box 0 0 0.32 0.39 --check --out results/lpanel_m7
