@@ -62,6 +62,7 @@ from pdcouple.runner import (
     positive,
     positive_int,
     refuse_inapplicable,
+    wall_note,
 )
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
@@ -230,7 +231,7 @@ def main(argv=None) -> int:
             f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; {summary['n_pd_nodes']} PD nodes "
             f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths); "
             f"{summary['bonds_broken']} bonds broken; "
-            f"wall {run.wall_time:.2f} s{extra}; |u| = {norm:.12e}"
+            f"{wall_note(run, 2)}{extra}; |u| = {norm:.12e}"
         )
     problem.destroy()
     return 0 if run.ok or summary["stopped_at_region_edge"] else 1

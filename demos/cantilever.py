@@ -63,6 +63,7 @@ from pdcouple.runner import (
     positive_int,
     refuse_inapplicable,
     run_steps,
+    wall_note,
 )
 from pdcouple.stepping import StepControl
 
@@ -200,7 +201,7 @@ def main(argv=None) -> int:
         print(
             f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; "
             f"{summary['bonds_broken']} bonds broken; "
-            f"wall {run.wall_time:.2f} s; |u| = {norm:.12e}"
+            f"{wall_note(run, 2)}; |u| = {norm:.12e}"
         )
     problem.destroy()
     return 0 if run.ok else 1

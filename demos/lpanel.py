@@ -238,6 +238,7 @@ from pdcouple.runner import (
     refuse_inapplicable,
     refuse_inverted_boxes,
     run_steps,
+    wall_note,
 )
 from pdcouple.stepping import StepControl
 
@@ -515,7 +516,7 @@ def main(argv=None) -> int:
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm ({100 * error:+.1f} % vs 7219 N)"
             f"{interface_note(summary, 1e3, 'mm')}; "
             f"k0 {k0 * 1e-6:.1f} kN/mm; crack {'ok' if crack['pass'] else 'NOT ok'}; "
-            f"wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
+            f"{wall_note(run)}; |u| = {norm:.12e}"
         )
     if not run.ok:
         return 1

@@ -65,6 +65,7 @@ from pdcouple.runner import (
     positive,
     positive_int,
     refuse_inverted_boxes,
+    wall_note,
 )
 from pdcouple.stepping import StepControl
 from pdcouple.zone import AdaptiveModel
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
             f"(from {summary['initial_pd_nodes']}, {summary['growths']} growths, "
             f"region {summary['region_nodes']}); "
             f"crack {'ok' if summary['crack']['pass'] else 'NOT ok'}; "
-            f"wall {run.wall_time:.1f} s{extra}; |u| = {norm:.12e}"
+            f"{wall_note(run)}{extra}; |u| = {norm:.12e}"
         )
     problem.destroy()
     return 0 if run.ok or summary["stopped_at_region_edge"] else 1

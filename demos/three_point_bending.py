@@ -119,6 +119,7 @@ from pdcouple.runner import (
     positive,
     positive_int,
     run_steps,
+    wall_note,
 )
 from pdcouple.stepping import StepControl
 
@@ -350,7 +351,7 @@ def main(argv=None) -> int:
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm{interface_note(summary, 1e3, 'mm')}; "
             f"lowest post-peak {100 * (lowest or 0):.0f} % of the peak; "
-            f"{summary['bonds_broken']} bonds broken; wall {run.wall_time:.1f} s; |u| = {norm:.12e}"
+            f"{summary['bonds_broken']} bonds broken; {wall_note(run)}; |u| = {norm:.12e}"
         )
     problem.destroy()
     return 0 if run.ok else 1

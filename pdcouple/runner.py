@@ -372,6 +372,15 @@ def interface_summary(run: RunResult) -> dict:
     }
 
 
+def wall_note(run: RunResult, digits: int = 1) -> str:
+    """A demo's last line's wall time: this process's part, and the whole run's when it resumed a
+    checkpoint (the line said the resumed part alone, the progress lines the whole)."""
+    note = f"wall {run.wall_time:.{digits}f} s"
+    if run.resumed_from is not None:
+        note += f" since the restart, {run.wall_time + run.wall_time_before:.{digits}f} s in all"
+    return note
+
+
 def interface_marks(run: RunResult, scale: float = 1.0) -> list[tuple[float, str]]:
     """plot_curves' mark where the crack reached the PD-FEM interface (displacement times
     `scale`), none if it did not: beyond it the curve overestimates the load (a fresh user

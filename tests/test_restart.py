@@ -115,6 +115,9 @@ def test_killed_run_resumes_to_the_same_answer(
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] and summary["resumed_from_step"] == stopped
+    # the last line gives the whole run's wall time too (it gave the resumed part alone: a fresh user)
+    total = summary["wall_time_s"] + summary["wall_time_before_restart_s"]
+    assert f" since the restart, {total:.2f} s in all;" in proc.stdout.strip().splitlines()[-1]
     assert (out / f"fields_from_step{stopped}.xdmf").is_file()
     # in the copy, not in the directory the killed run wrote
     assert summary["files"]["fields_before_restart"] == [str(out / "fields.xdmf")]
