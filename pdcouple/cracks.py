@@ -95,17 +95,19 @@ def _through_nodes(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     on a crack is not cut). Names the first crack that does, its node count and first node."""
     nodes = model.nodes
     x = nodes.x[: nodes.n_owned]
-    mine = {}  # crack -> (nodes on it here, the first one)
+    mine = {}  # crack -> (nodes on it here, distance from the crack's start of the nearest, it)
     for k in np.unique(owner):
-        on = np.flatnonzero(Boundary(segs[owner == k], 1e-6 * model.grid.dx).on_boundary(x))
+        crack = segs[owner == k]
+        on = np.flatnonzero(Boundary(crack, 1e-6 * model.grid.dx).on_boundary(x))
         if len(on):
-            mine[int(k)] = (len(on), tuple(x[on[0]]))
+            d = np.hypot(*(x[on] - crack[0, 0]).T)
+            mine[int(k)] = (len(on), float(d.min()), tuple(x[on[np.argmin(d)]]))
     found = model.comm.gather(mine, root=0)
     if model.comm.rank != 0 or not any(found):
         return None
     k = min(c for part in found for c in part)
     count = sum(part[k][0] for part in found if k in part)
-    first = next(part[k][1] for part in found if k in part)
+    first = min((part[k][1:] for part in found if k in part), key=lambda t: t[0])[1]  # along the crack
     where = f"the node at {_fmt(first)}" if count == 1 else f"{count} nodes (the first at {_fmt(first)})"
     return (
         f"initial crack {k} passes through {where}: bonds that end on a crack are not cut, so the "

@@ -132,6 +132,7 @@ def grid_body(
     for k, hole in enumerate(holes):
         _check_outline(hole, region, dx, f"hole {k}")
         _check_hole(hole, k, outline, holes[:k])
+    _check_vertices_on_grid(outline, region, origin, dx)
     xh, yh = _hole_breaks(holes, region, dx)
     xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
@@ -213,6 +214,25 @@ def _check_outline(outline, region: Box, dx: float, name: str = "outline") -> No
                 "edges there must follow grid lines (a slanted edge may run in the unstructured part "
                 "only; model a slanted or curved edge in the grid as a staircase)"
             )
+
+
+def _check_vertices_on_grid(outline, region: Box, origin, dx: float) -> None:
+    """Refuse an outline vertex whose x (or y) lies in the structured grid's range off its grid
+    lines: the grid is cut into blocks along those coordinates (it said only "coordinate 0.4675
+    is not on the grid", for a load patch's edge inside an L-panel's band, fresh user)."""
+    for k, v in enumerate(outline):
+        for axis, name in ((0, "x"), (1, "y")):
+            lo, hi, o = region[axis], region[axis + 2], origin[axis]
+            if lo - 1e-9 * dx <= v[axis] <= hi + 1e-9 * dx:
+                q = (v[axis] - o) / dx
+                if abs(q - round(q)) * dx > 1e-6 * dx:
+                    raise MeshError(
+                        f"outline vertex {k} at {_fmt(v)}: its {name} lies within the structured grid "
+                        f"({name} {lo:.6g} to {hi:.6g}: the PD zone and its band) but off its grid lines "
+                        f"(spacing {dx:.6g} from {o:.6g}), and the grid is cut into blocks along it; move "
+                        "the vertex (a load patch's edge, say) onto a grid line, or the PD zone and its "
+                        "band away from it"
+                    )
 
 
 def _check_hole(hole, k: int, outline, before) -> None:

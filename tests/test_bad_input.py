@@ -185,6 +185,24 @@ def test_node_tags_with_gaps_are_renumbered(shared_dir):
     assert gap.cell_groups == plain.cell_groups and gap.facet_groups == plain.facet_groups
 
 
+def test_an_outline_vertex_off_the_grid_lines_is_named():
+    """A 5 mm load patch's edge at x = 0.4675 inside an L-panel zone's band at dx = 10 mm: it said
+    only "coordinate 0.4675 is not on the grid" (fresh user)."""
+    expect_error(
+        errors.MeshError,
+        lambda: pdc.mesh_from_script(
+            HERE.parent / "meshes" / "lpanel.py",
+            COMM,
+            dx=0.01,
+            pd_box=(0.0, 0.0, 0.4, 0.45),
+            band=0.08,
+            patch=(0.47, 0.005),
+        ),
+        "outline vertex 3 at (0.4675, 0.25): its x lies within the structured grid",
+        "move the vertex (a load patch's edge, say) onto a grid line",
+    )
+
+
 def test_a_gmsh_model_of_ones_own_is_checked_on_every_rank():
     """``from_gmsh_model`` (a script's own gmsh model): a model dolfinx cannot take is refused on
     every rank (the other ranks waited in a broadcast for a failure on the gmsh rank)."""

@@ -275,8 +275,11 @@ def test_crack_kink_touching_a_bond_cuts_it_only_where_the_crack_crosses(model):
     [
         ([(0.008, 0.008), (0.012, 0.008)], "(0.008, 0.008)", 5),
         ([(0.007, 0.004), (0.013, 0.008)], "(0.007, 0.004)", 3),
+        # drawn the other way: the node named is the one nearest the crack's start (it was the first
+        # in the rank's numbering, "not the first along the crack": fresh user)
+        ([(0.0125, 0.008), (0.008, 0.008)], "(0.012, 0.008)", 5),
     ],
-    ids=["grid-line", "diagonal"],
+    ids=["grid-line", "diagonal", "reversed"],
 )
 def test_crack_through_nodes_warns(model, crack, node, count):
     """A crack through nodes cuts none of their bonds (bridged there): rank 0 warns, naming how
@@ -290,10 +293,12 @@ def test_crack_through_nodes_warns(model, crack, node, count):
         assert len(mine) == int(expected)
         if expected:
             assert f"initial crack 0 passes through {count} nodes (the first at" in str(mine[0].message)
-    # which node is named depends on the rank that owns the first one; serially the first on the line
-    if COMM.size == 1:
-        with pytest.warns(pdc.PdcoupleWarning, match=re.escape(node)):
-            damage_problem(model, cracks=[crack]).destroy()
+    # the node nearest the crack's start, whichever rank owns it (rank 0 warns)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        damage_problem(model, cracks=[crack]).destroy()
+    named = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert all(f"the first at {node}" in m for m in named) and len(named) == int(COMM.rank == 0)
 
 
 @pytest.mark.parametrize(
