@@ -155,9 +155,11 @@ def _signature(item) -> tuple:
         if callable(v):
             return "a function"
         try:
-            return repr(np.asarray(v, dtype=object).tolist())
+            a = np.asarray(v, dtype=object)
         except Exception:  # noqa: BLE001 - any value has a repr
-            return repr(v)
+            return repr(v)[:200]
+        # a long array by its shape (refused later as no number): its repr filled 72,000 characters
+        return f"an array of shape {a.shape}" if a.size > 8 else repr(a.tolist())
 
     where = getattr(item, "where", None)
     fields = [plain(getattr(item, f)) for f in ("ux", "uy", "value", "name") if hasattr(item, f)]

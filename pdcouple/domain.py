@@ -5,6 +5,7 @@ from __future__ import annotations
 import numbers
 import os
 import runpy
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import _dolfinx as dfx
-from .errors import MeshError, raise_on_all
+from .errors import MeshError, PdcoupleWarning, raise_on_all
 
 if TYPE_CHECKING:
     from mpi4py import MPI
@@ -30,6 +31,8 @@ class Domain:
         cell_groups: physical surface name -> tag.
         facet_groups: physical curve name -> tag.
         source: where the mesh came from (for messages and checkpoints).
+        file_tags: for a file whose node tags had gaps (renumbered 1..N to be read), the file's
+            tag of each renumbered node (index: new tag - 1), else None.
     """
 
     mesh: dfx.Mesh
@@ -38,6 +41,7 @@ class Domain:
     cell_groups: dict[str, int] = field(default_factory=dict)
     facet_groups: dict[str, int] = field(default_factory=dict)
     source: str = ""
+    file_tags: np.ndarray | None = None
 
     @property
     def comm(self):
@@ -82,7 +86,13 @@ def _physical_names(gmsh, dim: int) -> dict[str, int]:
 
 
 def from_gmsh_model(
-    gmsh, comm: MPI.Comm, rank: int = 0, source: str = "gmsh model", *, _checked: bool = False
+    gmsh,
+    comm: MPI.Comm,
+    rank: int = 0,
+    source: str = "gmsh model",
+    *,
+    _checked: bool = False,
+    _file_tags: np.ndarray | None = None,
 ) -> Domain:
     """Distribute the current gmsh model of `rank` (gmsh initialised there only).
 
@@ -94,7 +104,7 @@ def from_gmsh_model(
         try:
             if not _checked:  # read_mesh and mesh_from_script checked it, naming the file
                 check_model(gmsh)
-            _contiguous_nodes(gmsh)
+            _check_contiguous(gmsh)
             groups = (_physical_names(gmsh, 2), _physical_names(gmsh, 1))
         except Exception as err:  # noqa: BLE001 - reported to every rank below
             groups = f"{source}: {err}"
@@ -103,7 +113,9 @@ def from_gmsh_model(
         raise MeshError(groups)
     cell_groups, facet_groups = groups
     mesh, ct, ft = dfx.model_to_mesh(gmsh.model, comm, rank)
-    return Domain(mesh, ct, ft, cell_groups, facet_groups, source)
+    has_map = comm.bcast(_file_tags is not None if comm.rank == rank else None, root=rank)
+    file_tags = comm.bcast(_file_tags if comm.rank == rank else None, root=rank) if has_map else None
+    return Domain(mesh, ct, ft, cell_groups, facet_groups, source, file_tags)
 
 
 _LINEAR_CELLS = {2: "triangle", 3: "quadrilateral"}  # gmsh element types pdcouple can use
@@ -133,13 +145,6 @@ def check_model(gmsh) -> None:
                 f"gmsh surface {s} holds elements but belongs to no physical surface group "
                 "(dolfinx would drop them)"
             )
-        if not here and s not in tagged:  # a .msh 4 file keeps the entity of a surface left out
-            raise MeshError(
-                f"gmsh surface {s} has no elements and belongs to no physical surface group: it was "
-                "left out of the physical groups when the mesh was written (gmsh then writes the "
-                "elements of physical groups only, so this part of the body is missing); put every "
-                "surface in a physical surface group"
-            )
         types.update(here)
     if not types:
         raise MeshError("it holds no 2D elements")
@@ -165,8 +170,7 @@ def _check_one_group_each(gmsh, dim: int, kind: str) -> None:
     owner: dict[int, str] = {}
     for d, tag in gmsh.model.getPhysicalGroups(dim):
         name = gmsh.model.getPhysicalName(d, tag) or str(tag)
-        for entity in gmsh.model.getEntitiesForPhysicalGroup(d, tag):
-            entity = int(entity)
+        for entity in {int(e) for e in gmsh.model.getEntitiesForPhysicalGroup(d, tag)}:  # listed twice: once
             if entity in owner:
                 raise MeshError(
                     f"gmsh {kind} {entity} belongs to two physical {kind} groups, '{owner[entity]}' and "
@@ -176,12 +180,50 @@ def _check_one_group_each(gmsh, dim: int, kind: str) -> None:
             owner[entity] = name
 
 
-def _contiguous_nodes(gmsh) -> None:
-    """Renumber the nodes 1..N where their tags have gaps: dolfinx's reader asserts that they have none
-    (a file with gaps in its node numbering stopped on a bare assertion)."""
+def _empty_surfaces(gmsh) -> list[int]:
+    """Surface entities of a .msh file without elements or a physical group (format 4 keeps them)."""
+    tagged = {
+        int(e)
+        for d, t in gmsh.model.getPhysicalGroups(2)
+        for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)
+    }
+    return [
+        int(s)
+        for _, s in gmsh.model.getEntities(2)
+        if s not in tagged and not len(gmsh.model.mesh.getElementTypes(2, s))
+    ]
+
+
+def _has_gaps(gmsh) -> bool:
     tags = np.asarray(gmsh.model.mesh.getNodes()[0])
-    if len(tags) and (tags.min() != 1 or tags.max() != len(tags)):
-        gmsh.model.mesh.renumberNodes()
+    return bool(len(tags)) and (tags.min() != 1 or tags.max() != len(tags))
+
+
+def _check_contiguous(gmsh) -> None:
+    """dolfinx's reader asserts node tags 1..N (a bare AssertionError, a hang under MPI): a gmsh model
+    of one's own with gaps is refused (read_mesh renumbers a file's nodes itself)."""
+    if _has_gaps(gmsh):
+        raise MeshError(
+            "its node tags are not 1..N (they have gaps), and dolfinx reads only such meshes: call "
+            "gmsh.model.mesh.renumberNodes() first (it changes the tags), or write the mesh to a "
+            ".msh file and read it with pdcouple.read_mesh"
+        )
+
+
+def _renumbered(gmsh) -> np.ndarray | None:
+    """Renumber the nodes 1..N if their tags have gaps (a file written with a surface left out of the
+    physical groups, or edited); returns the file's tag of each new tag (index: new tag - 1), matched
+    by position (gmsh's renumbering keeps no order), or None if there were no gaps."""
+    if not _has_gaps(gmsh):
+        return None
+    old, x_old, _ = gmsh.model.mesh.getNodes()
+    gmsh.model.mesh.renumberNodes()
+    new, x_new, _ = gmsh.model.mesh.getNodes()
+    x_old, x_new = np.asarray(x_old).reshape(-1, 3), np.asarray(x_new).reshape(-1, 3)
+    a, b = np.lexsort(x_old.T[::-1]), np.lexsort(x_new.T[::-1])  # the same positions, in one order
+    file_tags = np.zeros(len(new), dtype=np.int64)
+    file_tags[np.asarray(new)[b].astype(np.int64) - 1] = np.asarray(old)[a]
+    return file_tags
 
 
 def _check_plane(gmsh) -> None:
@@ -273,12 +315,27 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
         if path.suffix.lower() == ".geo":
             gmsh.model.mesh.generate(2)
         check_model(gmsh)
+        tags.append(_renumbered(gmsh))
+        if path.suffix.lower() != ".geo":
+            empty.extend(_empty_surfaces(gmsh))
 
+    tags, empty = [], []
     try:
         _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh")
-        return from_gmsh_model(gmsh, comm, rank, source=str(path), _checked=True)
+        file_tags = tags[0] if tags else None
+        domain = from_gmsh_model(gmsh, comm, rank, source=str(path), _checked=True, _file_tags=file_tags)
     finally:
         _finalize(comm, rank)
+    if empty:  # on the reading rank, after the last collective call
+        warnings.warn(
+            f"{str(path)!r}: gmsh surface(s) {', '.join(map(str, empty))} hold no elements and belong to "
+            "no physical surface group, so that part of the body is not in the mesh: gmsh writes the "
+            "elements of physical groups only (put every surface that is part of the body in a physical "
+            "surface group; an unmeshed inclusion left as a hole is what you get)",
+            PdcoupleWarning,
+            stacklevel=2,
+        )
+    return domain
 
 
 def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, **params) -> Domain:

@@ -426,7 +426,7 @@ class LinearProblem:
             ratio = r.norm(inf) / max(scale, 1e-300)
         finally:
             r.destroy()
-        if ratio > PREONLY_RESIDUAL:
+        if not ratio <= PREONLY_RESIDUAL:  # NaN too
             pc = self.ksp.getPC().getType()
             raise ConvergenceError(
                 f"linear solve by ksp_type preonly with pc_type {pc!r} left a backward error |b - A x| / "

@@ -10,6 +10,7 @@ and ``pd_zone="all"`` pure PD: the two limits of the same code path.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -90,8 +91,15 @@ class CoupledModel:
     ):
         self.domain = domain
         self.comm = domain.comm
+        if pd_zone is not None and not isinstance(pd_zone, (str, numbers.Integral)):
+            pd_zone = list(pd_zone)  # a set or a generator: read once, in one order
         given = dict(
-            pd_zone=pd_zone,
+            pd_zone=sorted(map(str, pd_zone)) if isinstance(pd_zone, list) else pd_zone,
+            material=(
+                sorted((str(k), repr(v)) for k, v in material.items())
+                if isinstance(material, dict)
+                else repr(material)
+            ),
             plane=plane,
             thickness=thickness,
             horizon_factor=horizon_factor,
@@ -114,6 +122,8 @@ class CoupledModel:
         self.V = dfx.vector_space(mesh)
         pd_cells = self._pd_cells(pd_zone)
         self.nodes: Nodes = make_nodes(self.V, pd_cells)
+        if domain.file_tags is not None:  # a file renumbered to be read: messages give its own tags
+            self.nodes.gmsh_tag = domain.file_tags[self.nodes.gmsh_tag - 1]
         self.n_nodes = self.V.dofmap.index_map.size_global
         self.n_pd = self.comm.allreduce(int(np.count_nonzero(self.nodes.is_pd[: self.nodes.n_owned])))
         if self.n_pd and self.partial_volume == "none" and horizon_factor < math.sqrt(2.0) - 1e-12:

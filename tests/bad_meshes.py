@@ -21,7 +21,9 @@ Every mesh is the rectangle [0, length] x [0, height] with boundary curves
 * ``two_surface_groups``: the ``PD`` surface also in a group ``plate``;
 * ``two_curve_groups``: the ``left`` and ``right`` curves also in a group ``edges``;
 * ``interior_curve``: two PD blocks side by side, the curve between them in a group ``mid``
-  (a valid mesh: a traction there is what is refused).
+  (a valid mesh: a traction there is what is refused);
+* ``twice_in_group``: the ``left`` curve listed twice in its group (valid: gmsh's API keeps the
+  duplicate, a .geo file drops it).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ KINDS = (
     "two_surface_groups",
     "two_curve_groups",
     "interior_curve",
+    "twice_in_group",
 )
 
 
@@ -73,7 +76,7 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
         blocks = [((0.0, length), dx, "PD", False)]
     elif kind == "interior_curve":
         blocks = [((0.0, 0.5 * length), dx, "PD", True), ((0.5 * length, length), dx, "PD", True)]
-    elif kind in ("two_surface_groups", "two_curve_groups"):
+    elif kind in ("two_surface_groups", "two_curve_groups", "twice_in_group"):
         blocks = [((0.0, length), dx, "PD", True)]
     else:  # no_groups
         blocks = [((0.0, length), dx, None, True)]
@@ -81,6 +84,13 @@ def build(gmsh, kind, length=0.012, height=0.008, dx=1e-3):
     if kind == "interior_curve":
         mid = [c for _, c in gmsh.model.getEntities(1) if _is_at_x(gmsh, c, 0.5 * length)]
         gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, mid), "mid")
+    if kind == "twice_in_group":
+        (left,) = [
+            t for d, t in gmsh.model.getPhysicalGroups(1) if gmsh.model.getPhysicalName(d, t) == "left"
+        ]
+        curves = [int(c) for c in gmsh.model.getEntitiesForPhysicalGroup(1, left)]
+        gmsh.model.removePhysicalGroups([(1, left)])
+        gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, curves + curves), "left")
     if kind == "two_surface_groups":
         gmsh.model.setPhysicalName(
             2, gmsh.model.addPhysicalGroup(2, [s for _, s in gmsh.model.getEntities(2)]), "plate"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -127,9 +128,12 @@ def test_mesh_dolfinx_cannot_take(kind, needle):
     )
 
 
-def _written_rectangle(path: Path, version: float, drop: str | None = None, shift: int = 0) -> Path:
+def _written_rectangle(
+    path: Path, version: float, drop: str | None = None, shift: int = 0, curves: bool = True
+) -> Path:
     """meshes/rectangle.py's plate written as a .msh file on rank 0: without the surface group
-    `drop`, and (format 2.2) with the node tags above 10 moved up by `shift`, a gap in the numbering."""
+    `drop` (and without its curve groups if not `curves`), and (format 2.2) with the node tags above
+    10 moved up by `shift`, a gap in the numbering."""
     failure = None
     if COMM.rank == 0:
         import runpy
@@ -141,8 +145,8 @@ def _written_rectangle(path: Path, version: float, drop: str | None = None, shif
             gmsh.option.setNumber("General.Terminal", 0)
             build = runpy.run_path(str(HERE.parent / "meshes" / "rectangle.py"))["build"]
             build(gmsh, length=0.04, height=0.02, dx=1e-3, pd_box=(0.015, 0.007, 0.025, 0.013), band=0.004)
-            for d, t in gmsh.model.getPhysicalGroups(2):
-                if gmsh.model.getPhysicalName(d, t) == drop:
+            for d, t in gmsh.model.getPhysicalGroups():
+                if gmsh.model.getPhysicalName(d, t) == drop or (d == 1 and not curves):
                     gmsh.model.removePhysicalGroups([(d, t)])
             gmsh.option.setNumber("Mesh.MshFileVersion", version)
             gmsh.write(str(path))
@@ -177,12 +181,70 @@ def _shifted_tags(text: str, shift: int) -> str:
 
 
 def test_node_tags_with_gaps_are_renumbered(shared_dir):
-    """dolfinx's reader asserts node tags 1..N: a mesh numbered with a gap reads as the same mesh."""
+    """dolfinx's reader asserts node tags 1..N (a bare AssertionError, a hang under MPI): a file
+    numbered with a gap reads as the same mesh, and messages name its nodes by the file's tags."""
     plain = pdc.read_mesh(_written_rectangle(shared_dir / "plain.msh", 2.2), COMM)
-    gap = pdc.read_mesh(_written_rectangle(shared_dir / "gap.msh", 2.2, shift=100), COMM)
+    gap_file = _written_rectangle(shared_dir / "gap.msh", 2.2, shift=100)
+    gap = pdc.read_mesh(gap_file, COMM)
     sizes = [d.mesh.topology.index_map(k).size_global for d in (plain, gap) for k in (0, 2)]
     assert sizes[:2] == sizes[2:]
     assert gap.cell_groups == plain.cell_groups and gap.facet_groups == plain.facet_groups
+    tags = []
+    for domain in (plain, gap):
+        model = pdc.CoupledModel(domain, STEEL)
+        bcs = FIXED + [pdc.Dirichlet(lambda x: np.isclose(x[0], 0.04) & np.isclose(x[1], 0.01), ux=np.nan)]
+        message = expect_error(
+            errors.BoundaryConditionError, lambda m=model, b=bcs: pdc.LinearProblem(m, b), "at node"
+        )
+        tags.append(int(message.split("at node ")[1].split()[0]))
+    assert tags[1] == tags[0] + 100 * (tags[0] > 10)  # the file's own tag (renumbered, it said 33)
+
+
+def test_a_gmsh_model_of_ones_own_with_gaps_is_refused(shared_dir):
+    """A caller's model is not renumbered behind its back (its tags would change): refused."""
+    import gmsh
+
+    from pdcouple.domain import from_gmsh_model
+
+    path = _written_rectangle(shared_dir / "gap_own.msh", 2.2, shift=100)
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.open(str(path))
+    try:
+        expect_error(errors.MeshError, lambda: from_gmsh_model(gmsh, COMM), "gaps", "renumberNodes")
+    finally:
+        if COMM.rank == 0:
+            gmsh.finalize()
+
+
+def test_a_surface_left_out_of_a_msh_4_file_is_warned_of(shared_dir):
+    """gmsh writes the elements of physical groups only: a .msh 4 file without the 'outer' group (and
+    its curves) is the PD box and band alone. Its empty surface entity says so (on rank 0)."""
+    full = pdc.read_mesh(_written_rectangle(shared_dir / "full41.msh", 4.1), COMM)
+    path = _written_rectangle(shared_dir / "no_outer.msh", 4.1, drop="outer", curves=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        part = pdc.read_mesh(path, COMM)
+    said = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert len(said) == int(COMM.rank == 0)
+    assert all("hold no elements and belong to no physical surface group" in m for m in said)
+    assert part.mesh.topology.index_map(2).size_global < full.mesh.topology.index_map(2).size_global
+
+
+def test_an_entity_listed_twice_in_one_group_is_accepted():
+    """It was refused as "in two physical curve groups, 'left' and 'left'" (reviewer)."""
+    twice = pdc.mesh_from_script(BAD_MESHES, COMM, kind="twice_in_group")
+    owned = twice.facets_of("left")
+    owned = owned[owned < pdc._dolfinx.num_owned(twice.mesh, 1)]
+    assert COMM.allreduce(len(owned)) == 8  # the left edge: 8 grid cells, each once
+
+
+@pytest.mark.parametrize("zone", [lambda: {"PD"}, lambda: (g for g in ["PD"]), lambda: ["PD"]])
+def test_a_pd_zone_given_as_any_iterable_is_the_same_zone(domain, zone):
+    """A set's repr depends on each process's hash seed and a generator's on its address: compared
+    between ranks as given, they were refused at random, or always (reviewer)."""
+    assert pdc.CoupledModel(domain, STEEL, pd_zone=zone()).n_pd == pdc.CoupledModel(domain, STEEL).n_pd
 
 
 def test_an_outline_vertex_off_the_grid_lines_is_named():
@@ -552,10 +614,8 @@ def test_a_pd_grid_not_along_x_and_y_is_named():
 @pytest.mark.parametrize(
     "version, needles",
     [
-        # format 4 keeps the left-out surface as an entity without elements (a plate with the
-        # 'outer' group left out stopped on a bare AssertionError in dolfinx, and hung under MPI)
-        (4.1, ("gmsh surface 2 has no elements", "left out of the physical groups")),
-        # format 2.2 keeps only its boundary curves' elements, and dolfinx crashed on them (segfault)
+        # both formats keep its boundary curves' elements, and dolfinx crashed on them (segfault)
+        (4.1, ("physical curve group", "in no 2D element")),
         (2.2, ("physical curve group", "in no 2D element")),
     ],
 )
