@@ -162,8 +162,11 @@ the support are held in both models alike (at the peak 1,154 of them are past
 s0, the worst 11.7 s0 at the end of the fixed edge; with the zone ending 8 cm
 above the support, 94 PD-FEM bonds among them, up to 1.11 s0), and the peak
 does not depend on that radius (35, 70 and 140 mm: 8214, 8209 and 8202 N
-coupled, 8013, 8014 and 8013 N pure PD). These are the coupled runs within the
-15 % of the issue::
+coupled, 8013, 8014 and 8013 N pure PD). Past the peak these runs soften faster
+than the test: 0.9 kN at 0.4 mm (pure PD 0.85 kN) against the test's 3.5 kN,
+and the demo's m = 3 run's 1.4 kN (k_r 4.6 here against 21.5 there: the
+larger horizon makes the bond law steeper). These are the coupled runs within
+the 15 % of the issue::
 
     mpirun -n 2 .venv/bin/python demos/lpanel.py --model coupled --dx 10e-3 --m 7 \
         --patch 5e-3 --pd-box 0 0 0.32 0.39 --check --out results/lpanel_m7
