@@ -236,6 +236,7 @@ from pdcouple.runner import (
     interface_note,
     interface_summary,
     non_negative,
+    peak_stands,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -391,11 +392,9 @@ def judge_crack(path, horizon: float) -> dict:
 def validation(summary: dict) -> dict:
     """Issue 4's pass: the peak within 15 % of the test's, the model's own (reached before the
     crack reached the PD-FEM interface, whose elements never break), and the crack path."""
-    at, before = summary["interface_damage_at_displacement"], summary["peak_before_interface"]
-    own = at is None or (before is not None and abs(before[0]) >= abs(summary["peak_force"]))
     checks = {
         f"peak within {100 * PEAK_TOLERANCE:.0f} % of {EXPERIMENT_PEAK[1]:.0f} N": summary["peak_pass"],
-        "peak before the crack reached the PD-FEM interface": bool(own),
+        "peak before the crack reached the PD-FEM interface": peak_stands(summary),
         "crack from the corner across the leg": summary["crack"]["pass"],
     }
     return {"pass": all(checks.values()), "checks": checks}

@@ -388,18 +388,19 @@ def _bad_loads(model, loads: list) -> str | None:
         if not ok:
             name = f"{type(load).__name__} {_load_name(load, k)}"
             return f"{name}: value {load.value!r} must be two finite numbers"
-    for k, load in enumerate(loads):
-        if isinstance(load, Traction):
-            facets = model.domain.facets_of(load.where)  # an unknown group: MeshError on every rank
-            mesh = model.domain.mesh
-            owned = facets[facets < dfx.num_owned(mesh, 1)]
-            inside = model.comm.allreduce(int(np.count_nonzero(~np.isin(owned, dfx.boundary_facets(mesh)))))
-            if inside:
-                return (
-                    f"Traction {_load_name(load, k)}: {inside} of its facets lie inside the body (between "
-                    "two cells), where a traction applies no force; a traction acts on the boundary (use a "
-                    "NodalForce for a force along a line inside the body)"
-                )
+    tractions = [(k, load) for k, load in enumerate(loads) if isinstance(load, Traction)]
+    mesh = model.domain.mesh
+    boundary = dfx.boundary_facets(mesh) if tractions else None  # the same on every rank
+    for k, load in tractions:
+        facets = model.domain.facets_of(load.where)  # an unknown group: MeshError on every rank
+        owned = facets[facets < dfx.num_owned(mesh, 1)]
+        inside = model.comm.allreduce(int(np.count_nonzero(~np.isin(owned, boundary))))
+        if inside:
+            return (
+                f"Traction {_load_name(load, k)}: {inside} of its facets lie inside the body (between "
+                "two cells), where a traction applies no force; a traction acts on the boundary (use a "
+                "NodalForce for a force along a line inside the body)"
+            )
     return None
 
 

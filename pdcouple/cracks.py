@@ -356,8 +356,7 @@ def interface_damage(model, damaged: np.ndarray) -> str | None:
         f"to the FEM node at {_fmt(j)}): the crack has reached the PD-FEM interface, where the "
         "elements stay intact, so the reactions no longer balance and the load is overestimated "
         "from here on (it may even change sign). Extend the PD zone beyond where the crack can "
-        "go, or let it grow "
-        "(pdcouple.adaptive.AdaptiveProblem)"
+        "go, or let it grow (pdcouple.adaptive.AdaptiveProblem)"
     )
 
 

@@ -389,13 +389,20 @@ def interface_marks(run: RunResult, scale: float = 1.0) -> list[tuple[float, str
     return [] if at is None else [(scale * at, "crack reached the PD-FEM interface")]
 
 
+def peak_stands(summary: Mapping) -> bool:
+    """Whether a run's peak is the model's own: the crack never reached the PD-FEM interface, or
+    reached it after the peak (from its summary, see :func:`interface_summary`)."""
+    at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
+    return at is None or (before is not None and abs(before[0]) >= abs(summary.get("peak_force", 0.0)))
+
+
 def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str:
     """What a demo's last line adds when the crack reached the PD-FEM interface (from its summary:
     ``interface_damage_at_displacement``, ``peak_before_interface``), displacements times `scale`."""
     at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
     if at is None or before is None:
         return ""
-    if abs(before[0]) >= abs(summary.get("peak_force", 0.0)):  # the peak came first: it stands
+    if peak_stands(summary):  # the peak came first
         return f" (the crack reached the PD-FEM interface after it, at {at * scale:.4g} {unit})"
     return (
         f" (past the PD-FEM interface, reached at {at * scale:.4g} {unit}; "
