@@ -56,6 +56,7 @@ from pdcouple.io import write_json
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.runner import (
     add_output_arguments,
+    check_initial_box,
     computed_arguments,
     interface_marks,
     interface_note,
@@ -113,6 +114,7 @@ def build(args, comm):
     dx, L, H = g["dx"], g["length"], g["height"]
     horizon = args.m * dx
     boxes = initial_zone(g, horizon, args.tip_box, args.strip_rows)
+    check_initial_box("--tip-box", args.tip_box, boxes[1], dx, horizon)
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "adaptive_rectangle.py",
         comm,

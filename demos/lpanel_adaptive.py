@@ -58,6 +58,7 @@ from pdcouple.io import read_csv, write_json
 from pdcouple.laws import Bilinear
 from pdcouple.runner import (
     add_output_arguments,
+    check_initial_box,
     computed_arguments,
     growth_rate,
     interface_marks,
@@ -104,6 +105,7 @@ def build(args, comm):
     horizon = args.m * dx
     region = lpanel.snap_box(args.candidate, dx)
     box = start_box(dx, horizon, args.start_box, region)
+    check_initial_box("--start-box", args.start_box, box, dx, horizon)
     domain = pdc.mesh_from_script(
         ROOT / "meshes" / "lpanel.py",
         comm,
@@ -150,7 +152,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--candidate", type=float, nargs=4, default=lpanel.PD_BOX, metavar=("X0", "Y0", "X1", "Y1")
     )
-    p.add_argument("--start-box", type=float, default=2.0, help="initial zone: half-size in horizons")
+    p.add_argument("--start-box", type=positive, default=2.0, help="initial zone: half-size in horizons")
     p.add_argument("--coarse", type=positive, default=0.025, help="largest element size (m)")
     p.add_argument("--growth", type=growth_rate, help="element size increase per unit distance from the band")
     p.add_argument("--u-max", type=positive, default=0.8e-3, help="final load-point displacement (m)")

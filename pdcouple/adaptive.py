@@ -406,10 +406,10 @@ class AdaptiveStepper(LoadStepper):
         p = self.problem
         ok, new, newton, solves, residual = super()._hold(target)
         rounds = 0
-        while ok and self._stop is None:
+        while ok:  # a stop at the region edge ends the run after this step, grown as asked inside
             decision = p.decide()
             self._check_outside(decision, target)
-            if decision.n_cells == 0 or self._stop is not None:
+            if decision.n_cells == 0:
                 break
             rounds += 1
             if rounds > p.growth.max_rounds:
@@ -431,6 +431,13 @@ class AdaptiveStepper(LoadStepper):
             p.check_interface()
         return ok, new, newton, solves, residual
 
+    def _relax(self, target: float):
+        # no growth after a relaxation (docs/adaptive.md), but its damage at the zone's edge is named
+        res = super()._relax(target)
+        if res.converged:
+            self.problem.check_interface()
+        return res
+
     def _check_outside(self, decision: Decision, target: float) -> None:
         """Report (once per node) FEM nodes outside the candidate region that ask to turn PD."""
         pts = decision.outside
@@ -438,12 +445,13 @@ class AdaptiveStepper(LoadStepper):
             return
         dx = self.problem.model.grid.dx
         seen = self._seen_outside
-        fresh = pts
+        new = np.ones(len(pts), bool)
         if len(seen):
-            d = np.min(np.linalg.norm(pts[:, None, :] - seen[None], axis=2), axis=1)
-            fresh = pts[d > 1e-9 * dx]
-        if len(fresh) == 0:
+            new = np.min(np.linalg.norm(pts[:, None, :] - seen[None], axis=2), axis=1) > 1e-9 * dx
+        if not new.any():
             return
+        fresh = pts[new]
+        by_strain, by_damage = (int(n) for n in np.count_nonzero(decision.outside_criteria[new], axis=0))
         self._seen_outside = np.concatenate([seen, fresh])
         first = fresh[np.lexsort((fresh[:, 1], fresh[:, 0]))[0]]
         first = np.where(np.abs(first) < 1e-9 * dx, 0.0, first)
@@ -453,17 +461,13 @@ class AdaptiveStepper(LoadStepper):
             "displacement": float(self.displacement(target)),
             "new_nodes": len(fresh),
             "nodes": len(pts),
-            "by_strain": decision.outside_by_strain,
-            "by_damage": decision.outside_by_damage,
+            "by_strain": by_strain,  # of the new nodes, as the message
+            "by_damage": by_damage,
             "first": [float(first[0]), float(first[1])],
             "stopped": stop,
         }
         self.outside.append(info)
-        why = " and ".join(
-            w
-            for w, n in (("strain", decision.outside_by_strain), ("damage", decision.outside_by_damage))
-            if n
-        )
+        why = " and ".join(w for w, n in (("strain", by_strain), ("damage", by_damage)) if n)
         text = (
             f"  adaptive PD zone: {len(fresh)} more FEM node(s) outside the candidate region "
             f"{self.problem.model.candidate} ask to turn PD by the {why} criterion (first at "
@@ -472,7 +476,7 @@ class AdaptiveStepper(LoadStepper):
             + ("stopping after this step" if stop else "they stay FEM (enlarge the region to let PD follow)")
         )
         self.notify(text, always=stop)
-        if stop:
+        if stop and self._stop is None:  # the first edge reached is why the run stops
             self._stop = text.strip()
 
     def _after(self, rec) -> None:

@@ -23,7 +23,7 @@ picked geometrically), so it does not depend on the number of ranks.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -97,6 +97,7 @@ class Decision:
         outside: coordinates of asking nodes outside the candidate region.
         by_strain, by_damage: asking nodes per criterion (a node may count twice).
         outside_by_strain, outside_by_damage: the same for the nodes outside.
+        outside_criteria: per row of `outside`, whether it asks by strain and by damage (n, 2).
         max_strain_ratio: largest principal strain / s0 among the examined FEM nodes.
     """
 
@@ -109,6 +110,7 @@ class Decision:
     max_strain_ratio: float
     outside_by_strain: int = 0
     outside_by_damage: int = 0
+    outside_criteria: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), bool))
 
 
 def cell_strains(model, U: np.ndarray) -> np.ndarray:
@@ -186,10 +188,11 @@ def decide(problem, growth: Growth, initial: np.ndarray, s0: float) -> Decision:
     in_region = np.zeros(nodes.n_local)
     in_region[np.unique(nodes.cells[model.region])] = 1.0
     in_region = ghost_reduce(nodes.imap, in_region, "max")[:n_own] > 0.5
-    x_ask, x_out = _gather(comm, nodes.x[:n_own][asks & in_region], nodes.x[:n_own][asks & ~in_region])
+    out = asks & ~in_region
+    why = np.stack([by_strain, by_damage], axis=1)
+    x_ask, x_out, why_out = _gather(comm, nodes.x[:n_own][asks & in_region], nodes.x[:n_own][out], why[out])
     cells = _cells_near(model, x_ask, margin)
     n_cells = comm.allreduce(int(np.count_nonzero(cells < dfx.num_owned(model.domain.mesh, 2))))
-    out = ~in_region
     count = lambda mask: comm.allreduce(int(np.count_nonzero(mask)))  # noqa: E731
     return Decision(
         cells,
@@ -201,6 +204,7 @@ def decide(problem, growth: Growth, initial: np.ndarray, s0: float) -> Decision:
         ratio_max,
         count(by_strain & out),
         count(by_damage & out),
+        why_out,
     )
 
 
@@ -242,10 +246,9 @@ def growth_from_arguments(args, horizon: float) -> Growth:
         ("--strain-fraction", args.strain_fraction, "a number > 0", lambda v: v > 0),
         ("--damage-threshold", args.damage_threshold, "a number in [0, 1)", lambda v: 0 <= v < 1),
     ]
-    if args.damage_distance is not None:
-        checks.append(
-            ("--damage-distance", args.damage_distance, "a finite number (< 0: off)", lambda v: True)
-        )
+    if args.damage_distance is not None:  # 0 is not "off" (a zero distance would reach no node)
+        what = "a number > 0 in horizons, or < 0: off"
+        checks.append(("--damage-distance", args.damage_distance, what, lambda v: v != 0))
     for flag, value, what, ok in checks:  # named as given, in horizons (fresh user, review)
         if not (math.isfinite(value) and ok(value)):
             raise PdcoupleError(f"{flag} {value:g}: must be {what}")

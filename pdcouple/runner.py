@@ -435,6 +435,21 @@ def positive_int(text: str) -> int:
     return value
 
 
+def check_initial_box(flag: str, value: float, box, dx: float, horizon: float) -> None:
+    """Refuse a demo's initial PD box that is empty on the grid, naming the option that sized it.
+
+    Args:
+        flag, value: the option (``--start-box``) and its value, in horizons.
+        box: (x0, y0, x1, y1) as snapped to the grid.
+        dx, horizon: the grid spacing and the horizon (m).
+    """
+    if box[2] - box[0] < 0.5 * dx or box[3] - box[1] < 0.5 * dx:
+        raise PdcoupleError(
+            f"{flag} {value:g}: the initial PD zone {tuple(float(f'{v:.6g}') for v in box)} spans no grid "
+            f"cell at dx = {dx:g} m; give at least {dx / horizon:.3g} horizons"
+        )
+
+
 def refuse_inapplicable(parser: argparse.ArgumentParser, args, rules) -> None:
     """Refuse options given where they have no effect (``--k-r`` with ``--law pmb``, say).
 

@@ -255,6 +255,10 @@ class LoadStepper:
             f"(displacement {self.displacement(target):.6g}); last residual norm {res.residual:.3e}"
         )
 
+    def _relax(self, target: float):
+        """The damage relaxation at `target` (see :meth:`DamageProblem.relax`)."""
+        return self.problem.relax(target)
+
     @property
     def _min_step(self) -> float:
         return self.nominal * self.control.min_fraction
@@ -303,7 +307,7 @@ class LoadStepper:
                     # the state jumps. Relax a little past the limit point: right at it the
                     # relaxation crawls (the lost equilibrium is a bottleneck).
                     target = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
-                    res = p.relax(target)
+                    res = self._relax(target)
                     self.newton_total += res.iterations
                     ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
                     if ok:

@@ -194,6 +194,79 @@ def test_stop_outside_ends_the_run_after_the_step():
     problem.destroy()
 
 
+def test_the_step_that_stops_at_the_region_edge_is_grown_inside_it():
+    """Nodes inside and outside the region ask in the same round: the zone still grew inside at the
+    step where the run stops (it did not: the last step held a zone that asked to grow, review)."""
+    region = (PD_BOX[0], PD_BOX[1], PD_BOX[2] + 2 * DX, PD_BOX[3])  # one cell more on the right only
+
+    def run(stop):
+        model = plate(candidate=(region,))
+        growth = Growth(
+            strain_fraction=0.5, critical_stretch=1e-3, margin=0.0, reach=1.01 * DX, stop_outside=stop
+        )
+        problem = problem_for(model, growth=growth, bcs=_uniaxial(model, 1e-3))
+        stepper = AdaptiveStepper(
+            problem, StepControl(steps=2), reaction="right", component=0, notify=lambda *a, **k: None
+        )
+        try:
+            stepper.run()
+        except OutsideRegionError:
+            assert stop
+        record = stepper.curve.records[1]
+        out = stepper.pd_nodes[1], record.reaction, len(problem.events)
+        problem.destroy()
+        return out
+
+    free, stopped = run(False), run(True)
+    assert stopped[2] == free[2] == 1 and stopped[0] == free[0] > 15
+    assert stopped[1] == pytest.approx(free[1], rel=1e-12)
+
+
+def test_the_region_edge_message_names_the_criteria_of_the_new_nodes():
+    """A node that asked by strain asks again while a new one asks by damage only: 'by the damage
+    criterion', not 'strain and damage' (counted over all nodes outside, review)."""
+    problem = problem_for(plate())
+    messages = []
+    stepper = AdaptiveStepper(
+        problem, reaction=problem.constraints.labels[0], notify=lambda t, always=False: messages.append(t)
+    )
+    a, b = np.array([[0.0, 0.0]]), np.array([[0.002, 0.0]])
+    none, no_points = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+    first = Decision(none, 0, no_points, a, 1, 0, 0.6, 1, 0, np.array([[True, False]]))
+    stepper._check_outside(first, 0.1)
+    both = np.array([[True, False], [False, True]])
+    stepper._check_outside(Decision(none, 0, no_points, np.vstack([a, b]), 1, 1, 0.6, 1, 1, both), 0.2)
+    assert "1 more FEM node(s)" in messages[-1] and "by the damage criterion" in messages[-1]
+    assert stepper.outside[-1]["new_nodes"] == 1 and stepper.outside[-1]["nodes"] == 2
+    assert (stepper.outside[-1]["by_strain"], stepper.outside[-1]["by_damage"]) == (0, 1)
+    problem.destroy()
+
+
+def test_the_interface_is_checked_after_a_damage_relaxation(monkeypatch):
+    """A step that ends in a relaxation bypassed the adaptive stepper's growth round and its
+    interface check (commit() leaves it to the stepper): damage at the zone's edge went unnamed
+    (review). The relaxation itself is stubbed: the path to it is the stepper's."""
+    from pdcouple.laws import Bilinear
+    from pdcouple.nonlinear import SolveResult
+
+    problem = problem_for(plate(), law=Bilinear(1e-3, 3.0))
+    stepper = AdaptiveStepper(
+        problem, StepControl(steps=1, min_fraction=1.0), reaction=problem.constraints.labels[0]
+    )
+    checks = []
+    monkeypatch.setattr(stepper, "_hold", lambda target: (False, 0, 1, 1, 1.0))  # the smallest step fails
+
+    def relax(target):  # the state stays, the load moves on (as a relaxation that converged)
+        problem.load = target
+        return SolveResult(True, 3, 0.0, 2)
+
+    monkeypatch.setattr(problem, "relax", relax)
+    monkeypatch.setattr(problem, "check_interface", lambda: checks.append(problem.load))
+    stepper.run()
+    assert stepper.relaxed == 1 and len(checks) == 1
+    problem.destroy()
+
+
 def test_growth_outside_the_region_is_refused():
     model = plate()
     outside = np.flatnonzero(~model.region)
@@ -682,7 +755,8 @@ def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_inte
     [
         ("--reach", "-1", "a number >= 0 (in horizons)"),
         ("--margin", "nan", "a number >= 0 (in horizons)"),
-        ("--damage-distance", "inf", "a finite number (< 0: off)"),
+        ("--damage-distance", "inf", "a number > 0 in horizons, or < 0: off"),
+        ("--damage-distance", "0", "a number > 0 in horizons, or < 0: off"),
         ("--strain-fraction", "-1", "a number > 0"),
         ("--damage-threshold", "nan", "a number in [0, 1)"),
     ],
@@ -698,6 +772,21 @@ def test_a_bad_growth_option_is_named_as_given(shared_tmp, flag, value, what):
         lambda: main([flag, value, "--quiet", "--out", str(shared_tmp / "bad")]),
         f"{flag} {value}: must be {what}",
     )
+
+
+def test_an_empty_start_box_is_named(shared_tmp):
+    """--start-box 0.1 ended in the mesh script's 'PD box 0 = (0.25, 0.25, 0.25, 0.25) must be ...
+    x0 < x1', and 0 or -1 the same (review)."""
+    from _support import load_demo
+
+    main = load_demo("lpanel_adaptive").main
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: main(["--start-box", "0.1", "--quiet", "--out", str(shared_tmp / "bad")]),
+        "--start-box 0.1: the initial PD zone (0.25, 0.25, 0.25, 0.25) spans no grid cell at dx = 0.005 m",
+    )
+    with pytest.raises(SystemExit):
+        main(["--start-box", "0", "--quiet", "--out", str(shared_tmp / "bad")])
 
 
 def test_a_rejected_try_does_not_repeat_the_set_up_warnings_of_its_growth():
