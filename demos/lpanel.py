@@ -133,8 +133,9 @@ corner's PD nodes to FEM nodes below the demo's zone (sized for 15 mm) soften
 before the peak (the last column, stop 25, a fresh user's finding), and past
 that the elements, which never break, overestimate the load. A zone reaching
 two horizons below and above the corner and one into the horizontal leg
-([0, 0.32] x [0.11, 0.39]) only delays it (0.13 mm at dx = 10 mm, m = 7: 8239 N
-after it, 6876 N before; [0, 0.16, 0.32, 0.39]: 0.14 mm, 7375 N before).
+([0, 0.32] x [0.11, 0.39]) only delays it (0.14 mm at dx = 10 mm, m = 7: 8238 N
+after it, 7358 N before; [0, 0.16, 0.32, 0.39]: 0.14 mm, 7375 N before; a PD-FEM bond
+counts from a damage of 0.01, stop 27: 0.13 mm and 6876 N before, when any damage did).
 The first damaged PD-FEM bonds run down to FEM nodes near the end of the
 fixed edge, where the bending of the leg concentrates the stress. The zone
 has to reach to within a horizon of the support, whose bonds within one

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
@@ -331,9 +332,9 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     )
 
 
-def interface_damage(model, damaged: np.ndarray) -> str | None:
+def interface_damage(model, damaged: np.ndarray, damage: np.ndarray) -> str | None:
     """The warning (the same on every rank) if the `damaged` bonds (local bond indices) include
-    bonds from PD nodes to FEM nodes, else None (collective).
+    bonds from PD nodes to FEM nodes, else None (collective); `damage`: theirs (the largest is named).
 
     The coupling has no crack model on the FEM side: an element touching a PD node stays intact,
     so once the bonds across the interface fail the elements pull on their FEM nodes with nothing
@@ -343,20 +344,23 @@ def interface_damage(model, damaged: np.ndarray) -> str | None:
     """
     fam = model.family
     bonds = np.asarray(damaged, dtype=np.int64)
-    hit = bonds[~fam.is_pd[fam.j[bonds]]]
+    to_fem = ~fam.is_pd[fam.j[bonds]]
+    hit = bonds[to_fem]
     n = model.comm.allreduce(len(hit))
     if n == 0:
         return None
+    local = np.asarray(damage, dtype=float)[to_fem]
+    most = model.comm.allreduce(float(local.max()) if len(local) else 0.0, op=MPI.MAX)
     ends = np.concatenate([fam.x[fam.i[hit]], fam.x[fam.j[hit]]], axis=1)  # (xi, yi, xj, yj)
     first = ends[np.lexsort(ends.T[::-1])[0]] if len(hit) else None  # the same on any partition
     first = min(tuple(f) for f in model.comm.allgather(first) if f is not None)
     i, j = np.array(first[:2]), np.array(first[2:])
     return (
         f"{n} bonds from PD nodes to FEM nodes are damaged (the first from the PD node at {_fmt(i)} "
-        f"to the FEM node at {_fmt(j)}): the crack has reached the PD-FEM interface, where the "
-        "elements stay intact, so the reactions no longer balance and the load is overestimated "
-        "from here on (it may even change sign). Extend the PD zone beyond where the crack can "
-        "go, or let it grow (pdcouple.adaptive.AdaptiveProblem)"
+        f"to the FEM node at {_fmt(j)}; the largest damage {most:.3g}): the crack has reached the "
+        "PD-FEM interface, where the elements stay intact, so the reactions no longer balance and "
+        "the load is overestimated from here on (it may even change sign). Extend the PD zone "
+        "beyond where the crack can go, or let it grow (pdcouple.adaptive.AdaptiveProblem)"
     )
 
 

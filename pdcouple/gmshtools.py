@@ -121,8 +121,8 @@ def grid_body(
             f"parameter growth = {growth!r} must be a number in (0, 1]: the element size's increase "
             "per unit distance"
         )
-    _check_boxes(pd_boxes, "PD box", dx)
-    _check_boxes(candidate_boxes, "candidate box", dx)
+    _check_boxes(pd_boxes, "PD box", dx, origin)
+    _check_boxes(candidate_boxes, "candidate box", dx, origin)
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     body_box = (min(xs), min(ys), max(xs), max(ys))
     structured = list(pd_boxes) + list(candidate_boxes)
@@ -167,9 +167,10 @@ def grid_body(
         _randomise_diagonals(gmsh, tags, np.random.default_rng(seed))
 
 
-def _check_boxes(boxes, name: str, dx: float) -> None:
+def _check_boxes(boxes, name: str, dx: float, origin=(0.0, 0.0)) -> None:
     """Refuse a box that is not (x0, y0, x1, y1) with x0 < x1 and y0 < y1 (given as x0 y0 x1 y1 with
-    x0 > x1, gmsh aborted the process: a C++ exception Python cannot catch, fresh user)."""
+    x0 > x1, gmsh aborted the process: a C++ exception Python cannot catch, fresh user), one
+    narrower than a grid cell (dx in mm with the geometry in m) or off the grid lines, naming it."""
     for k, box in enumerate(boxes):
         ok = len(box) == 4 and all(isinstance(v, (int, float)) and np.isfinite(v) for v in box)
         if not (ok and box[2] - box[0] > 1e-9 * dx and box[3] - box[1] > 1e-9 * dx):
@@ -177,6 +178,19 @@ def _check_boxes(boxes, name: str, dx: float) -> None:
                 f"{name} {k} = {tuple(box)!r} must be (x0, y0, x1, y1) with x0 < x1 and y0 < y1 "
                 "(its lower left corner first)"
             )
+        size = (box[2] - box[0], box[3] - box[1])
+        if min(size) < dx * (1 - 1e-9):
+            raise MeshError(
+                f"{name} {k} = {tuple(box)!r} is {size[0]:g} x {size[1]:g}, smaller than one grid "
+                f"cell of dx = {dx:g}: are dx and the geometry in the same units?"
+            )
+        for v, axis in zip(box, "xyxy"):
+            o = origin[0] if axis == "x" else origin[1]
+            if abs(o + round((v - o) / dx) * dx - v) > 1e-6 * dx:
+                raise MeshError(
+                    f"{name} {k} = {tuple(box)!r}: its {axis} = {v:g} is not on a grid line (spacing "
+                    f"dx = {dx:g} from {o:g}); put its edges on grid lines"
+                )
 
 
 def _structured_region(body_box: Box, structured: list, band: float | None, origin, dx: float) -> Box:

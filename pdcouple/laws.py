@@ -148,6 +148,9 @@ class Bilinear:
     s0: float
     k_r: float
     name: str = "bilinear"
+    # (horizon, plane) of the G0 that k_r was derived from (from_fracture_energy): checked against
+    # the model's (a plane-stress G0 on a plane-strain model is 6 % off, accepted silently: fresh user)
+    fitted_to: tuple | None = field(default=None, compare=False, repr=False)
     smooth = False
 
     def __post_init__(self):
@@ -167,7 +170,19 @@ class Bilinear:
                 f"parameter G_F = {G_F!r} must exceed the brittle (PMB) fracture energy of s0, "
                 f"{G0:.6g} J/m^2 here: the bilinear law's k_r = G_F / G0 must be > 1"
             )
-        return cls(s0, G_F / G0)
+        return cls(s0, G_F / G0, fitted_to=(float(horizon), plane))
+
+    def check_model(self, model) -> None:
+        """Refuse a model whose horizon or plane differs from the one k_r was derived for."""
+        if self.fitted_to is None:
+            return
+        horizon, plane = self.fitted_to
+        if plane != model.plane or not math.isclose(horizon, model.horizon, rel_tol=1e-9):
+            raise MaterialError(
+                f"the bilinear law's k_r = {self.k_r:.6g} comes from G_F for horizon {horizon:g} m, plane "
+                f"{plane!r}, but the model has horizon {model.horizon:g} m, plane {model.plane!r}: pass "
+                "model.horizon and model.plane to Bilinear.from_fracture_energy"
+            )
 
     @property
     def sc(self) -> float:

@@ -66,6 +66,10 @@ if TYPE_CHECKING:
     from .model import CoupledModel
 
 _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage relaxation on rank 0
+# damage from which a PD -> FEM bond counts as the crack reaching the interface: a softening bond
+# 0.9 % past s0 at k_r = 7 (a bond 1.4e-6 past s0 by round-off, at a free edge 4 horizons from the
+# crack, set off the warning and the summary's interface displacement: fresh user); PMB: broken
+INTERFACE_DAMAGE = 0.01
 COMMIT_NOTES = {"interface", "free part"}  # the warnings commit() gives (the others: at set-up)
 SNES_DEFAULTS = {
     "snes_type": "newtonls",
@@ -139,6 +143,8 @@ class DamageProblem:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
             self.law = law if law is not None else Elastic()
+            if hasattr(self.law, "check_model"):
+                self.law.check_model(model)
             self.cracks = crack_polylines(cracks)
             notes = [check_crack_path(model, self.cracks)]  # warnings: issued after the set-up
             self.constraints = resolve_dirichlet(model, bcs)
@@ -508,7 +514,8 @@ class DamageProblem:
         if self._interface is None or self._interface[0] is not fam:  # PD -> FEM bonds: once
             self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
         b = self._interface[1]
-        note = interface_damage(self.model, b[(self.state.damage[b] > 0) & ~self.initial_cut[b]])
+        hit = b[(self.state.damage[b] >= INTERFACE_DAMAGE) & ~self.initial_cut[b]]
+        note = interface_damage(self.model, hit, self.state.damage[hit])
         if note:  # the same on every rank; the load again after a rejected try (restore), once warned
             self.interface_load = self.load if self.interface_load is None else self.interface_load
         return None if warned else note

@@ -442,7 +442,8 @@ def plot_damage(
 
 
 def auto_scale(model, u, fraction: float = 0.1) -> float:
-    """Magnification making the largest displacement `fraction` of the body size (collective)."""
+    """Magnification making the largest displacement about `fraction` of the body size, to one
+    significant digit (a title said "x 999" for one mesh and "x 1e+03" for another; collective)."""
     from mpi4py import MPI
 
     U = node_values(model, u) if isinstance(u, dfx.Function) else np.asarray(u, dtype=float)
@@ -455,7 +456,7 @@ def auto_scale(model, u, fraction: float = 0.1) -> float:
         - comm.allreduce(float(x[:, k].min(initial=np.inf)), op=MPI.MIN)
         for k in range(2)
     )
-    return fraction * extent / umax if umax > 0 else 1.0
+    return float(f"{fraction * extent / umax:.1g}") if umax > 0 else 1.0
 
 
 def plot_deformed(

@@ -737,6 +737,49 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
         assert texts[0].startswith(f"{sum(counts)} bonds from PD nodes to FEM nodes are damaged (the first")
 
 
+def test_a_bilinear_law_fitted_for_another_plane_or_horizon_is_refused(model):
+    """Bilinear.from_fracture_energy(..., "stress") on a plane-strain model was accepted silently,
+    with k_r 6 % off (fresh user)."""
+    from pdcouple.laws import pmb_fracture_energy
+
+    E, s0 = 72e9, 1e-4
+    G_F = 5.0 * pmb_fracture_energy(s0, E, model.horizon, model.plane)
+    other = "strain" if model.plane == "stress" else "stress"
+    for horizon, plane, needle in [
+        (model.horizon, other, f"plane {other!r}, but the model has horizon"),
+        (0.5 * model.horizon, model.plane, f"horizon {0.5 * model.horizon:g} m"),
+    ]:
+        law = Bilinear.from_fracture_energy(s0, G_F, E, horizon, plane)
+        expect_error(pdc.MaterialError, lambda law=law: damage_problem(model, law=law), needle)
+    fitted = Bilinear.from_fracture_energy(s0, G_F, E, model.horizon, model.plane)
+    assert fitted == Bilinear(s0, fitted.k_r)  # the same law, its origin aside
+    damage_problem(model, law=fitted).destroy()
+
+
+def test_round_off_damage_at_the_interface_is_not_the_crack(model):
+    """A softening PD -> FEM bond 1.4e-6 past s0 (damage 1.7e-6, at a free edge four horizons from
+    the crack) set off the interface warning and the summary's interface displacement (fresh
+    user): damage from INTERFACE_DAMAGE on counts, and the warning names the largest."""
+    from pdcouple.nonlinear import INTERFACE_DAMAGE
+
+    problem = damage_problem(model, law=Bilinear(1e-4, 7.0), cracks=())
+    fam = model.family
+    to_fem = np.flatnonzero(~fam.is_pd[fam.j])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        problem.state.damage[to_fem[:1]] = 1.7e-6
+        problem.check_interface()
+        assert problem.interface_load is None
+        problem.state.damage[to_fem[:1]] = 0.02
+        problem.check_interface()
+    texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
+    has = COMM.allreduce(len(to_fem) > 0, op=MPI.LOR)
+    assert has and problem.interface_load == 0.0 and len(texts) == (COMM.rank == 0)
+    assert not texts or "the largest damage 0.02)" in texts[0]
+    assert 0 < INTERFACE_DAMAGE <= 0.02
+    problem.destroy()
+
+
 def test_fresh_user_messages(out_dir):
     """Four messages a fresh user found obscure."""
     from pdcouple.checkpoint import _first_difference

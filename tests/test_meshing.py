@@ -248,8 +248,17 @@ def test_a_hole_outside_the_body_or_over_another_is_refused_by_name(holes, needl
             r"PD box 0 = \(0.12, 0.03, 0.08, 0.07\) must be \(x0, y0, x1, y1\)",
         ),
         ({"pd_box": (0.08, 0.03, 0.08, 0.07)}, "with x0 < x1 and y0 < y1"),
+        (  # dx in mm, the geometry in m: 'outline vertex 1 ... off its grid lines' (fresh user)
+            {"dx": 1.0, "band": 4.0},
+            r"PD box 0 = \(0.08, 0.03, 0.12, 0.07\) is 0.04 x 0.04, smaller than one grid cell of "
+            "dx = 1: are dx and the geometry in the same units",
+        ),
+        (  # 'coordinate 0.0755 is not on the grid of spacing 0.001 from 0.0' (fresh user)
+            {"pd_box": (0.0755, 0.03, 0.12, 0.07)},
+            r"PD box 0 = \(0.0755, 0.03, 0.12, 0.07\): its x = 0.0755 is not on a grid line",
+        ),
     ],
-    ids=["inverted", "zero-width"],
+    ids=["inverted", "zero-width", "units", "off-grid"],
 )
 def test_an_inverted_box_is_refused_by_name(mesh, needle):
     """Upper corner first, gmsh aborted the whole process (a C++ exception, fresh user). (A coarse

@@ -98,9 +98,9 @@ def test_plot_deformed_takes_functions_and_arrays(model, shared_tmp):
     dfx.function_array(u)[:] = U.ravel()
     check(picture(plot.plot_deformed(model, u, shared_tmp / "deformed.png", size=SIZE)))
     check(picture(plot.plot_deformed(model, U, shared_tmp / "deformed_5.png", scale=5.0, size=SIZE)))
-    assert plot.auto_scale(model, U) == pytest.approx(
-        0.1 * 0.06 / np.linalg.norm([0.06 * 0.04e-4, 2e-3 * 0.06**2])
-    )
+    exact = 0.1 * 0.06 / np.linalg.norm([0.06 * 0.04e-4, 2e-3 * 0.06**2])
+    assert plot.auto_scale(model, U) == float(f"{exact:.1g}")  # one significant digit, for the title
+    assert plot.auto_scale(model, U * exact / 999.3) == 1000.0  # not "x 999"
 
 
 @pytest.mark.mpi
