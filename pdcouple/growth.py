@@ -96,7 +96,6 @@ class Decision:
         asking: coordinates of the nodes that ask to turn PD (inside the region).
         outside: coordinates of asking nodes outside the candidate region.
         by_strain, by_damage: asking nodes per criterion (a node may count twice).
-        outside_by_strain, outside_by_damage: the same for the nodes outside.
         outside_criteria: per row of `outside`, whether it asks by strain and by damage (n, 2).
         max_strain_ratio: largest principal strain / s0 among the examined FEM nodes.
     """
@@ -108,8 +107,6 @@ class Decision:
     by_strain: int
     by_damage: int
     max_strain_ratio: float
-    outside_by_strain: int = 0
-    outside_by_damage: int = 0
     outside_criteria: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), bool))
 
 
@@ -202,8 +199,6 @@ def decide(problem, growth: Growth, initial: np.ndarray, s0: float) -> Decision:
         count(by_strain),
         count(by_damage),
         ratio_max,
-        count(by_strain & out),
-        count(by_damage & out),
         why_out,
     )
 

@@ -232,10 +232,10 @@ def test_the_region_edge_message_names_the_criteria_of_the_new_nodes():
     )
     a, b = np.array([[0.0, 0.0]]), np.array([[0.002, 0.0]])
     none, no_points = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-    first = Decision(none, 0, no_points, a, 1, 0, 0.6, 1, 0, np.array([[True, False]]))
+    first = Decision(none, 0, no_points, a, 1, 0, 0.6, np.array([[True, False]]))
     stepper._check_outside(first, 0.1)
     both = np.array([[True, False], [False, True]])
-    stepper._check_outside(Decision(none, 0, no_points, np.vstack([a, b]), 1, 1, 0.6, 1, 1, both), 0.2)
+    stepper._check_outside(Decision(none, 0, no_points, np.vstack([a, b]), 1, 1, 0.6, both), 0.2)
     assert "1 more FEM node(s)" in messages[-1] and "by the damage criterion" in messages[-1]
     assert stepper.outside[-1]["new_nodes"] == 1 and stepper.outside[-1]["nodes"] == 2
     assert (stepper.outside[-1]["by_strain"], stepper.outside[-1]["by_damage"]) == (0, 1)
