@@ -43,11 +43,15 @@ def _inside_polygon(p, poly) -> bool:
     return inside
 
 
+def _off_grid(v: float, origin: float, dx: float) -> bool:
+    """Whether coordinate v lies off the grid lines of spacing dx from origin (by > 1e-6 dx)."""
+    return abs(origin + round((v - origin) / dx) * dx - v) > 1e-6 * dx
+
+
 def _on_grid(v: float, origin: float, dx: float) -> float:
-    k = round((v - origin) / dx)
-    if abs(origin + k * dx - v) > 1e-6 * dx:
+    if _off_grid(v, origin, dx):
         raise ValueError(f"coordinate {v} is not on the grid of spacing {dx} from {origin}")
-    return origin + k * dx
+    return origin + round((v - origin) / dx) * dx
 
 
 def _snap_out(v: float, origin: float, dx: float, down: bool) -> float:
@@ -186,7 +190,7 @@ def _check_boxes(boxes, name: str, dx: float, origin=(0.0, 0.0)) -> None:
             )
         for v, axis in zip(box, "xyxy"):
             o = origin[0] if axis == "x" else origin[1]
-            if abs(o + round((v - o) / dx) * dx - v) > 1e-6 * dx:
+            if _off_grid(v, o, dx):
                 raise MeshError(
                     f"{name} {k} = {tuple(box)!r}: its {axis} = {v:g} is not on a grid line (spacing "
                     f"dx = {dx:g} from {o:g}); put its edges on grid lines"
@@ -237,16 +241,14 @@ def _check_vertices_on_grid(outline, region: Box, origin, dx: float) -> None:
     for k, v in enumerate(outline):
         for axis, name in ((0, "x"), (1, "y")):
             lo, hi, o = region[axis], region[axis + 2], origin[axis]
-            if lo - 1e-9 * dx <= v[axis] <= hi + 1e-9 * dx:
-                q = (v[axis] - o) / dx
-                if abs(q - round(q)) * dx > 1e-6 * dx:
-                    raise MeshError(
-                        f"outline vertex {k} at {_fmt(v)}: its {name} lies within the structured grid "
-                        f"({name} {lo:.6g} to {hi:.6g}: the PD zone and its band) but off its grid lines "
-                        f"(spacing {dx:.6g} from {o:.6g}), and the grid is cut into blocks along it; move "
-                        "the vertex (a load patch's edge, say) onto a grid line, or the PD zone and its "
-                        "band away from it"
-                    )
+            if lo - 1e-9 * dx <= v[axis] <= hi + 1e-9 * dx and _off_grid(v[axis], o, dx):
+                raise MeshError(
+                    f"outline vertex {k} at {_fmt(v)}: its {name} lies within the structured grid "
+                    f"({name} {lo:.6g} to {hi:.6g}: the PD zone and its band) but off its grid lines "
+                    f"(spacing {dx:.6g} from {o:.6g}), and the grid is cut into blocks along it; move "
+                    "the vertex (a load patch's edge, say) onto a grid line, or the PD zone and its "
+                    "band away from it"
+                )
 
 
 def _check_hole(hole, k: int, outline, before) -> None:
