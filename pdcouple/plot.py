@@ -300,8 +300,10 @@ def _field_map(
     sci: bool = False,
     squares: bool = False,
     broken: np.ndarray | None = None,
+    window: Sequence[float] | None = None,
 ) -> Path:
     size = check_size(size)
+    view = None if window is None else _window(window)
     cracks = polylines(cracks)
     mesh = whole = gather_mesh(model)
     if broken is not None:  # the undeformed outline stays the body's
@@ -313,7 +315,7 @@ def _field_map(
     def build():
         x = mesh.x if U_all is None else mesh.x + scale * U_all
         lo, hi = _colour_limits(v, clim)
-        bounds = box_of(np.vstack([x, mesh.x]) if undeformed else x)
+        bounds = box_of(np.vstack([x, mesh.x]) if undeformed else x) if view is None else view
         style = dict(
             cmap=cmap,
             clim=(lo, hi),
@@ -342,6 +344,14 @@ def _field_map(
         return [panel], options
 
     return draw_on_root(model.comm, path, size, build)
+
+
+def _window(window) -> tuple[float, float, float, float]:
+    """A picture's window (x0, y0, x1, y1) as a view (x0, x1, y0, y1), refused unless x0 < x1, y0 < y1."""
+    w = np.asarray(window, dtype=float).ravel()
+    if w.shape != (4,) or not np.all(np.isfinite(w)) or not (w[0] < w[2] and w[1] < w[3]):
+        raise PdcoupleError(f"window = {window!r} must be (x0, y0, x1, y1) with x0 < x1 and y0 < y1")
+    return float(w[0]), float(w[2]), float(w[1]), float(w[3])
 
 
 def _without_cracked_cells(mesh: MeshData, bonds: BondData) -> MeshData:
@@ -408,6 +418,7 @@ def plot_damage(
     title: str = "damage",
     size: Size = (1200, 900),
     cmap: str = "YlOrRd",
+    window: Sequence[float] | None = None,
 ) -> Path:
     """Node damage (0 intact, 1 every bond broken) with the initial crack(s) in black.
 
@@ -423,11 +434,14 @@ def plot_damage(
         title: text above the map (e.g. the load step).
         size: picture size in pixels.
         cmap: matplotlib colour map name.
+        window: the region (x0, y0, x1, y1) to show, such as the PD zone of a large body
+            (default: the whole body).
     """
     return _field_map(
         model,
         path,
         phi,
+        window=window,
         title=title,
         label=r"damage $\varphi$",
         cmap=cmap,

@@ -92,6 +92,29 @@ def test_plot_damage_with_crack(model, shared_tmp):
 
 
 @pytest.mark.mpi
+def test_plot_damage_window_shows_the_region_asked_for(model, shared_tmp):
+    """A window on the PD zone draws the damaged band larger than the whole-body picture."""
+    phi, _ = fields(model)
+    whole = plot.plot_damage(model, phi, shared_tmp / "whole.png", size=SIZE)
+    zoom = plot.plot_damage(model, phi, shared_tmp / "zoom.png", window=(0.02, 0.015, 0.03, 0.025), size=SIZE)
+    check(picture(zoom))
+    red = COMM.bcast([_damaged_pixels(p) for p in (whole, zoom)] if COMM.rank == 0 else None)
+    assert red[1] > 4 * red[0] > 0, red  # the window is a sixth of the PD zone's width
+    for bad in [(0.03, 0.0, 0.02, 0.01), (0.0, 0.0, 1.0), (0.0, np.nan, 1.0, 1.0)]:
+        with pytest.raises(PdcoupleError, match="window"):
+            plot.plot_damage(model, phi, shared_tmp / "bad.png", window=bad)
+
+
+def _damaged_pixels(path) -> int:
+    """Pixels of a damage map in the colours of damage above 0.6 (YlOrRd's reds)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        rgb = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
+    return int(np.sum((rgb[:, 0] > 150) & (rgb[:, 1] < 90) & (rgb[:, 2] < 90)))
+
+
+@pytest.mark.mpi
 def test_plot_deformed_takes_functions_and_arrays(model, shared_tmp):
     _, U = fields(model)
     u = dfx.Function(model.V)
