@@ -67,6 +67,8 @@ pictures: demo
 	$(MPIRUN) -n 2 $(PY) demos/lpanel_adaptive.py --reference $(OUT)/lpanel --quiet --out $(OUT)/lpanel_adaptive
 	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model coupled --quiet --out $(OUT)/3pb
 	$(MPIRUN) -n 2 $(PY) demos/three_point_bending.py --model pd --quiet --out $(OUT)/3pb_pd
+	$(MPIRUN) -n 2 $(PY) demos/griffith.py --quiet --out $(OUT)/griffith
+	$(MPIRUN) -n 2 $(PY) demos/griffith.py --m 3 --quiet --out $(OUT)/griffith_m3
 	$(PY) docs/pictures.py --results $(OUT)
 
 clean:

@@ -8,7 +8,8 @@ fills, draws the comparisons the README shows and copies the demos' own pictures
 * ``equilibrium.png``: the equilibrium demo's out-of-balance plot;
 * ``lpanel_curve.png``: L-panel curves against Winkler's experiment, ``lpanel_damage.png``,
   ``lpanel_adaptive_zone.png`` (the adaptive zone's final extent);
-* ``3pb_curve.png``: three-point bending, coupled and pure PD, ``3pb_damage.png``.
+* ``3pb_curve.png``: three-point bending, coupled and pure PD, ``3pb_damage.png``;
+* ``griffith_curve.png``: Griffith's crack at m = 4 and 3 against LEFM, ``griffith_damage.png``.
 
 A run directory that is missing is skipped with a message.
 """
@@ -101,6 +102,39 @@ def three_point_bending(res: Path) -> None:
     shutil.copy(res / "3pb" / "damage.png", IMG / "3pb_damage.png")
 
 
+def griffith(res: Path) -> None:
+    """Remote stress over LEFM's critical stress against the grip displacement over LEFM's."""
+    import json
+
+    curves = []
+    for name, label in [("griffith", "coupled, m = 4"), ("griffith_m3", "coupled, m = 3")]:
+        if not (res / name).exists():
+            continue
+        s = json.loads((res / name / "summary.json").read_text())
+        g = s["geometry"]
+        x, y = curve(res / name, scale_x=1.0 / g["u_critical"], scale_y=1.0 / (g["width"] * g["sigma_c"]))
+        end = s["interface_damage_at_displacement"]  # beyond it the intact elements carry the load
+        keep = x <= (np.inf if end is None else end / g["u_critical"] * (1 + 1e-9))
+        curves.append({"label": label, "x": x[keep], "y": y[keep]})
+    curves.append(
+        {
+            "label": "LEFM (Griffith, Feddersen)",
+            "x": [0.0, max(c["x"].max() for c in curves)],
+            "y": [1.0, 1.0],
+            "style": "dashed",
+        }
+    )
+    plot_curves(
+        IMG / "griffith_curve.png",
+        curves,
+        "grip displacement / LEFM's at the critical stress",
+        "remote stress / LEFM's critical stress",
+        title="centre crack in a plate, PMB bonds (to where the crack reaches the PD-FEM interface)",
+        csv=False,
+    )
+    shutil.copy(res / "griffith" / "damage.png", IMG / "griffith_damage.png")
+
+
 def equilibrium(res: Path) -> None:
     pngs = sorted((res / "equilibrium").glob("*.png"))
     shutil.copy(pngs[0], IMG / "equilibrium.png")
@@ -115,6 +149,7 @@ def main(argv=None) -> int:
         (cantilever, "cantilever"),
         (lpanel, "lpanel"),
         (three_point_bending, "3pb"),
+        (griffith, "griffith"),
         (equilibrium, "equilibrium"),
     ]:
         if not (args.results / needs).exists():

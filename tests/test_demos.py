@@ -21,6 +21,7 @@ CASES = {
     "three_point_bending": ["--model", "coupled", "--u-max", "0.02e-3", "--steps", "2"],
     "lpanel": ["--model", "coupled", "--dx", "10e-3", "--u-max", "0.02e-3", "--steps", "2"],
     "adaptive": ["--dx", "3e-5", "--steps", "3"],
+    "griffith": ["--dx", "2e-3", "--a", "0.021", "--steps", "16"],
     "lpanel_adaptive": ["--dx", "10e-3", "--u-max", "0.1e-3", "--steps", "4"],
 }
 

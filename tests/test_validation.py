@@ -7,7 +7,9 @@ demos/three_point_bending.py and bench/payoff.py).
 * three-point bending: 122 x 31 nodes, 341 PD nodes, 3330 Q4 elements, and
   the notch cuts exactly the bonds that cross x = 0.3025 at y <= 0.075;
 * elastic stiffness of each coupled model against a pure FEM model of the
-  same geometry (same mesh, same Poisson ratios) within a few percent.
+  same geometry (same mesh, same Poisson ratios) within a few percent;
+* Griffith's centre crack: the stress at which the crack runs against LEFM's
+  closed form, closer to it as the horizon factor grows.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pdcouple.laws import Bilinear, pmb_fracture_energy
 
 lpanel = load_demo("lpanel")
 tpb = load_demo("three_point_bending")
+griffith = load_demo("griffith")
 COMM = MPI.COMM_WORLD
 
 
@@ -319,3 +322,33 @@ def test_three_point_bending_strip_takes_ceil_half_of_its_columns_up_to_mid_span
     run stopped on a crack leaving the PD zone (fresh user)."""
     x0, _, x1, _ = tpb.geometry(strip=strip)["pd_box"]
     assert (x0, x1) == pytest.approx(box, abs=1e-12)
+
+
+# --- Griffith's crack -------------------------------------------------------------------
+def test_lefm_critical_stress_is_griffith_with_the_width_correction():
+    E, G0 = griffith.E, griffith.G0
+    wide = griffith.lefm_critical_stress(0.01, 1e6, "stress", 1 / 3)
+    assert wide == pytest.approx(np.sqrt(E * G0 / (np.pi * 0.01)), rel=1e-9)  # Griffith (1921)
+    # Feddersen: K = sigma sqrt(pi a sec(pi a / W)); at 2a / W = 0.5, sec(pi / 4) = sqrt(2)
+    assert griffith.lefm_critical_stress(0.01, 0.04, "stress", 1 / 3) == pytest.approx(wide / 2**0.25)
+    strain = griffith.lefm_critical_stress(0.01, 1e6, "strain", 0.25)
+    assert strain == pytest.approx(wide / np.sqrt(1 - 0.25**2))  # E' = E / (1 - nu^2)
+
+
+def test_griffith_crack_runs_at_the_lefm_stress(shared_tmp):
+    """The coupled model's centre crack (PD around it, graded elements elsewhere) runs at 1.117 times
+    LEFM's stress at m = 3 and 1.039 at m = 4 (the demo's study: the ratio is set by m, not by dx,
+    the plate or the zone), straight from both tips; at m = 3 its first bond breaks at 1.040."""
+    ratio, first = {}, {}
+    for m in ("3", "4"):
+        out = shared_tmp / f"griffith_m{m}"
+        assert griffith.main(["--m", m, "--quiet", "--no-pictures", "--check", "--out", str(out)]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        ratio[m] = summary["ratio"]
+        first[m] = summary["first_break_stress"] / summary["lefm_critical_stress"]
+        assert summary["validation"]["pass"], summary["validation"]
+        (x0, _), (x1, _) = summary["geometry"]["crack"]
+        lo, hi = summary["crack_path"]["x_range"]
+        assert lo < x0 - 5e-3 and hi > x1 + 5e-3  # ran at least 5 cells from each tip
+    assert 1.0 < ratio["3"] < 1.15 and 1.0 < ratio["4"] < ratio["3"] - 0.05, ratio
+    assert abs(first["3"] - 1.0) < 0.06 and first["4"] < first["3"], first  # the first bond
