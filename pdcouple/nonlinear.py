@@ -70,7 +70,16 @@ _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage rela
 # 0.9 % past s0 at k_r = 7 (a bond 1.4e-6 past s0 by round-off, at a free edge 4 horizons from the
 # crack, set off the warning and the summary's interface displacement: fresh user); PMB: broken
 INTERFACE_DAMAGE = 0.01
-COMMIT_NOTES = {"interface", "free part"}  # the warnings commit() gives (the others: at set-up)
+# the warnings that solve() and commit() give (the others: at set-up)
+COMMIT_NOTES = {"interface", "free part", "null pivots"}
+# MUMPS's null pivot detection (ICNTL(24)), a pivot row below CNTL(3) = 1e-9 times the matrix's
+# norm counting as null: a singular Jacobian (a part free to slide) is then factorised with that
+# motion fixed, and counted. Without it MUMPS stopped on an exactly zero pivot ("numerically
+# singular", INFOG(1) = -10) and the step failed with a NaN residual (a pure PD Griffith plate
+# held in x at one corner, once its crack had cut it in two); a round-off pivot it kept, silently.
+# The round-off pivots of such slides measured 1e-12 to 1e-10 of the norm; a node's own stiffness
+# counts as detached below 1e-8 of its intact value (assembly's guard)
+NULL_PIVOTS = {"mat_mumps_icntl_24": "1", "mat_mumps_cntl_3": "1e-9"}
 SNES_DEFAULTS = {
     "snes_type": "newtonls",
     "snes_rtol": 1e-9,
@@ -197,6 +206,7 @@ class DamageProblem:
             self._rate = 1.0
             self.secant_solves = 0
             self.relaxations = 0
+            self.null_pivots = 0  # the most null pivots of a factorisation (:meth:`_check_null_pivots`)
             self._factorised_before = 0  # factorisations of the run before a restart
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
             if "free part" not in self._warned:  # an initial crack across the body
@@ -225,6 +235,9 @@ class DamageProblem:
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:  # a refused pc_type raises here, before any PETSc object is made
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
+        else:  # the factorisation's: the low-rank solver's own LU, or the KSP's
+            lu = "lu_" if reuse and self.op.has_bonds else ""
+            defaults.update({lu + k: v for k, v in NULL_PIVOTS.items()})
         snes = PETSc.SNES().create(self.comm)
         snes.setOptionsPrefix(prefix)
         opts = Options(prefix, options, defaults)
@@ -371,6 +384,7 @@ class DamageProblem:
         self._options.warn_unused(self.comm)  # the first solve has read every option it will
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
+        self._check_null_pivots()
         self._after_failure(reason)
         if reason <= 0 and fallback and self.secant_fallback and not self.law.smooth:
             # Where bonds soften together the exact tangent can be indefinite and
@@ -387,8 +401,33 @@ class DamageProblem:
             self.secant_solves += 1
             reason = self.snes.getConvergedReason()
             its += self.snes.getIterationNumber()
+            self._check_null_pivots()
             self._after_failure(reason)
         return reason, its
+
+    def _check_null_pivots(self) -> None:
+        """Warn (once) when the last factorisation found null pivots: the Jacobian is singular.
+
+        The free-part check names a part that broken bonds cut off; this also sees a part joined
+        to the rest only by bonds that cannot hold it (a hinge, a slider), and any other cause.
+        """
+        n = self._null_pivots()
+        self.null_pivots = max(self.null_pivots, n)
+        if n:
+            self._post({"null pivots": null_pivot_note(n, self.load)})
+
+    def _null_pivots(self) -> int:
+        """Null pivots of the last factorisation (MUMPS INFOG(28); the same on every rank)."""
+        if self._lowrank is not None:
+            return self._lowrank.null_pivots
+        pc = self.snes.getKSP().getPC()
+        if pc.getType() != "lu" or pc.getFactorSolverType() != "mumps":
+            return 0
+        try:  # a SNES that failed before its first linear solve has no factor
+            F = pc.getFactorMatrix()
+            return int(F.getMumpsInfog(28)) if F.getMumpsInfog(1) >= 0 else 0
+        except PETSc.Error:
+            return 0
 
     def _after_failure(self, reason: int) -> None:
         """After a failed solve, the next one sets the linear solver up afresh.
@@ -710,6 +749,18 @@ def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
         out[name] = int(value)
     raise_on_all(comm, message, PdcoupleError)
     return out  # values that differ between ranks: refused by linear.same_options
+
+
+def null_pivot_note(n: int, load: float) -> str:
+    """The warning of a singular Jacobian: `n` null pivots at load factor `load`."""
+    return (
+        f"the Jacobian is singular: its factorisation found {n} null pivot{'s' if n > 1 else ''} at "
+        f"load factor {load:.6g}. A part of the body moves without resistance: broken bonds cut it "
+        "off (a warning then names the part), or joined to the rest only by bonds that cannot hold it (all "
+        "through one point: a hinge; all parallel: a slider). The solver fixes that motion and goes "
+        "on; forces and damage do not depend on it, but the displacement along it is arbitrary and "
+        "differs between rank counts: hold such parts with a Dirichlet condition to compare displacements"
+    )
 
 
 def inner_lu_options(prefix: str, options: dict | None, chosen: dict) -> dict:

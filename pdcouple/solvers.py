@@ -85,6 +85,7 @@ class LowRankLU:
         self._failed = False  # the last factorisation failed (singular matrix): redo it from scratch
         self.failed_factorisations = 0
         self.factorisations = 0
+        self.null_pivots = 0  # of the last factorisation (MUMPS INFOG(28), with ICNTL(24) on)
         self.reasons = {"guard": 0, "split": 0, "rank": 0, "conditioning": 0}
         self.n_dof = 2 * operator.n_owned
         # W = A0^{-1} U on every local node incl. ghosts (or at the bond ends only, `_row_of`), in
@@ -218,6 +219,8 @@ class LowRankLU:
         self.lu.setOperators(self.P)
         self.lu.setUp()
         self.factorisations += 1
+        F = self.lu.getPC().getFactorMatrix()
+        self.null_pivots = int(F.getMumpsInfog(28)) if F.getMumpsInfog(1) >= 0 else 0
         if self.op.has_bonds:
             self.t_ref = self.op.tangent.copy()
             self.guard_ref = self.op.guarded.copy()

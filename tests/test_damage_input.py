@@ -22,7 +22,7 @@ from mpi4py import MPI
 import pdcouple as pdc
 from pdcouple.assembly import _partners
 from pdcouple.checkpoint import node_bond_keys
-from pdcouple.errors import MaterialError, PdcoupleError
+from pdcouple.errors import MaterialError, PdcoupleError, PdcoupleWarning
 from pdcouple.laws import PMB, Bilinear, Elastic
 from pdcouple.material import critical_stretch
 from pdcouple.nonlinear import DamageProblem, SolveResult
@@ -853,10 +853,34 @@ def test_a_part_cut_free_is_named(top, cracks, free):
     problem.destroy()
     texts = [str(w.message) for w in caught if "cut free by broken bonds" in str(w.message)]
     assert len(texts) == int(free is not None and COMM.rank == 0), texts
+    # the factorisation sees the same: one null pivot (the slide), and says so
+    assert problem.null_pivots == int(free is not None)
+    singular = [str(w.message) for w in caught if "null pivot" in str(w.message)]
+    assert len(singular) == int(free is not None and COMM.rank == 0), singular
+    assert not singular or singular[0].startswith("the Jacobian is singular: its factorisation found 1 null")
     if texts:
         assert texts[0].startswith("1 part of the body cut free") and f"free in {free})" in texts[0]
         n_upper = 21 * 6  # the nodes above the crack (y >= 7 mm) on the 21 x 13 grid
         assert f"the largest: {n_upper} nodes around (0.01, 0.0095)" in texts[0]
+
+
+def test_null_pivot_detection_is_an_option_a_user_can_turn_off():
+    """MUMPS's null pivot detection (ICNTL(24) = 1, CNTL(3) = 1e-9 relative) is the damage solver's
+    default: without it an exactly zero pivot stopped the factorisation and the step failed with a
+    NaN residual (a pure PD Griffith plate held in x at one corner, cut in two). Turned off by the
+    user, the singular case is still solved (a round-off pivot) but no longer counted."""
+    model = _strip_model()
+    bcs = [pdc.Dirichlet("bottom", uy=0.0), pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1])]
+    bcs.append(pdc.Dirichlet("top", uy=1e-5))
+    counted = []
+    for options in ({}, {"mat_mumps_icntl_24": "0"}):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PdcoupleWarning)
+            with DamageProblem(model, PMB(1.0), bcs, cracks=[ACROSS], petsc_options=options) as problem:
+                assert problem.solve(1.0).converged
+                F = problem._lowrank.lu.getPC().getFactorMatrix()
+                counted.append((F.getMumpsIcntl(24), F.getMumpsCntl(3), problem.null_pivots))
+    assert counted == [(1, 1e-9, 1), (0, 1e-9, 0)]
 
 
 def test_a_part_cut_free_by_breaking_bonds_is_named():
