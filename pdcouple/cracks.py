@@ -145,8 +145,10 @@ def _leaves_pd_zone(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     s, t, cx, cy = min(found)
     snap = 1e-4 * model.grid.dx  # the cells were grown by tol: do not print -1e-09 for 0
     at = np.round((segs[s, 0] + t * (segs[s, 1] - segs[s, 0])) / snap) * snap + 0.0
+    first = t <= 0.0 and (s == 0 or owner[s - 1] != owner[s])  # at the crack's first point
+    where = "starts outside the PD zone, at" if first else "leaves the PD zone at"
     return (
-        f"initial crack {owner[s]} leaves the PD zone at {_fmt(at)}: it runs through the FEM element "
+        f"initial crack {owner[s]} {where} {_fmt(at)}: it runs through the FEM element "
         f"centred at {_fmt((cx, cy))}; a crack may only run through the PD zone, where bonds can break "
         "(enlarge the PD zone)"
     )

@@ -131,14 +131,12 @@ def run_steps(
     out, comm, t0 = start(out, problem.comm, fields_every)
     lock = take_lock(out, comm, restart, out / CHECKPOINT_FILE)
     try:  # until the run starts: a refusal (another run's checkpoint, say) leaves no lock
-        displacement = displacement or (lambda lam: lam)
-        progress = Progress(
-            comm, displacement(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit
-        )
+        at = displacement or (lambda lam: lam)
+        progress = Progress(comm, at(control.max_load), quiet=quiet, load_name=load_name, load_unit=load_unit)
         curve = {
             "reaction": reaction,
             "component": component,
-            "displacement": [float(displacement(lam)) for lam in (0.5 * control.max_load, control.max_load)],
+            "displacement": [float(at(lam)) for lam in (0.5 * control.max_load, control.max_load)],
         }
         checkpoint = Checkpoint(out, _fingerprint(problem, control, fingerprint, curve))
         checkpoint.started = t0
@@ -152,9 +150,9 @@ def run_steps(
         )
         resumed = _resume_or_start(stepper, checkpoint, restart, progress)
         if resumed is None:
-            progress.restart(displacement(problem.load))
+            progress.restart(at(problem.load))
         else:
-            progress.restart(displacement(0.0), before=checkpoint.time_before)
+            progress.restart(at(0.0), before=checkpoint.time_before)
         xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, fields_every, load_unit)
     except BaseException:
         lock.release(started=False)  # a killed run's mark (its lock) goes back

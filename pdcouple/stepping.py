@@ -189,6 +189,7 @@ class LoadStepper:
             raise PdcoupleError(f"parameter component = {component!r} must be 0 (x) or 1 (y)")
         self.reaction, self.component = reaction, component
         self.displacement = displacement or (lambda lam: lam)
+        self._displaced = displacement is not None  # else the "displacement" is the load factor
         self.on_step, self.progress, self.checkpoint = on_step, progress, checkpoint
         self.curve = Curve()
         self.increment = self.control.max_load / self.control.steps
@@ -251,8 +252,8 @@ class LoadStepper:
             if not res.converged:
                 return False, new, newton, solves, res.residual
         raise ConvergenceError(
-            f"more than {c.max_rounds} break-and-solve rounds at load factor {target:.6g} "
-            f"(displacement {self.displacement(target):.6g}); last residual norm {res.residual:.3e}"
+            f"more than {c.max_rounds} break-and-solve rounds at {self._where(target)}; "
+            f"last residual norm {res.residual:.3e}"
         )
 
     def _relax(self, target: float):
@@ -318,10 +319,10 @@ class LoadStepper:
                 self.increment *= 0.5
                 if self.increment < self._min_step * (1 - 1e-12):
                     raise ConvergenceError(
-                        f"step {step + 1}: no convergence at load factor {target:.6g} "
-                        f"(displacement {self.displacement(target):.6g}) after {cuts} cut(s) of this "
-                        f"step, to an increment of {2 * self.increment:.6g} of the load factor (the "
-                        f"smallest allowed: {self._min_step:.6g}); last residual norm {residual:.3e}"
+                        f"step {step + 1}: no convergence at {self._where(target)} after {cuts} "
+                        f"cut(s) of this step, to an increment of {2 * self.increment:.6g} of the load "
+                        f"factor (the smallest allowed: {self._min_step:.6g}); last residual norm "
+                        f"{residual:.3e}"
                     )
             step += 1
             p.release_notes()
@@ -330,6 +331,11 @@ class LoadStepper:
                 self.increment = min(self.increment * c.growth, self.nominal)
             self._after(rec)
         return self.curve
+
+    def _where(self, load: float) -> str:
+        """A load level in a message: the factor, and the displacement where one was given."""
+        at = f"load factor {load:.6g}"
+        return f"{at} (displacement {self.displacement(load):.6g})" if self._displaced else at
 
     def state_dict(self) -> dict:
         return {

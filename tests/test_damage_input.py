@@ -191,6 +191,17 @@ def test_crack_leaving_pd_zone(model, crack, leaves, element):
     )
 
 
+def test_crack_starting_outside_pd_zone_says_so(model):
+    """A crack drawn from a point in the FEM region was said to "leave the PD zone" at its own start
+    point (fresh user)."""
+    expect_error(
+        PdcoupleError,
+        lambda: damage_problem(model, cracks=[INSIDE, [(0.0135, 0.0065), (0.010, 0.0065)]]),
+        "initial crack 1 starts outside the PD zone, at (0.0135, 0.0065)",
+        "enlarge the PD zone",
+    )
+
+
 def test_crack_leaving_pd_zone_tri():
     model = rectangle_model("tri")
     expect_error(
@@ -378,6 +389,12 @@ def test_snes_failure_stops_the_run(model, out_dir):
     assert numbers_after(msg, "last residual norm") > 0
     curve, saved = read_curve(out / "curve.csv"), read_checkpoint(out / "checkpoint.npz")
     assert list(curve["step"]) == [0] and len(saved["meta"]["curve"]) == 1
+    # without a displacement function the message names the load factor alone (it gave the factor
+    # again as "displacement": fresh user, force control)
+    with damage_problem(model, petsc_options={"snes_max_it": 0}) as problem:
+        kwargs = dict(reaction="right", component=0, quiet=True)
+        failure = run_steps(problem, control, out_dir / "no_displacement", **kwargs).failure
+    assert failure.startswith("step 1: no convergence at load factor") and "displacement" not in failure
 
 
 class StopsConvergingAbove(DamageProblem):
