@@ -148,33 +148,52 @@ def poisson_band(
         nu[band | pd_cell] = nu_pd
         return nu
     message = None
-    wrong = np.flatnonzero((band | pd_cell) & (np.abs(nu - nu_pd) > 1e-12))
-    if check and len(wrong) and pd_cell[wrong[0]]:
+    off = np.abs(nu - nu_pd) > 1e-12
+    in_band = _groups_of(domain, np.flatnonzero(band & off), nu, comm) if check else []
+    in_zone = _groups_of(domain, np.flatnonzero(pd_cell & off), nu, comm) if check else []
+    if in_band:  # the one to mend first: band_poisson=True mends both
         message = (
-            f"the PD zone (group '{_group_of(domain, wrong[0])}') is given nu = {nu[wrong[0]]:.6g}, but "
-            f"bond-based PD in plane {plane} has nu = {nu_pd:.6g} whatever the material says; give it "
-            f"nu = {nu_pd:.6g} (band_poisson=True does, and in the continuum within one horizon of "
-            "the zone), or check_poisson=False to override this check"
-        )
-    elif check and len(wrong):
-        group = _group_of(domain, wrong[0])
-        message = (
-            f"the continuum within one horizon of the PD zone (group '{group}') has nu = "
-            f"{nu[wrong[0]]:.6g}, but bond-based PD in plane {plane} has nu = {nu_pd:.6g}; the coupling "
+            f"the continuum within one horizon of the PD zone ({_listed(in_band)}) has "
+            f"{_values(in_band)}, but bond-based PD in plane {plane} has nu = {nu_pd:.6g}; the coupling "
             f"needs nu = {nu_pd:.6g} there (else bending comes out several times too stiff). Pass "
             f"band_poisson=True to give those elements nu = {nu_pd:.6g}, or check_poisson=False to "
             "override this check (an element with a vertex at one horizon or closer counts as "
             "within: those beyond a band exactly one horizon wide do)"
         )
+    elif in_zone:
+        message = (
+            f"the PD zone ({_listed(in_zone)}) is given {_values(in_zone)}, but bond-based PD in plane "
+            f"{plane} has nu = {nu_pd:.6g} whatever the material says; give it nu = {nu_pd:.6g} "
+            "(band_poisson=True does, and in the continuum within one horizon of the zone), or "
+            "check_poisson=False to override this check"
+        )
     raise_on_all(comm, message, MaterialError)
     return nu
 
 
-def _group_of(domain, cell: int) -> str:
-    """The name of the physical surface group of local `cell` (its tag if unnamed)."""
+def _groups_of(domain, cells: np.ndarray, nu: np.ndarray, comm) -> list[tuple[str, float]]:
+    """The (group name, nu) pairs of local `cells` over all ranks, sorted: the same on every rank
+    count (the first cell's group alone named 'band' on one rank and 'outer' on two: fresh user).
+    Collective."""
     from . import _dolfinx as dfx
 
     idx, val = dfx.tag_arrays(domain.cell_tags)
-    k = np.searchsorted(idx, cell)
-    tag = val[k] if k < len(idx) and idx[k] == cell else None
-    return next((n for n, v in domain.cell_groups.items() if v == tag), str(tag))
+    tags = np.full(len(cells), -1, dtype=np.int64)  # -1: a cell in no group
+    if len(idx):
+        k = np.minimum(np.searchsorted(idx, cells), len(idx) - 1)
+        tagged = idx[k] == cells
+        tags[tagged] = val[k[tagged]]
+    names = {v: n for n, v in domain.cell_groups.items()} | {-1: "no group"}
+    mine = {(names.get(int(t), str(int(t))), round(float(v), 12)) for t, v in zip(tags, nu[cells])}
+    every = set().union(*comm.allgather(mine)) if comm.size > 1 else mine
+    return sorted(every)
+
+
+def _listed(groups: list[tuple[str, float]]) -> str:
+    names = sorted({g for g, _ in groups})
+    return ("group " if len(names) == 1 else "groups ") + ", ".join(f"'{n}'" for n in names)
+
+
+def _values(groups: list[tuple[str, float]]) -> str:
+    values = sorted({v for _, v in groups})
+    return "nu = " + " and ".join(f"{v:.6g}" for v in values)

@@ -56,6 +56,11 @@ def test_refusal_names_the_offending_group():
     message = refusal(narrow, mats)
     assert "group 'outer'" in message
     assert "those beyond a band exactly one horizon wide do" in message  # a fresh user's band = delta
+    # every offending group, with its value, on every rank count (one rank named the first cell's
+    # group 'band', two ranks 'outer': fresh user)
+    message = refusal(narrow, {**mats, "band": pdc.Material(E, 0.2)})
+    assert "(groups 'band', 'outer') has nu = 0.18 and 0.2, but" in message, message
+    assert "more rank(s) failed" not in message  # the same message on every rank
     wide = patch.make_domain("uniaxial", "gmsh-TRI", COMM)  # band 5 dx
     assert pdc.CoupledModel(wide, mats).n_pd == 441
 
