@@ -73,18 +73,25 @@ def on_every_rank(err: BaseException | None) -> bool:
     return err is None or isinstance(err, EVERY_RANK)
 
 
-def raise_on_all(comm: MPI.Comm, message: str | None, kind: type[Exception] = PdcoupleError) -> None:
+def raise_on_all(
+    comm: MPI.Comm, message: str | None, kind: type[Exception] = PdcoupleError, key=None
+) -> None:
     """Raise `kind` on every rank if any rank passes a message.
 
     The first message (lowest rank) is raised; if other ranks failed with
-    other messages, the error also says how many.
+    other messages, the error also says how many. With a `key` (comparable, such as the
+    gmsh tag of the node the message names), the message of the smallest key is raised
+    instead, alone: the same error on any number of ranks (the lowest rank's named
+    another node on 2 ranks than on 1: fresh user).
     """
     if comm.size == 1:
         if message is not None:
             raise kind(message)
         return
-    messages = comm.allgather(message)
-    bad = [m for m in messages if m is not None]
+    both = [kv for kv in comm.allgather((key, message)) if kv[1] is not None]
+    if both and all(k is not None for k, _ in both):
+        raise kind(min(both, key=lambda kv: kv[0])[1])
+    bad = [m for _, m in both]
     if bad:
         # a check of global data finds the same on every rank: no "more ranks failed" then
         others = sum(m != bad[0] for m in bad)

@@ -222,10 +222,12 @@ def build_family(
     cand = np.flatnonzero(np.isfinite(dist))
     off = cand[grid.off_grid(nodes.x[cand])]
     owner = _family_cell_owner(grid, tmpl, x_pd_all, nodes.x[off])
-    message = None
+    message = key = None
     if np.any(owner >= 0):
-        first = np.flatnonzero(owner >= 0)[0]
+        hits = np.flatnonzero(owner >= 0)
+        first = hits[np.argmin(nodes.gmsh_tag[off[hits]])]  # by tag: the same node on any rank count
         k, x_i = off[first], x_pd_all[owner[first]]
+        key = int(nodes.gmsh_tag[k])
         distance = np.linalg.norm(nodes.x[k] - x_i) / dx
         message = (
             f"node {nodes.gmsh_tag[k]} at {_fmt(nodes.x[k])} lies in a family cell of PD node at "
@@ -234,7 +236,7 @@ def build_family(
             f"of at least one horizon ({horizon_factor:g} dx) around it, to the farthest family cell "
             f"({tmpl.reach:.3f} dx)"
         )
-    raise_on_all(comm, message, FamilyError)
+    raise_on_all(comm, message, FamilyError, key)
     cand = cand[~grid.off_grid(nodes.x[cand])]  # the rest lie in no family cell: never a member
 
     g_c, x_c, pd_c, tag_c = _gather(
@@ -254,7 +256,8 @@ def build_family(
     q = _keys(ix[:, None, :] + tmpl.offsets[None, :, :])
     pos = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
     found = keys[pos] == q if len(keys) else np.zeros(q.shape, bool)
-    raise_on_all(comm, _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found), FamilyError)
+    message, key = _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found)
+    raise_on_all(comm, message, FamilyError, key)
 
     bi, bt = np.nonzero(found)
     src = pos[bi, bt]
@@ -304,18 +307,20 @@ def _family_cell_owner(grid, tmpl: Template, x_pd: np.ndarray, x: np.ndarray) ->
     return out
 
 
-def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | None:
+def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> tuple[str | None, tuple | None]:
+    """The error for the first PD node (by gmsh tag, then template offset) missing a family member
+    inside the body, and that (tag, offset) as its key; (None, None) if none is."""
     mi, mt = np.nonzero(~found)
     if len(mi) == 0:
-        return None
+        return None, None
     pts = grid.point(ix[mi] + tmpl.offsets[mt])
     inside = boundary.contains(pts)
     bad = np.flatnonzero(inside)
     if len(bad):
         bad = bad[boundary.visible(nodes.x[pd_own[mi[bad]]], pts[bad])]
     if len(bad) == 0:
-        return None
-    k = bad[0]
+        return None, None
+    k = bad[np.lexsort((mt[bad], nodes.gmsh_tag[pd_own[mi[bad]]]))[0]]
     node = pd_own[mi[k]]
     return (
         f"incomplete family: PD node {nodes.gmsh_tag[node]} at {_fmt(nodes.x[node])} has no mesh "
@@ -323,7 +328,7 @@ def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> str | No
         f"which lies inside the body within the horizon; the mesh must be a regular grid of spacing "
         f"{grid.dx:.6g} over at least one horizon around the PD zone (band too narrow or mesh coarsened "
         f"too early)"
-    )
+    ), (int(nodes.gmsh_tag[node]), int(mt[k]))
 
 
 def extended_numbering(nodes, j_glob: np.ndarray, comm) -> tuple[np.ndarray, np.ndarray, object]:

@@ -808,6 +808,19 @@ def test_bad_input_exits_under_mpirun(case):
 
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
+def test_a_family_error_names_the_same_node_on_every_rank_count():
+    """The lowest failing rank's message was raised: the incomplete family of another PD node on 2
+    ranks than on 1 (fresh user); now the node of the smallest gmsh tag on any rank count."""
+    errors_seen = []
+    for ranks in (1, 2, 3):
+        proc = run(mpirun(ranks, HERE / "bad_input_cases.py", "incomplete_family", tag=True), timeout=60)
+        line = next(x for x in rank_streams(proc.stderr).get(0, "").splitlines() if "FamilyError" in x)
+        errors_seen.append(line.split("FamilyError: ", 1)[1])
+    assert errors_seen[0].startswith("incomplete family: PD node") and "more rank" not in errors_seen[1]
+    assert errors_seen[1] == errors_seen[0] and errors_seen[2] == errors_seen[0], errors_seen
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts mpirun itself: run from a serial pytest")
 @pytest.mark.parametrize("ranks", [2, 3])
 def test_ctrl_c_on_one_rank_ends_the_job(ranks):
     """A KeyboardInterrupt on one rank mid-run: the run's clean-up skips the collective close of

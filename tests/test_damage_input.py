@@ -554,7 +554,8 @@ def test_break_and_solve_rounds_exhausted(model, out_dir):
     assert not result.ok
     msg = result.failure
     step = int(re.match(r"step (\d+): more than 1 break-and-solve rounds at load factor", msg).group(1))
-    assert step > 1 and "(displacement" in msg and "last residual norm" in msg
+    # no displacement function given: the load factor alone (not the factor again as "displacement")
+    assert step > 1 and "displacement" not in msg and "last residual norm" in msg
     curve = read_curve(out / "curve.csv")
     assert list(curve["step"]) == list(range(step))
     assert numbers_after(msg, "load factor") == pytest.approx(step / 10, rel=1e-12)
