@@ -19,6 +19,7 @@ import os
 import sys
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from io import StringIO
@@ -352,11 +353,17 @@ def gather_bonds(model, intact=None, root: int = 0) -> BondData | None:
 
 
 # --- progress -------------------------------------------------------------------------
+RECENT_STEPS = 10  # steps whose rate estimates the time left (Progress)
+
+
 class Progress:
     """One line per load step on rank 0: load, reaction, bonds broken, Newton iterations, times.
 
-    The time left is estimated from the load still to apply at the mean rate so
-    far (elapsed / load applied since the start).
+    The time left is estimated from the load still to apply at the rate of the last
+    :data:`RECENT_STEPS` steps, or at the mean rate since the start until that many steps
+    were printed (after a restart too: its first step pays for the set-up). Past a peak,
+    where steps are cut and damage relaxed, steps take longer: the mean rate of the whole
+    run kept promising seconds for many minutes.
 
     Args:
         comm: communicator (lines are printed by its rank 0).
@@ -387,6 +394,7 @@ class Progress:
         self.start = time.perf_counter()
         self.start_load: float | None = None
         self.lines = 0
+        self._recent: deque[tuple[float, float]] = deque(maxlen=RECENT_STEPS + 1)  # (elapsed, load)
 
     def restart(self, load: float = 0.0, before: float = 0.0) -> None:
         """Start the clock at `load`, the load the estimate counts from.
@@ -398,6 +406,7 @@ class Progress:
         """
         self.start = time.perf_counter() - max(float(before), 0.0)
         self.start_load = float(load)
+        self._recent.clear()
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.start
@@ -412,6 +421,10 @@ class Progress:
             return 0.0
         if done == 0 or done * rest < 0:  # nothing applied yet, or past the target
             return None
+        if len(self._recent) == self._recent.maxlen:
+            (t0, l0), (t1, l1) = self._recent[0], self._recent[-1]
+            if (l1 - l0) * rest > 0:
+                return (t1 - t0) * rest / (l1 - l0)
         return self.elapsed() * rest / done
 
     def step(
@@ -428,6 +441,7 @@ class Progress:
         Args:
             imbalance: relative out-of-balance force (overall equilibrium), if known.
         """
+        self._recent.append((self.elapsed(), float(load)))
         left = self.time_left(float(load))
         unit = f" {self.load_unit}" if self.load_unit else ""
         balance = "" if imbalance is None else f"  imbalance {imbalance:.1e}"

@@ -395,6 +395,25 @@ def test_a_resumed_run_estimates_the_time_left_from_the_whole_run():
     assert step_rate.time_left(0.95) == pytest.approx(100.0, rel=1e-3)
 
 
+def test_the_time_left_follows_the_recent_steps(monkeypatch):
+    """Twenty steps of 0.01 in 1 s each, then ten of 10 s each (past a peak): the estimate takes
+    the last ten steps' rate, 10 s a step for the 0.7 left (the mean rate said 140 s)."""
+    p = Progress(COMM, target=1.0, quiet=True)
+    p.restart(0.0)
+    clock = {"t": 0.0}
+    monkeypatch.setattr(p, "elapsed", lambda: clock["t"])
+    for k in range(1, 31):
+        clock["t"] += 1.0 if k <= 20 else 10.0
+        p.step(k, 0.01 * k, 0.0)
+        if k == 20:
+            assert p.time_left(0.2) == pytest.approx(80.0)  # steady: both rates agree
+    assert p.time_left(0.3) == pytest.approx(10.0 * 70, rel=1e-9)
+    p.restart(0.0, before=120.0)  # resumed (as run_steps does): its first step, the set-up's, does
+    clock["t"] += 30.0  # not set the rate; the whole run's mean rate does until ten more steps
+    p.step(31, 0.31, 0.0)
+    assert p.time_left(0.31) == pytest.approx(150.0 * 0.69 / 0.31)
+
+
 @pytest.mark.mpi
 def test_fields_go_on_in_new_data_files_past_the_offset_limit(model, shared_tmp, monkeypatch):
     """ParaView's Xdmf3 readers take offsets as 32-bit integers: past the limit (here made small)
