@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from petsc4py import PETSc
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple.assembly import CoupledOperator
+from pdcouple.errors import PdcoupleWarning
 from pdcouple.laws import PMB, Bilinear
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.solvers import LowRankLU
@@ -162,13 +164,16 @@ def test_max_rank_counts_columns_not_bonds():
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("detect", [False, True], ids=["failing", "null-pivots"])
 @pytest.mark.parametrize("reuse", [True, False], ids=["lowrank", "plain-lu"])
-def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse):
+def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse, detect):
     """A singular Jacobian fails MUMPS' factorisation; the cut steps after it must still solve.
 
     MUMPS does not recover through the same PC: before, the low-rank solver hid the failure (an
     infinite step) and kept the failed factor as its reference, and the next solve on either
-    path raised PETSc error 76 (not a convergence failure the stepper can cut).
+    path raised PETSc error 76 (not a convergence failure the stepper can cut). With null pivot
+    detection (the default, ``detect``) the factorisation does not fail: it counts the null pivot,
+    and the cuts go the same way.
     """
     model = small_model(pd_zone="all")
     bcs = [
@@ -178,21 +183,27 @@ def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse):
     ]
     loads = [pdc.Traction("top", (1e6, -3e6)), pdc.NodalForce("right", (5.0, 11.0))]
     law = Bilinear(model.critical_stretch(5.0), 3.0)
-    p = DamageProblem(model, law, bcs, loads, prefix="failed_lu_", reuse_factorisation=reuse)
+    options = {} if detect else {"mat_mumps_icntl_24": "0"}
+    p = DamageProblem(
+        model, law, bcs, loads, prefix="failed_lu_", reuse_factorisation=reuse, petsc_options=options
+    )
     try:
         assert p.solve(0.5).converged
         p.commit()
         snap = p.snapshot()
         outcome = []
         for load in (0.7, 0.6, 0.55):  # as the stepper cuts a step: back to the last state, a smaller load
-            r = p.solve(load)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", PdcoupleWarning)  # the null pivot's
+                r = p.solve(load)
             outcome.append(r.converged)
             if r.converged:
                 break
             p.restore(snap)
         assert outcome == [False, False, True]
         if reuse:  # the first cut failed on a singular factorisation (the case this test is about)
-            assert p._lowrank.failed_factorisations >= 1
+            assert p._lowrank.failed_factorisations == (0 if detect else 1)
+        assert p.null_pivots == int(detect)
         assert np.all(np.isfinite(dfx.function_array(p.u)))
     finally:
         p.destroy()
