@@ -219,7 +219,7 @@ def main(argv=None) -> int:
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, crack, g))
     write_json(out / "summary.json", summary, comm)
-    norm = pdc_norm(problem)
+    norm = problem.displacement_norm()
     if comm.rank == 0:
         ref = summary.get("reference")
         extra = ""
@@ -275,12 +275,6 @@ def pictures(out, problem, run, crack, g) -> dict:
         ),
     }
     return {k: str(v) for k, v in files.items()}
-
-
-def pdc_norm(problem) -> float:
-    from pdcouple import _dolfinx as dfx
-
-    return dfx.function_vector(problem.u).norm()
 
 
 if __name__ == "__main__":

@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     if not args.no_pictures:
         summary["files"].update(pictures(out, model, problem, run, crack, args))
     write_json(out / "summary.json", summary, comm)
-    norm = dfx_norm(problem)
+    norm = problem.displacement_norm()
     if comm.rank == 0:
         print(
             f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; "
@@ -237,12 +237,6 @@ def pictures(out, model, problem, run, crack, args) -> dict:
         "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
     return {k: str(v) for k, v in files.items()}
-
-
-def dfx_norm(problem) -> float:
-    from pdcouple import _dolfinx as dfx
-
-    return dfx.function_vector(problem.u).norm()
 
 
 if __name__ == "__main__":

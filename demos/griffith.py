@@ -111,6 +111,7 @@ from mpi4py import MPI
 import pdcouple as pdc
 from pdcouple.io import write_json
 from pdcouple.laws import PMB
+from pdcouple.material import pd_poisson_ratio
 from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
@@ -152,7 +153,7 @@ def lefm_critical_stress(a: float, width: float, plane: str, nu: float) -> float
 def build(args, comm):
     g = geometry(args)
     dx, coupled = args.dx, args.model == "coupled"
-    nu = 1.0 / 3.0 if args.plane == "stress" else 0.25
+    nu = pd_poisson_ratio(args.plane)
     mesh = {"length": g["width"], "height": g["height"], "dx": dx, "cell": args.cell}
     if coupled:
         band = (math.ceil(args.m) + 1) * dx  # the family search reaches m dx + dx / sqrt(2)
@@ -308,7 +309,7 @@ def main(argv=None) -> int:
     if not args.no_pictures:
         summary["files"].update(pictures(out, model, problem, run, g, area))
     write_json(out / "summary.json", summary, comm)
-    norm = _norm(problem)
+    norm = problem.displacement_norm()
     if comm.rank == 0:
         verdict = "pass" if summary["validation"]["pass"] else "fail"
         print(
@@ -361,12 +362,6 @@ def pictures(out, model, problem, run, g, area) -> dict:
         "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
     return {k: str(v) for k, v in files.items()}
-
-
-def _norm(problem) -> float:
-    from pdcouple import _dolfinx as dfx
-
-    return dfx.function_vector(problem.u).norm()
 
 
 if __name__ == "__main__":

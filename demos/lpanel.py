@@ -502,7 +502,7 @@ def main(argv=None) -> int:
     }
     if not args.no_pictures:
         summary["files"].update(pictures(out, model, problem, run, (d_exp, F_exp), args))
-    norm = pdc._dolfinx.function_vector(problem.u).norm()
+    norm = problem.displacement_norm()
     problem.destroy()
     # The elastic checks solve with their own operator and LU: after the damage run has released
     # its own, so that they do not add to the run's peak memory (memory freed by PETSc and MUMPS

@@ -44,7 +44,6 @@ import numpy as np
 from mpi4py import MPI
 
 import pdcouple as pdc
-from pdcouple import _dolfinx as dfx
 from pdcouple.adaptive import (
     AdaptiveProblem,
     check_reference,
@@ -212,7 +211,7 @@ def main(argv=None) -> int:
     if not args.no_pictures:
         summary["files"].update(pictures(out, problem, run, phi, args))
     write_json(out / "summary.json", summary, comm)
-    norm = dfx.function_vector(problem.u).norm()
+    norm = problem.displacement_norm()
     if comm.rank == 0:
         ref = summary.get("reference")
         extra = ""

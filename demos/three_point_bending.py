@@ -346,7 +346,7 @@ def main(argv=None) -> int:
     if not args.no_pictures:
         summary["files"].update(pictures(out, model, problem, run, g, args, sign, compare))
     write_json(out / "summary.json", summary, comm)
-    norm = pdc._dolfinx.function_vector(problem.u).norm()
+    norm = problem.displacement_norm()
     if comm.rank == 0:
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm{interface_note(summary, 1e3, 'mm')}; "

@@ -676,6 +676,11 @@ class DamageProblem:
         applied = self.load * self.f_ext.getArray(readonly=True)
         return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
 
+    def displacement_norm(self) -> float:
+        """The 2-norm of the displacement over all dofs (collective): the demos' last line, to
+        compare runs on different rank counts."""
+        return dfx.function_vector(self.u).norm()
+
     def node_damage(self, softening: bool = False) -> np.ndarray:
         """phi = 1 - intact beta V / all beta V of each local node's family (0 for FEM nodes).
 
