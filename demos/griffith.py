@@ -61,7 +61,11 @@ dx = 1 mm, plane strain                1.117 (1.040)
 =====================================  =============  =============  =============
 
 At m = 5 and 6 (default case) the crack runs at 1.044 and 0.981 of LEFM and
-its first bond breaks at 0.792 and 0.714. So:
+its first bond breaks at 0.792 and 0.714. The load step moves these figures by
+up to 2.5 %: at m = 4, 1.039 / 1.042 / 1.044 with 160 / 480 / 960 steps (quads)
+and 1.020 / 1.045 with 160 / 480 (triangles: the 1.020 above is the step's,
+not the element's); at m = 3, 1.117 / 1.120 with 160 / 480 (an independent
+review). So:
 
 * the crack runs within 7 % of Griffith's stress from m = 3.5 on, whatever
   the grid spacing (a / dx from 20 to 40), the plate's size (the width
@@ -80,6 +84,15 @@ of LEFM, the pure PD model's at 0.993 (its own edges have the surface effect
 of PD), in 4.4 s against 135 s on one rank (2,283 nodes against 20,301)::
 
     .venv/bin/python demos/griffith.py --model pd --width 0.1 --height 0.2 --a 0.0105
+
+The comparison length is the cut one, a = (n + 1/2) dx: moving the tips by
+-0.01 or +0.49 dx leaves the ratio at 1.039 (only the first break moves). The
+discrete crack's elastic compliance is that of a sharp crack about 0.6 dx
+longer at each tip (the review's linear solves against a P2 FEM model); at that
+length the ratios would be about 1.6 % higher (1.056 at m = 4). The reference
+itself holds: the review's FEM compliance gives G within 0.05 % of Tada's
+formula, Feddersen's 0.2-0.45 % above it (sigma_c 0.1-0.23 % low), and the
+fixed grips of a plate twice as high as wide within 0.07 % of uniform traction.
 
 Part of the m = 3 excess is the discrete family itself: the energy that
 breaks the bonds across a straight crack between node rows is 1.028 G0 at
@@ -234,6 +247,12 @@ def check_geometry(p: argparse.ArgumentParser, args) -> None:
     if 2 * args.a >= 0.7 * args.width:
         p.error(
             f"--a {args.a:g}: the crack 2a must be shorter than 0.7 W (Feddersen's range; W = {args.width:g})"
+        )
+    if args.margin < math.ceil(args.m):
+        p.error(
+            f"--margin {args.margin}: at least one horizon ({math.ceil(args.m)} cells) beyond each tip, "
+            "else the crack's stable growth reaches the PD-FEM interface before it runs "
+            "(--margin 2 at m = 4 gave 0.962 of LEFM, and a wrong pass)"
         )
     room = args.a + (args.margin + math.ceil(args.m) + 2) * args.dx
     if room >= args.width / 2 or (args.margin_y + math.ceil(args.m) + 2) * args.dx >= args.height / 2:

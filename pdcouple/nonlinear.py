@@ -235,7 +235,10 @@ class DamageProblem:
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:  # a refused pc_type raises here, before any PETSc object is made
             defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
-        else:  # the factorisation's: the low-rank solver's own LU, or the KSP's
+        elif not any(k.endswith("mat_mumps_icntl_8") for k in chosen):
+            # the factorisation's (the low-rank solver's own LU, or the KSP's), with MUMPS's own
+            # scaling only: unscaled, a Dirichlet row's unit diagonal is 1e-12 of the stiffness
+            # and counted as null (a user's ICNTL(8) = 1 gave wrong reactions, review)
             lu = "lu_" if reuse and self.op.has_bonds else ""
             defaults.update({lu + k: v for k, v in NULL_PIVOTS.items()})
         snes = PETSc.SNES().create(self.comm)

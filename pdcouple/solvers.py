@@ -23,7 +23,9 @@ among the nodes (a small PD zone in a large mesh) W is stored at the bond ends
 only, and W z is applied as A0^{-1} (U z), one more triangular solve.
 
 A new factorisation is made when the rank would pass ``max_rank``, when a
-node's singularity guard switches, or when C is ill-conditioned (a reference
+node's singularity guard switches, after a factorisation that found null pivots
+(a singular Jacobian, its free motion fixed: the corrections need A0 itself), or
+when C is ill-conditioned (a reference
 factorisation made while part of the body hung by bonds of nearly zero
 tangent: the corrections would lose digits, :data:`RCOND_MIN`). The result is
 exact up to round-off: Newton sees its true Jacobian.
@@ -86,7 +88,7 @@ class LowRankLU:
         self.failed_factorisations = 0
         self.factorisations = 0
         self.null_pivots = 0  # of the last factorisation (MUMPS INFOG(28), with ICNTL(24) on)
-        self.reasons = {"guard": 0, "split": 0, "rank": 0, "conditioning": 0}
+        self.reasons = {"guard": 0, "split": 0, "rank": 0, "conditioning": 0, "null pivots": 0}
         self.n_dof = 2 * operator.n_owned
         # W = A0^{-1} U on every local node incl. ghosts (or at the bond ends only, `_row_of`), in
         # pages of `chunk` columns: a batch of new
@@ -135,6 +137,10 @@ class LowRankLU:
     def setUp(self, pc) -> None:
         op = self.op
         if self.t_ref is None or not op.has_bonds or self._failed:
+            return self._refactor()
+        if self.null_pivots:  # the factor is of A0 with its null pivots fixed, not of A0: the
+            # corrections of A0 did not give the new A (a pure PD beam's relaxation stalled, review)
+            self.reasons["null pivots"] += 1
             return self._refactor()
         dt = op.tangent - self.t_ref
         new = np.flatnonzero((dt != 0.0) & ~self.included)

@@ -901,6 +901,23 @@ def test_null_pivot_detection_is_an_option_a_user_can_turn_off():
     assert counted == [(1, 1e-9, 1), (0, 1e-9, 0)]
 
 
+def test_no_null_pivot_detection_without_mumps_scaling():
+    """Unscaled (a user's ICNTL(8) = 1), a Dirichlet row's unit diagonal is 1e-12 of the stiffness:
+    detection counted 7 null pivots in a plate held well and gave a wrong reaction (review). It
+    is left off then; the reactions are those of the default."""
+    model = _strip_model()
+    bcs = [pdc.Dirichlet("bottom", uy=0.0), pdc.Dirichlet(PIN[0], ux=0.0, name=PIN[1])]
+    bcs.append(pdc.Dirichlet("top", ux=0.0, uy=1e-5, name="top"))
+    seen = []
+    for options in ({}, {"mat_mumps_icntl_8": "1"}):
+        with DamageProblem(model, PMB(1.0), bcs, cracks=[INSIDE], petsc_options=options) as problem:
+            assert problem.solve(1.0).converged
+            F = problem._lowrank.lu.getPC().getFactorMatrix()
+            seen.append((F.getMumpsIcntl(24), problem.null_pivots, problem.reactions()["top"]))
+    assert seen[0][:2] == (1, 0) and seen[1][:2] == (0, 0), seen
+    assert abs(seen[0][2][1]) > 1e3 and np.allclose(seen[1][2], seen[0][2], rtol=1e-8), seen
+
+
 def test_a_part_cut_free_by_breaking_bonds_is_named():
     """Found when bonds break after the start, also where the law's commit breaks none itself
     (the relaxation's rounds break bonds: the check followed the commit's count, a reviewer)."""
