@@ -203,6 +203,8 @@ def test_a_failed_factorisation_does_not_poison_the_next_solves(reuse, detect):
         assert outcome == [False, False, True]
         if reuse:  # the first cut failed on a singular factorisation (the case this test is about)
             assert p._lowrank.failed_factorisations == (0 if detect else 1)
+            # a factor with a null pivot fixed is not corrected: the next iteration factorises again
+            assert (p._lowrank.reasons["null pivots"] > 0) == detect
         assert p.null_pivots == int(detect)
         assert np.all(np.isfinite(dfx.function_array(p.u)))
     finally:
