@@ -411,8 +411,9 @@ class DamageProblem:
     def _check_null_pivots(self) -> None:
         """Warn (once) when the last factorisation found null pivots: the Jacobian is singular.
 
-        The free-part check names a part that broken bonds cut off; this also sees a part joined
-        to the rest only by bonds that cannot hold it (a hinge, a slider), and any other cause.
+        The free-part check names a part that broken bonds cut off; this can also see a part
+        joined to the rest only by bonds that cannot hold it (a hinge, a slider), where round-off
+        leaves its pivot below the threshold (not on every rank count: README).
         """
         n = self._null_pivots()
         self.null_pivots = max(self.null_pivots, n)
