@@ -69,7 +69,8 @@ review). So:
 
 * the crack runs within 7 % of Griffith's stress from m = 3.5 on, whatever
   the grid spacing (a / dx from 20 to 40), the plate's size (the width
-  correction holds), the PD zone's size, the element type or the plane;
+  correction holds), the PD zone's size or the element type (and the plane:
+  plane strain gives plane stress's ratio to 4 digits at m = 3);
 * at m = 3 it runs 12-16 % above it, although its first bond breaks within
   4 % of it at every dx: the crack grows by a cell or two, stops, and runs
   only at a higher load, because it must advance a whole cell of the grid at
