@@ -18,6 +18,8 @@ not) and finds the components of the intact edges.
 from __future__ import annotations
 
 import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -141,3 +143,56 @@ def _components(n: int, edges: np.ndarray) -> np.ndarray:
     """Connected component of each of n vertices joined by `edges` (m, 2)."""
     graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
     return connected_components(graph, directed=False)[1]
+
+
+def mechanism(model, A: PETSc.Mat, constrained: np.ndarray) -> tuple[int, np.ndarray]:
+    """Where a singular Jacobian `A` lets the body move without resistance (collective).
+
+    Three steps of inverse iteration on A + 1e-6 |diag A| (a factorisation of its own, made
+    once: when a run first warns of null pivots) from a smooth start: the null motion grows
+    by about 1e6 a step over every other. The nodes that then move at least half as much as the
+    one moving most are the moving part (of a hinge: the part away from its pin).
+
+    Returns:
+        (number of moving nodes, their centre), the same on every rank.
+    """
+    comm, n = model.comm, model.nodes.n_owned
+    diag = A.getDiagonal()
+    scale = np.abs(diag.getArray())
+    M = A.duplicate(copy=True)
+    shifted = diag.duplicate()
+    shifted.getArray()[:] = diag.getArray() + 1e-6 * scale
+    M.setDiagonal(shifted)
+    ksp = PETSc.KSP().create(comm)
+    x, b = M.createVecs()
+    try:
+        ksp.setOptionsPrefix("pdcouple_mechanism_")
+        ksp.setOperators(M)
+        ksp.setType("preonly")
+        ksp.getPC().setType("lu")
+        ksp.getPC().setFactorSolverType("mumps")
+        X = model.nodes.x[:n]
+        size = _size(comm, X)
+        start = 1.0 + 0.5 * np.sin((37.0 * X[:, 0] + 53.0 * X[:, 1]) / size)
+        b.getArray()[:] = np.repeat(start, 2)
+        for _ in range(3):
+            b.getArray()[constrained] = 0.0
+            ksp.solve(b, x)
+            x.normalize()
+            b.getArray()[:] = x.getArray() * scale
+        motion = np.linalg.norm(x.getArray().reshape(-1, 2), axis=1)
+        top = comm.allreduce(float(motion.max(initial=0.0)), op=MPI.MAX)
+        moving = motion >= 0.5 * top
+        count = comm.allreduce(int(moving.sum()))
+        centre = np.array(comm.allreduce(X[moving].sum(axis=0) if moving.any() else np.zeros(2)))
+        return count, centre / max(count, 1)
+    finally:
+        for obj in (ksp, M, x, b, diag, shifted):
+            obj.destroy()
+
+
+def _size(comm, X: np.ndarray) -> float:
+    """The body's largest extent (every rank)."""
+    lo = [comm.allreduce(float(X[:, k].min(initial=np.inf)), op=MPI.MIN) for k in range(2)]
+    hi = [comm.allreduce(float(X[:, k].max(initial=-np.inf)), op=MPI.MAX) for k in range(2)]
+    return max(max(h - low for h, low in zip(hi, lo)), 1e-300)

@@ -46,7 +46,7 @@ from .cracks import (
     no_fail_nodes,
 )
 from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
-from .fragments import FreeParts
+from .fragments import FreeParts, mechanism
 from .laws import BondLaw, BondState, Elastic
 from .linear import (
     DEFAULT_PREFIX,
@@ -60,7 +60,7 @@ from .linear import (
     same_options,
     user_options,
 )
-from .nodes import ghost_reduce
+from .nodes import _fmt, ghost_reduce
 
 if TYPE_CHECKING:
     from .model import CoupledModel
@@ -207,6 +207,7 @@ class DamageProblem:
             self.secant_solves = 0
             self.relaxations = 0
             self.null_pivots = 0  # the most null pivots of a factorisation (:meth:`_check_null_pivots`)
+            self._mechanism = None  # (moving nodes, centre) of the first singular Jacobian
             self._factorised_before = 0  # factorisations of the run before a restart
             self.snes = self._make_snes(prefix, petsc_options, reuse_factorisation)
             if "free part" not in self._warned:  # an initial crack across the body
@@ -417,8 +418,10 @@ class DamageProblem:
         """
         n = self._null_pivots()
         self.null_pivots = max(self.null_pivots, n)
-        if n:
-            self._post({"null pivots": null_pivot_note(n, self.load)})
+        if n and "null pivots" not in self._warned:
+            if self._mechanism is None:  # once a run: a factorisation of its own (the same n everywhere)
+                self._mechanism = mechanism(self.model, self.op.A, self.op.constrained)
+            self._post({"null pivots": null_pivot_note(n, self.load, *self._mechanism)})
 
     def _null_pivots(self) -> int:
         """Null pivots of the last factorisation (MUMPS INFOG(28); the same on every rank)."""
@@ -760,11 +763,13 @@ def lowrank_options(prefix: str, options: dict | None, comm) -> dict:
     return out  # values that differ between ranks: refused by linear.same_options
 
 
-def null_pivot_note(n: int, load: float) -> str:
-    """The warning of a singular Jacobian: `n` null pivots at load factor `load`."""
+def null_pivot_note(n: int, load: float, moving: int, centre) -> str:
+    """The warning of a singular Jacobian: `n` null pivots at load factor `load`, the motion moving
+    `moving` nodes around `centre` (:func:`pdcouple.fragments.mechanism`)."""
     return (
         f"the Jacobian is singular: its factorisation found {n} null pivot{'s' if n > 1 else ''} at "
-        f"load factor {load:.6g}. A part of the body moves without resistance: broken bonds cut it "
+        f"load factor {load:.6g}, a motion of {moving} node{'s' if moving > 1 else ''} around "
+        f"{_fmt(centre)}. A part of the body moves without resistance: broken bonds cut it "
         "off (a warning then names the part), or joined to the rest only by bonds that cannot hold it (all "
         "through one point: a hinge; all parallel: a slider). The solver fixes that motion and goes "
         "on; forces and damage do not depend on it, but the displacement along it is arbitrary and "

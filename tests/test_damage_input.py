@@ -876,6 +876,8 @@ def test_a_part_cut_free_is_named(top, cracks, free):
     singular = [str(w.message) for w in caught if "null pivot" in str(w.message)]
     assert len(singular) == int(free is not None and COMM.rank == 0), singular
     assert not singular or singular[0].startswith("the Jacobian is singular: its factorisation found 1 null")
+    # and where: the nodes the null motion moves are the upper half's (the free part's 126)
+    assert not singular or "a motion of 126 nodes around (0.01, 0.0095)" in singular[0], singular
     if texts:
         assert texts[0].startswith("1 part of the body cut free") and f"free in {free})" in texts[0]
         n_upper = 21 * 6  # the nodes above the crack (y >= 7 mm) on the 21 x 13 grid
