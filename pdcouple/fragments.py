@@ -24,7 +24,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .io import PD_CELL, gather_arrays, gather_mesh
-from .nodes import _fmt
+from .nodes import _fmt, extent
 
 MOTIONS = ("x translation", "y translation", "rotation")
 MIN_NODES = 2  # a single node: detached, held by the Jacobian's guard (a pair is not: it slides)
@@ -172,7 +172,7 @@ def mechanism(model, A: PETSc.Mat, constrained: np.ndarray) -> tuple[int, np.nda
         ksp.getPC().setType("lu")
         ksp.getPC().setFactorSolverType("mumps")
         X = model.nodes.x[:n]
-        size = _size(comm, X)
+        size = extent(comm, X)
         start = 1.0 + 0.5 * np.sin((37.0 * X[:, 0] + 53.0 * X[:, 1]) / size)
         b.getArray()[:] = np.repeat(start, 2)
         for _ in range(3):
@@ -189,10 +189,3 @@ def mechanism(model, A: PETSc.Mat, constrained: np.ndarray) -> tuple[int, np.nda
     finally:
         for obj in (ksp, M, x, b, diag, shifted):
             obj.destroy()
-
-
-def _size(comm, X: np.ndarray) -> float:
-    """The body's largest extent (every rank)."""
-    lo = [comm.allreduce(float(X[:, k].min(initial=np.inf)), op=MPI.MIN) for k in range(2)]
-    hi = [comm.allreduce(float(X[:, k].max(initial=-np.inf)), op=MPI.MAX) for k in range(2)]
-    return max(max(h - low for h, low in zip(hi, lo)), 1e-300)

@@ -222,6 +222,15 @@ def _min_op():
     return MPI.MIN
 
 
+def extent(comm, x: np.ndarray) -> float:
+    """The largest extent (x or y) of the points `x` of all ranks (collective; 1e-300 at least)."""
+    from mpi4py import MPI
+
+    lo = [comm.allreduce(float(x[:, k].min(initial=np.inf)), op=MPI.MIN) for k in range(2)]
+    hi = [comm.allreduce(float(x[:, k].max(initial=-np.inf)), op=MPI.MAX) for k in range(2)]
+    return max(max(h - low for h, low in zip(hi, lo)), 1e-300)
+
+
 def _fmt(x) -> str:
     """A point as "(x, y)"; a coordinate that is round-off of zero (5.55e-22 beside 0.00027) as 0."""
     x = np.asarray(x, dtype=float)

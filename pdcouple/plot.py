@@ -80,6 +80,7 @@ from .io import (
     run_on_root,
     write_csv,
 )
+from .nodes import extent
 
 
 # --- the model ------------------------------------------------------------------------
@@ -465,12 +466,7 @@ def auto_scale(model, u, fraction: float = 0.1) -> float:
     umax = comm.allreduce(
         float(np.linalg.norm(U[: model.nodes.n_owned], axis=1).max(initial=0.0)), op=MPI.MAX
     )
-    extent = max(
-        comm.allreduce(float(x[:, k].max(initial=-np.inf)), op=MPI.MAX)
-        - comm.allreduce(float(x[:, k].min(initial=np.inf)), op=MPI.MIN)
-        for k in range(2)
-    )
-    return float(f"{fraction * extent / umax:.1g}") if umax > 0 else 1.0
+    return float(f"{fraction * extent(comm, x) / umax:.1g}") if umax > 0 else 1.0
 
 
 def plot_deformed(
