@@ -32,7 +32,14 @@ Run::
 
     mpirun -n 2 .venv/bin/python demos/cantilever.py --model coupled --out results/cantilever
 
-Writes ``summary.json``, ``curve.csv`` (displacement, reaction, broken bonds),
+Energy: ``summary.json`` gives the crack's growth past its initial tip (``crack_growth``, from
+the broken bonds across the crack line, to one grid spacing), the energy dissipated
+(``dissipated_energy``, the curve's last ``dissipated``) and their ratio to Griffith's,
+``dissipated_over_G0`` = dissipated / (G0 t growth): 1.32 at m = 3, 1.20 at m = 4 (coupled,
+dx = 1e-5; the bonds broken held 0.99 G0 a unit area at s0, the rest is released as the crack
+runs a cell or two at a time; README, "Energy").
+
+Writes ``summary.json``, ``curve.csv`` (displacement, reaction, broken bonds, energies),
 ``fields.xdmf`` (displacement, damage, node label per step), ``damage.png``,
 ``curve.png``, ``model.png`` and ``deformed.png``; ``--restart`` resumes a
 killed run from its checkpoint.
@@ -121,6 +128,16 @@ def build(args, comm):
     return g, model, problem, crack
 
 
+def crack_growth(model, problem, crack_y: float) -> float:
+    """How far the crack has grown past its initial tip (m): the farthest midpoint of a broken bond
+    across the crack line (collective). The grid resolves it to one spacing."""
+    fam, broken = model.family, problem.state.broken
+    xi, xj = fam.x[fam.i], fam.x[fam.j]
+    across = broken & ((xi[:, 1] - crack_y) * (xj[:, 1] - crack_y) < 0)
+    local = float(np.max(0.5 * (xi[across, 0] + xj[across, 0]), initial=-np.inf))
+    return max(model.comm.allreduce(local, op=MPI.MAX) - CRACK_TIP, 0.0)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", choices=["coupled", "pd"], default="coupled")
@@ -163,6 +180,8 @@ def main(argv=None) -> int:
     )
     peak, at = run.curve.peak()
     info = model.summary()
+    growth = crack_growth(model, problem, g["crack_y"])
+    dissipated = run.curve.records[-1].dissipated
     summary = {
         "demo": "cantilever",
         "model": args.model,
@@ -174,6 +193,10 @@ def main(argv=None) -> int:
         "n_bonds": info["n_bonds"],
         "bonds_cut_by_initial_crack": problem.n_initially_cut,
         "bonds_broken": problem.broken,
+        "crack_growth": growth,
+        "dissipated_energy": dissipated,
+        # the energy spent per unit of new crack area against G0: 1 for Griffith's crack
+        "dissipated_over_G0": dissipated / (args.G0 * THICKNESS * growth) if growth > 0 else None,
         "steps": args.steps,  # the nominal load history (load_steps: those taken, cuts included)
         "load_steps": len(run.curve.records) - 1,
         "newton_iterations": run.stepper.newton_total,

@@ -525,7 +525,9 @@ def run_adaptive(
 _HEADER = (
     "load history of an adaptive pdcouple run; displacement in {unit}, reaction in N,\n"
     "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,\n"
-    "imbalance = |sum of internal forces| / load scale, n_pd = PD nodes after the step"
+    "imbalance = |sum of internal forces| / load scale, n_pd = PD nodes after the step,\n"
+    "work, elastic_energy, dissipated (N m): as in a fixed-zone run's curve.csv; a growth changes\n"
+    "the elastic energy at a fixed displacement, and the dissipated energy by as much"
 )
 
 

@@ -674,14 +674,16 @@ class DamageProblem:
         """Total reaction (Fx, Fy) of every Dirichlet condition at the current state (collective)."""
         return reactions(self.constraints, self.residual_force(), self.comm)
 
-    def out_of_balance(self) -> dict:
+    def out_of_balance(self, residual: np.ndarray | None = None) -> dict:
         """Sum of all internal forces against loads and reactions.
 
-        See :func:`pdcouple.bcs.out_of_balance`.
+        See :func:`pdcouple.bcs.out_of_balance`; `residual`: :meth:`residual_force` of the
+        current state, if at hand.
         """
         self._alive("out_of_balance")
         applied = self.load * self.f_ext.getArray(readonly=True)
-        return out_of_balance(self.constraints, self.residual_force(), applied, self.comm)
+        r = self.residual_force() if residual is None else residual
+        return out_of_balance(self.constraints, r, applied, self.comm)
 
     def displacement_norm(self) -> float:
         """The 2-norm of the displacement over all dofs (collective): the demos' last line, to

@@ -616,7 +616,9 @@ def _header(unit: str) -> list[str]:
         "imbalance = |sum of internal forces| / load scale (overall equilibrium, 0 if conservative),",
         "new_broken = bonds broken in the step, load = load factor, solves = equilibrium (Newton) solves",
         "of the step (PMB: one per round of breaking bonds; each Newton iteration solves a linear system),",
-        "residual = last residual norm (N), cuts = halvings of the step, elapsed = s since the run started",
+        "residual = last residual norm (N), cuts = halvings of the step, elapsed = s since the run started,",
+        "work = work of the loads and reactions so far, elastic_energy = u . f_int / 2 (what unloading",
+        "gives back), dissipated = work - elastic_energy (broken and softened bonds), all three in N m",
     ]
 
 
@@ -636,5 +638,8 @@ def curve_columns(curve: Curve) -> dict[str, np.ndarray]:
         "cuts",
         "imbalance",
         "elapsed",
+        "work",
+        "elastic_energy",
+        "dissipated",
     ]
     return {k: cols[k] for k in order}

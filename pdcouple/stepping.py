@@ -16,6 +16,7 @@ the Dirichlet values and the external forces together.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from . import _dolfinx as dfx
 from .errors import ConvergenceError, PdcoupleError, check_integer, check_positive, is_finite_number
 
 if TYPE_CHECKING:
@@ -88,6 +90,10 @@ class StepRecord:
     cuts: int
     elapsed: float
     imbalance: float = 0.0
+    # energies (N m) since the start: NaN in the records of checkpoints written before they were
+    work: float = math.nan  # done by the external forces: loads and the reactions of the conditions
+    elastic_energy: float = math.nan  # u . f_int / 2: what unloading along the secant gives back
+    dissipated: float = math.nan  # work - elastic_energy: spent breaking and softening bonds
 
 
 @dataclass
@@ -198,6 +204,9 @@ class LoadStepper:
         self.relaxed = 0
         self.t0 = time.perf_counter()
         self.elapsed_before = 0.0
+        self.work = 0.0  # external work up to the last accepted step
+        self._accepted = None  # (external forces, displacement) of that step, owned dofs
+        self._last, self._work_try = None, 0.0  # the same of the try's last converged solve, its work
 
     @property
     def nominal(self) -> float:
@@ -205,8 +214,13 @@ class LoadStepper:
 
     def _record(self, step, new, newton, solves, residual, cuts) -> StepRecord:
         p = self.problem
-        balance = p.out_of_balance()
+        r = p.residual_force()
+        balance = p.out_of_balance(r)
         R = balance["reactions"][self.reaction][self.component]
+        work = self.work + self._work_try if step else 0.0
+        u = self._displacement()
+        elastic = 0.5 * p.comm.allreduce(float(np.dot(u, r + self._applied())))
+        self.work, self._accepted, self._work_try = work, (self._external_force(r), u), 0.0
         rec = StepRecord(
             step,
             p.load,
@@ -220,9 +234,48 @@ class LoadStepper:
             cuts,
             self.elapsed_before + time.perf_counter() - self.t0,
             balance["relative"],
+            work,
+            elastic,
+            work - elastic,
         )
         self.curve.records.append(rec)
         return rec
+
+    # --- energies: the external work, step by step ----------------------------------------
+    # Trapezoids between converged states. Exact for PMB: the bonds are linear during each solve
+    # (the boundary data move linearly from the last state) and break between solves, at fixed
+    # boundary values, where only the applied loads do work; second order in the step for softening.
+    def _displacement(self) -> np.ndarray:
+        return dfx.function_vector(self.problem.u).getArray(readonly=True).copy()
+
+    def _applied(self) -> np.ndarray:
+        p = self.problem
+        return p.load * p.f_ext.getArray(readonly=True)
+
+    def _external_force(self, r: np.ndarray | None = None) -> np.ndarray:
+        """The applied loads, and the reactions' counterparts at the constrained dofs (owned dofs):
+        f_int there (`r`: the residual f_int - f_ext if at hand)."""
+        p = self.problem
+        F = self._applied().copy()
+        c = p.op.constrained
+        F[c] += p.residual_force()[c] if r is None else r[c]
+        return F
+
+    def _begin_try(self) -> None:
+        if self._accepted is None:  # resumed: the state the checkpoint restored
+            self._accepted = (self._external_force(), self._displacement())
+            self.work = self.curve.records[-1].work if self.curve.records else 0.0
+        self._last, self._work_try = self._accepted, 0.0
+
+    def _advance(self, moved: bool = True) -> None:
+        """Add the work from the try's last converged state to the current one; `moved`: the
+        boundary values moved in between (else only the applied loads do work)."""
+        F_last, u_last = self._last
+        u = self._displacement()
+        F = self._external_force() if moved else self._applied()
+        work = 0.5 * np.dot(F_last + F, u - u_last) if moved else np.dot(F, u - u_last)
+        self._work_try += self.problem.comm.allreduce(float(work))
+        self._last = (F, u)
 
     def _hold(self, target: float) -> tuple[bool, int, int, int, float]:
         """Solve at `target` and, for breaking laws, break and re-solve until stable.
@@ -234,6 +287,7 @@ class LoadStepper:
         newton, solves, new = res.iterations, 1, 0
         if not res.converged:
             return False, 0, newton, solves, res.residual
+        self._advance(moved=True)
         breaking = getattr(p.law, "name", "") == "pmb"
         for _ in range(c.max_rounds):
             if not breaking:
@@ -251,6 +305,7 @@ class LoadStepper:
             newton, solves = newton + res.iterations, solves + 1
             if not res.converged:
                 return False, new, newton, solves, res.residual
+            self._advance(moved=False)
         raise ConvergenceError(
             f"more than {c.max_rounds} break-and-solve rounds at {self._where(target)}; "
             f"last residual norm {res.residual:.3e}"
@@ -292,6 +347,7 @@ class LoadStepper:
                 target = p.load + self.increment
                 target = c.max_load if target >= c.max_load * (1 - 1e-9) else target
                 snap = p.snapshot()
+                self._begin_try()
                 try:
                     ok, new, newton, solves, residual = self._hold(target)
                 except ConvergenceError as err:  # back to the last accepted step, which the writers hold
@@ -308,10 +364,12 @@ class LoadStepper:
                     # the state jumps. Relax a little past the limit point: right at it the
                     # relaxation crawls (the lost equilibrium is a bottleneck).
                     target = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
+                    self._begin_try()
                     res = self._relax(target)
                     self.newton_total += res.iterations
                     ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
                     if ok:
+                        self._advance(moved=True)  # a trapezoid over the jump: an estimate
                         new = p.count(p.state.broken) - p.count(snap[1].broken)
                         self.relaxed += 1
                         break

@@ -184,7 +184,8 @@ def compare_runs(out: Path, reference: Path) -> dict[str, float]:
     za, zb = read_checkpoint(out), read_checkpoint(reference)
     assert np.array_equal(ca["step"], cb["step"]), (ca["step"], cb["step"])
     assert np.array_equal(za["bond_key"], zb["bond_key"]) and np.array_equal(za["node_key"], zb["node_key"])
-    diff = {k: relative_difference(ca[k], cb[k]) for k in ("displacement", "load", "reaction", "broken")}
+    columns = ("displacement", "load", "reaction", "broken", "work", "dissipated")
+    diff = {k: relative_difference(ca[k], cb[k]) for k in columns}
     diff.update({k: relative_difference(za[k], zb[k]) for k in ("u", "smax", "damage")})
     diff["broken bonds differing"] = int(np.count_nonzero(za["broken"] != zb["broken"]))
     return diff

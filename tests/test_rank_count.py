@@ -30,3 +30,4 @@ def test_damage_run_does_not_depend_on_the_rank_count(cantilever_runs, case):
         assert diff["broken bonds differing"] == 0 and diff["broken"] == 0.0, diff
         assert diff["displacement"] == 0.0 and diff["load"] == 0.0, diff  # same steps and step cuts
         assert diff["reaction"] <= CURVE_TOL and diff["u"] <= CURVE_TOL, diff
+        assert diff["work"] <= CURVE_TOL and diff["dissipated"] <= CURVE_TOL, diff

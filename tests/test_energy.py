@@ -1,0 +1,110 @@
+"""Energy bookkeeping of the load stepping: work of the external forces, stored and dissipated energy.
+
+The curve's ``work`` sums trapezoids of the external forces (loads, and the
+reactions at the constrained dofs) over the displacement between converged
+solves; ``elastic_energy`` is u . f_int / 2, what unloading along the secant
+gives back; ``dissipated`` is their difference. Checked against independent
+numbers: an elastic run stores all the work it receives (and the work is that
+of the final reactions on the final displacements), and a run that breaks
+bonds dissipates at least the energy its broken bonds held at s0.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+from _support import load_demo, serial_only
+from mpi4py import MPI
+
+from pdcouple.laws import PMB
+from pdcouple.stepping import LoadStepper, StepControl
+
+comm = MPI.COMM_WORLD
+cantilever = load_demo("cantilever")
+
+
+def build(model: str, dx: float = 3e-5, m: float = 3.0, law: str = "pmb"):
+    args = argparse.Namespace(
+        model=model, dx=dx, m=m, law=law, k_r=cantilever.K_R, G0=cantilever.G0, petsc_option=[]
+    )
+    return cantilever.build(args, comm)
+
+
+def run(problem, steps: int = 30) -> dict:
+    stepper = LoadStepper(
+        problem, StepControl(steps=steps), reaction="top", displacement=lambda lam: lam * cantilever.U_MAX
+    )
+    return {k: np.asarray(v) for k, v in stepper.run().columns().items()}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("model", ["coupled", "pd"])
+def test_an_elastic_run_stores_the_work_it_receives(model):
+    """Bonds that never break (s0 = 1): the dissipated energy stays at round-off, and the work is
+    that of the final reactions on the final displacements of the two loaded edges (both linear in
+    the load: W = (R_top U_top + R_bottom U_bottom) / 2), also in the coupled model, which does not
+    conserve momentum but loads proportionally."""
+    g, model_, problem, _ = build(model)
+    problem.law = PMB(1.0)
+    curve = run(problem, steps=5)
+    W, D = curve["work"], curve["dissipated"]
+    assert np.all(np.abs(D) <= 1e-12 * W[-1])
+    R = problem.reactions()
+    U = cantilever.U_MAX
+    expected = 0.5 * (R["top"][1] * U + R["bottom"][1] * -U)
+    assert abs(W[-1] - expected) <= 1e-12 * expected
+    assert np.allclose(curve["elastic_energy"], W, rtol=1e-12, atol=0)
+    # quadratic in the load
+    assert np.allclose(W, W[-1] * curve["load"] ** 2, rtol=1e-10, atol=0)
+    problem.destroy()
+
+
+def broken_bond_energy(model, problem, mask) -> float:
+    """Energy the bonds of `mask` held at s0: k (L s0)^2 / 2 a physical bond, half of it a directed
+    bond (the two of a PD-PD pair act as one spring of stiffness k), summed over the ranks."""
+    fam, op = model.family, problem.op
+    local = 0.25 * float(np.sum((op.k * fam.length**2)[mask])) * problem.law.s0**2
+    return comm.allreduce(local)
+
+
+@pytest.mark.mpi
+def test_breaking_bonds_dissipates_at_least_their_energy():
+    """Pure PD (a conservative model: the energy is a potential): breaking a bond at a fixed
+    displacement releases at least what it held, and the body then relaxes further, so the
+    dissipated energy is at least that of the bonds broken at s0, and never decreases."""
+    _, model, problem, _ = build("pd")
+    before = problem.state.broken.copy()
+    curve = run(problem)
+    D = curve["dissipated"]
+    grown = broken_bond_energy(model, problem, problem.state.broken & ~before)
+    assert grown > 0
+    assert np.all(np.diff(D) >= -1e-12 * D[-1])
+    print(f"dissipated {D[-1]:.4e}, bonds' energy at s0 {grown:.4e}: ratio {D[-1] / grown:.3f}")
+    assert grown <= D[-1] <= 2.0 * grown
+    problem.destroy()
+
+
+@serial_only  # the energies on 1-3 ranks: the tests above, and test_rank_count's curves
+@pytest.mark.slow
+def test_crack_growth_dissipates_about_g0_a_unit_area_and_closer_with_a_larger_horizon():
+    """The demo's cantilever (dx = 1e-5, coupled, PMB): the energy spent per unit of new crack area
+    against G0. It cannot be less than 1 (Griffith), and is more where the crack advances by jumps
+    of a grid cell (lattice trapping, as the critical stress of demos/griffith.py at m = 3):
+    measured 1.32 at m = 3, 1.20 at m = 4. The bonds broken hold 0.99 G0 a unit area at s0: a
+    straight crack, no damage beside it."""
+    ratios = {}
+    for m in (3.0, 4.0):
+        g, model, problem, _ = build("coupled", dx=1e-5, m=m)
+        before = problem.state.broken.copy()
+        curve = run(problem, steps=60)
+        growth = cantilever.crack_growth(model, problem, g["crack_y"])
+        area = growth * cantilever.THICKNESS
+        assert growth >= 15 * g["dx"]
+        ratios[m] = curve["dissipated"][-1] / (cantilever.G0 * area)
+        held = broken_bond_energy(model, problem, problem.state.broken & ~before) / (cantilever.G0 * area)
+        print(f"m = {m}: crack growth {growth:.3e} m, dissipated / G0 area {ratios[m]:.3f}, held {held:.3f}")
+        assert 0.9 <= held <= 1.1
+        problem.destroy()
+    assert 1.0 <= ratios[4.0] < ratios[3.0] <= 1.5
