@@ -108,3 +108,36 @@ def test_crack_growth_dissipates_about_g0_a_unit_area_and_closer_with_a_larger_h
         assert 0.9 <= held <= 1.1
         problem.destroy()
     assert 1.0 <= ratios[4.0] < ratios[3.0] <= 1.5
+
+
+def bilinear_bond_dissipation(model, problem, counted) -> float:
+    """What the bilinear law has dissipated in the `counted` bonds, from their histories alone: the
+    work to stretch a bond to smax, k L^2 (integral of phi from 0 to smax), less what its secant
+    gives back, k L^2 phi(smax) smax / 2; half of it a directed bond; summed over the ranks."""
+    law, fam = problem.law, model.family
+    s0, sc = law.s0, law.sc
+    s = np.where(counted, problem.state.smax, 0.0)
+    phi = np.where(s <= s0, s, np.where(s >= sc, 0.0, s0 * (sc - s) / (sc - s0)))
+    soft = 0.5 * s0**2 + s0 * ((sc - s0) ** 2 - (sc - s) ** 2) / (2 * (sc - s0))
+    work = np.where(s <= s0, 0.5 * s**2, np.where(s >= sc, 0.5 * s0 * sc, soft))
+    return comm.allreduce(float(np.sum(0.5 * problem.op.k * fam.length**2 * (work - 0.5 * phi * s))))
+
+
+@pytest.mark.mpi
+def test_softening_dissipates_what_its_bonds_lost():
+    """Pure PD, bilinear law: the dissipated energy of the curve (the external work less the
+    secant energy, a global sum) equals the energy the bonds' histories say they lost (a sum over
+    bonds, no solve involved), to the trapezoids' second-order error in the load step: 0.17 % at
+    30 steps, 0.014 % at 120. (The coupled model's one-sided PD-FEM bonds make no such sum:
+    5.5 % apart at 30 steps.) The initial crack's bonds and the no-fail ones dissipate nothing."""
+    errors = []
+    for steps in (30, 120):
+        _, model, problem, _ = build("pd", law="bilinear")
+        counted = ~problem.state.broken & ~problem.state.no_fail
+        curve = run(problem, steps=steps)
+        lost = bilinear_bond_dissipation(model, problem, counted)
+        assert lost > 0
+        errors.append(abs(curve["dissipated"][-1] / lost - 1.0))
+        problem.destroy()
+    print(f"relative difference at 30 and 120 steps: {errors}")
+    assert errors[0] <= 5e-3 and errors[1] <= errors[0] / 8
