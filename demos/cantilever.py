@@ -40,6 +40,7 @@ dx = 1e-5; the bonds broken held 0.99 G0 a unit area at s0, the rest is released
 runs a cell or two at a time; README, "Energy").
 
 Writes ``summary.json``, ``curve.csv`` (displacement, reaction, broken bonds, energies),
+``energy.png`` (work, elastic and dissipated energy against U),
 ``fields.xdmf`` (displacement, damage, node label per step), ``damage.png``,
 ``curve.png``, ``model.png`` and ``deformed.png``; ``--restart`` resumes a
 killed run from its checkpoint.
@@ -247,6 +248,23 @@ def pictures(out, model, problem, run, crack, args) -> dict:
             comm=model.comm,
             csv=False,
         ),  # curve.csv is the run's own history
+        "energy_png": plot_curves(
+            out / "energy.png",
+            [
+                {"label": label, "x": cols["displacement"], "y": cols[key], "style": style}
+                for label, key, style in (
+                    ("work of the loaded edges", "work", "line"),
+                    ("elastic energy", "elastic_energy", "line"),
+                    ("dissipated", "dissipated", "dashed"),
+                )
+            ],
+            "load-point displacement U (m)",
+            "energy (J)",
+            title="pre-cracked cantilever: energies",
+            marks=interface_marks(run),
+            comm=model.comm,
+            csv=False,
+        ),
         "damage_png": plot_damage(
             model,
             problem.node_damage(),

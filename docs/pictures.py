@@ -4,7 +4,8 @@ Reads the run directories under ``--results`` (default ``results/``) that ``make
 fills, draws the comparisons the README shows and copies the demos' own pictures:
 
 * ``cantilever_curve.png``: coupled and pure PD load-displacement curves, thesis peak;
-* ``cantilever_damage.png``: the coupled run's damage map (its ``damage.png``);
+* ``cantilever_damage.png``, ``cantilever_energy.png``: the coupled run's damage map and energies
+  (its ``damage.png`` and ``energy.png``);
 * ``equilibrium.png``: the equilibrium demo's out-of-balance plot;
 * ``lpanel_curve.png``: L-panel curves against Winkler's experiment, ``lpanel_damage.png``,
   ``lpanel_adaptive_zone.png`` (the adaptive zone's final extent);
@@ -56,6 +57,7 @@ def cantilever(res: Path) -> None:
         csv=False,
     )
     shutil.copy(res / "cantilever" / "damage.png", IMG / "cantilever_damage.png")
+    shutil.copy(res / "cantilever" / "energy.png", IMG / "cantilever_energy.png")
 
 
 def lpanel(res: Path) -> None:
