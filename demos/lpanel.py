@@ -365,6 +365,12 @@ def crack_path(model, phi, threshold: float = 0.3) -> list[tuple[float, float]]:
     return model.comm.bcast(path, root=0)
 
 
+def path_length(path) -> float:
+    """Length of the polyline `path` (m)."""
+    p = np.asarray(path, dtype=float).reshape(-1, 2)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
 def judge_crack(path, horizon: float) -> dict:
     """The crack must start at the corner and run left across the leg, roughly level with the corner.
 
@@ -475,6 +481,13 @@ def main(argv=None) -> int:
         "fem_stiffness_kN_per_mm": None,
         "crack_path": path,
         "crack": crack,
+        # the energy the run spent (the curve's last "dissipated") per unit area of the crack path
+        # (damage >= 0.3) against G_F: 1 for a crack that has opened fully along the path, no more
+        "dissipated_energy": run.curve.records[-1].dissipated,
+        "crack_path_length": path_length(path),
+        "dissipated_over_GF": run.curve.records[-1].dissipated / (GF * THICKNESS * path_length(path))
+        if path_length(path) > 0
+        else None,
         "n_nodes": info["n_nodes"],
         "n_pd_nodes": info["n_pd_nodes"],
         "n_bonds": info["n_bonds"],
