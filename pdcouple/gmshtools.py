@@ -137,7 +137,7 @@ def grid_body(
         _check_outline(hole, region, dx, f"hole {k}")
         _check_hole(hole, k, outline, holes[:k])
     _check_vertices_on_grid(outline, region, origin, dx)
-    xh, yh = _hole_breaks(holes, region, dx)
+    xh, yh = _hole_breaks(holes, region, dx, origin)
     xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
     local = (
@@ -298,18 +298,34 @@ def _on_polygon(p, poly, tol: float = 1e-12) -> bool:
     return bool(np.any(np.hypot(near[:, 0] - p[0], near[:, 1] - p[1]) <= scale))
 
 
-def _hole_breaks(holes, region: Box, dx: float) -> tuple[list[float], list[float]]:
+def _hole_breaks(holes, region: Box, dx: float, origin) -> tuple[list[float], list[float]]:
     """Grid breaks of the holes: the coordinates of their edges that meet the structured region."""
     xs, ys = [], []
     tol = 1e-9 * dx
     grown = (region[0] - tol, region[1] - tol, region[2] + tol, region[3] + tol)
-    for hole in holes:
+    for h, hole in enumerate(holes):
         for k, a in enumerate(hole):
             b = hole[(k + 1) % len(hole)]
             if _crosses_box(a, b, grown, 0.0) or _inside_any(a, [grown]):
+                for v in (a, b):
+                    _check_hole_vertex(v, h, region, dx, origin)
                 xs += [a[0], b[0]]
                 ys += [a[1], b[1]]
     return xs, ys
+
+
+def _check_hole_vertex(v, hole: int, region: Box, dx: float, origin) -> None:
+    """A vertex of a hole that meets the structured region lies on its grid lines there, else a
+    MeshError naming the hole, the vertex and the grid (a staircase of another dx, say)."""
+    tol = 1e-9 * dx
+    for c in (0, 1):
+        inside = region[c] - tol <= v[c] <= region[c + 2] + tol
+        if inside and _off_grid(v[c], origin[c], dx):
+            raise MeshError(
+                f"hole {hole}: vertex {_fmt(v)} meets the structured grid (spacing dx = {dx:g} from "
+                f"{_fmt(origin)}) off its lines: a hole there must follow them, as "
+                f"gmshtools.staircase_circle(centre, radius, dx, origin) makes one with this dx and origin"
+            )
 
 
 def staircase_circle(
@@ -337,9 +353,11 @@ def staircase_circle(
         if lo <= hi:
             rows.append((j, lo, hi + 1))  # cells lo..hi: x from lo to hi + 1
     if not rows:
+        small = radius < dx
+        units = "; it is smaller than a cell: are dx and the geometry in the same units?" if small else ""
         raise MeshError(
             f"staircase_circle: the circle of radius {radius!r} at {_fmt(centre)} holds no cell centre "
-            f"of the grid of spacing {dx!r}"
+            f"of the grid of spacing {dx!r}{units}"
         )
     right = [pt for j, _, x1 in rows for pt in ((x1, j), (x1, j + 1))]
     left = [pt for j, x0, _ in reversed(rows) for pt in ((x0, j + 1), (x0, j))]

@@ -179,7 +179,10 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
         message = (
             f"the PD zone is not a regular grid: edge from {_fmt(nodes.x[edges[k, 0]])} to "
             f"{_fmt(nodes.x[edges[k, 1]])} {what}, the grid spacing of most of the zone is "
-            f"dx = {dx:.6g} (a node off the grid, or grid spacing differs inside the zone)"
+            f"dx = {dx:.6g} (a node off the grid, or grid spacing differs inside the zone). The PD zone "
+            "must be a structured grid of square cells (or their halves): pdcouple.gmshtools.grid_body "
+            "builds one with its band, curved holes in it as staircases of cells "
+            "(gmshtools.staircase_circle)"
         )
     raise_on_all(comm, message, MeshError)
     pd = nodes.is_pd

@@ -589,6 +589,7 @@ def test_pd_zone_not_a_regular_grid(kind, needle):
         "the PD zone is not a regular grid",
         needle,
         f"dx = {DX:g}",
+        "gmshtools.grid_body",  # what builds one (a fresh user's PD zone against a curved hole)
     )
 
 

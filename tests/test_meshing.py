@@ -139,8 +139,31 @@ def test_staircase_circle_is_the_grid_cells_whose_centres_lie_in_the_circle():
         assert np.allclose(k, np.round(k), atol=1e-9)
         d_in, d_out = poly - np.roll(poly, 1, axis=0), np.roll(poly, -1, axis=0) - poly
         assert np.all(np.abs(d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]) > 0)  # true corners
-    with pytest.raises(pdc.PdcoupleError, match="holds no cell centre"):
+    with pytest.raises(pdc.PdcoupleError, match="holds no cell centre") as err:
         staircase_circle((0.0, 0.0), 1e-4, dx)  # the nearest cell centres lie 0.7 mm away
+    assert "same units" in str(err.value)  # a radius below dx (dx in mm with the geometry in m)
+
+
+def test_a_staircase_of_another_grid_is_named():
+    """A staircase made with dx = 0.7 mm in a 1 mm grid: the hole and its first vertex off the grid
+    lines are named, and the remedy (a fresh user got "coordinate 0.1043 is not on the grid")."""
+    import gmsh
+
+    from pdcouple.gmshtools import grid_body, staircase_circle
+
+    hole = staircase_circle((0.1, 0.05), 0.01, 0.7e-3)
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("other-dx")
+        outline = [(0.0, 0.0), (0.2, 0.0), (0.2, 0.1), (0.0, 0.1)]
+        with pytest.raises(pdc.PdcoupleError) as err:
+            grid_body(gmsh, outline, 1e-3, pd_boxes=[(0.0, 0.045, 0.2, 0.055)], band=4e-3, holes=[hole])
+    finally:
+        gmsh.finalize()
+    text = str(err.value)
+    assert "hole 0: vertex (0.1043, 0.0406)" in text and "dx = 0.001" in text
+    assert "staircase_circle(centre, radius, dx, origin)" in text
 
 
 def _holed_plate(holes, cell="quad"):
