@@ -461,6 +461,7 @@ def main(argv=None) -> int:
     phi = problem.node_damage()
     path = crack_path(model, phi)
     crack = judge_crack(path, model.horizon)
+    length, dissipated = path_length(path), run.curve.records[-1].dissipated
     info = model.summary()
     error = peak / EXPERIMENT_PEAK[1] - 1.0
     summary = {
@@ -482,12 +483,10 @@ def main(argv=None) -> int:
         "crack_path": path,
         "crack": crack,
         # the energy the run spent (the curve's last "dissipated") per unit area of the crack path
-        # (damage >= 0.3) against G_F: 1 for a crack that has opened fully along the path, no more
-        "dissipated_energy": run.curve.records[-1].dissipated,
-        "crack_path_length": path_length(path),
-        "dissipated_over_GF": run.curve.records[-1].dissipated / (GF * THICKNESS * path_length(path))
-        if path_length(path) > 0
-        else None,
+        # (damage >= 0.3) against G_F: 1 for a crack open fully along the path and no damage beside it
+        "dissipated_energy": dissipated,
+        "crack_path_length": length,
+        "dissipated_over_GF": dissipated / (GF * THICKNESS * length) if length > 0 else None,
         "n_nodes": info["n_nodes"],
         "n_pd_nodes": info["n_pd_nodes"],
         "n_bonds": info["n_bonds"],
