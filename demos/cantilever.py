@@ -32,12 +32,11 @@ Run::
 
     mpirun -n 2 .venv/bin/python demos/cantilever.py --model coupled --out results/cantilever
 
-Energy: ``summary.json`` gives the crack's growth past its initial tip (``crack_growth``, from
-the broken bonds across the crack line, to one grid spacing), the energy dissipated
-(``dissipated_energy``, the curve's last ``dissipated``) and their ratio to Griffith's,
-``dissipated_over_G0`` = dissipated / (G0 t growth): 1.32 at m = 3, 1.20 at m = 4 (coupled,
-dx = 1e-5; the bonds broken held 0.99 G0 a unit area at s0, the rest is released as the crack
-runs a cell or two at a time; README, "Energy").
+Energy: ``summary.json`` gives the crack's growth (``crack_growth``: how far the farthest broken
+bond across the crack line moved, to one grid spacing), the energy dissipated
+(``dissipated_energy``, the curve's last ``dissipated``), the law's fracture energy G
+(``fracture_energy``: G0, or k_r G0 for the bilinear law) and the ratio to Griffith's,
+``dissipated_over_fracture_energy`` = dissipated / (G t growth): see README, "Energy".
 
 Writes ``summary.json``, ``curve.csv`` (displacement, reaction, broken bonds, energies),
 ``energy.png`` (work, elastic and dissipated energy against U),
@@ -129,14 +128,22 @@ def build(args, comm):
     return g, model, problem, crack
 
 
-def crack_growth(model, problem, crack_y: float) -> float:
-    """How far the crack has grown past its initial tip (m): the farthest midpoint of a broken bond
-    across the crack line (collective). The grid resolves it to one spacing."""
+def crack_front(model, problem, crack_y: float) -> float:
+    """The farthest midpoint x of a broken bond across the crack line (collective; -inf if none).
+
+    Its growth from the start is the crack's, to one grid spacing; at the start it lies beyond the
+    cut's tip already (bonds across the line that the cut crosses), by 0.5 dx at m = 3 and 1 dx at
+    m = 4, hence the difference (review)."""
     fam, broken = model.family, problem.state.broken
     xi, xj = fam.x[fam.i], fam.x[fam.j]
     across = broken & ((xi[:, 1] - crack_y) * (xj[:, 1] - crack_y) < 0)
     local = float(np.max(0.5 * (xi[across, 0] + xj[across, 0]), initial=-np.inf))
-    return max(model.comm.allreduce(local, op=MPI.MAX) - CRACK_TIP, 0.0)
+    return model.comm.allreduce(local, op=MPI.MAX)
+
+
+def fracture_energy(args, law) -> float:
+    """The bond law's energy per unit crack area (J/m^2): G0 for PMB, k_r G0 for the bilinear law."""
+    return args.G0 * (law.sc / law.s0 if args.law == "bilinear" else 1.0)
 
 
 def main(argv=None) -> int:
@@ -167,6 +174,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
 
     g, model, problem, crack = build(args, comm)
+    front = crack_front(model, problem, g["crack_y"])  # before the run (also a resumed one's)
     control = StepControl(steps=args.steps, sequential=args.sequential)
     run = run_steps(
         problem,
@@ -181,8 +189,8 @@ def main(argv=None) -> int:
     )
     peak, at = run.curve.peak()
     info = model.summary()
-    growth = crack_growth(model, problem, g["crack_y"])
-    dissipated = run.curve.records[-1].dissipated
+    growth = max(crack_front(model, problem, g["crack_y"]) - front, 0.0)
+    dissipated, G = run.curve.records[-1].dissipated, fracture_energy(args, problem.law)
     summary = {
         "demo": "cantilever",
         "model": args.model,
@@ -196,8 +204,9 @@ def main(argv=None) -> int:
         "bonds_broken": problem.broken,
         "crack_growth": growth,
         "dissipated_energy": dissipated,
-        # the energy spent per unit of new crack area against G0: 1 for Griffith's crack
-        "dissipated_over_G0": dissipated / (args.G0 * THICKNESS * growth) if growth > 0 else None,
+        "fracture_energy": G,  # the law's: G0 (PMB) or k_r G0 (bilinear)
+        # the energy spent per unit of new crack area against it: 1 for Griffith's crack
+        "dissipated_over_fracture_energy": dissipated / (G * THICKNESS * growth) if growth > 0 else None,
         "steps": args.steps,  # the nominal load history (load_steps: those taken, cuts included)
         "load_steps": len(run.curve.records) - 1,
         "newton_iterations": run.stepper.newton_total,
@@ -248,23 +257,6 @@ def pictures(out, model, problem, run, crack, args) -> dict:
             comm=model.comm,
             csv=False,
         ),  # curve.csv is the run's own history
-        "energy_png": plot_curves(
-            out / "energy.png",
-            [
-                {"label": label, "x": cols["displacement"], "y": cols[key], "style": style}
-                for label, key, style in (
-                    ("work of the loaded edges", "work", "line"),
-                    ("elastic energy", "elastic_energy", "line"),
-                    ("dissipated", "dissipated", "dashed"),
-                )
-            ],
-            "load-point displacement U (m)",
-            "energy (J)",
-            title="pre-cracked cantilever: energies",
-            marks=interface_marks(run),
-            comm=model.comm,
-            csv=False,
-        ),
         "damage_png": plot_damage(
             model,
             problem.node_damage(),
@@ -277,7 +269,30 @@ def pictures(out, model, problem, run, crack, args) -> dict:
         ),
         "deformed_png": plot_deformed(model, problem.u, out / "deformed.png", broken=problem.state.broken),
     }
+    if np.all(np.isfinite(cols["work"])):  # not resumed from a checkpoint older than the energies
+        files["energy_png"] = energy_picture(out, model, run, cols)
     return {k: str(v) for k, v in files.items()}
+
+
+def energy_picture(out, model, run, cols):
+    curves = [
+        {"label": label, "x": cols["displacement"], "y": cols[key], "style": style}
+        for label, key, style in (
+            ("work of the loaded edges", "work", "line"),
+            ("elastic energy", "elastic_energy", "line"),
+            ("dissipated", "dissipated", "dashed"),
+        )
+    ]
+    return plot_curves(
+        out / "energy.png",
+        curves,
+        "load-point displacement U (m)",
+        "energy (J)",
+        title="pre-cracked cantilever: energies",
+        marks=interface_marks(run),
+        comm=model.comm,
+        csv=False,
+    )
 
 
 if __name__ == "__main__":

@@ -365,10 +365,12 @@ def crack_path(model, phi, threshold: float = 0.3) -> list[tuple[float, float]]:
     return model.comm.bcast(path, root=0)
 
 
-def path_length(path) -> float:
-    """Length of the polyline `path` (m)."""
+def chord_length(path) -> float:
+    """Distance between the ends of the polyline `path` (m): the crack's length, robust where the
+    path steps between the two node rows either side of the crack (its length along the path then
+    followed round-off from run to run: 0.243 or 0.235 m, review)."""
     p = np.asarray(path, dtype=float).reshape(-1, 2)
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    return float(np.linalg.norm(p[-1] - p[0])) if len(p) > 1 else 0.0
 
 
 def judge_crack(path, horizon: float) -> dict:
@@ -461,7 +463,7 @@ def main(argv=None) -> int:
     phi = problem.node_damage()
     path = crack_path(model, phi)
     crack = judge_crack(path, model.horizon)
-    length, dissipated = path_length(path), run.curve.records[-1].dissipated
+    length, dissipated = chord_length(path), run.curve.records[-1].dissipated
     info = model.summary()
     error = peak / EXPERIMENT_PEAK[1] - 1.0
     summary = {
@@ -482,10 +484,10 @@ def main(argv=None) -> int:
         "fem_stiffness_kN_per_mm": None,
         "crack_path": path,
         "crack": crack,
-        # the energy the run spent (the curve's last "dissipated") per unit area of the crack path
-        # (damage >= 0.3) against G_F: 1 for a crack open fully along the path and no damage beside it
+        # the energy the run spent (the curve's last "dissipated") per unit area of the crack (damage
+        # >= 0.3, end to end) against G_F: 1 for a straight crack fully open, no damage beside it
         "dissipated_energy": dissipated,
-        "crack_path_length": length,
+        "crack_length": length,
         "dissipated_over_GF": dissipated / (GF * THICKNESS * length) if length > 0 else None,
         "n_nodes": info["n_nodes"],
         "n_pd_nodes": info["n_pd_nodes"],

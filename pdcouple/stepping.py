@@ -30,6 +30,9 @@ from .errors import ConvergenceError, PdcoupleError, check_integer, check_positi
 if TYPE_CHECKING:
     from .nonlinear import DamageProblem
 
+# sequential PMB breaks the bonds within this relative distance of the largest s / s0 together
+SEQUENTIAL_TIE = 1e-9
+
 
 @dataclass
 class StepControl:
@@ -43,7 +46,9 @@ class StepControl:
         easy_iterations: Newton iterations at or below which a step is easy.
         max_broken: undo and cut a step breaking more bonds than this, down to the smallest
             increment (`min_fraction`), where such a step is accepted (None: no limit).
-        sequential: PMB only: break only the most stretched bond per solve.
+        sequential: PMB only: break only the most stretched bond per solve (and those within
+            :data:`SEQUENTIAL_TIE` of it: the ties of a symmetric body, whose order round-off and
+            so the partition would decide).
         max_rounds: PMB break-and-solve rounds allowed at one load level.
         relax_overshoot: softening laws: where even the smallest step fails, the
             damage is relaxed at this many smallest steps past the last state.
@@ -217,9 +222,11 @@ class LoadStepper:
         r = p.residual_force()
         balance = p.out_of_balance(r)
         R = balance["reactions"][self.reaction][self.component]
-        work = self.work + self._work_try if step else 0.0
         u = self._displacement()
         elastic = 0.5 * p.comm.allreduce(float(np.dot(u, r + self._applied())))
+        # a run started on a loaded problem: what it holds counts as work done before, none of it
+        # dissipated (a review's problem solved at 0.3 first began at -4.2e-4 J dissipated)
+        work = self.work + self._work_try if step else elastic
         self.work, self._accepted, self._work_try = work, (self._external_force(r), u), 0.0
         rec = StepRecord(
             step,
@@ -293,8 +300,10 @@ class LoadStepper:
             if not breaking:
                 new = p.commit()
                 return not self._too_many(new), new, newton, solves, res.residual
-            # Sequential: only the globally most stretched bond (pair) breaks per solve.
-            worst = p.worst_excess() if c.sequential else 1.0
+            # Sequential: only the globally most stretched bond (pair) breaks per solve, with those
+            # tied with it to round-off (a symmetric body's mirror bonds): which of a tie came first
+            # followed the partition (1 rank peaked 6 % above 2 and 3, review)
+            worst = p.worst_excess() * (1.0 - SEQUENTIAL_TIE) if c.sequential else 1.0
             n = p.commit(min_ratio=worst) if worst > 0 else p.commit(min_ratio=np.inf)
             new += n
             if n == 0:

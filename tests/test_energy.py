@@ -92,14 +92,16 @@ def test_crack_growth_dissipates_about_g0_a_unit_area_and_closer_with_a_larger_h
     """The demo's cantilever (dx = 1e-5, coupled, PMB): the energy spent per unit of new crack area
     against G0. It cannot be less than 1 (Griffith), and is more where the crack advances by jumps
     of a grid cell (lattice trapping, as the critical stress of demos/griffith.py at m = 3):
-    measured 1.32 at m = 3, 1.20 at m = 4. The bonds broken hold 0.99 G0 a unit area at s0: a
-    straight crack, no damage beside it."""
+    measured 1.35 at m = 3, 1.26 at m = 4. The bonds broken hold 1.02 and 1.04 G0 a unit area at
+    s0 (1.028 and 1.015 for a straight crack's): no damage beside it. The growth is that of the
+    farthest broken bond across the line, which lies beyond the cut's tip from the start."""
     ratios = {}
     for m in (3.0, 4.0):
         g, model, problem, _ = build("coupled", dx=1e-5, m=m)
         before = problem.state.broken.copy()
+        front = cantilever.crack_front(model, problem, g["crack_y"])
         curve = run(problem, steps=60)
-        growth = cantilever.crack_growth(model, problem, g["crack_y"])
+        growth = cantilever.crack_front(model, problem, g["crack_y"]) - front
         area = growth * cantilever.THICKNESS
         assert growth >= 15 * g["dx"]
         ratios[m] = curve["dissipated"][-1] / (cantilever.G0 * area)
@@ -128,8 +130,9 @@ def test_softening_dissipates_what_its_bonds_lost():
     """Pure PD, bilinear law: the dissipated energy of the curve (the external work less the
     secant energy, a global sum) equals the energy the bonds' histories say they lost (a sum over
     bonds, no solve involved), to the trapezoids' second-order error in the load step: 0.17 % at
-    30 steps, 0.014 % at 120. (The coupled model's one-sided PD-FEM bonds make no such sum:
-    5.5 % apart at 30 steps.) The initial crack's bonds and the no-fail ones dissipate nothing."""
+    30 steps, 0.014 % at 120. (Not so the coupled model: its dissipated energy also holds the work
+    of its non-symmetric operator's antisymmetric part, 5.5 % of it at 30 and 120 steps, review.)
+    The initial crack's bonds and the no-fail ones dissipate nothing."""
     errors = []
     for steps in (30, 120):
         _, model, problem, _ = build("pd", law="bilinear")
@@ -141,3 +144,22 @@ def test_softening_dissipates_what_its_bonds_lost():
         problem.destroy()
     print(f"relative difference at 30 and 120 steps: {errors}")
     assert errors[0] <= 5e-3 and errors[1] <= errors[0] / 8
+
+
+@pytest.mark.mpi
+def test_a_run_started_on_a_loaded_problem_has_dissipated_nothing_yet():
+    """Solved at 0.3 of the load before the stepper starts: what the body holds then counts as work
+    done before, none of it dissipated (the first record showed -4.2e-4 J dissipated, review)."""
+    _, model, problem, _ = build("pd")
+    problem.solve(0.3)
+    problem.commit()
+    stepper = LoadStepper(
+        problem, StepControl(steps=10), reaction="top", displacement=lambda lam: lam * cantilever.U_MAX
+    )
+    c = {k: np.asarray(v) for k, v in stepper.run().columns().items()}
+    assert c["load"][0] == pytest.approx(0.3) and c["elastic_energy"][0] > 0
+    assert c["work"][0] == c["elastic_energy"][0] and c["dissipated"][0] == 0.0
+    elastic = c["broken"] == c["broken"][0]  # the steps before the first bond breaks
+    assert elastic.sum() >= 2 and np.all(np.abs(c["dissipated"][elastic]) <= 1e-12 * c["work"][-1])
+    assert np.all(np.diff(c["dissipated"]) >= -1e-12 * c["work"][-1])
+    problem.destroy()

@@ -10,8 +10,12 @@ coupled case is compared across rank counts in test_parallel.py.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
-from _support import compare_runs, read_curve, serial_only
+from _support import compare_runs, mpirun, read_curve, run, serial_only
 
 pytestmark = [pytest.mark.mpi, pytest.mark.slow]
 
@@ -31,3 +35,21 @@ def test_damage_run_does_not_depend_on_the_rank_count(cantilever_runs, case):
         assert diff["displacement"] == 0.0 and diff["load"] == 0.0, diff  # same steps and step cuts
         assert diff["reaction"] <= CURVE_TOL and diff["u"] <= CURVE_TOL, diff
         assert diff["work"] <= CURVE_TOL and diff["dissipated"] <= CURVE_TOL, diff
+
+
+@serial_only
+def test_sequential_breaking_does_not_depend_on_the_rank_count():
+    """Sequential PMB breaks the most stretched bond per solve; the mirror bonds of the symmetric
+    cantilever tie to round-off, and which came first followed the partition: 1 rank took 138
+    steps to a peak of 1786 N, 2 ranks 146 steps to 1689 N (review). Ties now break together."""
+    script = Path(__file__).with_name("sequential_case.py")
+    curves = []
+    for ranks in (1, 2, 3):
+        proc = run(mpirun(ranks, script), timeout=240)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        curves.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    for other in curves[1:]:
+        assert other["load"] == curves[0]["load"] and other["broken"] == curves[0]["broken"]
+        for key in ("reaction", "dissipated"):
+            a, b = np.array(other[key]), np.array(curves[0][key])
+            assert np.abs(a - b).max() <= CURVE_TOL * np.abs(b).max(), key
