@@ -90,3 +90,46 @@ def cantilever(ctx) -> list[Figure]:
         time_target="<= 0.35",
         targets={"coupled": "<= 3", "pd": "<= 10"},
     )
+
+
+# (label, demo, its arguments): damage runs of the demos' size, coupled
+RANK_CASES = [
+    ("cantilever coupled", "cantilever", []),
+    ("griffith dx = 0.5 mm", "griffith", ["--dx", "0.5e-3", "--a", "0.02025"]),
+]
+
+
+@case("damage ranks", quick=False)
+def damage_ranks(ctx) -> list[Figure]:
+    """Damage demos on 1 and 2 ranks: wall times and the speed-up (no target; README, Performance)."""
+    out = []
+    for label, demo, extra in RANK_CASES:
+        walls = {}
+        for ranks in (1, 2):
+            argv = [*extra, "--quiet", "--no-pictures", "--out", str(CACHE / f"ranks_{demo}_{ranks}")]
+            ctx.worker("cantilever_runs:run_demo", ranks=ranks, demo=demo, argv=argv)  # warm-up
+            runs = [
+                ctx.worker("cantilever_runs:run_demo", ranks=ranks, demo=demo, argv=argv)["wall_time_s"]
+                for _ in range(ctx.repeat)
+            ]
+            walls[ranks] = min(runs)
+            note = "all runs " + ", ".join(f"{w:.2f}" for w in runs) + " s"
+            out.append(
+                Figure(
+                    "damage ranks",
+                    f"{label}: demo wall_time_s, {ranks} rank(s)",
+                    walls[ranks],
+                    "s",
+                    note=note,
+                )
+            )
+        out.append(
+            Figure(
+                "damage ranks",
+                f"{label}: speed-up 1 -> 2 ranks",
+                walls[1] / walls[2],
+                "",
+                note="rank 0 writes every step's output alone; the partition balances cells, not bonds",
+            )
+        )
+    return out
