@@ -39,7 +39,7 @@ $(VENV)/.installed: .apt.stamp pyproject.toml
 # The flagship demo: crack growth in the pre-cracked cantilever, PD only along the crack path.
 demo: setup
 	$(MPIRUN) -n 2 $(PY) demos/cantilever.py --model coupled --out $(OUT)/cantilever
-	@echo "results in $(OUT)/cantilever: summary.json, curve.csv, curve.png, damage.png, fields.xdmf"
+	@echo "results in $(OUT)/cantilever: summary.json, curve.csv, curve.png, energy.png, damage.png, fields.xdmf"
 
 test: setup test-serial test-mpi
 
