@@ -129,7 +129,7 @@ def damage_ranks(ctx) -> list[Figure]:
                 f"{label}: speed-up 1 -> 2 ranks",
                 walls[1] / walls[2],
                 "",
-                note="rank 0 writes every step's output alone; the partition balances cells, not bonds",
+                note="rank 0 writes every step's output alone; MUMPS's multi-column solves gain nothing",
             )
         )
     return out
