@@ -163,3 +163,18 @@ def test_a_run_started_on_a_loaded_problem_has_dissipated_nothing_yet():
     assert elastic.sum() >= 2 and np.all(np.abs(c["dissipated"][elastic]) <= 1e-12 * c["work"][-1])
     assert np.all(np.diff(c["dissipated"]) >= -1e-12 * c["work"][-1])
     problem.destroy()
+
+
+def test_records_of_a_checkpoint_older_than_the_energies_read_as_nan():
+    """A checkpoint written before the energies holds records without them: they read as NaN, and
+    the run resumed from it goes on summing from NaN (unknown, never a wrong number)."""
+    _, model, problem, _ = build("pd")
+    stepper = LoadStepper(problem, StepControl(steps=5), reaction="top")
+    old = {"step": 0, "load": 0.0, "displacement": 0.0, "reaction": 0.0, "broken": 0, "new_broken": 0}
+    old |= {"newton": 0, "solves": 0, "residual": 0.0, "cuts": 0, "elapsed": 0.0, "imbalance": 0.0}
+    state = {"increment": 0.2, "newton_total": 0, "solves_total": 0, "elapsed": 0.0}
+    stepper.load_state_dict(state, [old])
+    assert np.isnan(stepper.curve.records[0].work) and np.isnan(stepper.curve.records[0].dissipated)
+    stepper._begin_try()
+    assert np.isnan(stepper.work)
+    problem.destroy()
