@@ -10,6 +10,7 @@ test_adaptive).
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from _support import ROOT, mpirun, run, serial_only
@@ -53,8 +54,8 @@ def test_demo_on_two_ranks(demo, tmp_path):
 def test_the_readme_library_example_runs(tmp_path):
     """The README's "Using the library" block as it stands (it read a plate.msh whose coordinates
     were not the cantilever's, and failed on its crack), from a copy of the repository layout, to
-    the peak its comment states (a fresh user's copy, which loaded one crack face only, peaked at
-    2103 N against the README table's 1689 N)."""
+    the peak and the dissipated energy its comments state (a fresh user's copy, which loaded one
+    crack face only, peaked at 2103 N against the README table's 1689 N)."""
     text = (ROOT / "README.md").read_text()
     start = text.index("```python", text.index("## Using the library")) + len("```python")
     code = text[start : text.index("```", start)]
@@ -65,5 +66,10 @@ def test_the_readme_library_example_runs(tmp_path):
     done = run(mpirun(2, script), timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "results" / "run" / "curve.csv").exists()
-    peak = float(done.stdout.strip().splitlines()[-1].strip("()").split(",")[0])
+    lines = done.stdout.strip().splitlines()  # every rank prints both: their lines interleave
+    peak = float([ln for ln in lines if ln.startswith("(")][-1].strip("()").split(",")[0])
     assert peak == pytest.approx(stated, abs=0.005)
+    # and the energy the crack spent, as its comment states
+    energy = float(code.split("print(run.curve.records[-1].dissipated)  # ", 1)[1].split(" J", 1)[0])
+    printed = [float(ln) for ln in lines if re.fullmatch(r"[-+0-9.e]+", ln.strip())]
+    assert printed and printed[-1] == pytest.approx(energy, rel=1e-4)
