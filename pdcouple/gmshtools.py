@@ -136,7 +136,8 @@ def grid_body(
     for k, hole in enumerate(holes):
         _check_outline(hole, region, dx, f"hole {k}")
         _check_hole(hole, k, outline, holes[:k])
-    _check_vertices_on_grid(outline, region, origin, dx)
+    vertices = [(f"outline vertex {k} at {_fmt(v)}", v) for k, v in enumerate(outline)]
+    _check_vertices_on_grid(vertices, region, origin, dx, OUTLINE_REMEDY)
     xh, yh = _hole_breaks(holes, region, dx, origin)
     xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
@@ -234,20 +235,19 @@ def _check_outline(outline, region: Box, dx: float, name: str = "outline") -> No
             )
 
 
-def _check_vertices_on_grid(outline, region: Box, origin, dx: float) -> None:
-    """Refuse an outline vertex whose x (or y) lies in the structured grid's range off its grid
-    lines: the grid is cut into blocks along those coordinates (it said only "coordinate 0.4675
-    is not on the grid", for a load patch's edge inside an L-panel's band, fresh user)."""
-    for k, v in enumerate(outline):
+def _check_vertices_on_grid(vertices, region: Box, origin, dx: float, remedy: str) -> None:
+    """Refuse a vertex whose x (or y) lies in the structured grid's range off its grid lines: the
+    grid is cut into blocks along those coordinates (it said only "coordinate 0.4675 is not on the
+    grid", for a load patch's edge inside an L-panel's band, and for a hole's staircase made with
+    another dx, fresh users). `vertices`: (how a message names it, point) pairs."""
+    for subject, v in vertices:
         for axis, name in ((0, "x"), (1, "y")):
             lo, hi, o = region[axis], region[axis + 2], origin[axis]
             if lo - 1e-9 * dx <= v[axis] <= hi + 1e-9 * dx and _off_grid(v[axis], o, dx):
                 raise MeshError(
-                    f"outline vertex {k} at {_fmt(v)}: its {name} lies within the structured grid "
-                    f"({name} {lo:.6g} to {hi:.6g}: the PD zone and its band) but off its grid lines "
-                    f"(spacing {dx:.6g} from {o:.6g}), and the grid is cut into blocks along it; move "
-                    "the vertex (a load patch's edge, say) onto a grid line, or the PD zone and its "
-                    "band away from it"
+                    f"{subject}: its {name} lies within the structured grid ({name} {lo:.6g} to "
+                    f"{hi:.6g}: the PD zone and its band) but off its grid lines (spacing dx = "
+                    f"{dx:.6g} from {o:.6g}), and the grid is cut into blocks along it; {remedy}"
                 )
 
 
@@ -298,6 +298,16 @@ def _on_polygon(p, poly, tol: float = 1e-12) -> bool:
     return bool(np.any(np.hypot(near[:, 0] - p[0], near[:, 1] - p[1]) <= scale))
 
 
+# what the off-grid vertex messages of _check_vertices_on_grid advise
+OUTLINE_REMEDY = (
+    "move the vertex (a load patch's edge, say) onto a grid line, or the PD zone and its band away from it"
+)
+HOLE_REMEDY = (
+    "a hole there must follow them, as gmshtools.staircase_circle(centre, radius, dx, origin) makes "
+    "one with this dx and origin"
+)
+
+
 def _hole_breaks(holes, region: Box, dx: float, origin) -> tuple[list[float], list[float]]:
     """Grid breaks of the holes: the coordinates of their edges that meet the structured region."""
     xs, ys = [], []
@@ -307,25 +317,11 @@ def _hole_breaks(holes, region: Box, dx: float, origin) -> tuple[list[float], li
         for k, a in enumerate(hole):
             b = hole[(k + 1) % len(hole)]
             if _crosses_box(a, b, grown, 0.0) or _inside_any(a, [grown]):
-                for v in (a, b):
-                    _check_hole_vertex(v, h, region, dx, origin)
+                vertices = [(f"hole {h}: vertex {_fmt(v)}", v) for v in (a, b)]
+                _check_vertices_on_grid(vertices, region, origin, dx, HOLE_REMEDY)
                 xs += [a[0], b[0]]
                 ys += [a[1], b[1]]
     return xs, ys
-
-
-def _check_hole_vertex(v, hole: int, region: Box, dx: float, origin) -> None:
-    """A vertex of a hole that meets the structured region lies on its grid lines there, else a
-    MeshError naming the hole, the vertex and the grid (a staircase of another dx, say)."""
-    tol = 1e-9 * dx
-    for c in (0, 1):
-        inside = region[c] - tol <= v[c] <= region[c + 2] + tol
-        if inside and _off_grid(v[c], origin[c], dx):
-            raise MeshError(
-                f"hole {hole}: vertex {_fmt(v)} meets the structured grid (spacing dx = {dx:g} from "
-                f"{_fmt(origin)}) off its lines: a hole there must follow them, as "
-                f"gmshtools.staircase_circle(centre, radius, dx, origin) makes one with this dx and origin"
-            )
 
 
 def staircase_circle(
