@@ -38,6 +38,24 @@ def load_demo(name: str):
     return module
 
 
+def cantilever_problem(comm, model="pd", dx=3e-5, m=3.0, law="pmb", petsc_option=()):
+    """``demos/cantilever.py``'s build as its command line makes it (at dx = 3e-5: 24 x 16 nodes):
+    (geometry, model, problem, crack)."""
+    import argparse
+
+    demo = load_demo("cantilever")
+    options = dict(k_r=demo.K_R, G0=demo.G0, petsc_option=list(petsc_option))
+    return demo.build(argparse.Namespace(model=model, dx=dx, m=m, law=law, **options), comm)
+
+
+def cantilever_stepper(problem, control):
+    """A load stepper of the cantilever demo's history: U from 0 to its U_MAX, the top's reaction."""
+    from pdcouple.stepping import LoadStepper
+
+    U = load_demo("cantilever").U_MAX
+    return LoadStepper(problem, control, reaction="top", displacement=lambda lam: lam * U)
+
+
 def shared_dir(comm, tmp_path: Path) -> Path:
     """Rank 0's temporary directory, the same path on every rank."""
     return Path(comm.bcast(str(tmp_path), root=0))

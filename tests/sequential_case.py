@@ -3,24 +3,18 @@ cut down to the smallest): its curve's last rows as JSON on stdout, for test_ran
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import warnings
 
-from _support import load_demo
+from _support import cantilever_problem, cantilever_stepper
 from mpi4py import MPI
 
-from pdcouple.stepping import LoadStepper, StepControl
+from pdcouple.stepping import StepControl
 
 warnings.simplefilter("ignore")
-cantilever = load_demo("cantilever")
-args = argparse.Namespace(
-    model="pd", dx=3e-5, m=3.0, law="pmb", k_r=cantilever.K_R, G0=cantilever.G0, petsc_option=[]
-)
-_, _, problem, _ = cantilever.build(args, MPI.COMM_WORLD)
-control = StepControl(steps=10, max_broken=0, sequential=True)
-stepper = LoadStepper(problem, control, reaction="top", displacement=lambda lam: lam * cantilever.U_MAX)
+_, _, problem, _ = cantilever_problem(MPI.COMM_WORLD, "pd")
+stepper = cantilever_stepper(problem, StepControl(steps=10, max_broken=0, sequential=True))
 c = stepper.run().columns()
 out = {k: [float(v) for v in c[k]] for k in ("load", "reaction", "broken", "dissipated")}
 problem.destroy()

@@ -11,32 +11,25 @@ bonds dissipates at least the energy its broken bonds held at s0.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
-from _support import load_demo, serial_only
+from _support import cantilever_problem, cantilever_stepper, load_demo, serial_only
 from mpi4py import MPI
 
 from pdcouple.laws import PMB
-from pdcouple.stepping import LoadStepper, StepControl
+from pdcouple.stepping import StepControl
 
 comm = MPI.COMM_WORLD
 cantilever = load_demo("cantilever")
 
 
 def build(model: str, dx: float = 3e-5, m: float = 3.0, law: str = "pmb"):
-    args = argparse.Namespace(
-        model=model, dx=dx, m=m, law=law, k_r=cantilever.K_R, G0=cantilever.G0, petsc_option=[]
-    )
-    return cantilever.build(args, comm)
+    return cantilever_problem(comm, model, dx, m, law)
 
 
 def run(problem, steps: int = 30) -> dict:
-    stepper = LoadStepper(
-        problem, StepControl(steps=steps), reaction="top", displacement=lambda lam: lam * cantilever.U_MAX
-    )
-    return {k: np.asarray(v) for k, v in stepper.run().columns().items()}
+    curve = cantilever_stepper(problem, StepControl(steps=steps)).run()
+    return {k: np.asarray(v) for k, v in curve.columns().items()}
 
 
 @pytest.mark.mpi
@@ -153,10 +146,7 @@ def test_a_run_started_on_a_loaded_problem_has_dissipated_nothing_yet():
     _, model, problem, _ = build("pd")
     problem.solve(0.3)
     problem.commit()
-    stepper = LoadStepper(
-        problem, StepControl(steps=10), reaction="top", displacement=lambda lam: lam * cantilever.U_MAX
-    )
-    c = {k: np.asarray(v) for k, v in stepper.run().columns().items()}
+    c = run(problem, steps=10)
     assert c["load"][0] == pytest.approx(0.3) and c["elastic_energy"][0] > 0
     assert c["work"][0] == c["elastic_energy"][0] and c["dissipated"][0] == 0.0
     elastic = c["broken"] == c["broken"][0]  # the steps before the first bond breaks
@@ -169,7 +159,7 @@ def test_records_of_a_checkpoint_older_than_the_energies_read_as_nan():
     """A checkpoint written before the energies holds records without them: they read as NaN, and
     the run resumed from it goes on summing from NaN (unknown, never a wrong number)."""
     _, model, problem, _ = build("pd")
-    stepper = LoadStepper(problem, StepControl(steps=5), reaction="top")
+    stepper = cantilever_stepper(problem, StepControl(steps=5))
     old = {"step": 0, "load": 0.0, "displacement": 0.0, "reaction": 0.0, "broken": 0, "new_broken": 0}
     old |= {"newton": 0, "solves": 0, "residual": 0.0, "cuts": 0, "elapsed": 0.0, "imbalance": 0.0}
     state = {"increment": 0.2, "newton_total": 0, "solves_total": 0, "elapsed": 0.0}

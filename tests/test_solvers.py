@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import expect_error, load_demo, mpirun, run, serial_only
+from _support import cantilever_problem, cantilever_stepper, expect_error, load_demo, mpirun, run, serial_only
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -377,23 +376,10 @@ def test_singularity_guard_of_a_node_on_a_roller():
     op.destroy()
 
 
-def _cantilever():
-    spec = importlib.util.spec_from_file_location("cantilever_demo", ROOT / "demos" / "cantilever.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _cantilever_run(model: str, law: str, petsc_option=(), on_step=None):
     """The demo's cantilever at dx = 3e-5 (24 x 16 nodes), 60 load steps: (problem, stepper, curve)."""
-    import argparse
-
-    demo = _cantilever()
-    args = argparse.Namespace(model=model, dx=3e-5, m=3.0, law=law, k_r=3.0, petsc_option=list(petsc_option))
-    _, _, problem, _ = demo.build(args, comm)
-    stepper = LoadStepper(
-        problem, StepControl(steps=60), reaction="top", displacement=lambda s: s * demo.U_MAX
-    )
+    _, _, problem, _ = cantilever_problem(comm, model, law=law, petsc_option=petsc_option)
+    stepper = cantilever_stepper(problem, StepControl(steps=60))
     stepper.on_step = on_step
     return problem, stepper, stepper.run()
 
