@@ -53,6 +53,27 @@ def boundary_segments(mesh, cells: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x[nodes]
 
 
+def _refuse_ranks_without_cells(domain: Domain) -> None:
+    """Refuse, on every rank, a partition that left a rank without cells (collective).
+
+    dolfinx gives a rank no cells when the mesh has about as few cells as there are
+    ranks; the node and family arrays of such a rank are empty, and it failed deep in
+    the model's construction (review: a 2-cell plate on 4 ranks).
+    """
+    comm = domain.comm
+    if comm.size == 1:
+        return
+    owned = comm.allgather(dfx.num_owned(domain.mesh, domain.mesh.topology.dim))
+    empty = [r for r, n in enumerate(owned) if n == 0]
+    if empty:
+        ranks, n = ", ".join(map(str, empty)), sum(owned)
+        raise MeshError(
+            f"{domain.source or 'the mesh'} has {n} cell{'s' * (n != 1)} for {comm.size} ranks, and "
+            f"rank(s) {ranks} own none of them: run on fewer ranks (every rank needs cells of "
+            "its own), or refine the mesh"
+        )
+
+
 class CoupledModel:
     """A 2D coupled FEM-PD model on a gmsh mesh.
 
@@ -109,6 +130,7 @@ class CoupledModel:
             moment_correction=moment_correction,
         )
         same_on_every_rank(self.comm, "the model's parameters", repr(given), MaterialError)
+        _refuse_ranks_without_cells(domain)
         self.plane = choose("plane", plane, PLANES)
         check_positive("thickness", thickness)
         check_positive("horizon_factor", horizon_factor)

@@ -851,3 +851,19 @@ def test_an_unexpected_error_on_one_rank_ends_the_job(ranks, case):
     assert proc.returncode != 0 and "raised no error" not in proc.stdout
     streams = rank_streams(proc.stderr)
     assert f"RuntimeError: unexpected failure on rank {ranks - 1} alone" in streams.get(ranks - 1, "")
+
+
+@pytest.mark.skipif(COMM.size == 1, reason="a partition that leaves a rank without cells needs 2 ranks")
+def test_a_rank_without_cells_is_refused_by_name():
+    """A 2 x 1 cell plate on 4 ranks left two ranks without cells; they failed with a bare
+    "cannot reshape array of size 0" deep in the model's construction (rank-count review)."""
+    domain = rectangle(length=DX, height=DX, pd_box=None)  # one cell: every rank but one is empty
+    message = expect_error(
+        errors.MeshError,
+        lambda: pdc.CoupledModel(domain, STEEL, pd_zone="all"),
+        f"has 1 cell for {COMM.size} ranks",
+        "own none of them",
+        "run on fewer ranks",
+    )
+    listed = re.search(r"rank\(s\) ([\d, ]+) own none", message).group(1).split(", ")
+    assert len(listed) == COMM.size - 1, message
