@@ -289,7 +289,9 @@ def _visible(
 
 
 def _family_cell_owner(grid, tmpl: Template, x_pd: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """For each point x, a PD node (index into x_pd) in one of whose family cells it lies, or -1.
+    """For each point x, the nearest PD node (index into x_pd) in one of whose family cells it
+    lies, or -1; ties go to the lowest coordinates, so that the error names the same PD node
+    whatever the order of x_pd (gathered from the ranks: 1 and 2 ranks named different ones).
 
     A point lies in the cell (dx square) of its nearest grid position; that cell
     belongs to PD node i's family when the offset from i is a template offset.
@@ -303,7 +305,12 @@ def _family_cell_owner(grid, tmpl: Template, x_pd: np.ndarray, x: np.ndarray) ->
     k = np.repeat(np.arange(len(x)), [len(n) for n in near])
     i = np.fromiter((j for n in near for j in n), dtype=np.int64, count=len(k))
     member = np.isin(_keys(grid.index(x[k]) - grid.index(x_pd[i])), _keys(tmpl.offsets))
-    out[k[member][::-1]] = i[member][::-1]  # the first PD node found for each point
+    k, i = k[member], i[member]
+    d = np.linalg.norm(x[k] - x_pd[i], axis=1)
+    order = np.lexsort((x_pd[i, 1], x_pd[i, 0], d, k))
+    k, i = k[order], i[order]
+    first = np.r_[True, k[1:] != k[:-1]] if len(k) else np.zeros(0, bool)
+    out[k[first]] = i[first]
     return out
 
 

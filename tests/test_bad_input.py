@@ -657,6 +657,11 @@ def test_band_narrower_than_horizon(cell):
     distance = np.hypot(node[0] - pd[0], node[1] - pd[1])
     assert 0 < distance <= (np.sqrt(13) + 0.5 * np.sqrt(2)) * DX + 1e-9  # within a family cell
     assert distance / DX == pytest.approx(pd[2], abs=1e-3)  # the distance the message gives
+    if COMM.size > 1:  # the same PD node as on 1 rank (the nearest: 1 and 2 ranks named different ones)
+        params = dict(length=0.03, height=0.02, pd_box=(0.012, 0.008, 0.018, 0.012), band=2 * DX)
+        alone = pdc.mesh_from_script(RECTANGLE, MPI.COMM_SELF, dx=DX, coarse=3 * DX, cell=cell, **params)
+        serial = expect_error(errors.FamilyError, lambda: pdc.CoupledModel(alone, STEEL), comm=MPI.COMM_SELF)
+        assert serial == msg
 
 
 @pytest.mark.mpi
