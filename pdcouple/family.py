@@ -130,6 +130,26 @@ def moment_correction(beta: np.ndarray, length: np.ndarray, e: np.ndarray, m: fl
     return a + b * q
 
 
+# Relative error of a full family's elastic constants beyond which a model warns: 2 % and
+# -1 % at m = 3 (exact partial volumes), 5 % at m = 2, 30 % and -57 % at m = 1.
+MOMENT_TOLERANCE = 0.10
+
+
+def elastic_moment_error(tmpl: Template, horizon_factor: float) -> tuple[float, float]:
+    """Relative errors of a full family's fourth moments against the horizon disc's.
+
+    M_xxxx and M_xxyy (see :func:`moment_correction`, its factors included) set the
+    elastic constants C11 and C12 = C66 of bond-based PD; the continuum values for which
+    the micromodulus is derived are pi m^3 / 4 and pi m^3 / 12.
+    """
+    m = float(horizon_factor)
+    w = tmpl.beta * tmpl.length * (1.0 if tmpl.factor is None else tmpl.factor)
+    ex, ey = tmpl.direction.T
+    return float(w @ ex**4 / (np.pi * m**3 / 4.0) - 1.0), float(
+        w @ (ex * ey) ** 2 / (np.pi * m**3 / 12.0) - 1.0
+    )
+
+
 # --- families -------------------------------------------------------------------------
 @dataclass
 class Family:

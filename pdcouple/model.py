@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,8 +20,16 @@ from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .domain import Domain
-from .errors import MaterialError, MeshError, check_positive, choose, raise_on_all, same_on_every_rank
-from .family import RULES, Family, _gather, build_family
+from .errors import (
+    MaterialError,
+    MeshError,
+    PdcoupleWarning,
+    check_positive,
+    choose,
+    raise_on_all,
+    same_on_every_rank,
+)
+from .family import MOMENT_TOLERANCE, RULES, Family, _gather, build_family, elastic_moment_error
 from .geometry import Boundary
 from .material import (
     PLANES,
@@ -210,7 +219,24 @@ class CoupledModel:
             comm,
             self.moment_correction,
         )
+        self._warn_of_coarse_families()
         self.E_pd = pd_modulus(E, pd_cells, comm)
+
+    def _warn_of_coarse_families(self) -> None:
+        """Warn (rank 0) when the discrete family's elastic constants are far from the continuum's:
+        a horizon of a cell or so gave twice the load without a crack growing (fresh user, m = 1)."""
+        tmpl = self.family.template
+        c11, c12 = elastic_moment_error(tmpl, self.horizon_factor)
+        if max(abs(c11), abs(c12)) > MOMENT_TOLERANCE and self.comm.rank == 0:
+            warnings.warn(
+                f"horizon_factor = {self.horizon_factor:g} with partial_volume = {self.partial_volume!r}: "
+                f"the {len(tmpl.beta)} bonds of a full family give elastic constants {100 * c11:+.0f} % "
+                f"(C11) and {100 * c12:+.0f} % (C12 = C66) off the continuum's, so the PD zone is another, "
+                "anisotropic material; take horizon_factor >= 2 (3 is usual: +2 % and -1 % with exact "
+                "partial volumes), or moment_correction=True",
+                PdcoupleWarning,
+                stacklevel=4,
+            )
 
     def _continuum_form(self, n_cells: int):
         mesh = self.domain.mesh

@@ -760,9 +760,11 @@ def test_nearest_neighbour_lattice_is_refused(domain):
             f"partial_volume='none' with horizon_factor = {m!r} < sqrt(2)",
             "no shear stiffness",
         )
-    model = pdc.CoupledModel(domain, STEEL, horizon_factor=math.sqrt(2.0), partial_volume="none")
-    assert COMM.allreduce(model.family.n_bonds) > 0
-    assert pdc.CoupledModel(domain, STEEL, horizon_factor=1.2).n_bonds > 0  # the exact rule: diagonals
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", errors.PdcoupleWarning)  # coarse families: the last test
+        model = pdc.CoupledModel(domain, STEEL, horizon_factor=math.sqrt(2.0), partial_volume="none")
+        assert COMM.allreduce(model.family.n_bonds) > 0
+        assert pdc.CoupledModel(domain, STEEL, horizon_factor=1.2).n_bonds > 0  # the exact rule: diagonals
     # no PD zone, no bonds: nothing to refuse (review)
     assert pdc.CoupledModel(domain, STEEL, pd_zone=None, horizon_factor=1.2, partial_volume="none").n_pd == 0
 
@@ -872,3 +874,38 @@ def test_a_rank_without_cells_is_refused_by_name():
     )
     listed = re.search(r"rank\(s\) ([\d, ]+) own none", message).group(1).split(", ")
     assert len(listed) == COMM.size - 1, message
+
+
+def test_a_horizon_of_a_cell_or_so_warns_of_its_elastic_constants(domain):
+    """m = 1 was accepted without a word; the plate then took twice the load of m = 3 and no crack
+    grew (fresh user). The full family's fourth moments against the disc's, computed here by
+    quadrature-free sums over the template's bonds, set C11 and C12 = C66."""
+    for m, rule, c11, c12 in (
+        (1.0, "exact", "+30 %", "-57 %"),
+        (1.5, "exact", "+2 %", "-13 %"),
+        (2.0, "linear", "+12 %", "+4 %"),
+    ):
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            pdc.CoupledModel(domain, STEEL, horizon_factor=m, partial_volume=rule)
+        texts = [str(w.message) for w in seen if issubclass(w.category, errors.PdcoupleWarning)]
+        if COMM.rank:
+            assert not texts  # rank 0 warns
+            continue
+        assert len(texts) == 1, texts
+        for needle in (
+            f"horizon_factor = {m:g} with partial_volume = {rule!r}",
+            f"{c11} (C11)",
+            f"{c12} (C12 = C66)",
+        ):
+            assert needle in texts[0], texts[0]
+        assert "horizon_factor >= 2" in texts[0] and "moment_correction=True" in texts[0]
+    for m, rule, correct in (
+        (2.0, "exact", False),
+        (3.0, "exact", False),
+        (3.0, "linear", False),
+        (1.0, "exact", True),
+    ):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", errors.PdcoupleWarning)
+            pdc.CoupledModel(domain, STEEL, horizon_factor=m, partial_volume=rule, moment_correction=correct)
