@@ -354,6 +354,7 @@ def gather_bonds(model, intact=None, root: int = 0) -> BondData | None:
 
 # --- progress -------------------------------------------------------------------------
 RECENT_STEPS = 10  # steps whose rate estimates the time left (Progress)
+BUSY_EVERY = 30.0  # s without a line after which a step being solved prints one (Progress.busy)
 
 
 class Progress:
@@ -395,6 +396,8 @@ class Progress:
         self.start_load: float | None = None
         self.lines = 0
         self._recent: deque[tuple[float, float]] = deque(maxlen=RECENT_STEPS + 1)  # (elapsed, load)
+        self._step_start = self._last_line = self.start  # perf_counter of the last step line, any line
+        self._base: int | None = None  # the Newton count before the step being solved
 
     def restart(self, load: float = 0.0, before: float = 0.0) -> None:
         """Start the clock at `load`, the load the estimate counts from.
@@ -451,7 +454,22 @@ class Progress:
             f"elapsed {_duration(self.elapsed())}  left {'?' if left is None else '~' + _duration(left)}"
         )
         self.note(line)
+        self._step_start, self._base = time.perf_counter(), None
         return line
+
+    def busy(self, step: int, iterations: int) -> None:
+        """While step `step` is solved (`iterations`: a running count of Newton iterations): a line
+        when nothing was printed for :data:`BUSY_EVERY` seconds (a step past a peak took 200 s of
+        1633 iterations in silence, fresh user)."""
+        if self._base is None:
+            self._base = iterations - 1
+        now = time.perf_counter()
+        if self.quiet or now - self._last_line < BUSY_EVERY:
+            return
+        self.note(
+            f"step {step:4d}  still solving: {iterations - self._base} Newton iterations in "
+            f"{_duration(now - self._step_start).strip()}  elapsed {_duration(self.elapsed())}"
+        )
 
     def note(self, text: str, always: bool = False) -> None:
         """Print a free line (step cut, restart) on rank 0 unless quiet (`always`: also then)."""
@@ -459,6 +477,7 @@ class Progress:
             return
         print(text, file=self.stream or sys.stdout, flush=True)
         self.lines += 1
+        self._last_line = time.perf_counter()
 
 
 def _reaction(r) -> str:

@@ -121,6 +121,8 @@ class DamageProblem:
 
     Attributes:
         initial_cut: per local bond, cut by an initial crack.
+        on_iteration: ``f(n)`` called at every Newton iteration, n counting them since the
+            problem was made (a runner prints a line while a long step is being solved).
     """
 
     _interface_at_commit = True  # commit() checks the PD-FEM interface (an adaptive zone: its stepper)
@@ -191,6 +193,8 @@ class DamageProblem:
             self._cache = None
             self._evaluations = 0  # bond-state evaluations at a new x (cache misses)
             self._residuals_computed = 0  # residuals computed (not copied from the last one)
+            self._iterations = 0  # Newton iterations (Jacobians asked for)
+            self.on_iteration = None
             self._F, self._F_of = (
                 self.f_ext.duplicate(),
                 (-1, None),
@@ -311,6 +315,9 @@ class DamageProblem:
         self._residuals_computed += 1
 
     def _jacobian(self, snes, x, J, P) -> None:
+        self._iterations += 1
+        if self.on_iteration is not None:
+            self.on_iteration(self._iterations)
         _, s, phi, dphi = self._evaluate(x)
         if self._secant:
             # Secant stiffness phi/s: positive on the softening branch (Picard iteration).

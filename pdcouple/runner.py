@@ -158,7 +158,7 @@ def run_steps(
         lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
     # raising, it leaves the lock: the mark of a run that did not end
-    failure = None if rec is None else _step_to_end(driver, stepper, rec, progress, checkpoint)
+    failure = None if rec is None else _busy_lines(problem, stepper, progress, driver, rec, checkpoint)
     checkpoint.sync(comm)  # the last checkpoint on the disk when the run returns (done: a finished run's)
     files = {"fields": str(xdmf), "curve": str(out / "curve.csv"), "checkpoint": str(checkpoint.path)}
     if resumed is not None:
@@ -283,6 +283,16 @@ def _summary_files(summary: Path) -> list[Path]:
         return [f for f in files if f.is_file() or f.is_symlink()]
     except (OSError, ValueError, RuntimeError):  # none, damaged, or a path that cannot be resolved
         return []
+
+
+def _busy_lines(problem, stepper, progress, driver: Run, rec, checkpoint) -> str | None:
+    """:func:`_step_to_end`, with a progress line while a step takes long (Newton iterations of
+    `problem`; a problem an adaptive run builds later prints none)."""
+    problem.on_iteration = lambda n: progress.busy(stepper.curve.records[-1].step + 1, n)
+    try:
+        return _step_to_end(driver, stepper, rec, progress, checkpoint)
+    finally:
+        problem.on_iteration = None
 
 
 def _step_to_end(driver: Run, stepper, rec, progress, checkpoint) -> str | None:

@@ -414,6 +414,62 @@ def test_the_time_left_follows_the_recent_steps(monkeypatch):
     assert p.time_left(0.31) == pytest.approx(150.0 * 0.69 / 0.31)
 
 
+def test_a_long_step_prints_a_line_while_it_is_solved(monkeypatch):
+    """Nothing printed for BUSY_EVERY seconds while a step is solved: one line with the step's
+    Newton iterations so far (a step past a peak took 200 s in silence, fresh user)."""
+    import pdcouple.io as pio
+
+    stream = stdio.StringIO()
+    p = Progress(COMM, target=1.0, stream=stream)
+    clock = {"t": 100.0}
+    monkeypatch.setattr(pio.time, "perf_counter", lambda: clock["t"])
+    p.step(3, 0.3, 0.0)  # at t = 100 s
+    for n in range(41, 61):  # iterations 41 .. 60 of the run (the first 40 before step 4), 2 s apart
+        clock["t"] += 2.0
+        p.busy(4, n)
+    lines = stream.getvalue().splitlines()
+    if COMM.rank:
+        assert lines == []
+        return
+    busy = [line for line in lines if "still solving" in line]
+    assert len(busy) == 1, lines  # at 30 s (15 iterations), then nothing for another 30 s
+    assert busy[0].startswith("step    4  still solving: 15 Newton iterations in 30.0 s"), busy
+    p.step(4, 0.4, 0.0)
+    clock["t"] += 31.0
+    p.busy(5, 61)  # the next step counts from its own first iteration
+    assert "step    5  still solving: 1 Newton iterations in 31.0 s" in stream.getvalue()
+    quiet = stdio.StringIO()
+    q = Progress(COMM, 1.0, quiet=True, stream=quiet)
+    clock["t"] += 100.0
+    q.busy(1, 1)
+    assert quiet.getvalue() == ""
+
+
+@pytest.mark.mpi
+def test_run_steps_prints_busy_lines_from_the_newton_iterations(shared_tmp, monkeypatch, capsys):
+    """Through run_steps, the problem's Newton iterations reach Progress.busy (every iteration a
+    line here, BUSY_EVERY = 0); the problem is left without the hook after the run."""
+    from _support import cantilever_problem
+
+    import pdcouple.io as pio
+    from pdcouple.runner import run_steps
+    from pdcouple.stepping import StepControl
+
+    monkeypatch.setattr(pio, "BUSY_EVERY", 0.0)
+    *_, problem, _ = cantilever_problem(COMM, "coupled", law="bilinear")
+    with problem:
+        run = run_steps(problem, StepControl(steps=12), shared_tmp / "busy", reaction="top")
+        assert problem.on_iteration is None
+    out = capsys.readouterr().out
+    if COMM.rank:
+        return
+    busy = [line for line in out.splitlines() if "still solving" in line]
+    steps = [int(line.split()[1]) for line in busy]
+    assert sum(r.newton for r in run.curve.records) == len(busy) > 0
+    for r in run.curve.records[1:]:  # every iteration of a step printed with its step's number
+        assert steps.count(r.step) == r.newton
+
+
 @pytest.mark.mpi
 def test_fields_go_on_in_new_data_files_past_the_offset_limit(model, shared_tmp, monkeypatch):
     """ParaView's Xdmf3 readers take offsets as 32-bit integers: past the limit (here made small)
