@@ -5,7 +5,8 @@ rows wide (node damage phi of about 0.3 to 0.5 next to a straight crack). The
 tracer walks that band from a start point, usually the tip of the initial
 crack: each step goes `step` (no further than that centre) towards the
 damage-weighted centre of the damaged nodes ahead (within ``2 step`` and
-``max_turn`` of the current direction), so
+``max_turn`` of the current direction; the first step, where a crack kinks, in
+the whole half plane ahead), so
 the path follows a crack that kinks or curves, and it stops where no damaged
 node lies ahead. Where a crack branches it follows the branch with more damage
 ahead.
@@ -90,7 +91,9 @@ def _trace(x: np.ndarray, d: np.ndarray, p: np.ndarray, direction, step: float, 
             break
         r = x[near] - p
         dist = np.linalg.norm(r, axis=1)
-        ahead = near[(dist > 0.25 * step) & (r @ u >= cos_turn * dist)]
+        # the first step looks at the whole half plane ahead: a crack kinks at its start (by 70
+        # degrees in pure mode II; a 45-degree crack's path turned by -40 and stopped at once)
+        ahead = near[(dist > 0.25 * step) & (r @ u >= (cos_turn if len(path) > 1 else 1e-12) * dist)]
         if len(ahead) == 0:
             break
         centre = np.average(x[ahead], axis=0, weights=d[ahead])

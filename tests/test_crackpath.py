@@ -85,3 +85,31 @@ def test_bad_arguments_are_named(plate):
     expect_error(PdcoupleError, lambda: crack_path(plate, damage, (0, 0), (0, 0)), "is not a direction")
     expect_error(PdcoupleError, lambda: crack_path(plate, damage, (0, 0), step=-1.0), "step")
     assert len(crack_path(plate, damage, (0.01, 0.01))) == 1  # nothing damaged: the start alone
+
+
+@pytest.mark.parametrize("angle", [5.0, -5.7, -10.0, -20.0, 100.0])
+def test_the_path_turns_where_the_crack_kinks_at_its_start(plate, angle):
+    """An initial crack at 45 degrees ending at (15, 15.5) mm (half-way between node rows, as crack
+    lines are), its nodes damaged, and the grown crack leaving it at `angle` degrees from the x axis
+    (kinks of -40 to -65 and +55 degrees), 10 mm long; traced from the tip in the initial crack's
+    direction. With the first step in the same 60 degree cone as the others, a user's 45-degree
+    crack stopped after one step, and so did one of these."""
+    tip, L = np.array([0.015, 0.0155]), 0.010
+    a = math.radians(angle)
+    end = tip + L * np.array([math.cos(a), math.sin(a)])
+    x = plate.nodes.x[: plate.nodes.n_owned]
+
+    def to_segment(p, q):
+        t = np.clip((x - p) @ (q - p) / ((q - p) @ (q - p)), 0.0, 1.0)
+        return np.linalg.norm(x - (p + t[:, None] * (q - p)), axis=1)
+
+    near = np.minimum(to_segment(tip, end), to_segment(tip - 0.008 * np.array([1, 1]) / math.sqrt(2), tip))
+    damage = np.where(near <= 0.75 * DX, 0.45, 0.0)
+    path = crack_path(plate, damage, start=tip, direction=(1, 1))
+    assert np.linalg.norm(path[-1] - end) < 1.5 * DX, path
+    assert np.max(to_segment_points(path[1:], tip, end)) <= 0.75 * DX
+
+
+def to_segment_points(points, p, q):
+    t = np.clip((points - p) @ (q - p) / ((q - p) @ (q - p)), 0.0, 1.0)
+    return np.linalg.norm(points - (p + t[:, None] * (q - p)), axis=1)
