@@ -244,7 +244,9 @@ class AdaptiveProblem(DamageProblem):
         self._before["secant_solves"] += self.secant_solves
         self._before["factorisations"] += self._lowrank.factorisations if self._lowrank else 0
         self.destroy()
+        hook, iterations = self.on_iteration, self._iterations  # a run's progress lines go on (review)
         self._start(new_model)
+        self.on_iteration, self._iterations = hook, iterations
         self.relaxations, self.secant_solves = self._before["relaxations"], self._before["secant_solves"]
         self._before["relaxations"] = self._before["secant_solves"] = 0
         dfx.assign(self.u, u)

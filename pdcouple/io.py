@@ -460,14 +460,15 @@ class Progress:
     def busy(self, step: int, iterations: int) -> None:
         """While step `step` is solved (`iterations`: a running count of Newton iterations): a line
         when nothing was printed for :data:`BUSY_EVERY` seconds (a step past a peak took 200 s of
-        1633 iterations in silence, fresh user)."""
+        1633 iterations in silence, fresh user). It counts the iterations of every try of the step,
+        the cut ones too; the step's line, those of the try accepted."""
         if self._base is None:
             self._base = iterations - 1
         now = time.perf_counter()
         if self.quiet or now - self._last_line < BUSY_EVERY:
             return
         self.note(
-            f"step {step:4d}  still solving: {iterations - self._base} Newton iterations in "
+            f"step {step:4d}  still solving: {iterations - self._base} Newton iterations (all tries) in "
             f"{_duration(now - self._step_start).strip()}  elapsed {_duration(self.elapsed())}"
         )
 

@@ -118,6 +118,7 @@ class CoupledModel:
         band_poisson: bool = False,
         check_poisson: bool = True,
         moment_correction: bool = False,
+        _warn: bool = True,
     ):
         self.domain = domain
         self.comm = domain.comm
@@ -190,6 +191,8 @@ class CoupledModel:
         self.E_cell, self.nu_cell = E, nu
         self.n_bonds = self.comm.allreduce(self.family.n_bonds if self.family else 0)
         self.a = self._continuum_form(n_cells)
+        if _warn:  # after the last collective call: under -W error
+            self._warn_of_coarse_families()  # rank 0 raises alone (it hung the others, review)
 
     # --- set-up ---------------------------------------------------------------------
     def _pd_cells(self, pd_zone) -> np.ndarray | None:
@@ -219,21 +222,23 @@ class CoupledModel:
             comm,
             self.moment_correction,
         )
-        self._warn_of_coarse_families()
         self.E_pd = pd_modulus(E, pd_cells, comm)
 
     def _warn_of_coarse_families(self) -> None:
         """Warn (rank 0) when the discrete family's elastic constants are far from the continuum's:
-        a horizon of a cell or so gave twice the load without a crack growing (fresh user, m = 1)."""
+        a horizon of a cell or so gave twice the load without a crack growing (fresh user, m = 1).
+        Once a model: not for the models an adaptive zone builds as it grows (``_warn``)."""
+        if self.family is None:
+            return
         tmpl = self.family.template
         c11, c12 = elastic_moment_error(tmpl, self.horizon_factor)
         if max(abs(c11), abs(c12)) > MOMENT_TOLERANCE and self.comm.rank == 0:
             warnings.warn(
                 f"horizon_factor = {self.horizon_factor:g} with partial_volume = {self.partial_volume!r}: "
                 f"the {len(tmpl.beta)} bonds of a full family give elastic constants {100 * c11:+.0f} % "
-                f"(C11) and {100 * c12:+.0f} % (C12 = C66) off the continuum's, so the PD zone is another, "
-                "anisotropic material; take horizon_factor >= 2 (3 is usual: +2 % and -1 % with exact "
-                "partial volumes), or moment_correction=True",
+                f"(C11) and {100 * c12:+.0f} % (C12 = C66) off the continuum's, so the PD zone is another "
+                "material than the one given (stiffer, softer or anisotropic); take partial_volume='exact' "
+                "with horizon_factor >= 2 (3 is usual: +2 % and -1 %), or moment_correction=True",
                 PdcoupleWarning,
                 stacklevel=4,
             )

@@ -286,8 +286,8 @@ def _summary_files(summary: Path) -> list[Path]:
 
 
 def _busy_lines(problem, stepper, progress, driver: Run, rec, checkpoint) -> str | None:
-    """:func:`_step_to_end`, with a progress line while a step takes long (Newton iterations of
-    `problem`; a problem an adaptive run builds later prints none)."""
+    """:func:`_step_to_end`, with a progress line while a step takes long (the Newton iterations
+    of `problem`, kept as an adaptive zone grows)."""
     problem.on_iteration = lambda n: progress.busy(stepper.curve.records[-1].step + 1, n)
     try:
         return _step_to_end(driver, stepper, rec, progress, checkpoint)

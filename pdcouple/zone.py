@@ -137,7 +137,7 @@ class AdaptiveModel(CoupledModel):
         self._material, self._options = material, dict(options)
         self.candidate = [candidate] if isinstance(candidate, str) else list(candidate)
         zone = [pd_zone] if isinstance(pd_zone, str) else list(pd_zone)
-        super().__init__(domain, material, pd_zone=zone, **options)
+        super().__init__(domain, material, pd_zone=zone, _warn=False, **options)
         n = dfx.num_local(domain.mesh, 2)
         self.pd_cell = np.zeros(n, bool)
         self.pd_cell[domain.cells_of(zone)] = True
@@ -146,8 +146,9 @@ class AdaptiveModel(CoupledModel):
         self.generation = 0
         self.region_nodes = None
         if check_region:
-            full = CoupledModel(domain, material, pd_zone=zone + self.candidate, **options)
+            full = CoupledModel(domain, material, pd_zone=zone + self.candidate, _warn=False, **options)
             self.region_nodes = full.n_pd
+        self._warn_of_coarse_families()  # once, after the last collective call
 
     @classmethod
     def _grown(cls, previous: AdaptiveModel, pd_cell: np.ndarray) -> AdaptiveModel:
@@ -157,7 +158,7 @@ class AdaptiveModel(CoupledModel):
         self.candidate = previous.candidate
         try:
             CoupledModel.__init__(
-                self, previous.domain, previous._material, pd_zone=_GIVEN, **previous._options
+                self, previous.domain, previous._material, pd_zone=_GIVEN, _warn=False, **previous._options
             )
         finally:
             self._previous = None  # the old model may go

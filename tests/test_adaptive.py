@@ -826,3 +826,44 @@ def test_a_rejected_try_does_not_repeat_the_set_up_warnings_of_its_growth():
     rollers = [w for w in caught if "within one horizon of the roller" in str(w.message)]
     assert len(rollers) == int(COMM.rank == 0)
     problem.destroy()
+
+
+def test_a_coarse_family_is_named_once_for_an_adaptive_model():
+    """An adaptive model of m = 1.5 warned twice (its own family and the candidate region's check),
+    and would again at every growth (review)."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        model = plate(horizon_factor=1.5)
+        model.grow(np.flatnonzero(model.region & ~model.pd_cell)[:4])
+    texts = [
+        str(w.message)
+        for w in seen
+        if issubclass(w.category, pdc.PdcoupleWarning) and "horizon_factor" in str(w.message)
+    ]
+    assert len(texts) == (1 if COMM.rank == 0 else 0), texts
+
+
+def test_progress_lines_go_on_after_the_zone_grows(shared_tmp, monkeypatch, capsys):
+    """A growth rebuilds the problem in place, which dropped the runner's Newton hook: the lines
+    printed while a step is solved stopped at the first growth (review). Every line here
+    (BUSY_EVERY = 0): the last step that took Newton iterations, after the growths, prints them."""
+    import json
+
+    from _support import load_demo
+
+    import pdcouple.io as pio
+    from pdcouple.io import read_csv
+
+    monkeypatch.setattr(pio, "BUSY_EVERY", 0.0)
+    out = shared_tmp / "busy"
+    load_demo("adaptive").main(["--dx", "3e-5", "--no-pictures", "--out", str(out)])
+    printed = capsys.readouterr().out
+    if COMM.rank:
+        assert "still solving" not in printed
+        return
+    summary = json.loads((out / "summary.json").read_text())
+    rows = read_csv(out / "curve.csv")
+    newton_steps = [int(s) for s, n in zip(rows["step"], rows["newton"]) if n > 0]
+    busy_steps = {int(line.split()[1]) for line in printed.splitlines() if "still solving" in line}
+    assert summary["growths"] >= 1
+    assert max(newton_steps) in busy_steps

@@ -899,7 +899,10 @@ def test_a_horizon_of_a_cell_or_so_warns_of_its_elastic_constants(domain):
             f"{c12} (C12 = C66)",
         ):
             assert needle in texts[0], texts[0]
-        assert "horizon_factor >= 2" in texts[0] and "moment_correction=True" in texts[0]
+        assert (
+            "partial_volume='exact' with horizon_factor >= 2" in texts[0]
+            and "moment_correction=True" in texts[0]
+        )
     for m, rule, correct in (
         (2.0, "exact", False),
         (3.0, "exact", False),
@@ -909,3 +912,16 @@ def test_a_horizon_of_a_cell_or_so_warns_of_its_elastic_constants(domain):
         with warnings.catch_warnings():
             warnings.simplefilter("error", errors.PdcoupleWarning)
             pdc.CoupledModel(domain, STEEL, horizon_factor=m, partial_volume=rule, moment_correction=correct)
+
+
+def test_a_coarse_family_warning_raised_as_an_error_leaves_no_rank_waiting(domain):
+    """Under ``-W error`` rank 0 raises the warning; it was issued before the model's last
+    collective calls, so the other ranks waited in them for good (review): now they finish."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", errors.PdcoupleWarning)
+        try:
+            pdc.CoupledModel(domain, STEEL, horizon_factor=1.0)
+            outcome = "built"
+        except errors.PdcoupleWarning:
+            outcome = "raised"
+    assert COMM.allgather(outcome) == ["raised"] + ["built"] * (COMM.size - 1)

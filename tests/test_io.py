@@ -433,11 +433,11 @@ def test_a_long_step_prints_a_line_while_it_is_solved(monkeypatch):
         return
     busy = [line for line in lines if "still solving" in line]
     assert len(busy) == 1, lines  # at 30 s (15 iterations), then nothing for another 30 s
-    assert busy[0].startswith("step    4  still solving: 15 Newton iterations in 30.0 s"), busy
+    assert busy[0].startswith("step    4  still solving: 15 Newton iterations (all tries) in 30.0 s"), busy
     p.step(4, 0.4, 0.0)
     clock["t"] += 31.0
     p.busy(5, 61)  # the next step counts from its own first iteration
-    assert "step    5  still solving: 1 Newton iterations in 31.0 s" in stream.getvalue()
+    assert "step    5  still solving: 1 Newton iterations (all tries) in 31.0 s" in stream.getvalue()
     quiet = stdio.StringIO()
     q = Progress(COMM, 1.0, quiet=True, stream=quiet)
     clock["t"] += 100.0
@@ -465,9 +465,12 @@ def test_run_steps_prints_busy_lines_from_the_newton_iterations(shared_tmp, monk
         return
     busy = [line for line in out.splitlines() if "still solving" in line]
     steps = [int(line.split()[1]) for line in busy]
-    assert sum(r.newton for r in run.curve.records) == len(busy) > 0
+    assert len(busy) >= sum(r.newton for r in run.curve.records) > 0
     for r in run.curve.records[1:]:  # every iteration of a step printed with its step's number
-        assert steps.count(r.step) == r.newton
+        if r.cuts:  # the lines count the tries cut too, the step's newton the accepted one's
+            assert steps.count(r.step) >= r.newton
+        else:
+            assert steps.count(r.step) == r.newton
 
 
 @pytest.mark.mpi
