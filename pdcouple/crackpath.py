@@ -4,12 +4,11 @@ A crack leaves damaged PD nodes on both sides of it, in a band about two node
 rows wide (node damage phi of about 0.3 to 0.5 next to a straight crack). The
 tracer walks that band from a start point, usually the tip of the initial
 crack: each step goes `step` (no further than that centre) towards the
-damage-weighted centre of the damaged nodes ahead (within ``2 step`` and
-``max_turn`` of the current direction; the first step, where a crack kinks, in
-the whole half plane ahead), so
-the path follows a crack that kinks or curves, and it stops where no damaged
-node lies ahead. Where a crack branches it follows the branch with more damage
-ahead.
+damage-weighted centre of the damaged nodes ahead, within ``2 step`` and
+``max_turn`` of the current direction (the first step, where a crack kinks,
+in the whole half plane ahead). So the path follows a crack that kinks or
+curves, and it stops where no damaged node lies ahead. Where a crack branches
+it follows the branch with more damage ahead.
 """
 
 from __future__ import annotations
@@ -98,9 +97,9 @@ def _trace(x: np.ndarray, d: np.ndarray, p: np.ndarray, direction, step: float, 
             break
         centre = np.average(x[ahead], axis=0, weights=d[ahead])
         v = centre - p
-        if np.linalg.norm(v) < 1e-12 * step:
-            break
         n = np.linalg.norm(v)
+        if n < 1e-12 * step:
+            break
         u = v / n
         p = p + min(step, n) * u  # at the crack's end no further than the last damaged nodes
         if len(path) > 2 and np.min(np.linalg.norm(np.array(path[:-2]) - p, axis=1)) < 0.5 * step:

@@ -240,7 +240,7 @@ class CoupledModel:
                 "material than the one given (stiffer, softer or anisotropic); take partial_volume='exact' "
                 "with horizon_factor >= 2 (3 is usual: +2 % and -1 %), or moment_correction=True",
                 PdcoupleWarning,
-                stacklevel=4,
+                stacklevel=3,
             )
 
     def _continuum_form(self, n_cells: int):

@@ -19,8 +19,6 @@ pytestmark = pytest.mark.mpi
 
 COMM = MPI.COMM_WORLD
 DX = 1e-3
-
-
 RECTANGLE = Path(__file__).resolve().parents[1] / "meshes" / "rectangle.py"
 
 
@@ -98,18 +96,15 @@ def test_the_path_turns_where_the_crack_kinks_at_its_start(plate, angle):
     a = math.radians(angle)
     end = tip + L * np.array([math.cos(a), math.sin(a)])
     x = plate.nodes.x[: plate.nodes.n_owned]
-
-    def to_segment(p, q):
-        t = np.clip((x - p) @ (q - p) / ((q - p) @ (q - p)), 0.0, 1.0)
-        return np.linalg.norm(x - (p + t[:, None] * (q - p)), axis=1)
-
-    near = np.minimum(to_segment(tip, end), to_segment(tip - 0.008 * np.array([1, 1]) / math.sqrt(2), tip))
+    initial = tip - 0.008 * np.array([1, 1]) / math.sqrt(2)
+    near = np.minimum(_to_segment(x, tip, end), _to_segment(x, initial, tip))
     damage = np.where(near <= 0.75 * DX, 0.45, 0.0)
     path = crack_path(plate, damage, start=tip, direction=(1, 1))
     assert np.linalg.norm(path[-1] - end) < 1.5 * DX, path
-    assert np.max(to_segment_points(path[1:], tip, end)) <= 0.75 * DX
+    assert np.max(_to_segment(path[1:], tip, end)) <= 0.75 * DX
 
 
-def to_segment_points(points, p, q):
+def _to_segment(points, p, q):
+    """Distance of each point to the segment p q."""
     t = np.clip((points - p) @ (q - p) / ((q - p) @ (q - p)), 0.0, 1.0)
     return np.linalg.norm(points - (p + t[:, None] * (q - p)), axis=1)

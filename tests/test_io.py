@@ -3,6 +3,7 @@
 import io as stdio
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -422,7 +423,7 @@ def test_a_long_step_prints_a_line_while_it_is_solved(monkeypatch):
     stream = stdio.StringIO()
     p = Progress(COMM, target=1.0, stream=stream)
     clock = {"t": 100.0}
-    monkeypatch.setattr(pio.time, "perf_counter", lambda: clock["t"])
+    monkeypatch.setattr(pio, "time", SimpleNamespace(perf_counter=lambda: clock["t"]))  # io's clock alone
     p.step(3, 0.3, 0.0)  # at t = 100 s
     for n in range(41, 61):  # iterations 41 .. 60 of the run (the first 40 before step 4), 2 s apart
         clock["t"] += 2.0
