@@ -14,10 +14,12 @@ it follows the branch with more damage ahead.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .cracks import crack_polylines
 from .errors import PdcoupleError, check_positive, raise_on_all
 from .io import gather_nodes
 
@@ -31,6 +33,8 @@ def crack_path(
     threshold: float = 0.3,
     step: float | None = None,
     max_turn: float = 60.0,
+    stop_at: Sequence = (),
+    max_length: float | None = None,
 ) -> np.ndarray:
     """Polyline of a crack from `start` along the ridge of `damage` (collective).
 
@@ -45,6 +49,11 @@ def crack_path(
         threshold: nodes with damage at least this are on the crack's band.
         step: length of a step (default: the PD grid spacing).
         max_turn: largest angle (degrees) between the direction and a node ahead.
+        stop_at: polylines (other initial cracks, say) where the path ends: at its first
+            point within a step of one. Two cracks that grew into each other leave one band
+            of damage, which the path from either tip follows along the other's notch
+            (a fresh user's double-notched plate): stop it at the other notch.
+        max_length: the longest path (m); ``None``: no limit.
 
     Returns:
         (n, 2) points from `start`, the same on every rank; only `start` when no
@@ -64,12 +73,16 @@ def crack_path(
         if not (np.isfinite(n) and n > 0):
             raise PdcoupleError(f"crack_path: direction {direction.tolist()} is not a direction (dx, dy)")
         direction = direction / n
+    if max_length is not None:
+        check_positive("max_length", max_length, error=PdcoupleError)
+    stops = crack_polylines(stop_at) if len(stop_at) else []
     x, d = gather_nodes(model, model.nodes.x), gather_nodes(model, np.asarray(damage, dtype=float))
     path = message = None
     if model.comm.rank == 0:
         try:
             on = d >= threshold
             path = _trace(x[on], d[on], start, direction, step, math.radians(max_turn))
+            path = _cut(path, stops, step, max_length)
         except Exception as err:  # noqa: BLE001 - to every rank: the others wait in the bcast
             message = f"crack_path failed on rank 0: {type(err).__name__}: {err}"
     path, message = model.comm.bcast((path, message), root=0)
@@ -106,6 +119,34 @@ def _trace(x: np.ndarray, d: np.ndarray, p: np.ndarray, direction, step: float, 
             break  # back where it has been: a closed crack (a ring round a hole)
         path.append(p)
     return np.array(path)
+
+
+def _cut(path: np.ndarray, stops: list[np.ndarray], step: float, max_length: float | None) -> np.ndarray:
+    """`path` up to its first point within a step of a `stops` polyline (once two steps away from
+    it: the path may start on one), and to `max_length`."""
+    n = len(path)
+    for line in stops:
+        d = _distance_to_polyline(path, line)
+        away = np.flatnonzero(d > 2.0 * step)  # a crack the path starts from counts once it is left
+        if len(away):
+            near = np.flatnonzero(d[away[0] :] <= step)
+            if len(near):
+                n = min(n, int(away[0] + near[0]) + 1)
+    path = path[:n]
+    if max_length is not None and len(path) > 1:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        path = path[: int(np.searchsorted(s, max_length * (1 + 1e-12), side="right"))]
+    return path
+
+
+def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / np.maximum(
+        np.einsum("sk,sk->s", ab, ab), 1e-300
+    )
+    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.min(np.linalg.norm(points[:, None, :] - q, axis=2), axis=1)
 
 
 def _first_direction(tree, x, d, p, direction, step: float) -> np.ndarray | None:

@@ -354,7 +354,7 @@ def gather_bonds(model, intact=None, root: int = 0) -> BondData | None:
 
 # --- progress -------------------------------------------------------------------------
 RECENT_STEPS = 10  # steps whose rate estimates the time left (Progress)
-BUSY_EVERY = 30.0  # s without a line after which a step being solved prints one (Progress.busy)
+BUSY_EVERY = 10.0  # s without a line after which a step being solved prints one (Progress.busy)
 
 
 class Progress:

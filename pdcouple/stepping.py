@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from mpi4py import MPI
 
 from . import _dolfinx as dfx
 from .errors import ConvergenceError, PdcoupleError, check_integer, check_positive, is_finite_number
@@ -389,7 +390,7 @@ class LoadStepper:
                         f"step {step + 1}: no convergence at {self._where(target)} after {cuts} "
                         f"cut(s) of this step, to an increment of {2 * self.increment:.6g} of the load "
                         f"factor (the smallest allowed: {self._min_step:.6g}); last residual norm "
-                        f"{residual:.3e}"
+                        f"{residual:.3e}{self._force_control_hint()}"
                     )
             step += 1
             p.release_notes()
@@ -398,6 +399,22 @@ class LoadStepper:
                 self.increment = min(self.increment * c.growth, self.nominal)
             self._after(rec)
         return self.curve
+
+    def _force_control_hint(self) -> str:
+        """Why a run under loads alone can stop at its peak (collective: every rank raises together).
+
+        A fresh user pulled a plate by a traction beyond its strength: the run stopped at the
+        limit load with "no convergence" and nothing said that force control cannot pass a peak.
+        """
+        p = self.problem
+        moves = p.comm.allreduce(int(np.any(p.constraints.values != 0.0)), op=MPI.MAX)
+        if moves or not p.f_ext.norm() > 0.0:
+            return ""
+        return (
+            "; the load factor scales forces only (no imposed displacement moves): past a limit "
+            "load, the peak, there is no equilibrium under force control; impose a displacement "
+            "to follow the curve past it"
+        )
 
     def _where(self, load: float) -> str:
         """A load level in a message: the factor, and the displacement where one was given."""

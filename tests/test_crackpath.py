@@ -108,3 +108,23 @@ def _to_segment(points, p, q):
     """Distance of each point to the segment p q."""
     t = np.clip((points - p) @ (q - p) / ((q - p) @ (q - p)), 0.0, 1.0)
     return np.linalg.norm(points - (p + t[:, None] * (q - p)), axis=1)
+
+
+def test_the_path_stops_at_another_crack_or_at_a_length(plate):
+    """Two notches from the plate's sides, 5 mm deep at y = 15.5 mm, whose cracks grew into each
+    other: one band of damaged nodes from edge to edge. From the left tip the path ran on along
+    the right notch to the plate's edge (fresh user); `stop_at` ends it at that notch, within a
+    step, and `max_length` after 10 mm."""
+    y = 0.0155
+    left, right = [(0.0, y), (0.005, y)], [(0.040, y), (0.035, y)]
+    x = plate.nodes.x[: plate.nodes.n_owned]
+    damage = np.where(np.abs(x[:, 1] - y) <= 0.75 * DX, 0.45, 0.0)
+    start, ahead = (0.005, y), (1.0, 0.0)
+    along = crack_path(plate, damage, start, ahead)
+    assert along[-1, 0] >= 0.040 - DX  # the band runs to the far edge
+    stopped = crack_path(plate, damage, start, ahead, stop_at=[left, right])  # its own notch too
+    assert 0.035 - 2 * DX <= stopped[-1, 0] <= 0.035 and len(stopped) > 20
+    short = crack_path(plate, damage, start, ahead, max_length=0.010)
+    length = np.sum(np.linalg.norm(np.diff(short, axis=0), axis=1))
+    assert 0.010 - DX < length <= 0.010 + 1e-12
+    expect_error(PdcoupleError, lambda: crack_path(plate, damage, start, max_length=0.0), "max_length")

@@ -387,6 +387,7 @@ def test_snes_failure_stops_the_run(model, out_dir):
         control.min_fraction / control.steps, rel=1e-5
     )
     assert numbers_after(msg, "last residual norm") > 0
+    assert "force control" not in msg  # the right end is pulled by a displacement
     curve, saved = read_curve(out / "curve.csv"), read_checkpoint(out / "checkpoint.npz")
     assert list(curve["step"]) == [0] and len(saved["meta"]["curve"]) == 1
     # without a displacement function the message names the load factor alone (it gave the factor
@@ -1127,3 +1128,19 @@ def test_the_interface_load_of_a_rejected_try_does_not_count():
     assert COMM.allreduce(int((problem.state.damage[to_fem] > 0).sum())) == 0
     assert problem.interface_load is None
     problem.destroy()
+
+
+def test_a_run_under_forces_alone_that_stops_at_its_peak_says_why(out_dir):
+    """A plate pulled by a traction beyond its strength stopped at the limit load with "no
+    convergence" alone (fresh user): the message now says that force control cannot pass a peak;
+    a displacement-controlled failure does not say so (the test above)."""
+    plate = rectangle_model(pd_zone="all")
+    loads = [pdc.Traction("right", (3e9, 0.0))]
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
+    with DamageProblem(plate, PMB(plate.critical_stretch(100.0)), bcs, loads, cracks=[INSIDE]) as problem:
+        run = run_steps(
+            problem, StepControl(steps=8), out_dir / "force", reaction="left", component=0, quiet=True
+        )
+    assert not run.ok
+    assert "no convergence" in run.failure and "there is no equilibrium under force control" in run.failure
+    assert "impose a displacement" in run.failure

@@ -420,6 +420,7 @@ def test_a_long_step_prints_a_line_while_it_is_solved(monkeypatch):
     Newton iterations so far (a step past a peak took 200 s in silence, fresh user)."""
     import pdcouple.io as pio
 
+    monkeypatch.setattr(pio, "BUSY_EVERY", 30.0)
     stream = stdio.StringIO()
     p = Progress(COMM, target=1.0, stream=stream)
     clock = {"t": 100.0}
