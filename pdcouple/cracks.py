@@ -93,7 +93,8 @@ def check_crack_path(model, polylines: Sequence) -> str | None:
 
 def _through_nodes(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     """The warning (rank 0) for a crack through nodes: it stays bonded across there (a bond ending
-    on a crack is not cut). Names the first crack that does, its node count and first node."""
+    on a crack is not cut). Names the first crack that does, its node count and first node, and
+    the others that do too (a fresh user's two notches, both drawn on node rows: it named one)."""
     nodes = model.nodes
     x = nodes.x[: nodes.n_owned]
     mine = {}  # crack -> (nodes on it here, distance from the crack's start of the nearest, it)
@@ -110,10 +111,12 @@ def _through_nodes(model, segs: np.ndarray, owner: np.ndarray) -> str | None:
     count = sum(part[k][0] for part in found if k in part)
     first = min((part[k][1:] for part in found if k in part), key=lambda t: t[0])[1]  # along the crack
     where = f"the node at {_fmt(first)}" if count == 1 else f"{count} nodes (the first at {_fmt(first)})"
+    others = sorted({c for part in found for c in part} - {k})
+    also = f" (and so do initial crack(s) {', '.join(map(str, others))})" if others else ""
     return (
-        f"initial crack {k} passes through {where}: bonds that end on a crack are not cut, so the "
-        "crack is bridged at such nodes; draw it between node rows (for instance dx / 2 off the grid "
-        "lines) for a clean cut"
+        f"initial crack {k} passes through {where}{also}: bonds that end on a crack are not cut, so "
+        "the crack is bridged at such nodes; draw it between node rows (for instance dx / 2 off the "
+        "grid lines) for a clean cut"
     )
 
 

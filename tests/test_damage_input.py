@@ -310,6 +310,13 @@ def test_crack_through_nodes_warns(model, crack, node, count):
         damage_problem(model, cracks=[crack]).destroy()
     named = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
     assert all(f"the first at {node}" in m for m in named) and len(named) == int(COMM.rank == 0)
+    # two cracks through nodes: one warning naming both (it named crack 0 alone: fresh user)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        damage_problem(model, cracks=[INSIDE, crack, [(0.009, 0.005), (0.011, 0.005)]]).destroy()
+    named = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert len(named) == int(COMM.rank == 0)
+    assert all("initial crack 1 passes through" in m and "(and so do initial crack(s) 2)" in m for m in named)
 
 
 @pytest.mark.parametrize(
