@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from .cracks import crack_polylines
 from .errors import PdcoupleError, check_positive, raise_on_all
+from .geometry import Boundary
 from .io import gather_nodes
 
 
@@ -126,10 +127,10 @@ def _cut(path: np.ndarray, stops: list[np.ndarray], step: float, max_length: flo
     it: the path may start on one), and to `max_length`."""
     n = len(path)
     for line in stops:
-        d = _distance_to_polyline(path, line)
-        away = np.flatnonzero(d > 2.0 * step)  # a crack the path starts from counts once it is left
+        segments = np.stack([line[:-1], line[1:]], axis=1)
+        away = np.flatnonzero(~Boundary(segments, 2.0 * step).on_boundary(path))
         if len(away):
-            near = np.flatnonzero(d[away[0] :] <= step)
+            near = np.flatnonzero(Boundary(segments, step).on_boundary(path[away[0] :]))
             if len(near):
                 n = min(n, int(away[0] + near[0]) + 1)
     path = path[:n]
@@ -137,16 +138,6 @@ def _cut(path: np.ndarray, stops: list[np.ndarray], step: float, max_length: flo
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
         path = path[: int(np.searchsorted(s, max_length * (1 + 1e-12), side="right"))]
     return path
-
-
-def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    t = np.einsum("psk,sk->ps", points[:, None, :] - a[None], ab) / np.maximum(
-        np.einsum("sk,sk->s", ab, ab), 1e-300
-    )
-    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.min(np.linalg.norm(points[:, None, :] - q, axis=2), axis=1)
 
 
 def _first_direction(tree, x, d, p, direction, step: float) -> np.ndarray | None:
