@@ -360,11 +360,12 @@ BUSY_EVERY = 10.0  # s without a line after which a step being solved prints one
 class Progress:
     """One line per load step on rank 0: load, reaction, bonds broken, Newton iterations, times.
 
-    The time left is estimated from the load still to apply at the rate of the last
+    The time left is estimated from the load still to apply at the median rate of the last
     :data:`RECENT_STEPS` steps, or at the mean rate since the start until that many steps
     were printed (after a restart too: its first step pays for the set-up). Past a peak,
     where steps are cut and damage relaxed, steps take longer: the mean rate of the whole
-    run kept promising seconds for many minutes.
+    run kept promising seconds for many minutes; one slow step among fast ones does not
+    set the median.
 
     Args:
         comm: communicator (lines are printed by its rank 0).
@@ -415,7 +416,7 @@ class Progress:
         return time.perf_counter() - self.start
 
     def time_left(self, load: float) -> float | None:
-        """Estimated seconds left at the mean rate so far (``None`` if unknown)."""
+        """Estimated seconds left (``None`` if unknown): see the class."""
         if self.target is None:
             return None
         done = load - (self.start_load or 0.0)
@@ -425,9 +426,13 @@ class Progress:
         if done == 0 or done * rest < 0:  # nothing applied yet, or past the target
             return None
         if len(self._recent) == self._recent.maxlen:
-            (t0, l0), (t1, l1) = self._recent[0], self._recent[-1]
-            if (l1 - l0) * rest > 0:
-                return (t1 - t0) * rest / (l1 - l0)
+            # the median step's rate: one slow step (a separation, 200 s) made the mean of the
+            # last ten promise an hour with 20 s to go (fresh user)
+            t, lam = np.array(self._recent).T
+            dt, dl = np.diff(t), np.diff(lam)
+            ahead = dl * rest > 0
+            if ahead.any():
+                return float(np.median(dt[ahead] / dl[ahead])) * rest
         return self.elapsed() * rest / done
 
     def step(

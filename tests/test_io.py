@@ -415,6 +415,20 @@ def test_the_time_left_follows_the_recent_steps(monkeypatch):
     assert p.time_left(0.31) == pytest.approx(150.0 * 0.69 / 0.31)
 
 
+def test_one_slow_step_does_not_set_the_time_left(monkeypatch):
+    """Twenty steps of 0.01 in 1 s, one of 200 s (the body coming apart), three of 1 s again: the
+    median of the last ten steps' rates gives 1 s a step for the 0.76 left, 76 s (the mean
+    said 21 s a step, 27 minutes: a fresh user saw an hour with 20 s to go)."""
+    p = Progress(COMM, target=1.0, quiet=True)
+    p.restart(0.0)
+    clock = {"t": 0.0}
+    monkeypatch.setattr(p, "elapsed", lambda: clock["t"])
+    for k in range(1, 25):
+        clock["t"] += 200.0 if k == 21 else 1.0
+        p.step(k, 0.01 * k, 0.0)
+    assert p.time_left(0.24) == pytest.approx(76.0)
+
+
 def test_a_long_step_prints_a_line_while_it_is_solved(monkeypatch):
     """Nothing printed for BUSY_EVERY seconds while a step is solved: one line with the step's
     Newton iterations so far (a step past a peak took 200 s in silence, fresh user)."""
