@@ -19,7 +19,7 @@ from scipy import integrate
 import pdcouple as pdc
 from pdcouple import _dolfinx as dfx
 from pdcouple.assembly import CoupledOperator
-from pdcouple.family import RULES, Template, disc_square_area, partial_volume
+from pdcouple.family import RULES, Template, disc_square_area, elastic_moment_error, partial_volume
 from pdcouple.geometry import Boundary
 
 COMM = MPI.COMM_WORLD
@@ -330,6 +330,10 @@ def test_uniform_stretch_gives_pd_bulk_response(models, kind, strain, W_classica
     quadrature = (t.beta * t.length * pattern).sum() / moment - 1.0
     assert abs(deviation - quadrature) <= 1e-10
     assert abs(deviation) <= 0.03, f"{kind}: PD energy density deviates {deviation:+.4%} from classical"
+    # the errors a coarse family's warning gives: W = (C11 (a^2 + b^2) + 2 C12 a b) eps^2 / 2, C11 = 3 C12
+    c11, c12 = elastic_moment_error(t, model.horizon_factor)
+    expected = (3 * c11 * (a * a + b * b) + 2 * c12 * a * b) / (3 * (a * a + b * b) + 2 * a * b)
+    assert abs(deviation - expected) <= 1e-10
 
 
 @pytest.mark.mpi
