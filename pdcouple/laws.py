@@ -18,12 +18,16 @@ Bilinear softening (critical stretch s0, final stretch sc = k_r s0):
     same s0, so with s0 from G0 the total fracture energy is G_F = k_r G0, and
     conversely k_r = G_F / G0(s0) when s0 and G_F are given
     (G0(s0) = 9 E delta s0^2 / (4 pi) in plane stress, 12 E delta s0^2 / (5 pi) in plane strain).
+
+A law of one's own is any object with the members of :class:`BondLaw` (a protocol: no base
+class to derive from); :func:`check_law` names what one lacks when a problem is made.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -57,12 +61,80 @@ class BondState:
         return {"smax": self.smax, "broken": self.broken, "no_fail": self.no_fail, "damage": self.damage}
 
 
+@runtime_checkable
+class BondLaw(Protocol):
+    """What :class:`~pdcouple.nonlinear.DamageProblem` asks of a bond law (PMB, Bilinear, yours).
+
+    Arrays are per local bond: ``s`` the linearised stretch, ``state`` the
+    :class:`BondState` (read ``smax``, ``broken``, ``no_fail``; ``commit`` keeps them and
+    ``damage``, the bond's damage in [0, 1] that node damage and the pictures show).
+    Bonds with ``state.no_fail`` must never weaken; broken ones carry nothing.
+
+    Attributes:
+        name: the law's label (summary, checkpoint); it selects nothing.
+        smooth: phi(s) has no kink within a solve (history changes only at commit): Newton
+            takes full steps. ``False`` (softening): line search ``cp``, optional secant
+            fallback, and when the smallest step fails, damage relaxation through
+            :meth:`advance` and ``evaluate``'s ``rate``.
+        brittle: bonds break at once in :meth:`commit` (PMB): each load step breaks
+            and solves again in rounds until none breaks; :meth:`excess` picks the worst
+            bond for ``StepControl(sequential=True)``.
+    """
+
+    name: str
+    smooth: bool
+    brittle: bool
+
+    def evaluate(self, s: np.ndarray, state: BondState, rate: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Force factor phi (bond force k L phi) and its exact derivative dphi/ds, per bond.
+
+        Within a solve the damage follows the larger of ``state.smax`` and s; with ``rate``
+        < 1 (relaxation, softening laws only) the history moves that fraction of the way,
+        t = smax + rate (s - smax). Newton converges quadratically only if dphi is phi's
+        derivative (``-pdcouple_snes_test_jacobian`` checks it away from kinks).
+        """
+        ...
+
+    def commit(self, s: np.ndarray, state: BondState, min_ratio: float = 1.0) -> np.ndarray:
+        """Record a converged state in ``state``; return the bonds broken now (bool array).
+
+        ``min_ratio``: brittle laws break only bonds whose :meth:`excess` reaches it.
+        """
+        ...
+
+    def parameters(self) -> dict:
+        """The law's parameters, ``{"law": name, ...}`` (summary and restart fingerprint)."""
+        ...
+
+
+# members that only some laws need: brittle ones pick the worst bond, softening ones relax
+_BRITTLE_MEMBERS = ("excess",)  # excess(s, state): s / s0 of the bonds that would break, else 0
+_SOFTENING_MEMBERS = ("advance",)  # advance(s, state, rate): move smax the fraction rate towards s
+
+
+def check_law(law) -> None:
+    """Refuse a law that lacks a member :class:`BondLaw` needs, naming every missing one."""
+    need = ["name", "smooth", "brittle", "evaluate", "commit", "parameters"]
+    if getattr(law, "brittle", False):
+        need += _BRITTLE_MEMBERS
+    if getattr(law, "smooth", True) is False:
+        need += _SOFTENING_MEMBERS
+    missing = [m for m in need if not hasattr(law, m)]
+    if missing:
+        raise MaterialError(
+            f"bond law {type(law).__name__} lacks {', '.join(missing)}: a law needs the members of "
+            "pdcouple.laws.BondLaw (name, smooth, brittle, evaluate, commit, parameters; excess when "
+            "brittle, advance when not smooth)"
+        )
+
+
 class Elastic:
     """Linear bonds that never break (the linear coupled model); those cut by an initial crack
     carry nothing."""
 
     name = "elastic"
     smooth = True
+    brittle = False
 
     def evaluate(
         self, s, state: BondState, frozen: bool = False, rate: float = 1.0
@@ -92,11 +164,13 @@ class PMB:
 
     Args:
         s0: critical stretch (use :func:`pdcouple.critical_stretch` from G0).
+        name: the law's label in summaries and checkpoints (it selects nothing).
     """
 
     s0: float
     name: str = "pmb"
     smooth = True
+    brittle = True
 
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
@@ -143,6 +217,9 @@ class Bilinear:
     Args:
         s0: critical stretch (end of the elastic branch).
         k_r: sc / s0 > 1 (final stretch over critical stretch).
+        name: the law's label in summaries and checkpoints (it selects nothing).
+        fitted_to: (horizon, plane) that k_r was derived for (set by
+            :meth:`from_fracture_energy`; a model with others is refused).
     """
 
     s0: float
@@ -152,6 +229,7 @@ class Bilinear:
     # the model's (a plane-stress G0 on a plane-strain model is 6 % off, accepted silently: fresh user)
     fitted_to: tuple | None = field(default=None, compare=False, repr=False)
     smooth = False
+    brittle = False
 
     def __post_init__(self):
         check_positive("s0 (critical stretch)", self.s0)
@@ -162,7 +240,15 @@ class Bilinear:
 
     @classmethod
     def from_fracture_energy(cls, s0: float, G_F: float, E: float, horizon: float, plane: str) -> Bilinear:
-        """Bilinear law whose total fracture energy is G_F (sc from the area under the law)."""
+        """Bilinear law whose total fracture energy is G_F (sc from the area under the law).
+
+        Args:
+            s0: critical stretch.
+            G_F: total fracture energy (J/m^2), more than the PMB energy of s0.
+            E: Young's modulus.
+            horizon: delta of the model the law is for (``model.horizon``).
+            plane: ``"stress"`` or ``"strain"`` (``model.plane``).
+        """
         check_positive("G_F (fracture energy)", G_F)
         G0 = pmb_fracture_energy(s0, E, horizon, plane)
         if not G_F > G0:  # k_r = G_F / G0 would be <= 1 (a value the caller never gave)
@@ -280,6 +366,3 @@ def pmb_fracture_energy(s0: float, E: float, horizon: float, plane: str) -> floa
     if choose("plane", plane, PLANES) == "stress":
         return 9.0 * E * horizon * s0**2 / (4.0 * math.pi)
     return 12.0 * E * horizon * s0**2 / (5.0 * math.pi)
-
-
-BondLaw = Elastic | PMB | Bilinear  # what DamageProblem takes as its law

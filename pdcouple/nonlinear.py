@@ -47,7 +47,7 @@ from .cracks import (
 )
 from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .fragments import FreeParts, mechanism
-from .laws import BondLaw, BondState, Elastic
+from .laws import BondLaw, BondState, Elastic, check_law
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
@@ -102,7 +102,8 @@ class DamageProblem:
 
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
-        law: a bond law from :mod:`pdcouple.laws` (``Elastic()`` if ``None``).
+        law: a bond law: ``PMB``, ``Bilinear`` or one of your own with the members of
+            :class:`pdcouple.laws.BondLaw` (``Elastic()`` if ``None``).
         bcs: Dirichlet conditions; their values are scaled by the load factor.
         loads: tractions / body / nodal forces at load factor 1.
         cracks: initial cracks, polylines of (x, y) points; every bond they
@@ -154,6 +155,7 @@ class DamageProblem:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
             self.law = law if law is not None else Elastic()
+            check_law(self.law)
             if hasattr(self.law, "check_model"):
                 self.law.check_model(model)
             self.cracks = crack_polylines(cracks)
@@ -239,7 +241,10 @@ class DamageProblem:
         defaults["snes_linesearch_type"] = "basic" if self.law.smooth else "cp"
         user_pc = "pc_type" in user_options(prefix, options)
         if user_pc:  # a refused pc_type raises here, before any PETSc object is made
-            defaults.update(ksp_defaults(prefix, options))  # GMRES around a multigrid, say
+            # GMRES around a multigrid, say; without the LU defaults (MUMPS as the solver type of
+            # pc_type ilu refused the factorisation, fresh user)
+            defaults = {k: v for k, v in defaults.items() if k not in KSP_DEFAULTS}
+            defaults.update(ksp_defaults(prefix, options, self.comm.size))
         elif not any(k.endswith("mat_mumps_icntl_8") for k in chosen):
             # the factorisation's (the low-rank solver's own LU, or the KSP's), with MUMPS's own
             # scaling only: unscaled, a Dirichlet row's unit diagonal is 1e-12 of the stiffness
@@ -338,6 +343,16 @@ class DamageProblem:
         on the zone's edge is also a vertex of hybrid elements, which then pull
         its FEM neighbours along with a position nothing determines: the crack
         has reached the PD-FEM interface, and a warning says so.
+
+        Args:
+            load: the load factor (it scales every Dirichlet value and load).
+            fallback: a softening law with ``secant_fallback``: retry a failed Newton solve
+                with the secant stiffness.
+            max_it: Newton iterations at most (default: ``snes_max_it``, 20).
+
+        Returns:
+            converged or not, Newton iterations, residual norm and SNES's reason. The bond
+            history is not changed: :meth:`commit` records the state.
         """
         self._alive("solve")
         x = dfx.function_vector(self.u)
@@ -467,6 +482,10 @@ class DamageProblem:
         failed one). A round at rate 1 is the law itself: its converged state
         is committed, an equilibrium with a consistent history. Damage only
         grows on the way, as in the break-and-solve rounds of PMB.
+
+        Args:
+            load: the load factor held.
+            max_rounds: rounds at most before giving up (converged False).
         """
         self._alive("relax")
         law = self.law
@@ -503,7 +522,12 @@ class DamageProblem:
         return self.op.stretch(self.op.gather(dfx.function_vector(self.u)))
 
     def commit(self, min_ratio: float = 1.0) -> int:
-        """Record the converged state in the bond history; returns bonds broken now (global)."""
+        """Record the converged state in the bond history; returns bonds broken now (global).
+
+        Args:
+            min_ratio: a brittle law breaks only bonds with s / s0 at least this (the
+                sequential scheme passes the worst one's).
+        """
         new = self.law.commit(self.stretch(), self.state, min_ratio)
         self._cache = None
         notes = {}
@@ -512,7 +536,7 @@ class DamageProblem:
         n = self.count(new)
         if n == 0 and self.comm.allreduce(int(new.any()), op=MPI.MAX):
             n = 1  # one direction of a PD-PD pair, half a bond: it broke (rounded, "nothing broke")
-        if "free part" not in self._warned and not (n and self.law.name == "pmb"):
+        if "free part" not in self._warned and not (n and self.law.brittle):
             # PMB bonds break in rounds, each followed by a solve and a commit: the commit that
             # breaks none holds the step's state (a part cut free in a round stays free)
             notes["free part"] = self._check_free_parts()
@@ -682,10 +706,13 @@ class DamageProblem:
         return reactions(self.constraints, self.residual_force(), self.comm)
 
     def out_of_balance(self, residual: np.ndarray | None = None) -> dict:
-        """Sum of all internal forces against loads and reactions.
+        """Sum of all internal forces against loads and reactions (collective).
 
-        See :func:`pdcouple.bcs.out_of_balance`; `residual`: :meth:`residual_force` of the
-        current state, if at hand.
+        Args:
+            residual: :meth:`residual_force` of the current state, if at hand.
+
+        Returns:
+            see :func:`pdcouple.bcs.out_of_balance` (``force``, ``relative``, ...).
         """
         self._alive("out_of_balance")
         applied = self.load * self.f_ext.getArray(readonly=True)
@@ -703,6 +730,12 @@ class DamageProblem:
         With `softening`, each bond counts by what is left of it, 1 - d (d: its damage, 1 once
         broken) instead of broken or not: the process zone of a softening law, where few bonds
         have broken yet (a fresh user's bilinear plate showed 11 broken bonds at its peak).
+
+        Args:
+            softening: count each bond by its damage, not only broken or intact.
+
+        Returns:
+            phi of every local node (owned and ghosts; collective: ghosts are updated).
         """
         nodes, fam = self.model.nodes, self.model.family
         phi = np.zeros(nodes.n_local)

@@ -296,7 +296,7 @@ class LoadStepper:
         if not res.converged:
             return False, 0, newton, solves, res.residual
         self._advance(moved=True)
-        breaking = getattr(p.law, "name", "") == "pmb"
+        breaking = p.law.brittle  # break and solve again in rounds (a law named otherwise too)
         for _ in range(c.max_rounds):
             if not breaking:
                 new = p.commit()
