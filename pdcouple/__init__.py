@@ -5,6 +5,8 @@ PD nodes are the vertices of a physical group, bonds are trusses injected into
 the same PETSc matrix that dolfinx assembles the continuum into.
 """
 
+# first: PETSc reads the command line only if it starts with it (pdcouple/_command_line.py)
+from . import _command_line  # noqa: F401, I001
 from .bcs import BodyForce, Dirichlet, NodalForce, Traction
 from .domain import Domain, mesh_from_script, read_mesh
 from .errors import (

@@ -56,6 +56,9 @@ FACTORISATIONS = ("lu",)
 # refused: the matrix is never symmetric (the coupling, and the Dirichlet rows are replaced by identity
 # rows with their columns kept), so a Cholesky factor solved another system and preonly reported success
 NOT_SYMMETRIC = ("cholesky",)
+# PETSc's own incomplete factorisations take a sequential matrix only: on more ranks they failed
+# inside the solve with "error code 92" (fresh user); their parallel forms are other pc_types
+SERIAL_ONLY = ("ilu", "icc")
 # the backward error |b - A x| / (|A| |x| + |b|) (infinity norms) above which a preonly solve is refused
 # as not a solve: MUMPS' LU leaves round-off, an ILU or Jacobi application under preonly 0.1 to 0.3
 PREONLY_RESIDUAL = 1e-8
@@ -95,14 +98,22 @@ def same_options(comm, prefix: str, options: dict | None) -> dict:
     return chosen
 
 
-def ksp_defaults(prefix: str, options: dict | None) -> dict:
+def ksp_defaults(prefix: str, options: dict | None, ranks: int = 1) -> dict:
     """KSP defaults when the user's options choose the preconditioner (``pc_type``) themselves.
 
     A preconditioner that is not a factorisation needs a Krylov method around it: with
     ``preonly`` a multigrid ``pc_type`` alone would apply one cycle and report success.
+    On more than one rank (`ranks`) PETSc's own ILU and ICC are refused, naming their
+    parallel forms.
     """
     chosen = user_options(prefix, options)
     pc = str(chosen.get("pc_type", "lu")).strip()
+    if ranks > 1 and pc in SERIAL_ONLY and "pc_factor_mat_solver_type" not in chosen:
+        raise PdcoupleError(
+            f"PETSc option {prefix}pc_type = {pc!r} works on one rank only (PETSc's own {pc.upper()} "
+            f"takes a sequential matrix), and this run has {ranks}: use {prefix}pc_type bjacobi "
+            f"({pc.upper()} in each rank's block: {prefix}sub_pc_type {pc}) or asm, or run on one rank"
+        )
     if pc in NOT_SYMMETRIC:  # the same options on every rank (same_options): raised on every rank
         raise PdcoupleError(
             f"PETSc option {prefix}pc_type = {pc!r}: the matrix is not symmetric (a PD-FEM bond writes "
@@ -348,7 +359,10 @@ class LinearProblem:
         self.solver = self._choose(solver, same_options(model.comm, prefix, petsc_options))
         self._may_fall_back = solver == "auto" and self.solver == "iterative"
         self.fallbacks = 0
-        defaults = SOLVERS[self.solver] if self.solver in SOLVERS else ksp_defaults(prefix, petsc_options)
+        if self.solver in SOLVERS:
+            defaults = SOLVERS[self.solver]
+        else:
+            defaults = ksp_defaults(prefix, petsc_options, model.comm.size)
         self.ksp, self._options = make_ksp(model.comm, self.operator.A, prefix, petsc_options, defaults)
         self.u = dfx.Function(model.V)
         self.u.name = "displacement"
@@ -368,6 +382,26 @@ class LinearProblem:
         if self._destroyed:
             raise PdcoupleError(f"LinearProblem.{what}: the problem was destroyed (destroy() was called)")
 
+    def system(self) -> tuple[PETSc.Mat, PETSc.Vec]:
+        """The system A u = b that :meth:`solve` solves (collective), assembled.
+
+        A holds the element stiffness in the FEM rows, the bond stiffness in the PD rows
+        and identity rows at the Dirichlet dofs (their columns kept: A is not symmetric);
+        b the loads, with the Dirichlet values at those dofs. Row ``2 n + c`` is component c
+        of node n, numbered as ``model.nodes`` (owned nodes first, at ``model.nodes.x``;
+        ``model.nodes.global_index`` across ranks). A belongs to the problem (it goes with
+        :meth:`destroy`); b is the caller's to destroy. On one rank, as scipy::
+
+            A, b = problem.system()
+            indptr, indices, values = A.getValuesCSR()
+            K = scipy.sparse.csr_matrix((values, indices, indptr), shape=A.getSize())
+        """
+        self._alive("system")
+        A = self.operator.jacobian()
+        b = self.f_ext.copy()
+        b.getArray()[self.constraints.dofs] = self.constraints.values
+        return A, b
+
     def solve(self) -> dfx.Function:
         """Solve K u = f with the Dirichlet values (collective); returns the displacement ``u``.
 
@@ -375,9 +409,7 @@ class LinearProblem:
             ConvergenceError: the KSP did not converge (after the LU fallback of ``solver="auto"``).
         """
         self._alive("solve")
-        A = self.operator.jacobian()
-        b = self.f_ext.copy()
-        b.getArray()[self.constraints.dofs] = self.constraints.values
+        A, b = self.system()
         x = dfx.function_vector(self.u)
         try:
             reason = self._solve(A, b, x)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from pathlib import Path
 
@@ -698,15 +699,42 @@ def test_incomplete_factorisations_get_a_krylov_method_and_preonly_is_checked():
         u = ilu.solve().x.array
         assert np.abs(u - u_lu).max() <= 1e-9 * np.abs(u_lu).max()
         ilu.destroy()
-    else:  # not available in parallel: PETSc's refusal, with the options named, on every rank
-        _, _, _, ilu = _patch_problem({"pc_type": "ilu"})
-        with pytest.raises(pdc.PdcoupleError, match="pdcouple_pc_type=ilu"):
-            ilu.solve()
-        ilu.destroy()
+    else:  # PETSc's own ILU is serial: refused by name on every rank (it failed inside the solve)
+        expect_error(
+            pdc.PdcoupleError,
+            lambda: _patch_problem({"pc_type": "ilu"}),
+            "pdcouple_pc_type = 'ilu' works on one rank only",
+            "pdcouple_sub_pc_type ilu",
+        )
+        _, model2, loading2, blocks = _patch_problem({"pc_type": "bjacobi", "sub_pc_type": "ilu"})  # advised
+        X, U = patch._owned(model2, blocks.solve())
+        assert patch.max_rel_error(U, loading2.exact(X.T).T, comm) <= 1e-9  # the linear field
+        blocks.destroy()
     _, _, _, jacobi = _patch_problem({"ksp_type": "preonly", "pc_type": "jacobi"})
     with pytest.raises(pdc.ConvergenceError, match="does not solve the system exactly"):
         jacobi.solve()
     jacobi.destroy()
+
+
+@pytest.mark.mpi
+def test_a_damage_problem_takes_an_incomplete_factorisation_without_mumps():
+    """pc_type ilu in a DamageProblem kept the LU defaults' MUMPS as its solver type, which
+    refused the factorisation (fresh user); it gets GMRES as in a LinearProblem, and on more
+    than one rank the same refusal by name."""
+    model = small_model()
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-7)]
+    with DamageProblem(model, PMB(1.0), bcs) as lu:
+        lu.solve(1.0)
+        u_lu = lu.u.x.array.copy()
+    make = lambda: DamageProblem(model, PMB(1.0), bcs, petsc_options={"pc_type": "ilu"})  # noqa: E731
+    if comm.size > 1:
+        expect_error(pdc.PdcoupleError, make, "'ilu' works on one rank only", "bjacobi")
+        return
+    with make() as ilu:
+        assert ilu.solve(1.0).converged
+        ksp = ilu.snes.getKSP()
+        assert ksp.getType() == "gmres" and ksp.getPC().getFactorSolverType() == "petsc"
+        assert np.abs(ilu.u.x.array - u_lu).max() <= 1e-8 * np.abs(u_lu).max()
 
 
 @pytest.mark.mpi
@@ -783,6 +811,7 @@ def test_solver_options_from_the_command_line(monkeypatch):
 
     monkeypatch.setattr(linear, "ITERATIVE_FROM", 0)
     db = PETSc.Options()
+    before = db.getAll()
     db.setValue("pdcouple_pc_type", "lu")
     db.setValue("pdcouple_ksp_rtol", "1e-8")
     try:
@@ -798,7 +827,7 @@ def test_solver_options_from_the_command_line(monkeypatch):
     finally:
         db.delValue("pdcouple_pc_type")
         db.delValue("pdcouple_ksp_rtol")
-    assert not db.getAll()
+    assert db.getAll() == before
 
 
 @pytest.mark.mpi
@@ -949,3 +978,29 @@ def test_options_no_solver_reads_are_named_after_the_first_solve(kind):
     assert len(texts) == int(comm.rank == 0), texts
     if texts:
         assert texts[0].startswith(f"PETSc options given but not read by the solver: {wrong} (")
+
+
+_COMMAND_LINE_SCRIPT = """
+import sys
+if sys.argv[1] == "dolfinx-first":
+    import dolfinx  # PETSc starts without the command line
+import pdcouple as pdc
+from mpi4py import MPI
+sys.path.insert(0, {tests!r})
+from test_solvers import small_model
+p = pdc.LinearProblem(small_model(), [pdc.Dirichlet("left", ux=0.0, uy=0.0)])
+print("KSP", p.ksp.getType(), p.ksp.getPC().getType())
+p.destroy()
+"""
+
+
+@serial_only
+@pytest.mark.parametrize("order", ["pdcouple-first", "dolfinx-first"])
+def test_petsc_options_on_a_scripts_command_line_reach_the_solvers(order, tmp_path):
+    """petsc4py reads no command line unless initialised with it, and dolfinx does not: a user's
+    `python run.py -pdcouple_snes_monitor` printed nothing (fresh user)."""
+    script = tmp_path / "run.py"
+    script.write_text(_COMMAND_LINE_SCRIPT.format(tests=str(ROOT / "tests")))
+    options = ["-pdcouple_ksp_type", "gmres", "-pdcouple_pc_type", "jacobi"]
+    out = run([sys.executable, str(script), order, *options], cwd=tmp_path).stdout
+    assert "KSP gmres jacobi" in out, out

@@ -1,0 +1,34 @@
+"""PETSc options from the command line of the script that imports pdcouple.
+
+petsc4py reads the command line only when initialised with it (``petsc4py.init(sys.argv)``
+before ``from petsc4py import PETSc``), and dolfinx 0.5 imports PETSc without: a user's
+``python run.py -pdcouple_snes_monitor`` printed nothing (fresh user). Imported first by
+``pdcouple/__init__.py``: PETSc starts with the command line when nothing has imported it
+yet; when something has (``import dolfinx`` before pdcouple), the command line's options
+are added to its database, where every solver made later reads them (the few that PETSc
+reads only when it starts, such as ``-log_view``, then need ``PETSC_OPTIONS``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import petsc4py
+
+
+def read_petsc_command_line(argv: list[str] | None = None) -> None:
+    """Give PETSc the options of `argv` (default ``sys.argv``); tokens without a dash are values."""
+    argv = list(sys.argv if argv is None else argv)
+    if "petsc4py.PETSc" not in sys.modules:
+        petsc4py.init(argv)
+        return
+    from petsc4py import PETSc
+
+    # the database parses a string: a token with white space in it would be split (a value such
+    # as a file name with a space is then not given: PETSC_OPTIONS quotes it)
+    tokens = [a for a in argv[1:] if a and not any(c.isspace() for c in a)]
+    if any(a.startswith("-") for a in tokens):
+        PETSc.Options().insertString(" ".join(tokens))
+
+
+read_petsc_command_line()
