@@ -296,6 +296,7 @@ def _field_map(
     U=None,
     scale: float = 0.0,
     cracks=(),
+    crack_label: str = "initial crack",
     edges: bool | None = None,
     undeformed: bool = False,
     sci: bool = False,
@@ -337,7 +338,7 @@ def _field_map(
                 p.add_mesh(grid, scalars="values", interpolate_before_map=True, **shown)
 
         panel = Panel(title, bounds, draw)
-        entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed, whole)
+        entries = _add_overlays(panel, mesh, x, U_all, scale, (cracks, crack_label), undeformed, whole)
         options = {
             "colorbar": {"cmap": cmap, "clim": (lo, hi), "label": label, "sci": sci},
             "legend": entries,
@@ -387,8 +388,9 @@ def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict) -> None:
 
 
 def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool, whole=None) -> list:
-    """Outline, zones and initial cracks over the field map (moved with the displacement);
-    their legend entries. The undeformed outline is that of `whole` (default: `mesh`)."""
+    """Outline, zones and the (cracks, their legend label) over the field map (moved with the
+    displacement); their legend entries. The undeformed outline is that of `whole` (default: `mesh`)."""
+    cracks, crack_label = cracks
     entries = []
     if undeformed:
         dashed = dict(linewidths=1.2, linestyles=(0, (5, 3)))
@@ -404,7 +406,7 @@ def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool,
         moved = line if U_all is None else line + scale * interpolate_at(mesh.x, U_all, line)
         panel.extra.append(crack_overlay(moved))
     if cracks:
-        entries += handles([("thick", CRACK_COLOUR, "initial crack")])
+        entries += handles([("thick", CRACK_COLOUR, crack_label)])
     return entries
 
 
@@ -420,6 +422,7 @@ def plot_damage(
     size: Size = (1200, 900),
     cmap: str = "YlOrRd",
     window: Sequence[float] | None = None,
+    crack_label: str = "initial crack",
 ) -> Path:
     """Node damage (0 intact, 1 every bond broken) with the initial crack(s) in black.
 
@@ -433,6 +436,8 @@ def plot_damage(
         cracks: polylines, each an (n, 2) array of points.
         u, scale: draw on the configuration displaced by scale * u.
         title: text above the map (e.g. the load step).
+        crack_label: the legend's name of `cracks` (``"crack path"`` for a traced
+            :func:`~pdcouple.crackpath.crack_path`, say).
         size: picture size in pixels.
         cmap: matplotlib colour map name.
         window: the region (x0, y0, x1, y1) to show, such as the PD zone of a large body
@@ -451,6 +456,7 @@ def plot_damage(
         U=u,
         scale=scale,
         cracks=cracks or (),
+        crack_label=crack_label,
         edges=False,
         squares=True,
     )

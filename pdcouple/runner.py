@@ -26,7 +26,7 @@ import argparse
 import json
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -39,7 +39,7 @@ from .errors import ConvergenceError, PdcoupleError, check_integer, on_every_ran
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
 from .lock import take as take_lock
-from .stepping import Curve, LoadStepper, StepControl
+from .stepping import Curve, LoadStepper, StepControl, StepRecord
 
 if TYPE_CHECKING:
     from .nonlinear import DamageProblem
@@ -109,6 +109,7 @@ def run_steps(
     load_name: str = "U",
     load_unit: str = "m",
     driver: Run = Run(),
+    on_step: Callable[[LoadStepper, StepRecord], None] | None = None,
 ) -> RunResult:
     """Run the load history of `problem`, writing results under `out` (collective).
 
@@ -125,7 +126,12 @@ def run_steps(
         restart: resume from ``out/checkpoint.npz`` if present.
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
+        load_name, load_unit: label and unit of the load in the progress lines.
         driver: the kind of run (:class:`Run`; :func:`pdcouple.adaptive.run_adaptive` passes its own).
+        on_step: ``f(stepper, record)`` on every rank for the initial state (step 0) and after
+            each accepted step, once its checkpoint and fields are written (``stepper.problem``,
+            ``stepper.curve``; collective calls such as :func:`pdcouple.crackpath.crack_path`
+            are fine there); after a restart, for the steps run after it.
     """
     check_fingerprint(problem.comm, fingerprint, FINGERPRINT_KEYS)
     out, comm, t0 = start(out, problem.comm, fields_every)
@@ -154,6 +160,8 @@ def run_steps(
         else:
             progress.restart(at(0.0), before=checkpoint.time_before)
         xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, fields_every, load_unit)
+        if rec is not None and on_step is not None:
+            stepper.on_step = _then(stepper.on_step, on_step)
     except BaseException:
         lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
@@ -206,6 +214,16 @@ def _fingerprint(problem: DamageProblem, control: StepControl, given: dict | Non
     }
     fp.update(given or {})
     return fp
+
+
+def _then(first, second):
+    """Call `first`, then `second`, with the same arguments."""
+
+    def both(*args):
+        first(*args)
+        second(*args)
+
+    return both
 
 
 def _recording(

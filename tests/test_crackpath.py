@@ -77,6 +77,27 @@ def test_the_path_of_the_cantilever_crack_ends_at_its_farthest_broken_bond():
     assert abs(path[-1, 0] - front) <= 1.5 * dx
 
 
+def test_run_steps_calls_on_step_after_every_accepted_step(shared_tmp):
+    """A research user's per-step hook (here the crack's length, traced collectively) on every
+    rank: once for the initial state and once per accepted step, with its record."""
+    from pdcouple.runner import run_steps
+
+    demo = load_demo("cantilever")
+    g, model, problem, _ = cantilever_problem(COMM, "coupled")
+    tip, seen = (demo.CRACK_TIP, g["crack_y"]), []
+
+    def hook(stepper, rec):
+        path = crack_path(model, stepper.problem.node_damage(), start=tip, direction=(1, 0))
+        seen.append((rec.step, rec.broken, float(path[-1, 0] - tip[0])))
+
+    with problem:
+        run = run_steps(problem, StepControl(steps=20), shared_tmp, reaction="top", quiet=True, on_step=hook)
+    assert [(s, b) for s, b, _ in seen] == [(r.step, r.broken) for r in run.curve.records]
+    assert [s for s, *_ in seen] == list(range(21))
+    grown = np.array([length for *_, length in seen])
+    assert grown[-1] > 3 * model.grid.dx and np.all(np.diff(grown) >= -model.grid.dx)
+
+
 def test_bad_arguments_are_named(plate):
     damage = np.zeros(plate.nodes.n_owned)
     expect_error(PdcoupleError, lambda: crack_path(plate, damage, (0.0,)), "start [0.0] is not a point")

@@ -157,7 +157,14 @@ def assembled(cell: str, diagonal: str, m: float):
     domain = pdc.mesh_from_script(RECTANGLE, COMM, cell=cell, diagonal=diagonal, **size)
     model = pdc.CoupledModel(domain, pdc.Material(E, NU), thickness=H, horizon_factor=m)
     op = CoupledOperator(model, constrained=np.zeros(0, dtype=np.int64))
-    A = op.jacobian()
+    M, cells = dense(op.jacobian(), model)
+    counts = (model.n_pd, model.n_bonds)
+    op.destroy()
+    return M, cells, counts
+
+
+def dense(A, model) -> tuple[np.ndarray, list]:
+    """A gathered to every rank as a dense matrix in the node(ix, iy) numbering, and the cells."""
     r0, r1 = A.getOwnershipRange()
     rows, cols, vals = [], [], []
     for r in range(r0, r1):
@@ -174,12 +181,9 @@ def assembled(cell: str, diagonal: str, m: float):
     to_mine = lambda d: 2 * mine[d // 2] + d % 2  # noqa: E731
     M = np.zeros((2 * len(g), 2 * len(g)))
     np.add.at(M, (to_mine(rows), to_mine(cols)), vals)
-    owned = nodes.cells[: dfx.num_owned(domain.mesh, 2)]
+    owned = nodes.cells[: dfx.num_owned(model.domain.mesh, 2)]
     (cell_xy,) = _gather(nodes.x[owned])
-    cells = [c[:, 1] * NX + c[:, 0] for c in grid_index(cell_xy)]
-    counts = (model.n_pd, model.n_bonds)
-    op.destroy()
-    return M, cells, counts
+    return M, [c[:, 1] * NX + c[:, 0] for c in grid_index(cell_xy)]
 
 
 def block(M: np.ndarray, i: int, j: int) -> np.ndarray:
@@ -260,3 +264,25 @@ def test_fem_rows_and_hybrid_element():
     assert np.max(np.abs(pd_row - fem_row.T)) > 0.01 * scale
     # The PD vertex gets nothing from the hybrid element's FEM vertex (2,0) except its bond.
     assert np.max(np.abs(block(M, node(2, 1), node(2, 0)) + bond_block((0, -1), 1.5))) <= 1e-10 * scale
+
+
+def test_a_linear_problem_gives_its_assembled_system_before_any_solve():
+    """LinearProblem.system(): the PD rows were zero in problem.operator.A until a solve wrote
+    the bonds (fresh user porting a MATLAB code); system() gives A and b assembled, A the
+    matrix checked above, identity rows at the Dirichlet dofs, b their values."""
+    size = dict(length=(NX - 1) * DX, height=(NY - 1) * DX, dx=DX, pd_box=tuple(v * DX for v in PD_BOX))
+    model = pdc.CoupledModel(pdc.mesh_from_script(RECTANGLE, COMM, **size), pdc.Material(E, NU), thickness=H)
+    op = CoupledOperator(model, constrained=np.zeros(0, dtype=np.int64))
+    _, cells = dense(op.jacobian(), model)
+    op.destroy()
+    K = expected_matrix(cells, 3.0)
+    left = lambda x: np.isclose(x[0], 0.0)  # noqa: E731
+    with pdc.LinearProblem(model, [pdc.Dirichlet(left, ux=1e-6, uy=0.0)]) as problem:
+        A, b = problem.system()
+        M, _ = dense(A, model)
+        held = np.flatnonzero(np.repeat(np.arange(NX * NY) % NX == 0, 2))  # node(0, iy), both dofs
+        free = np.setdiff1d(np.arange(2 * NX * NY), held)
+        assert np.max(np.abs(M[free] - K[free])) <= 1e-10 * np.max(np.abs(K))
+        assert np.array_equal(M[held], np.eye(2 * NX * NY)[held])
+        assert COMM.allreduce(float(np.abs(b.getArray()).sum())) == pytest.approx(NY * 1e-6, rel=1e-12)
+        b.destroy()

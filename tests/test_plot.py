@@ -91,6 +91,18 @@ def test_plot_damage_with_crack(model, shared_tmp):
     check(picture(path))
 
 
+def test_plot_damage_names_its_cracks_as_asked(model, shared_tmp, monkeypatch):
+    """A traced crack path was labelled "initial crack" in the legend (fresh user)."""
+    phi, _ = fields(model)
+    labels, real = [], plot.handles
+    monkeypatch.setattr(plot, "handles", lambda spec: labels.extend(s[2] for s in spec) or real(spec))
+    path = np.array([[0.02, 0.02], [0.028, 0.021]])
+    out = plot.plot_damage(model, phi, shared_tmp / "path.png", [path], size=SIZE, crack_label="crack path")
+    check(picture(out))
+    if COMM.rank == 0:  # the picture is drawn there
+        assert "crack path" in labels and "initial crack" not in labels
+
+
 @pytest.mark.mpi
 def test_plot_damage_window_shows_the_region_asked_for(model, shared_tmp):
     """A window on the PD zone draws the damaged band larger than the whole-body picture."""
