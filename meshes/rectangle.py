@@ -1,5 +1,8 @@
 """Rectangle [0, length] x [0, height] on a grid of spacing dx with a rectangular PD zone.
 
+``pd_box``: ``(x0, y0, x1, y1)``, or a list of such boxes (a zone of several pieces, such
+as the two sides of a hole), or ``None`` for a pure FEM mesh.
+
 Used by the patch tests, the force-controlled plate and the bending case. With
 ``band=None`` the whole rectangle is one regular grid; with a band width, only
 the PD box grown by the band is structured and the rest is unstructured
@@ -14,7 +17,9 @@ Boundary curves: ``left``, ``right``, ``bottom``, ``top``, ``hole`` (all holes).
 Surfaces: ``PD``, ``band``, ``outer``.
 
 Standalone: ``python meshes/rectangle.py --length 0.06 --height 0.06 --dx 1e-3
---pd 0.03 0.01 0.05 0.03 -o square.msh``.
+--pd 0.03 0.01 0.05 0.03 -o square.msh``; ``--pd`` and ``--hole XC YC R`` may be repeated
+(a plate with a hole and PD on both sides of it: ``--length 0.1 --height 0.1 --dx 5e-4
+--pd 0.03 0.045 0.04 0.055 --pd 0.06 0.045 0.07 0.055 --band 0.003 --hole 0.05 0.05 0.01``).
 """
 
 from __future__ import annotations
@@ -41,9 +46,12 @@ def build(
     from pdcouple.gmshtools import grid_body, rectangle_curves, staircase_circle
 
     outline = [(0.0, 0.0), (length, 0.0), (length, height), (0.0, height)]
+    boxes = _boxes(pd_box)
     grid = (0.0, 0.0, length, height)
-    if band is not None and pd_box is not None:
-        grid = (pd_box[0] - band - dx, pd_box[1] - band - dx, pd_box[2] + band + dx, pd_box[3] + band + dx)
+    if band is not None and boxes:  # grid_body's structured rectangle holds every box grown by the band
+        x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+        x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+        grid = (x0 - band - dx, y0 - band - dx, x1 + band + dx, y1 + band + dx)
     polygons, curves = [], rectangle_curves((0.0, 0.0, length, height), 1e-6 * dx)
     for xc, yc, r in holes:
         meets_grid = xc + r > grid[0] and xc - r < grid[2] and yc + r > grid[1] and yc - r < grid[3]
@@ -63,7 +71,7 @@ def build(
         gmsh,
         outline,
         dx,
-        [tuple(pd_box)] if pd_box is not None else [],
+        boxes,
         band,
         cell,
         diagonal,
@@ -75,6 +83,15 @@ def build(
     )
 
 
+def _boxes(pd_box) -> list[tuple]:
+    """The PD boxes of `pd_box`: None, one (x0, y0, x1, y1), or a list of them."""
+    if pd_box is None:
+        return []
+    if len(pd_box) == 4 and all(isinstance(v, int | float) for v in pd_box):
+        return [tuple(pd_box)]
+    return [tuple(b) for b in pd_box]
+
+
 if __name__ == "__main__":
     import gmsh
 
@@ -82,7 +99,8 @@ if __name__ == "__main__":
     p.add_argument("--length", type=float, required=True)
     p.add_argument("--height", type=float, required=True)
     p.add_argument("--dx", type=float, required=True)
-    p.add_argument("--pd", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"))
+    p.add_argument("--pd", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), action="append")
+    p.add_argument("--hole", type=float, nargs=3, metavar=("XC", "YC", "R"), action="append", default=[])
     p.add_argument("--band", type=float)
     p.add_argument("--cell", choices=["quad", "tri"], default="quad")
     p.add_argument("--diagonal", choices=["right", "left", "alternate", "random"], default="right")
@@ -92,6 +110,7 @@ if __name__ == "__main__":
     a = p.parse_args()
     gmsh.initialize()
     gmsh.option.setNumber("General.Terminal", 0)  # its Info lines flooded the terminal
-    build(gmsh, a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal, a.coarse, growth=a.growth)
+    args = (a.length, a.height, a.dx, a.pd, a.band, a.cell, a.diagonal, a.coarse)
+    build(gmsh, *args, growth=a.growth, holes=a.hole)
     gmsh.write(a.output)
     gmsh.finalize()

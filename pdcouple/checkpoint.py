@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import traceback
 import warnings
 from pathlib import Path
 
@@ -249,17 +250,24 @@ class Checkpoint:
     def _savez(tmp: Path, keys, order, nodes, bonds, text: str, extra, sync: bool = True) -> None:
         o, b = order
         with open(tmp, "wb") as f:
-            np.savez(
-                f,
-                node_key=keys[0][o],
-                u=nodes[0][o],
-                bond_key=keys[1][b],
-                smax=bonds[0][b],
-                broken=bonds[1][b],
-                damage=bonds[2][b],
-                meta=np.array(text),
-                **{EXTRA + k: v for k, v in (extra or {}).items()},
-            )
+            try:
+                np.savez(
+                    f,
+                    node_key=keys[0][o],
+                    u=nodes[0][o],
+                    bond_key=keys[1][b],
+                    smax=bonds[0][b],
+                    broken=bonds[1][b],
+                    damage=bonds[2][b],
+                    meta=np.array(text),
+                    **{EXTRA + k: v for k, v in (extra or {}).items()},
+                )
+            except BaseException as err:
+                # an interrupted savez leaves its ZipFile to the garbage collector, which closed it
+                # after f: "Exception ignored in ZipFile.__del__ ... seek of closed file" after a
+                # Ctrl-C (review). Freed with the traceback's frames, it closes now, into f.
+                traceback.clear_frames(err.__traceback__)
+                raise
             f.flush()
             if sync:
                 os.fsync(f.fileno())

@@ -360,12 +360,21 @@ def interface_damage(model, damaged: np.ndarray, damage: np.ndarray) -> str | No
     first = ends[np.lexsort(ends.T[::-1])[0]] if len(hit) else None  # the same on any partition
     first = min(tuple(f) for f in model.comm.allgather(first) if f is not None)
     i, j = np.array(first[:2]), np.array(first[2:])
+    what = "bonds from PD nodes to FEM nodes are" if n > 1 else "bond from a PD node to a FEM node is"
+    # softening alone (a bond 2 % damaged where the zone's edge met a hole's free edge: no crack
+    # near, a fresh user took the warning for one)
+    soft = (
+        " (softening only, no bond there broken: if no crack is near, the zone's edge meets a stress "
+        "concentration, such as a free edge at a hole; let the zone wrap it)"
+        if most < 1.0
+        else ""
+    )
     return (
-        f"{n} bonds from PD nodes to FEM nodes are damaged (the first from the PD node at {_fmt(i)} "
-        f"to the FEM node at {_fmt(j)}; the largest damage {most:.3g}): the crack has reached the "
-        "PD-FEM interface, where the elements stay intact, so the reactions no longer balance and "
-        "the load is overestimated from here on (it may even change sign). Extend the PD zone "
-        "beyond where the crack can go, or let it grow (pdcouple.adaptive.AdaptiveProblem)"
+        f"{n} {what} damaged (the first from the PD node at {_fmt(i)} to the FEM node at {_fmt(j)}; "
+        f"the largest damage {most:.3g}): damage has reached the PD-FEM interface{soft}, where the "
+        "elements stay intact, so the reactions no longer balance and the load is overestimated "
+        "from here on (it may even change sign). Extend the PD zone beyond where the crack can go, "
+        "or let it grow (pdcouple.adaptive.AdaptiveProblem)"
     )
 
 

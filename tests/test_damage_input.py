@@ -758,9 +758,25 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
     assert resumed.interface_load == 1.0
     assert not [w for w in again if "PD-FEM interface" in str(w.message)]
     resumed.destroy()
-    counts = COMM.allgather(min(len(to_fem), 1))
+    n = sum(COMM.allgather(min(len(to_fem), 1)))
+    what = "bonds from PD nodes to FEM nodes are" if n > 1 else "bond from a PD node to a FEM node is"
     if texts:
-        assert texts[0].startswith(f"{sum(counts)} bonds from PD nodes to FEM nodes are damaged (the first")
+        assert texts[0].startswith(f"{n} {what} damaged (the first")  # "1 bonds" before (fresh user)
+        assert "softening only" not in texts[0]  # broken bonds
+
+
+def test_the_interface_warning_says_when_it_is_softening_alone(model):
+    """A bond softened by 2 % where the zone's edge met a hole's equator: the warning said "the
+    crack has reached the interface" with no crack near (fresh user's plate with a hole)."""
+    from pdcouple.cracks import interface_damage
+
+    fam = model.family
+    to_fem = np.flatnonzero(~fam.is_pd[fam.j])[:1]
+    soft = interface_damage(model, to_fem, np.full(len(to_fem), 0.0235))
+    broken = interface_damage(model, to_fem, np.ones(len(to_fem)))
+    assert "largest damage 0.0235): damage has reached the PD-FEM interface (softening only" in soft
+    assert "such as a free edge at a hole; let the zone wrap it" in soft
+    assert "softening only" not in broken and "largest damage 1): damage has reached" in broken
 
 
 def test_a_bilinear_law_fitted_for_another_plane_or_horizon_is_refused(model):

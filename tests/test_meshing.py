@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import small_plate
+from _support import PYTHON, run, serial_only, small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
@@ -348,3 +348,33 @@ def test_a_quad_mesh_gmsh_cannot_recombine_is_refused_with_the_grid_edge_to_chan
             pd_box=(0.08, 0.03, 0.121, 0.07),
             **kw,
         )
+
+
+BOXES, HOLE = [(0.06, 0.04, 0.07, 0.06), (0.13, 0.04, 0.14, 0.06)], (0.1, 0.05, 0.01)
+
+
+def _two_boxes_and_a_hole():
+    mesh = dict(dx=1e-3, band=4e-3, coarse=5e-3, holes=[HOLE])
+    return pdc.CoupledModel(_plate(pd_box=BOXES, **mesh), pdc.Material(72e9, 1 / 3), pd_zone="PD")
+
+
+@pytest.mark.mpi
+def test_rectangle_takes_several_pd_boxes():
+    """PD on both sides of a hole (a fresh user's plate): meshes/rectangle.py took one PD box.
+    Two boxes of 11 x 21 nodes, the hole between them."""
+    assert _two_boxes_and_a_hole().n_pd == 2 * 11 * 21
+
+
+@serial_only
+def test_rectangle_takes_pd_boxes_and_holes_on_its_command_line(tmp_path):
+    """--pd and --hole, repeated: the same mesh as build() with those arguments."""
+    cli = ["--length", "0.2", "--height", "0.1", "--dx", "1e-3", "--band", "4e-3", "--coarse", "5e-3"]
+    for b in BOXES:
+        cli += ["--pd", *map(str, b)]
+    path = tmp_path / "holed.msh"
+    proc = run([PYTHON, str(RECTANGLE), *cli, "--hole", *map(str, HOLE), "-o", str(path)])
+    assert proc.returncode == 0, proc.stderr
+    model = _two_boxes_and_a_hole()
+    again = pdc.CoupledModel(pdc.read_mesh(path, COMM), pdc.Material(72e9, 1 / 3), pd_zone="PD")
+    assert (again.n_pd, again.n_nodes, again.n_bonds) == (model.n_pd, model.n_nodes, model.n_bonds)
+    assert "hole" in again.domain.facet_groups

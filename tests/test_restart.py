@@ -912,3 +912,29 @@ def test_an_option_added_since_at_its_default_does_not_refuse_an_older_checkpoin
         == "args.growth"
     )
     assert _first_difference(stored, {"args": {"dx": 0.005}, "model": {"n": 3, "m": None}})[0] == "model.m"
+
+
+def test_an_interrupted_checkpoint_write_leaves_no_zipfile_behind(tmp_path, monkeypatch):
+    """Ctrl-C inside np.savez left its ZipFile to the garbage collector, which closed it after the
+    file: "Exception ignored in ZipFile.__del__ ... seek of closed file" after the run's two lines
+    (review). It is closed at once now; no temporary file stays."""
+    import gc
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    real, calls = np.lib.format.write_array, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:  # a third of the way through the arrays
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", interrupted)
+    n = np.arange(4)
+    arrays = dict(keys=(n, n), order=(n, n), nodes=(np.zeros((4, 2)),), bonds=(n * 0.0, n > 9, n * 0.0))
+    tmp = tmp_path / "c.tmp"
+    with pytest.raises(KeyboardInterrupt):
+        Checkpoint._savez(tmp, text="{}", extra=None, **arrays)
+    gc.collect()
+    assert not unraisable, [str(u.exc_value) for u in unraisable]
