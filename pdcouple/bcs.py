@@ -59,7 +59,12 @@ class Dirichlet:
 
 @dataclass
 class Traction:
-    """Surface traction (Pa) on a physical curve group: ``(tx, ty)``."""
+    """Surface traction (Pa) on a physical curve group, scaled by the load factor.
+
+    Args:
+        where: physical curve group name (or tag).
+        value: ``(tx, ty)``, force per unit area of the face (the thickness times the curve).
+    """
 
     where: str | int
     value: tuple[float, float]
@@ -67,14 +72,24 @@ class Traction:
 
 @dataclass
 class BodyForce:
-    """Body force per unit volume (N/m^3) over the whole body."""
+    """Body force per unit volume over the whole body, scaled by the load factor.
+
+    Args:
+        value: ``(bx, by)`` in N/m^3 (gravity: density times g).
+    """
 
     value: tuple[float, float]
 
 
 @dataclass
 class NodalForce:
-    """A total force (N) shared equally by the nodes picked by `where`."""
+    """A total force shared equally by the nodes picked by `where`, scaled by the load factor.
+
+    Args:
+        where: physical curve group name (or tag), or ``f(x) -> bool`` on node coordinates
+            ``x`` of shape (2, n).
+        value: ``(Fx, Fy)`` in N, the total over the picked nodes.
+    """
 
     where: Where
     value: tuple[float, float]

@@ -299,7 +299,13 @@ def _check_source(comm, rank: int, path: Path, missing: str) -> None:
 
 
 def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
-    """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it."""
+    """Read a ``.msh`` file or mesh a ``.geo`` file with gmsh (on `rank`) and distribute it.
+
+    Args:
+        path: the file (the same on every rank; rank `rank` reads it).
+        comm: the communicator the mesh is distributed over.
+        rank: the rank that runs gmsh.
+    """
     path = Path(path)
     _check_source(comm, rank, path, f"mesh file {str(path)!r} does not exist")
     if path.suffix.lower() == ".py":  # the same on every rank; other formats gmsh reads go to it
@@ -343,6 +349,13 @@ def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, *
 
     The scripts under ``meshes/`` author each geometry with the gmsh Python API;
     run standalone they write a ``.msh`` file instead.
+
+    Args:
+        script: the Python file defining ``build(gmsh, **params)``.
+        comm: the communicator the mesh is distributed over.
+        rank: the rank that runs gmsh.
+        params: the script's parameters (``meshes/rectangle.py``: length, height, dx,
+            pd_box, cell, ...).
     """
     script = Path(script)
     _check_source(comm, rank, script, f"mesh script {str(script)!r} not found")

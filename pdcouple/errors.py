@@ -169,6 +169,14 @@ def run_program(main: Callable[[], int | None], comm: MPI.Comm, grace: float = 2
     (the run's checkpoint and how to resume) and status 130; under MPI, on the
     rank it reached, it aborts the job.
 
+    Args:
+        main: the program (no arguments); what it returns is the exit status.
+        comm: the communicator whose ranks run it (``MPI.COMM_WORLD`` in a script).
+        grace: seconds to wait for the other ranks to raise the same error.
+
+    Returns:
+        ``main()``'s value, or 1 after bad input, 130 after Ctrl-C.
+
     Example:
         >>> if __name__ == "__main__":
         ...     sys.exit(run_program(main, MPI.COMM_WORLD))

@@ -44,12 +44,25 @@ class Material:
 
 
 def pd_poisson_ratio(plane: str) -> float:
-    """The Poisson ratio built into 2D bond-based PD."""
+    """The Poisson ratio built into 2D bond-based PD: 1/3 in plane stress, 1/4 in plane strain.
+
+    Args:
+        plane: ``"stress"`` or ``"strain"``.
+    """
     return 1.0 / 3.0 if choose("plane", plane, PLANES) == "stress" else 0.25
 
 
 def micromodulus(E: float, horizon: float, thickness: float, plane: str) -> float:
-    """Bond micromodulus c of 2D bond-based PD (force per volume^2 per stretch)."""
+    """Bond micromodulus c of 2D bond-based PD (force per volume^2 per stretch).
+
+    c = 9 E / (pi h delta^3) in plane stress, 48 E / (5 pi h delta^3) in plane strain.
+
+    Args:
+        E: Young's modulus.
+        horizon: delta (m dx).
+        thickness: h.
+        plane: ``"stress"`` or ``"strain"``.
+    """
     check_positive("E", E)
     check_positive("horizon", horizon)
     check_positive("thickness", thickness)
@@ -59,7 +72,17 @@ def micromodulus(E: float, horizon: float, thickness: float, plane: str) -> floa
 
 
 def critical_stretch(G0: float, E: float, horizon: float, plane: str) -> float:
-    """Critical bond stretch s0 from the fracture energy G0 (J/m^2)."""
+    """Critical bond stretch s0 from the fracture energy G0 (J/m^2).
+
+    s0 = sqrt(4 pi G0 / (9 E delta)) in plane stress, sqrt(5 pi G0 / (12 E delta)) in plane
+    strain; :func:`pdcouple.laws.pmb_fracture_energy` is the inverse.
+
+    Args:
+        G0: fracture energy of the brittle (PMB) law.
+        E: Young's modulus.
+        horizon: delta (m dx).
+        plane: ``"stress"`` or ``"strain"``.
+    """
     check_positive("G0", G0)
     check_positive("E", E)
     check_positive("horizon", horizon)
