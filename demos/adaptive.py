@@ -60,6 +60,7 @@ from pdcouple.runner import (
     computed_arguments,
     interface_marks,
     interface_note,
+    output_options,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -200,9 +201,7 @@ def main(argv=None) -> int:
         reaction="top",
         displacement=lambda lam: lam * U,
         fingerprint={"demo": "adaptive", "args": computed_arguments(args, "reference")},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     summary = {
         "demo": "adaptive",

@@ -66,6 +66,7 @@ from pdcouple.runner import (
     interface_marks,
     interface_note,
     interface_summary,
+    output_options,
     positive,
     positive_int,
     refuse_inapplicable,
@@ -183,9 +184,7 @@ def main(argv=None) -> int:
         reaction="top",
         displacement=lambda lam: lam * U_MAX,
         fingerprint={"demo": "cantilever", "args": computed_arguments(args)},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     peak, at = run.curve.peak()
     info = model.summary()

@@ -132,6 +132,7 @@ from pdcouple.runner import (
     add_output_arguments,
     computed_arguments,
     interface_marks,
+    output_options,
     positive,
     positive_int,
     run_steps,
@@ -286,9 +287,7 @@ def main(argv=None) -> int:
         reaction="top",
         displacement=lambda lam: lam * g["u_max"],
         fingerprint={"demo": "griffith", "args": computed_arguments(args, "check")},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     area = g["width"] * THICKNESS
     first = next((r for r in run.curve.records if r.new_broken > 0), None)

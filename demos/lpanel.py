@@ -237,6 +237,7 @@ from pdcouple.runner import (
     interface_note,
     interface_summary,
     non_negative,
+    output_options,
     peak_stands,
     positive,
     positive_int,
@@ -455,9 +456,7 @@ def main(argv=None) -> int:
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
         fingerprint={"demo": "lpanel", "args": computed_arguments(args, "check")},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     peak, at = run.curve.peak()
     phi = problem.node_damage()

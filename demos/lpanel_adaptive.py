@@ -62,6 +62,7 @@ from pdcouple.runner import (
     growth_rate,
     interface_marks,
     interface_note,
+    output_options,
     positive,
     positive_int,
     refuse_inverted_boxes,
@@ -186,9 +187,7 @@ def main(argv=None) -> int:
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
         fingerprint={"demo": "lpanel_adaptive", "args": computed_arguments(args, "reference")},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     phi = problem.node_damage()
     path = lpanel.crack_path(problem.model, phi)

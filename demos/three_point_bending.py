@@ -116,6 +116,7 @@ from pdcouple.runner import (
     interface_marks,
     interface_note,
     interface_summary,
+    output_options,
     positive,
     positive_int,
     run_steps,
@@ -295,9 +296,7 @@ def main(argv=None) -> int:
         reaction=args.force,
         displacement=lambda lam: lam * args.u_max,
         fingerprint={"demo": "three_point_bending", "args": computed_arguments(args, "compare")},
-        restart=args.restart,
-        quiet=args.quiet,
-        fields_every=args.fields_every,
+        **output_options(args),
     )
     sign = -1.0 if args.force == "load" else 1.0  # the force positive (load downward, supports upward)
     R = sign * run.curve.column("reaction")

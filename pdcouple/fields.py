@@ -114,7 +114,13 @@ class FieldWriter:
     def n_steps(self) -> int:
         return len(self._steps)
 
-    def write(self, t: float, u=None, fields: Mapping[str, np.ndarray] | None = None) -> None:
+    def write(
+        self,
+        t: float,
+        u=None,
+        fields: Mapping[str, np.ndarray] | None = None,
+        cell_fields: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
         """Append one time step.
 
         Args:
@@ -124,9 +130,11 @@ class FieldWriter:
                 node array; written as ``displacement``.
             fields: name -> node values over the local nodes (``n_local`` entries,
                 owned first then ghosts, or ``n_owned``), shape (n,) or (n, 2).
+            cell_fields: name -> one value per local cell (owned first; such as
+                :func:`pdcouple.stress.stress_fields`), shape (n,).
         """
-        fields = dict(fields or {})
-        raise_on_all(self.comm, self._check(t, fields, u))
+        fields, cell_fields = dict(fields or {}), dict(cell_fields or {})
+        raise_on_all(self.comm, self._check(t, fields, u) or self._check_cells(fields, cell_fields))
         blocks = {}
         if u is not None:
             blocks["displacement"] = (self._displacement(u), "Node")
@@ -135,6 +143,8 @@ class FieldWriter:
             blocks["element_kind"] = (self._kinds, "Cell")
         for name, values in fields.items():
             blocks[name] = (np.asarray(values, dtype=float), "Node")
+        for name, values in cell_fields.items():
+            blocks[name] = (np.asarray(values, dtype=float), "Cell")
         written = self._write_blocks(blocks)  # the state changes only once every rank wrote them
         self._labels_new = False
         last = {a[0]: a for a in self._steps[-1][1]} if self._steps else {}
@@ -315,6 +325,21 @@ class FieldWriter:
 
     def _sizes(self) -> dict[str, int]:
         return {"Node": self._n_nodes, "Cell": self._n_cells}
+
+    def _check_cells(self, fields, cell_fields) -> str | None:
+        n_local, n_owned = len(self.model.nodes.cells), self._n_owned_cells
+        for name, values in cell_fields.items():
+            if not isinstance(name, str) or not name.isprintable() or "/" in name or name in _RESERVED:
+                return f"cell field name {name!r} must be a printable string without '/', not in {_RESERVED}"
+            if name in fields:
+                return f"field name {name!r} is both a node and a cell field"
+            v = np.asarray(values)
+            if v.ndim != 1 or len(v) not in (n_local, n_owned):
+                return (
+                    f"cell field {name!r} has shape {v.shape}; cell fields need shape (n,) with n = "
+                    f"{n_local} local cells (owned first) or {n_owned} owned"
+                )
+        return None
 
     def _check(self, t, fields, u) -> str | None:
         if self._closed:

@@ -31,12 +31,7 @@ from scipy.spatial import cKDTree
 from .errors import MaterialError, PdcoupleError, check_positive
 from .family import _gather
 from .nodes import ghost_reduce
-
-# Shape function gradients at the cell centre, reference coordinates (dolfinx vertex order).
-_GRAD_CENTRE = {
-    "quadrilateral": 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]),
-    "triangle": np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]),
-}
+from .stress import cell_strain, largest_principal
 
 
 @dataclass
@@ -112,13 +107,7 @@ class Decision:
 
 def cell_strains(model, U: np.ndarray) -> np.ndarray:
     """Largest principal strain at the centre of every local cell for nodal displacements U (n, 2)."""
-    nodes = model.nodes
-    dN = _GRAD_CENTRE[model.domain.cell_type]  # (k, 2)
-    xc, uc = nodes.x[nodes.cells], U[nodes.cells]  # (n, k, 2)
-    J = np.einsum("nai,ak->nik", xc, dN)
-    G = np.einsum("nai,ak,nkj->nij", uc, dN, np.linalg.inv(J))
-    exx, eyy, exy = G[:, 0, 0], G[:, 1, 1], 0.5 * (G[:, 0, 1] + G[:, 1, 0])
-    return 0.5 * (exx + eyy) + np.sqrt(0.25 * (exx - eyy) ** 2 + exy**2)
+    return largest_principal(cell_strain(model, U))
 
 
 def node_strains(model, U: np.ndarray) -> np.ndarray:

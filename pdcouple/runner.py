@@ -40,6 +40,7 @@ from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
 from .lock import take as take_lock
 from .stepping import Curve, LoadStepper, StepControl, StepRecord
+from .stress import stress_fields
 
 if TYPE_CHECKING:
     from .nonlinear import DamageProblem
@@ -110,6 +111,7 @@ def run_steps(
     load_unit: str = "m",
     driver: Run = Run(),
     on_step: Callable[[LoadStepper, StepRecord], None] | None = None,
+    stress: bool = False,
 ) -> RunResult:
     """Run the load history of `problem`, writing results under `out` (collective).
 
@@ -132,6 +134,8 @@ def run_steps(
             each accepted step, once its checkpoint and fields are written (``stepper.problem``,
             ``stepper.curve``; collective calls such as :func:`pdcouple.crackpath.crack_path`
             are fine there); after a restart, for the steps run after it.
+        stress: also write the cell fields of :func:`pdcouple.stress.stress_fields` (strain,
+            stress and the largest principal stress of every cell) with the node fields.
     """
     check_fingerprint(problem.comm, fingerprint, FINGERPRINT_KEYS)
     out, comm, t0 = start(out, problem.comm, fields_every)
@@ -159,7 +163,8 @@ def run_steps(
             progress.restart(at(problem.load))
         else:
             progress.restart(at(0.0), before=checkpoint.time_before)
-        xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, fields_every, load_unit)
+        every = fields_every
+        xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, every, load_unit, stress)
         if rec is not None and on_step is not None:
             stepper.on_step = _then(stepper.on_step, on_step)
     except BaseException:
@@ -227,7 +232,14 @@ def _then(first, second):
 
 
 def _recording(
-    stepper, checkpoint: Checkpoint, resumed: int | None, progress, driver: Run, every: int, unit: str
+    stepper,
+    checkpoint: Checkpoint,
+    resumed: int | None,
+    progress,
+    driver: Run,
+    every: int,
+    unit: str,
+    stress: bool = False,
 ):
     """The run's fields file and its :class:`Recorder` (None: a finished run resumed, nothing to
     record and no new fields file). A resumed run first finishes the killed run's fields file up to
@@ -244,7 +256,7 @@ def _recording(
     if ended:
         return xdmf, None
     checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
-    rec = Recorder(problem, xdmf, out / "curve.csv", progress, control.max_load, every, displacement)
+    rec = Recorder(problem, xdmf, out / "curve.csv", progress, control.max_load, every, displacement, stress)
     rec.header = _header(unit)
     if driver.configure is not None:
         driver.configure(stepper, rec, progress)
@@ -358,7 +370,7 @@ def _interrupted(checkpoint: Checkpoint) -> str:
 
 # Demo options that say where and how results are written, not what is computed: they stay out of
 # the restart fingerprint, so a run may resume with other values.
-OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every")
+OUTPUT_OPTIONS = ("out", "restart", "quiet", "no_pictures", "fields_every", "stress")
 
 
 def positive(text: str) -> float:
@@ -507,6 +519,12 @@ def add_output_arguments(parser, out: str) -> None:
         default=1,
         help="write the XDMF fields every n steps (and the last)",
     )
+    a("--stress", action="store_true", help="write strain and stress cell fields too (pdcouple.stress)")
+
+
+def output_options(args) -> dict:
+    """run_steps' keyword arguments from the output options of :func:`add_output_arguments`."""
+    return dict(restart=args.restart, quiet=args.quiet, fields_every=args.fields_every, stress=args.stress)
 
 
 def computed_arguments(args, *more_output: str) -> dict:
@@ -570,6 +588,7 @@ class Recorder:
         displacement: the run's load-point displacement at a load factor. The
             fields' time axis (which must increase) is the displacement where
             it increases with the load factor over the run, else the load factor.
+        stress: also write the strain and stress cell fields (:mod:`pdcouple.stress`).
 
     ``columns(stepper)`` and ``header`` give curve.csv's content (attributes, so
     a variant of the run can replace them).
@@ -584,8 +603,10 @@ class Recorder:
         max_load: float,
         fields_every: int = 1,
         displacement=None,
+        stress: bool = False,
     ):
         self.problem, self.curve_csv, self.progress = problem, curve_csv, progress
+        self.stress = bool(stress)
         self.max_load, self.fields_every = max_load, fields_every
         self.time_is_displacement = displacement is None or increasing(displacement, max_load)
         if not self.time_is_displacement:
@@ -610,7 +631,8 @@ class Recorder:
         fields = {"damage": p.node_damage()}
         if not p.law.smooth:  # a softening law: its process zone too
             fields["softening"] = p.node_damage(softening=True)
-        self.writer.write(t, u=p.u, fields=fields)
+        cells = stress_fields(p.model, p.u) if self.stress else None
+        self.writer.write(t, u=p.u, fields=fields, cell_fields=cells)
         self.written = rec.step
 
     def on_step(self, stepper, rec) -> None:

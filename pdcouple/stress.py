@@ -1,0 +1,85 @@
+"""Strain and stress of a displacement field, per cell, for output and checks.
+
+The strain of a cell is the symmetric gradient of the P1 / Q1 interpolant of the
+nodal displacements at the cell's centre: exact for a linear field, in every
+cell, FEM, hybrid or PD. The stress is the continuum's, sigma = 2 mu eps +
+lambda tr(eps) I with the cell's material (plane stress or strain), in PD cells
+with PD's own Poisson ratio (1/3 plane stress, 1/4 plane strain), the one the
+bonds have. In the PD zone these are the interpolant's strain and the stress it
+would carry in a continuum: bonds have no stress of their own, and next to a free
+edge the bonds are softer than that continuum (PD's surface effect), so the
+stress there reads high for the forces the bonds carry. A broken bond is not
+seen: across a crack the strain of a cell is its opening over the cell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _dolfinx as dfx
+from .material import pd_poisson_ratio, plane_lame
+
+# Shape function gradients at the cell centre, reference coordinates (dolfinx vertex order).
+_GRAD_CENTRE = {
+    "quadrilateral": 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]),
+    "triangle": np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]),
+}
+COMPONENTS = ("xx", "yy", "xy")
+
+
+def _nodal(u) -> np.ndarray:
+    """(n_local, 2) nodal displacements of a dolfinx Function or an array."""
+    if isinstance(u, dfx.Function):
+        return dfx.function_array(u).reshape(-1, 2)
+    return np.asarray(u, dtype=float).reshape(-1, 2)
+
+
+def cell_strain(model, u) -> np.ndarray:
+    """Strain (exx, eyy, exy) at the centre of every local cell, shape (n_cells, 3).
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        u: displacement: a Function on ``model.V`` or an (n_local, 2) node array (owned
+            nodes, then ghosts; their values must be current: ``problem.u`` is).
+
+    Returns:
+        exy is the tensor component (half the engineering shear strain).
+    """
+    nodes = model.nodes
+    dN = _GRAD_CENTRE[model.domain.cell_type]  # (k, 2)
+    xc, uc = nodes.x[nodes.cells], _nodal(u)[nodes.cells]  # (n, k, 2)
+    J = np.einsum("nai,ak->nik", xc, dN)
+    G = np.einsum("nai,ak,nkj->nij", uc, dN, np.linalg.inv(J))
+    return np.column_stack([G[:, 0, 0], G[:, 1, 1], 0.5 * (G[:, 0, 1] + G[:, 1, 0])])
+
+
+def cell_stress(model, u) -> np.ndarray:
+    """Stress (sxx, syy, sxy) at the centre of every local cell, shape (n_cells, 3).
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        u: displacement, as for :func:`cell_strain`.
+    """
+    eps = cell_strain(model, u)
+    nu = np.where(model.fem_cells, model.nu_cell, pd_poisson_ratio(model.plane))
+    mu, lam = plane_lame(model.E_cell, nu, model.plane)
+    trace = eps[:, 0] + eps[:, 1]
+    return np.column_stack(
+        [2 * mu * eps[:, 0] + lam * trace, 2 * mu * eps[:, 1] + lam * trace, 2 * mu * eps[:, 2]]
+    )
+
+
+def largest_principal(t: np.ndarray) -> np.ndarray:
+    """Largest principal value of symmetric 2D tensors given as (xx, yy, xy) rows."""
+    xx, yy, xy = t[:, 0], t[:, 1], t[:, 2]
+    return 0.5 * (xx + yy) + np.sqrt(0.25 * (xx - yy) ** 2 + xy**2)
+
+
+def stress_fields(model, u) -> dict[str, np.ndarray]:
+    """The cell fields of :class:`~pdcouple.fields.FieldWriter`'s ``stress`` output: strain_xx,
+    strain_yy, strain_xy, stress_xx, stress_yy, stress_xy and max_principal_stress."""
+    eps, sig = cell_strain(model, u), cell_stress(model, u)
+    out = {f"strain_{c}": eps[:, k] for k, c in enumerate(COMPONENTS)}
+    out |= {f"stress_{c}": sig[:, k] for k, c in enumerate(COMPONENTS)}
+    out["max_principal_stress"] = largest_principal(sig)
+    return out
