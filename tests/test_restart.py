@@ -253,7 +253,8 @@ def test_restart_with_other_output_options_is_accepted(short_run):
     """Output options (runner.OUTPUT_OPTIONS) are not part of the fingerprint: resuming with others works;
     so are PETSc options that only report (a monitor added to see why a resumed run is slow)."""
     out, base = short_run
-    more = ["--fields-every", "2", "--stress", "--petsc-option", "snes_monitor=", "--petsc-option", "ksp_view="]
+    more = ["--fields-every", "2", "--stress", "--petsc-option", "snes_monitor="]
+    more += ["--petsc-option", "ksp_view="]
     assert load_demo("cantilever").main(base + more + ["--restart"]) == 0
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None, root=0)
     assert summary["resumed_from_step"] == 3
