@@ -18,7 +18,7 @@ import petsc4py
 
 def read_petsc_command_line(argv: list[str] | None = None) -> None:
     """Give PETSc the options of `argv` (default ``sys.argv``); tokens without a dash are values."""
-    argv = list(sys.argv if argv is None else argv)
+    argv = list(getattr(sys, "argv", None) or [""]) if argv is None else list(argv)  # embedded: no argv
     if "petsc4py.PETSc" not in sys.modules:
         petsc4py.init(argv)
         return
