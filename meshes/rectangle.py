@@ -85,11 +85,15 @@ def build(
 
 def _boxes(pd_box) -> list[tuple]:
     """The PD boxes of `pd_box`: None, one (x0, y0, x1, y1), or a list of them."""
+    import numbers
+
     if pd_box is None:
         return []
-    if len(pd_box) == 4 and all(isinstance(v, int | float) for v in pd_box):
-        return [tuple(pd_box)]
-    return [tuple(b) for b in pd_box]
+    boxes = [pd_box] if all(isinstance(v, numbers.Real) for v in pd_box) else list(pd_box)
+    for k, b in enumerate(boxes):
+        if len(b) != 4 or not all(isinstance(v, numbers.Real) for v in b):
+            raise ValueError(f"PD box {k} = {b!r} is not (x0, y0, x1, y1)")
+    return [tuple(float(v) for v in b) for b in boxes]
 
 
 if __name__ == "__main__":

@@ -14,19 +14,28 @@ from __future__ import annotations
 import sys
 
 import petsc4py
+from mpi4py import MPI  # noqa: F401  (MPI starts as mpi4py starts it, not as PETSc would: threads)
 
 
 def read_petsc_command_line(argv: list[str] | None = None) -> None:
-    """Give PETSc the options of `argv` (default ``sys.argv``); tokens without a dash are values."""
+    """Give PETSc the options of `argv`.
+
+    Tokens with a dash are option names, the others values (PETSc's rule); ``--name=value``
+    tokens, which PETSc never reads (pytest's ``--tb=short``), are left out.
+
+    Args:
+        argv: the command line, the program first (default ``sys.argv``).
+    """
     argv = list(getattr(sys, "argv", None) or [""]) if argv is None else list(argv)  # embedded: no argv
+    tokens = [a for a in argv[1:] if a and not (a.startswith("-") and "=" in a)]
     if "petsc4py.PETSc" not in sys.modules:
-        petsc4py.init(argv)
+        petsc4py.init(argv[:1] + tokens)
         return
     from petsc4py import PETSc
 
     # the database parses a string: a token with white space in it would be split (a value such
     # as a file name with a space is then not given: PETSC_OPTIONS quotes it)
-    tokens = [a for a in argv[1:] if a and not any(c.isspace() for c in a)]
+    tokens = [a for a in tokens if not any(c.isspace() or c in "\"'" for c in a)]
     if any(a.startswith("-") for a in tokens):
         PETSc.Options().insertString(" ".join(tokens))
 

@@ -79,6 +79,9 @@ class BondLaw(Protocol):
         brittle: bonds break at once in :meth:`commit` (PMB): each load step breaks
             and solves again in rounds until none breaks; :meth:`excess` picks the worst
             bond for ``StepControl(sequential=True)``.
+
+    Optional: ``check_model(model)``, called when a problem is made, to refuse a model the
+    law's parameters do not fit (``Bilinear`` fitted to another horizon or plane).
     """
 
     name: str
@@ -113,11 +116,15 @@ _SOFTENING_MEMBERS = ("advance",)  # advance(s, state, rate): move smax the frac
 
 
 def check_law(law) -> None:
-    """Refuse a law that lacks a member :class:`BondLaw` needs, naming every missing one."""
+    """Refuse a law that lacks a member :class:`BondLaw` needs, naming every missing one.
+
+    Raises:
+        MaterialError: on every rank (the same law everywhere), before any collective call.
+    """
     need = ["name", "smooth", "brittle", "evaluate", "commit", "parameters"]
     if getattr(law, "brittle", False):
         need += _BRITTLE_MEMBERS
-    if getattr(law, "smooth", True) is False:
+    if not getattr(law, "smooth", True):
         need += _SOFTENING_MEMBERS
     missing = [m for m in need if not hasattr(law, m)]
     if missing:

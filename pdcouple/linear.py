@@ -120,8 +120,8 @@ def ksp_defaults(prefix: str, options: dict | None, ranks: int = 1) -> dict:
             "its PD row only, and the Dirichlet rows are identity rows), so a symmetric factorisation "
             "solves another system; use pc_type lu"
         )
-    if pc not in FACTORISATIONS and "ksp_type" not in chosen:
-        return dict(ITERATIVE_KSP)
+    if pc not in FACTORISATIONS:  # a user's ksp_type replaces GMRES; never MUMPS as an ILU's solver
+        return dict(ITERATIVE_KSP)  # type (pc_type ilu with ksp_type gmres refused it, review)
     return dict(KSP_DEFAULTS)
 
 
@@ -395,6 +395,9 @@ class LinearProblem:
             A, b = problem.system()
             indptr, indices, values = A.getValuesCSR()
             K = scipy.sparse.csr_matrix((values, indices, indptr), shape=A.getSize())
+
+        Returns:
+            (A, b), both distributed by rows as the problem's PETSc objects.
         """
         self._alive("system")
         A = self.operator.jacobian()

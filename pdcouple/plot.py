@@ -338,7 +338,7 @@ def _field_map(
                 p.add_mesh(grid, scalars="values", interpolate_before_map=True, **shown)
 
         panel = Panel(title, bounds, draw)
-        entries = _add_overlays(panel, mesh, x, U_all, scale, (cracks, crack_label), undeformed, whole)
+        entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed, whole, crack_label)
         options = {
             "colorbar": {"cmap": cmap, "clim": (lo, hi), "label": label, "sci": sci},
             "legend": entries,
@@ -387,10 +387,11 @@ def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict) -> None:
     p.add_mesh(lifted, scalars="values", **{**style, "show_edges": False})
 
 
-def _add_overlays(panel, mesh, x, U_all, scale: float, cracks, undeformed: bool, whole=None) -> list:
-    """Outline, zones and the (cracks, their legend label) over the field map (moved with the
-    displacement); their legend entries. The undeformed outline is that of `whole` (default: `mesh`)."""
-    cracks, crack_label = cracks
+def _add_overlays(
+    panel, mesh, x, U_all, scale: float, cracks, undeformed: bool, whole=None, crack_label="initial crack"
+) -> list:
+    """Outline, zones and cracks (named `crack_label` in the legend) over the field map (moved with
+    the displacement); their legend entries. The undeformed outline is that of `whole` (default: `mesh`)."""
     entries = []
     if undeformed:
         dashed = dict(linewidths=1.2, linestyles=(0, (5, 3)))
@@ -436,12 +437,12 @@ def plot_damage(
         cracks: polylines, each an (n, 2) array of points.
         u, scale: draw on the configuration displaced by scale * u.
         title: text above the map (e.g. the load step).
-        crack_label: the legend's name of `cracks` (``"crack path"`` for a traced
-            :func:`~pdcouple.crackpath.crack_path`, say).
         size: picture size in pixels.
         cmap: matplotlib colour map name.
         window: the region (x0, y0, x1, y1) to show, such as the PD zone of a large body
             (default: the whole body).
+        crack_label: the legend's name of `cracks` (``"crack path"`` for a traced
+            :func:`~pdcouple.crackpath.crack_path`, say).
     """
     return _field_map(
         model,

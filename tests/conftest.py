@@ -6,14 +6,20 @@ from pathlib import Path
 import pytest
 from _support import COARSE_CASES, demo_command, run
 from mpi4py import MPI
-from petsc4py import PETSc
 
-import pdcouple  # noqa: F401  (gives PETSc the command line: pdcouple/_command_line.py)
 
-# pytest's command line (-q, -k expr, -p no:cacheprovider) is not a PETSc one: out of the options
-# database again, which the tests find as the environment (PETSC_OPTIONS) left it
-for _name in {a.lstrip("-") for a in sys.argv[1:] if a.startswith("-")}:
-    PETSc.Options().delValue(_name)
+def _import_pdcouple_without_pytests_command_line() -> None:
+    """pdcouple gives PETSc the command line (pdcouple/_command_line.py), and pytest's (-q,
+    -k expr, --tb=short) is not a PETSc one: the tests find the options database as the
+    environment (PETSC_OPTIONS) leaves it."""
+    argv, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        import pdcouple  # noqa: F401
+    finally:
+        sys.argv = argv
+
+
+_import_pdcouple_without_pytests_command_line()
 
 
 @pytest.fixture

@@ -918,7 +918,7 @@ def test_an_option_added_since_at_its_default_does_not_refuse_an_older_checkpoin
 def test_an_interrupted_checkpoint_write_leaves_no_zipfile_behind(tmp_path, monkeypatch):
     """Ctrl-C inside np.savez left its ZipFile to the garbage collector, which closed it after the
     file: "Exception ignored in ZipFile.__del__ ... seek of closed file" after the run's two lines
-    (review). It is closed at once now; no temporary file stays."""
+    (review). It is closed at once now (the caller, _write_file, removes the temporary file)."""
     import gc
 
     unraisable = []

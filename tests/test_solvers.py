@@ -726,15 +726,20 @@ def test_a_damage_problem_takes_an_incomplete_factorisation_without_mumps():
     with DamageProblem(model, PMB(1.0), bcs) as lu:
         lu.solve(1.0)
         u_lu = lu.u.x.array.copy()
-    make = lambda: DamageProblem(model, PMB(1.0), bcs, petsc_options={"pc_type": "ilu"})  # noqa: E731
-    if comm.size > 1:
-        expect_error(pdc.PdcoupleError, make, "'ilu' works on one rank only", "bjacobi")
-        return
-    with make() as ilu:
-        assert ilu.solve(1.0).converged
-        ksp = ilu.snes.getKSP()
-        assert ksp.getType() == "gmres" and ksp.getPC().getFactorSolverType() == "petsc"
-        assert np.abs(ilu.u.x.array - u_lu).max() <= 1e-8 * np.abs(u_lu).max()
+    for options in ({"pc_type": "ilu"}, {"pc_type": "ilu", "ksp_type": "gmres"}):  # with a ksp_type: review
+        make = lambda o=options: DamageProblem(model, PMB(1.0), bcs, petsc_options=o)  # noqa: E731
+        if comm.size > 1:
+            expect_error(pdc.PdcoupleError, make, "'ilu' works on one rank only", "bjacobi")
+            continue
+        with make() as ilu:
+            assert ilu.solve(1.0).converged
+            ksp = ilu.snes.getKSP()
+            assert ksp.getType() == "gmres" and ksp.getPC().getFactorSolverType() == "petsc"
+            assert np.abs(ilu.u.x.array - u_lu).max() <= 1e-8 * np.abs(u_lu).max()
+        if comm.size == 1:
+            with pdc.LinearProblem(model, bcs, petsc_options=options) as linear:
+                linear.solve()
+                assert linear.ksp.getPC().getFactorSolverType() == "petsc"
 
 
 @pytest.mark.mpi
@@ -1001,6 +1006,15 @@ def test_petsc_options_on_a_scripts_command_line_reach_the_solvers(order, tmp_pa
     `python run.py -pdcouple_snes_monitor` printed nothing (fresh user)."""
     script = tmp_path / "run.py"
     script.write_text(_COMMAND_LINE_SCRIPT.format(tests=str(ROOT / "tests")))
-    options = ["-pdcouple_ksp_type", "gmres", "-pdcouple_pc_type", "jacobi"]
+    options = ["--tb=short", "-pdcouple_ksp_type", "gmres", "-pdcouple_pc_type", "jacobi"]
     out = run([sys.executable, str(script), order, *options], cwd=tmp_path).stdout
     assert "KSP gmres jacobi" in out, out
+
+
+@serial_only
+def test_importing_pdcouple_first_leaves_mpi_its_thread_level():
+    """petsc4py.init before mpi4py made PETSc start MPI, at a lower thread level (review)."""
+    level = "from mpi4py import MPI; print('LEVEL', MPI.Query_thread())"
+    first = run([sys.executable, "-c", "import pdcouple; " + level]).stdout
+    alone = run([sys.executable, "-c", level]).stdout
+    assert "LEVEL" in first and first.split("LEVEL")[1].split()[0] == alone.split("LEVEL")[1].split()[0]
