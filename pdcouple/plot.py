@@ -50,7 +50,6 @@ from .figure import (
     box_of,
     cell_px,
     check_size,
-    cmap_colour,
     crack_overlay,
     draw_on_root,
     handles,
@@ -277,6 +276,9 @@ def _in_view(x: np.ndarray, v: View) -> np.ndarray:
 
 
 # --- node fields on the mesh ----------------------------------------------------------
+UNDEFINED_COLOUR = "#e4e4e4"  # where a node field of the PD zone (damage) has no value: the continuum
+
+
 def _node_array(model, values):
     if isinstance(values, dfx.Function):
         values = node_values(model, values)
@@ -333,12 +335,14 @@ def _field_map(
             grid.point_data["values"] = v
             shown = {**style, "show_edges": cell_px(mesh, px) > 9 if edges is None else edges}
             if squares and mesh.is_pd.any():
-                _add_node_squares(p, pv, view, grid, mesh, x, v, shown)
+                _add_node_squares(p, pv, view, grid, mesh, x, v, shown, UNDEFINED_COLOUR)
             else:
                 p.add_mesh(grid, scalars="values", interpolate_before_map=True, **shown)
 
         panel = Panel(title, bounds, draw)
         entries = _add_overlays(panel, mesh, x, U_all, scale, cracks, undeformed, whole, crack_label)
+        if squares and mesh.is_pd.any() and not mesh.is_pd.all():  # the continuum has no such field
+            entries = handles([("patch", UNDEFINED_COLOUR, "continuum (no bonds)")]) + entries
         options = {
             "colorbar": {"cmap": cmap, "clim": (lo, hi), "label": label, "sci": sci},
             "legend": entries,
@@ -376,12 +380,12 @@ def _colour_limits(v: np.ndarray, clim: tuple[float, float] | None) -> tuple[flo
     return lo, hi
 
 
-def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict) -> None:
-    """The mesh in the colour of zero, and each PD node's value as the square of its volume
-    (side dx) on top of it."""
-    lo, hi = style["clim"]
+def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict, base: str) -> None:
+    """The mesh in the colour `base`, and each PD node's value as the square of its volume
+    (side dx) on top of it (the continuum in the colour of zero damage read as undamaged PD,
+    a fresh user: it has no bonds)."""
     plain = ("lighting", "show_edges", "edge_color", "edge_opacity", "line_width")
-    p.add_mesh(grid, color=cmap_colour(style["cmap"], lo, hi, 0.0), **{k: style[k] for k in plain})
+    p.add_mesh(grid, color=base, **{k: style[k] for k in plain})
     sq = node_squares(pv, mesh, x, v, np.flatnonzero(mesh.is_pd))
     lifted = sq.translate((0, 0, 1e-4 * (view[1] - view[0])), inplace=False)
     p.add_mesh(lifted, scalars="values", **{**style, "show_edges": False})

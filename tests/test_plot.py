@@ -92,7 +92,8 @@ def test_plot_damage_with_crack(model, shared_tmp):
 
 
 def test_plot_damage_names_its_cracks_as_asked(model, shared_tmp, monkeypatch):
-    """A traced crack path was labelled "initial crack" in the legend (fresh user)."""
+    """A traced crack path was labelled "initial crack" in the legend; the continuum was drawn in
+    the colour of zero damage (fresh users)."""
     phi, _ = fields(model)
     labels, real = [], plot.handles
     monkeypatch.setattr(plot, "handles", lambda spec: labels.extend(s[2] for s in spec) or real(spec))
@@ -101,6 +102,14 @@ def test_plot_damage_names_its_cracks_as_asked(model, shared_tmp, monkeypatch):
     check(picture(out))
     if COMM.rank == 0:  # the picture is drawn there
         assert "crack path" in labels and "initial crack" not in labels
+        # the continuum in a colour of its own, not in that of zero damage (fresh user)
+        assert "continuum (no bonds)" in labels
+        from PIL import Image
+
+        grey = tuple(int(plot.UNDEFINED_COLOUR[k : k + 2], 16) for k in (1, 3, 5))
+        with Image.open(out) as im:
+            rgb = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
+        assert np.all(np.abs(rgb - grey) <= 3, axis=1).sum() > 0.05 * len(rgb)
 
 
 @pytest.mark.mpi
