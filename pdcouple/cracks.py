@@ -337,7 +337,7 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     )
 
 
-def interface_damage(model, damaged: np.ndarray, damage: np.ndarray) -> str | None:
+def interface_damage(model, damaged: np.ndarray, damage: np.ndarray, adaptive: bool = False) -> str | None:
     """The warning (the same on every rank) if the `damaged` bonds (local bond indices) include
     bonds from PD nodes to FEM nodes, else None (collective); `damage`: theirs (the largest is named).
 
@@ -369,12 +369,20 @@ def interface_damage(model, damaged: np.ndarray, damage: np.ndarray) -> str | No
         if most < 1.0
         else ""
     )
+    # 0.99995 is not broken: "largest damage 1" beside "no bond there broken" read as a contradiction
+    largest = f"{most:.3g}" if most >= 1.0 or f"{most:.3g}" != "1" else "just under 1"
+    advice = (
+        "The zone did not grow ahead of the damage: take smaller load steps (the damage outran the "
+        "growth within a step) or widen the candidate region, where the growth stops"
+        if adaptive
+        else "Extend the PD zone beyond where the crack can go, or let it grow "
+        "(pdcouple.adaptive.AdaptiveProblem)"
+    )
     return (
         f"{n} {what} damaged (the first from the PD node at {_fmt(i)} to the FEM node at {_fmt(j)}; "
-        f"the largest damage {most:.3g}): damage has reached the PD-FEM interface{soft}, where the "
+        f"the largest damage {largest}): damage has reached the PD-FEM interface{soft}, where the "
         "elements stay intact, so the reactions no longer balance and the load is overestimated "
-        "from here on (it may even change sign). Extend the PD zone beyond where the crack can go, "
-        "or let it grow (pdcouple.adaptive.AdaptiveProblem)"
+        f"from here on (it may even change sign). {advice}"
     )
 
 

@@ -135,6 +135,52 @@ def check_law(law) -> None:
         )
 
 
+def probe_law(law) -> None:
+    """Refuse a law whose ``evaluate(s, state, rate=1.0)`` does not give (phi, dphi) per bond.
+
+    Called once on three intact test bonds (stretches -1e-12, 0, 1e-12) when a problem is
+    made: inside a solve, a law returning phi alone failed as "too many values to unpack"
+    (fresh user).
+
+    Raises:
+        MaterialError: on every rank (the same law and test bonds everywhere).
+    """
+    s, name = np.array([-1e-12, 0.0, 1e-12]), type(law).__name__
+    try:
+        out = law.evaluate(s, BondState.intact(3), rate=1.0)
+    except Exception as err:  # noqa: BLE001 - the law's own failure, named with its call
+        raise MaterialError(f"bond law {name}: evaluate(s, state, rate=1.0) failed: {err!r}") from err
+    ok = isinstance(out, tuple | list) and len(out) == 2
+    ok = ok and all(np.shape(a) == (3,) and np.all(np.isfinite(np.asarray(a, dtype=float))) for a in out)
+    if not ok:
+        raise MaterialError(
+            f"bond law {name}: evaluate(s, state, rate=1.0) must return (phi, dphi), two arrays of one "
+            f"finite value per bond; for 3 test bonds it returned {_describe(out)}"
+        )
+
+
+def breaks_error(law, new, n: int) -> str | None:
+    """Why `new`, what ``law.commit`` returned for `n` local bonds, is not their breaks (a bool
+    array of n), or None. A commit returning None counted every bond as broken in the curve's
+    new_broken (fresh user)."""
+    if isinstance(new, np.ndarray) and new.dtype == bool and new.shape == (n,):
+        return None
+    bools = isinstance(new, np.ndarray) and new.dtype == bool
+    what = "another number of them" if bools else _describe(new)
+    return (
+        f"bond law {type(law).__name__}: commit must return the bonds broken now, a bool array with "
+        f"one value per bond; it returned {what}"
+    )
+
+
+def _describe(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} and dtype {value.dtype}"
+    if isinstance(value, tuple | list):
+        return f"a {type(value).__name__} of {len(value)}: " + ", ".join(_describe(v) for v in value)
+    return repr(value) if value is None or np.isscalar(value) else f"a {type(value).__name__}"
+
+
 class Elastic:
     """Linear bonds that never break (the linear coupled model); those cut by an initial crack
     carry nothing."""

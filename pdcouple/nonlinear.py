@@ -45,9 +45,9 @@ from .cracks import (
     interface_damage,
     no_fail_nodes,
 )
-from .errors import PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
+from .errors import MaterialError, PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .fragments import FreeParts, mechanism
-from .laws import BondLaw, BondState, Elastic, check_law
+from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, probe_law
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
@@ -156,6 +156,7 @@ class DamageProblem:
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
             self.law = law if law is not None else Elastic()
             check_law(self.law)
+            probe_law(self.law)
             if hasattr(self.law, "check_model"):
                 self.law.check_model(model)
             self.cracks = crack_polylines(cracks)
@@ -529,6 +530,8 @@ class DamageProblem:
                 sequential scheme passes the worst one's).
         """
         new = self.law.commit(self.stretch(), self.state, min_ratio)
+        # a law of one's own may return another thing (on some ranks: collective)
+        raise_on_all(self.comm, breaks_error(self.law, new, self.op.n_bonds), MaterialError)
         self._cache = None
         notes = {}
         if self._interface_at_commit:
@@ -592,7 +595,8 @@ class DamageProblem:
             self._interface = fam, np.flatnonzero(~fam.is_pd[fam.j])
         b = self._interface[1]
         hit = b[(self.state.damage[b] >= INTERFACE_DAMAGE) & ~self.initial_cut[b]]
-        note = interface_damage(self.model, hit, self.state.damage[hit])
+        adaptive = not self._interface_at_commit  # its zone grows: other advice
+        note = interface_damage(self.model, hit, self.state.damage[hit], adaptive=adaptive)
         if note:  # the same on every rank; the load again after a rejected try (restore), once warned
             self.interface_load = self.load if self.interface_load is None else self.interface_load
         return None if warned else note

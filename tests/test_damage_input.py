@@ -767,7 +767,7 @@ def test_damage_at_the_pd_fem_interface_is_named(model):
 
 def test_the_interface_warning_says_when_it_is_softening_alone(model):
     """A bond softened by 2 % where the zone's edge met a hole's equator: the warning said "the
-    crack has reached the interface" with no crack near (fresh user's plate with a hole)."""
+    crack has reached the interface" with no crack near (fresh users' plates)."""
     from pdcouple.cracks import interface_damage
 
     fam = model.family
@@ -777,6 +777,11 @@ def test_the_interface_warning_says_when_it_is_softening_alone(model):
     assert "largest damage 0.0235): damage has reached the PD-FEM interface (softening only" in soft
     assert "such as a free edge at a hole; let the zone wrap it" in soft
     assert "softening only" not in broken and "largest damage 1): damage has reached" in broken
+    # 0.99995 read "the largest damage 1" beside "no bond there broken"; an adaptive zone was told
+    # to let the zone grow (fresh user)
+    nearly = interface_damage(model, to_fem, np.full(len(to_fem), 0.99995), adaptive=True)
+    assert "largest damage just under 1)" in nearly and "softening only" in nearly
+    assert "take smaller load steps" in nearly and "AdaptiveProblem" not in nearly
 
 
 def test_a_bilinear_law_fitted_for_another_plane_or_horizon_is_refused(model):

@@ -123,3 +123,47 @@ class BrittleWithoutExcess(SofteningWithoutAdvance):
 def test_a_law_that_lacks_a_member_is_refused_by_name_on_every_rank(law, needles):
     model, bcs, _ = _build()
     expect_error(pdc.MaterialError, lambda: pdc.DamageProblem(model, law, bcs), *needles)
+
+
+class PhiOnly(SofteningWithoutAdvance):
+    smooth = True
+
+    def evaluate(self, s, state, rate=1.0):
+        return s
+
+
+class NoRate(PhiOnly):
+    def evaluate(self, s, state):
+        return s, np.ones_like(s)
+
+
+class CommitsNothing(PhiOnly):
+    def evaluate(self, s, state, rate=1.0):
+        return s, np.ones_like(s)
+
+    def commit(self, s, state, min_ratio=1.0):
+        state.smax[:] = np.maximum(state.smax, s)  # returns None
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    "law, needles",
+    [
+        (PhiOnly(), ("PhiOnly: evaluate(s, state, rate=1.0) must return (phi, dphi)", "shape (3,)")),
+        (NoRate(), ("NoRate: evaluate(s, state, rate=1.0) failed", "unexpected keyword argument 'rate'")),
+    ],
+)
+def test_a_law_whose_evaluate_returns_another_thing_is_refused_when_the_problem_is_made(law, needles):
+    """A law returning phi alone failed inside the solve as 'too many values to unpack' (fresh user)."""
+    model, bcs, _ = _build()
+    expect_error(pdc.MaterialError, lambda: pdc.DamageProblem(model, law, bcs), *needles)
+
+
+@pytest.mark.mpi
+def test_a_commit_that_returns_no_breaks_is_refused_by_name():
+    """A commit returning None was taken as 'every bond broke' in curve.csv's new_broken (fresh user)."""
+    model, bcs, _ = _build()
+    with pdc.DamageProblem(model, CommitsNothing(), bcs) as problem:
+        assert problem.solve(0.5).converged
+        needles = ("CommitsNothing: commit must return", "it returned None")
+        expect_error(pdc.MaterialError, problem.commit, *needles)
