@@ -250,11 +250,11 @@ def build_family(
         key = int(nodes.gmsh_tag[k])
         distance = np.linalg.norm(nodes.x[k] - x_i) / dx
         message = (
-            f"node {nodes.gmsh_tag[k]} at {_fmt(nodes.x[k])} lies in a family cell of PD node at "
-            f"{_fmt(x_i)} ({distance:.3f} dx from it) but is not on the PD grid (dx = {dx:.6g}, origin "
-            f"{_fmt(grid.origin)}): the mesh must be a regular grid over the PD zone and a band "
-            f"of at least one horizon ({horizon_factor:g} dx) around it, to the farthest family cell "
-            f"({tmpl.reach:.3f} dx)"
+            f"node {nodes.gmsh_tag[k]} (gmsh node tag) at {_fmt(nodes.x[k])} lies in a family cell of "
+            f"PD node at {_fmt(x_i)} ({distance:.3f} dx from it) but is not on the PD grid "
+            f"(dx = {dx:.6g}, origin {_fmt(grid.origin)}): the mesh must be a regular grid over the PD "
+            f"zone and a band of at least one horizon ({horizon_factor:g} dx) around it, to the farthest "
+            f"family cell ({tmpl.reach:.3f} dx)"
         )
     raise_on_all(comm, message, FamilyError, key)
     cand = cand[~grid.off_grid(nodes.x[cand])]  # the rest lie in no family cell: never a member
@@ -350,8 +350,8 @@ def _missing_message(nodes, grid, tmpl, boundary, pd_own, ix, found) -> tuple[st
     k = bad[np.lexsort((mt[bad], nodes.gmsh_tag[pd_own[mi[bad]]]))[0]]
     node = pd_own[mi[k]]
     return (
-        f"incomplete family: PD node {nodes.gmsh_tag[node]} at {_fmt(nodes.x[node])} has no mesh "
-        f"node at grid position {_fmt(pts[k])} (offset {tuple(int(v) for v in tmpl.offsets[mt[k]])} dx), "
+        f"incomplete family: PD node {nodes.gmsh_tag[node]} (gmsh node tag) at {_fmt(nodes.x[node])} has "
+        f"no mesh node at grid position {_fmt(pts[k])} (offset {tuple(map(int, tmpl.offsets[mt[k]]))} dx), "
         f"which lies inside the body within the horizon; the mesh must be a regular grid of spacing "
         f"{grid.dx:.6g} over at least one horizon around the PD zone (band too narrow or mesh coarsened "
         f"too early)"

@@ -692,7 +692,7 @@ def test_family_incomplete_inside_body():
         "has no mesh node at grid position",
         "inside the body",
     )
-    node = int(re.search(r"PD node (\d+) at", msg).group(1))
+    node = int(re.search(r"PD node (\d+) \(gmsh node tag\) at", msg).group(1))
     at = np.array(numbers_in(msg.split("PD node", 1)[1].split("has no")[0])[1:3])
     missing = np.array(numbers_in(msg.split("grid position", 1)[1])[:2])
     # The named node is a node of the PD strip [4, 8] mm at that position; the named
