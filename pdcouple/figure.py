@@ -464,9 +464,3 @@ def interpolate_at(x: np.ndarray, values: np.ndarray, points: np.ndarray, k: int
     return np.einsum("pk,pk...->p...", w, values[idx]) / w.sum(axis=1).reshape(
         (-1,) + (1,) * (values.ndim - 1)
     )
-
-
-def cmap_colour(cmap: str, lo: float, hi: float, value: float):
-    import matplotlib as mpl
-
-    return mpl.colormaps[cmap]((value - lo) / (hi - lo))[:3]
