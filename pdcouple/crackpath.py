@@ -41,7 +41,9 @@ def crack_path(
 
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
-        damage: node damage, (n_local,) or (n_owned,) values (``problem.node_damage()``).
+        damage: node damage, (n_local,) or (n_owned,) values (``problem.node_damage()``;
+            with a softening law ``problem.node_damage(softening=True)``: a softening bond
+            counts as intact until it breaks, and a plate cut by softened bonds traced 0.5 mm).
         start: (x, y) where the crack starts, say the tip of the initial crack.
         direction: (dx, dy) of the first step; ``None``: towards the damage-weighted
             centre of the damaged nodes within two steps of `start`. Give it where `start`

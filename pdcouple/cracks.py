@@ -346,6 +346,13 @@ def interface_damage(model, damaged: np.ndarray, damage: np.ndarray, adaptive: b
     pulling back, the reactions stop balancing and the load rises (a review's plate pulled until
     its crack reached the interface: 161 such bonds broke in one step, the secant stiffness rose
     to 1.55 times the elastic one and the overall imbalance to 0.59).
+
+    Args:
+        model: the coupled model.
+        damaged: local bond indices of the damaged bonds.
+        damage: their damage (the largest is named; below 1 the note says softening only).
+        adaptive: the zone grows (an AdaptiveProblem): advise smaller steps or a wider
+            candidate region instead of a larger zone.
     """
     fam = model.family
     bonds = np.asarray(damaged, dtype=np.int64)

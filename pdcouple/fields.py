@@ -60,11 +60,11 @@ def steps_path(path: str | os.PathLike) -> Path:
 
 
 class FieldWriter:
-    """XDMF time series of node (and element-kind) fields, one file per run.
+    """XDMF time series of node and cell fields, one file per run.
 
     Every :meth:`write` appends one time step with the displacement (if
     given), the node label ``is_pd`` (1 PD, 0 FEM), the cell field
-    ``element_kind`` (0 FEM, 1 hybrid, 2 PD cell) and the given node fields.
+    ``element_kind`` (0 FEM, 1 hybrid, 2 PD cell) and the given node and cell fields.
     Collective: every rank calls every method. The step is on disk, and in
     the ``.xdmf``, when :meth:`write` returns (module docstring: the files).
 

@@ -135,34 +135,36 @@ def check_law(law) -> None:
         )
 
 
-def probe_law(law) -> None:
-    """Refuse a law whose ``evaluate(s, state, rate=1.0)`` does not give (phi, dphi) per bond.
+def evaluate_error(law, out, n: int) -> str | None:
+    """Why `out`, what ``law.evaluate`` returned for `n` local bonds, is not (phi, dphi), or None.
 
-    Called once on three intact test bonds (stretches -1e-12, 0, 1e-12) when a problem is
-    made: inside a solve, a law returning phi alone failed as "too many values to unpack"
-    (fresh user).
+    Checked on a problem's first evaluation (a law returning phi alone failed inside the solve as
+    "too many values to unpack", fresh user), on the real bonds: a test call on made-up ones
+    refused laws with per-bond parameters and sized a law's own state wrongly (review).
 
-    Raises:
-        MaterialError: on every rank (the same law and test bonds everywhere).
+    Args:
+        law: the bond law.
+        out: what its ``evaluate`` returned.
+        n: the number of local bonds it was given.
     """
-    s, name = np.array([-1e-12, 0.0, 1e-12]), type(law).__name__
-    try:
-        out = law.evaluate(s, BondState.intact(3), rate=1.0)
-    except Exception as err:  # noqa: BLE001 - the law's own failure, named with its call
-        raise MaterialError(f"bond law {name}: evaluate(s, state, rate=1.0) failed: {err!r}") from err
-    ok = isinstance(out, tuple | list) and len(out) == 2
-    ok = ok and all(np.shape(a) == (3,) and np.all(np.isfinite(np.asarray(a, dtype=float))) for a in out)
-    if not ok:
-        raise MaterialError(
-            f"bond law {name}: evaluate(s, state, rate=1.0) must return (phi, dphi), two arrays of one "
-            f"finite value per bond; for 3 test bonds it returned {_describe(out)}"
-        )
+    if isinstance(out, tuple | list) and len(out) == 2 and all(np.shape(a) == (n,) for a in out):
+        return None
+    return (
+        f"bond law {type(law).__name__}: evaluate(s, state, rate=1.0) must return (phi, dphi), two "
+        f"arrays of one value per bond; it returned {_describe(out)}"
+    )
 
 
 def breaks_error(law, new, n: int) -> str | None:
-    """Why `new`, what ``law.commit`` returned for `n` local bonds, is not their breaks (a bool
-    array of n), or None. A commit returning None counted every bond as broken in the curve's
-    new_broken (fresh user)."""
+    """Why `new`, what ``law.commit`` returned for `n` local bonds, is not their breaks, or None.
+
+    A commit returning None counted every bond as broken in the curve's new_broken (fresh user).
+
+    Args:
+        law: the bond law.
+        new: what its ``commit`` returned (a bool array of `n` is right).
+        n: the number of local bonds.
+    """
     if isinstance(new, np.ndarray) and new.dtype == bool and new.shape == (n,):
         return None
     bools = isinstance(new, np.ndarray) and new.dtype == bool

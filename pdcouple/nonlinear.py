@@ -47,7 +47,7 @@ from .cracks import (
 )
 from .errors import MaterialError, PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .fragments import FreeParts, mechanism
-from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, probe_law
+from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, evaluate_error
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
@@ -156,7 +156,7 @@ class DamageProblem:
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose
             self.law = law if law is not None else Elastic()
             check_law(self.law)
-            probe_law(self.law)
+            self._law_checked = False  # its first evaluate's output (evaluate_error), collectively
             if hasattr(self.law, "check_model"):
                 self.law.check_model(model)
             self.cracks = crack_polylines(cracks)
@@ -300,7 +300,11 @@ class DamageProblem:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)
-        phi, dphi = self.law.evaluate(s, self.state, rate=self._rate)
+        out = self.law.evaluate(s, self.state, rate=self._rate)
+        if not self._law_checked:  # a law of one's own may return another thing (on some ranks)
+            raise_on_all(self.comm, evaluate_error(self.law, out, len(s)), MaterialError)
+            self._law_checked = True
+        phi, dphi = out
         self._cache = (arr.copy(), U, s, phi, dphi)
         self._evaluations += 1
         return U, s, phi, dphi

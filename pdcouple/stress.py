@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _dolfinx as dfx
+from .errors import PdcoupleError, raise_on_all
 from .material import pd_poisson_ratio, plane_lame
 
 # Shape function gradients at the cell centre, reference coordinates (dolfinx vertex order).
@@ -27,40 +28,55 @@ _GRAD_CENTRE = {
 COMPONENTS = ("xx", "yy", "xy")
 
 
-def _nodal(u) -> np.ndarray:
-    """(n_local, 2) nodal displacements of a dolfinx Function or an array."""
+def _nodal(model, u) -> np.ndarray:
+    """(n_local, 2) nodal displacements of a Function on ``model.V`` or an array (collective)."""
+    n, U, message = model.nodes.n_local, None, None
     if isinstance(u, dfx.Function):
-        return dfx.function_array(u).reshape(-1, 2)
-    return np.asarray(u, dtype=float).reshape(-1, 2)
+        if dfx.same_space(u, model.V):
+            U = dfx.function_array(u).reshape(-1, 2)
+        else:
+            message = "u is a Function on another space than model.V (interpolate it into model.V first)"
+    else:
+        U = np.asarray(u, dtype=float)
+        if U.shape not in ((n, 2), (2 * n,)):
+            message = (
+                f"u has shape {U.shape}; the nodal displacements need {n} local nodes (owned, then "
+                "ghosts) by 2, or a Function on model.V"
+            )
+    # on every rank: owned values alone pass on a rank without ghosts (review)
+    raise_on_all(model.comm, message, PdcoupleError)
+    return U.reshape(-1, 2)
 
 
 def cell_strain(model, u) -> np.ndarray:
-    """Strain (exx, eyy, exy) at the centre of every local cell, shape (n_cells, 3).
+    """Strain (exx, eyy, exy) at the centre of every local cell, shape (n_cells, 3) (collective).
 
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
         u: displacement: a Function on ``model.V`` or an (n_local, 2) node array (owned
-            nodes, then ghosts; their values must be current: ``problem.u`` is).
+            nodes, then ghosts; their values must be current, as ``problem.u``'s are after a
+            solve).
 
     Returns:
         exy is the tensor component (half the engineering shear strain).
     """
     nodes = model.nodes
     dN = _GRAD_CENTRE[model.domain.cell_type]  # (k, 2)
-    xc, uc = nodes.x[nodes.cells], _nodal(u)[nodes.cells]  # (n, k, 2)
+    xc, uc = nodes.x[nodes.cells], _nodal(model, u)[nodes.cells]  # (n, k, 2)
     J = np.einsum("nai,ak->nik", xc, dN)
     G = np.einsum("nai,ak,nkj->nij", uc, dN, np.linalg.inv(J))
     return np.column_stack([G[:, 0, 0], G[:, 1, 1], 0.5 * (G[:, 0, 1] + G[:, 1, 0])])
 
 
-def cell_stress(model, u) -> np.ndarray:
-    """Stress (sxx, syy, sxy) at the centre of every local cell, shape (n_cells, 3).
+def cell_stress(model, u, eps: np.ndarray | None = None) -> np.ndarray:
+    """Stress (sxx, syy, sxy) at the centre of every local cell, shape (n_cells, 3) (collective).
 
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
         u: displacement, as for :func:`cell_strain`.
+        eps: its :func:`cell_strain`, if at hand.
     """
-    eps = cell_strain(model, u)
+    eps = cell_strain(model, u) if eps is None else eps
     nu = np.where(model.fem_cells, model.nu_cell, pd_poisson_ratio(model.plane))
     mu, lam = plane_lame(model.E_cell, nu, model.plane)
     trace = eps[:, 0] + eps[:, 1]
@@ -70,15 +86,28 @@ def cell_stress(model, u) -> np.ndarray:
 
 
 def largest_principal(t: np.ndarray) -> np.ndarray:
-    """Largest principal value of symmetric 2D tensors given as (xx, yy, xy) rows."""
+    """Largest principal value of symmetric 2D tensors.
+
+    Args:
+        t: (n, 3) rows (xx, yy, xy), xy the tensor component.
+    """
     xx, yy, xy = t[:, 0], t[:, 1], t[:, 2]
     return 0.5 * (xx + yy) + np.sqrt(0.25 * (xx - yy) ** 2 + xy**2)
 
 
 def stress_fields(model, u) -> dict[str, np.ndarray]:
-    """The cell fields of :class:`~pdcouple.fields.FieldWriter`'s ``stress`` output: strain_xx,
-    strain_yy, strain_xy, stress_xx, stress_yy, stress_xy and max_principal_stress."""
-    eps, sig = cell_strain(model, u), cell_stress(model, u)
+    """The cell fields that ``run_steps(..., stress=True)`` writes (collective).
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        u: displacement, as for :func:`cell_strain`.
+
+    Returns:
+        strain_xx, strain_yy, strain_xy, stress_xx, stress_yy, stress_xy and
+        max_principal_stress, one value per local cell each.
+    """
+    eps = cell_strain(model, u)
+    sig = cell_stress(model, u, eps)
     out = {f"strain_{c}": eps[:, k] for k, c in enumerate(COMPONENTS)}
     out |= {f"stress_{c}": sig[:, k] for k, c in enumerate(COMPONENTS)}
     out["max_principal_stress"] = largest_principal(sig)

@@ -253,6 +253,7 @@ def read_xdmf(path):
             steps.append(
                 {
                     "points": np.asarray(grid.points[:, :2]),
+                    "centres": np.asarray(grid.cell_centers().points[:, :2]),
                     "point": {n: np.asarray(grid.point_data[n]) for n in grid.point_data.keys()},
                     "cell": {n: np.asarray(grid.cell_data[n]) for n in grid.cell_data.keys()},
                 }

@@ -739,6 +739,8 @@ def test_an_adaptive_run_whose_zone_cannot_follow_the_crack_warns_about_the_inte
         assert main([*argv, "--out", str(out)]) == 0
     texts = [str(w.message) for w in caught if "PD-FEM interface" in str(w.message)]
     assert len(texts) == int(COMM.rank == 0)
+    # the adaptive zone's advice, not "let it grow" (fresh user)
+    assert all("take smaller load steps" in s and "AdaptiveProblem" not in s for s in texts)
     summary = COMM.bcast(json.loads((out / "summary.json").read_text()) if COMM.rank == 0 else None)
     assert summary["growth_events"] == [] and summary["n_pd_nodes"] == 250
     assert 0 < summary["interface_damage_at_displacement"] < summary["displacement_at_peak"]

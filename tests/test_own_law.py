@@ -147,16 +147,40 @@ class CommitsNothing(PhiOnly):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize(
-    "law, needles",
+    "law, kind, needles",
     [
-        (PhiOnly(), ("PhiOnly: evaluate(s, state, rate=1.0) must return (phi, dphi)", "shape (3,)")),
-        (NoRate(), ("NoRate: evaluate(s, state, rate=1.0) failed", "unexpected keyword argument 'rate'")),
+        (PhiOnly(), pdc.MaterialError, ("PhiOnly: evaluate(s, state, rate=1.0) must return (phi, dphi)",)),
+        (NoRate(), TypeError, ("unexpected keyword argument 'rate'",)),
     ],
 )
-def test_a_law_whose_evaluate_returns_another_thing_is_refused_when_the_problem_is_made(law, needles):
-    """A law returning phi alone failed inside the solve as 'too many values to unpack' (fresh user)."""
+def test_a_law_whose_evaluate_returns_another_thing_is_refused_at_its_first_evaluation(law, kind, needles):
+    """A law returning phi alone failed inside the solve as 'too many values to unpack' (fresh user);
+    checked on the real bonds (a test call on made-up ones refused laws with per-bond parameters)."""
     model, bcs, _ = _build()
-    expect_error(pdc.MaterialError, lambda: pdc.DamageProblem(model, law, bcs), *needles)
+    with pdc.DamageProblem(model, law, bcs) as problem:
+        expect_error(kind, lambda: problem.solve(0.5), *needles)
+
+
+class PerBond(CommitsNothing):
+    """A law with a parameter per bond (a heterogeneous material), sized to the problem's bonds."""
+
+    def __init__(self, n):
+        self.scale = np.linspace(0.5, 1.5, n)
+
+    def evaluate(self, s, state, rate=1.0):
+        return self.scale * s, self.scale.copy()
+
+    def commit(self, s, state, min_ratio=1.0):
+        return np.zeros(len(s), bool)
+
+
+@pytest.mark.mpi
+def test_a_law_with_a_parameter_per_bond_runs():
+    """The review: a first version tried evaluate on three made-up bonds and refused this law."""
+    model, bcs, _ = _build()
+    n = model.family.n_bonds if model.family is not None else 0
+    with pdc.DamageProblem(model, PerBond(n), bcs) as problem:
+        assert problem.solve(0.5).converged
 
 
 @pytest.mark.mpi

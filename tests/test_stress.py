@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _support import read_xdmf, small_plate
+from _support import expect_error, read_xdmf, small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
 from pdcouple.laws import PMB
 from pdcouple.runner import run_steps
 from pdcouple.stepping import StepControl
@@ -29,13 +30,17 @@ def _elastic(E, nu, plane, eps):
     return np.array([f * ((1 - nu) * exx + nu * eyy), f * ((1 - nu) * eyy + nu * exx), E / (1 + nu) * exy])
 
 
-@pytest.mark.parametrize("cell, plane", [("tri", "stress"), ("quad", "strain")])
-def test_a_linear_field_gives_its_strain_and_the_cells_stress_in_every_cell(cell, plane):
+@pytest.mark.parametrize(
+    "cell, plane, band", [("tri", "stress", True), ("quad", "strain", True), ("quad", "stress", False)]
+)
+def test_a_linear_field_gives_its_strain_and_the_cells_stress_in_every_cell(cell, plane, band):
     """u = grad u . x on a graded mesh: the strain of every cell (FEM, hybrid, PD) to round-off;
-    the stress with the cell's own material, PD's nu in PD cells (1/3, 1/4)."""
+    the stress with the cell's own material, PD's nu in PD cells (1/3, 1/4) also where the
+    model's cells keep another (check_poisson=False: review)."""
     E, nu = 2.0e11, 0.2
     domain = small_plate(COMM, cell).domain
-    model = pdc.CoupledModel(domain, pdc.Material(E, nu), pd_zone="PD", plane=plane, band_poisson=True)
+    poisson = dict(band_poisson=True) if band else dict(check_poisson=False)
+    model = pdc.CoupledModel(domain, pdc.Material(E, nu), pd_zone="PD", plane=plane, **poisson)
     grad = np.array([[EPS[0], EPS[2] + 1e-3], [EPS[2] - 1e-3, EPS[1]]])  # with a rotation
     u = model.nodes.x @ grad.T
     eps, sig = cell_strain(model, u), cell_stress(model, u)
@@ -46,8 +51,10 @@ def test_a_linear_field_gives_its_strain_and_the_cells_stress_in_every_cell(cell
     for k in range(len(sig)):
         expect = _elastic(model.E_cell[k], nu_pd if pd_cell[k] else model.nu_cell[k], plane, EPS)
         assert np.abs(sig[k] - expect).max() <= 1e-12 * np.abs(expect).max()
-    # the band's cells took PD's nu (band_poisson), the far field keeps 0.2
+    # the far field keeps 0.2; without the band the PD cells do too, and their stress takes PD's nu
     assert COMM.allreduce(int(np.any(model.nu_cell[model.fem_cells] == nu)), op=MPI.MAX)
+    if not band:
+        assert COMM.allreduce(int(np.any(model.nu_cell[pd_cell] == nu)), op=MPI.MAX)
     s1 = largest_principal(np.array([EPS]))[0]
     assert s1 == pytest.approx(np.linalg.eigvalsh(np.array([[EPS[0], EPS[2]], [EPS[2], EPS[1]]])).max())
 
@@ -75,11 +82,30 @@ def test_run_steps_writes_strain_and_stress_cell_fields_when_asked(shared_tmp):
     assert names == sorted(
         ["max_principal_stress", *(f"{q}_{c}" for q in ("strain", "stress") for c in ("xx", "yy", "xy"))]
     )
-    owned = len(model.nodes.cells) if COMM.size == 1 else None
+    # every rank's owned cells, by centre: the file's order is the ranks' (review: a test that
+    # compared on one rank only let a shuffled order pass on two)
+    owned = dfx.num_owned(model.domain.mesh, 2)
+    centres = model.nodes.x[model.nodes.cells[:owned]].mean(axis=1)
+    mine = np.column_stack([centres, *(expect[n][:owned] for n in names)])
+    everyone = COMM.gather(mine, root=0)
     if COMM.rank == 0:
         times, steps = read_xdmf(shared_tmp / "fields.xdmf")
         assert len(steps) == 4 and all(set(names) <= set(s["cell"]) for s in steps)
-        if owned is not None:  # one rank: the file's cell order is the model's
-            for n in names:
-                assert np.allclose(steps[-1]["cell"][n], expect[n][:owned], rtol=1e-12, atol=0)
+        ref = np.concatenate(everyone)
+        got = np.column_stack([steps[-1]["centres"], *(steps[-1]["cell"][n] for n in names)])
+        order = lambda a: a[np.lexsort(np.round(a[:, 1::-1].T, 12))]  # noqa: E731  by (x, y)
+        ref, got = order(ref), order(got)
+        assert np.allclose(got[:, :2], ref[:, :2], rtol=0, atol=1e-12)
+        scale = np.abs(ref[:, 2:]).max(axis=0)
+        assert np.all(np.abs(got[:, 2:] - ref[:, 2:]) <= 1e-12 * scale)
         assert steps[-1]["cell"]["stress_xx"].mean() > 0  # pulled in x
+
+
+def test_a_displacement_of_the_wrong_shape_or_space_is_refused_on_every_rank():
+    """Owned values alone passed on one rank and failed with an IndexError on two; a function on
+    another space (P2) gave wrong strains without a word (review)."""
+    model = small_plate(COMM, "tri")
+    owned = np.zeros((model.nodes.n_owned + (COMM.size == 1), 2))
+    expect_error(pdc.PdcoupleError, lambda: cell_strain(model, owned), "local nodes (owned, then ghosts)")
+    other = dfx.Function(dfx.scalar_space(model.domain.mesh))
+    expect_error(pdc.PdcoupleError, lambda: cell_stress(model, other), "another space than model.V")
