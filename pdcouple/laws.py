@@ -148,7 +148,9 @@ def evaluate_error(law, out, n: int) -> str | None:
         n: the number of local bonds it was given.
     """
     if isinstance(out, tuple | list) and len(out) == 2 and all(np.shape(a) == (n,) for a in out):
-        return None
+        if all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in out):
+            return None
+        return f"bond law {type(law).__name__}: evaluate(s, state, rate=1.0) gave values that are not finite"
     return (
         f"bond law {type(law).__name__}: evaluate(s, state, rate=1.0) must return (phi, dphi), two "
         f"arrays of one value per bond; it returned {_describe(out)}"

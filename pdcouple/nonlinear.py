@@ -300,14 +300,27 @@ class DamageProblem:
             return self._cache[1:]
         U = self.op.gather(x)
         s = self.op.stretch(U)
-        out = self.law.evaluate(s, self.state, rate=self._rate)
-        if not self._law_checked:  # a law of one's own may return another thing (on some ranks)
-            raise_on_all(self.comm, evaluate_error(self.law, out, len(s)), MaterialError)
+        if self._law_checked:
+            phi, dphi = self.law.evaluate(s, self.state, rate=self._rate)
+        else:  # a law of one's own may fail or return another thing, on some ranks only
+            phi, dphi = self._first_evaluation(s)
             self._law_checked = True
-        phi, dphi = out
         self._cache = (arr.copy(), U, s, phi, dphi)
         self._evaluations += 1
         return U, s, phi, dphi
+
+    def _first_evaluation(self, s: np.ndarray):
+        """The law's first (phi, dphi), refused on every rank if any rank's fails or is not that."""
+        try:
+            out = self.law.evaluate(s, self.state, rate=self._rate)
+            message = evaluate_error(self.law, out, len(s))
+        except Exception as err:  # noqa: BLE001 - named on every rank (one rank alone hung mpirun)
+            out, message = (
+                None,
+                f"bond law {type(self.law).__name__}: evaluate(s, state, rate=1.0) failed: {err!r}",
+            )
+        raise_on_all(self.comm, message, MaterialError)
+        return out
 
     def _residual(self, snes, x: PETSc.Vec, F: PETSc.Vec) -> None:
         U, _, phi, _ = self._evaluate(x)

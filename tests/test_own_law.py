@@ -137,6 +137,15 @@ class NoRate(PhiOnly):
         return s, np.ones_like(s)
 
 
+class FailsOnTheLastRank(PhiOnly):
+    """Raises on one rank alone (a law sized to the wrong bond count there): mpirun hung (review)."""
+
+    def evaluate(self, s, state, rate=1.0):
+        if MPI.COMM_WORLD.rank == MPI.COMM_WORLD.size - 1:
+            raise ValueError("the last rank's bonds")
+        return s, np.ones_like(s)
+
+
 class CommitsNothing(PhiOnly):
     def evaluate(self, s, state, rate=1.0):
         return s, np.ones_like(s)
@@ -150,7 +159,12 @@ class CommitsNothing(PhiOnly):
     "law, kind, needles",
     [
         (PhiOnly(), pdc.MaterialError, ("PhiOnly: evaluate(s, state, rate=1.0) must return (phi, dphi)",)),
-        (NoRate(), TypeError, ("unexpected keyword argument 'rate'",)),
+        (
+            NoRate(),
+            pdc.MaterialError,
+            ("NoRate: evaluate(s, state, rate=1.0) failed", "keyword argument 'rate'"),
+        ),
+        (FailsOnTheLastRank(), pdc.MaterialError, ("failed: ValueError", "the last rank's bonds")),
     ],
 )
 def test_a_law_whose_evaluate_returns_another_thing_is_refused_at_its_first_evaluation(law, kind, needles):
