@@ -329,7 +329,7 @@ class FieldWriter:
     def _check_cells(self, fields, cell_fields) -> str | None:
         n_local, n_owned = len(self.model.nodes.cells), self._n_owned_cells
         for name, values in cell_fields.items():
-            if not isinstance(name, str) or not name.isprintable() or "/" in name or name in _RESERVED:
+            if _bad_name(name):
                 return f"cell field name {name!r} must be a printable string without '/', not in {_RESERVED}"
             if name in fields:
                 return f"field name {name!r} is both a node and a cell field"
@@ -357,9 +357,7 @@ class FieldWriter:
         if u is not None and not isinstance(u, dfx.Function):
             named["displacement"] = u
         for name, values in named.items():
-            if name in fields and (
-                not isinstance(name, str) or not name.isprintable() or "/" in name or name in _RESERVED
-            ):
+            if name in fields and _bad_name(name):
                 return (
                     f"field name {name!r} must be a non-empty printable string without '/', "
                     f"not one of {_RESERVED}"
@@ -373,6 +371,11 @@ class FieldWriter:
             if v.ndim == 2 and v.shape[1] != 2:
                 return f"field {name!r} has shape {v.shape}; vector node fields have 2 components"
         return None
+
+
+def _bad_name(name) -> bool:
+    """A field name XDMF cannot hold, or one the writer's own fields take."""
+    return not isinstance(name, str) or not name.isprintable() or "/" in name or name in _RESERVED
 
 
 # --- the index -----------------------------------------------------------------------

@@ -135,6 +135,18 @@ def check_law(law) -> None:
         )
 
 
+def first_evaluation(law, s: np.ndarray, state: BondState, rate: float) -> tuple[object, str | None]:
+    """``law.evaluate`` of a problem's first evaluation and why it is refused (None: it is not).
+
+    A failure is caught and named rather than raised: the caller raises it on every rank.
+    """
+    try:
+        out = law.evaluate(s, state, rate=rate)
+    except Exception as err:  # noqa: BLE001 - the law's own failure, named with its call
+        return None, f"bond law {type(law).__name__}: evaluate(s, state, rate=1.0) failed: {err!r}"
+    return out, evaluate_error(law, out, len(s))
+
+
 def evaluate_error(law, out, n: int) -> str | None:
     """Why `out`, what ``law.evaluate`` returned for `n` local bonds, is not (phi, dphi), or None.
 

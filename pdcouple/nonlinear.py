@@ -47,7 +47,7 @@ from .cracks import (
 )
 from .errors import MaterialError, PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .fragments import FreeParts, mechanism
-from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, evaluate_error
+from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, first_evaluation
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
@@ -303,24 +303,12 @@ class DamageProblem:
         if self._law_checked:
             phi, dphi = self.law.evaluate(s, self.state, rate=self._rate)
         else:  # a law of one's own may fail or return another thing, on some ranks only
-            phi, dphi = self._first_evaluation(s)
-            self._law_checked = True
+            out, message = first_evaluation(self.law, s, self.state, self._rate)
+            raise_on_all(self.comm, message, MaterialError)  # one rank's failure alone hung mpirun
+            (phi, dphi), self._law_checked = out, True
         self._cache = (arr.copy(), U, s, phi, dphi)
         self._evaluations += 1
         return U, s, phi, dphi
-
-    def _first_evaluation(self, s: np.ndarray):
-        """The law's first (phi, dphi), refused on every rank if any rank's fails or is not that."""
-        try:
-            out = self.law.evaluate(s, self.state, rate=self._rate)
-            message = evaluate_error(self.law, out, len(s))
-        except Exception as err:  # noqa: BLE001 - named on every rank (one rank alone hung mpirun)
-            out, message = (
-                None,
-                f"bond law {type(self.law).__name__}: evaluate(s, state, rate=1.0) failed: {err!r}",
-            )
-        raise_on_all(self.comm, message, MaterialError)
-        return out
 
     def _residual(self, snes, x: PETSc.Vec, F: PETSc.Vec) -> None:
         U, _, phi, _ = self._evaluate(x)

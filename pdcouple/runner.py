@@ -163,8 +163,9 @@ def run_steps(
             progress.restart(at(problem.load))
         else:
             progress.restart(at(0.0), before=checkpoint.time_before)
-        every = fields_every
-        xdmf, rec = _recording(stepper, checkpoint, resumed, progress, driver, every, load_unit, stress)
+        xdmf, rec = _recording(
+            stepper, checkpoint, resumed, progress, driver, fields_every, load_unit, stress
+        )
         if rec is not None and on_step is not None:
             stepper.on_step = _then(stepper.on_step, on_step)
     except BaseException:
