@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from petsc4py import PETSc
 
+from . import _command_line
 from . import _dolfinx as dfx
 from .assembly import CoupledOperator
 from .bcs import (
@@ -178,10 +179,12 @@ class Options:
         return [] if _options_used_function() is None else sorted(self._given - self._read)
 
     def warn_unused(self, comm) -> None:
-        """Once, after the first solve: a warning on rank 0 naming the user's options no solver read."""
+        """Once, after the first solve: a warning on rank 0 naming the user's options no solver read
+        (the dict's; the command line's are named when the program ends, ``_command_line.watch``)."""
         if self._warned:
             return
         self._warned = True
+        _command_line.watch(self.prefix, self._given, comm.rank == 0)
         unused = ", ".join(self.prefix + k for k in self.unused())
         if unused and comm.rank == 0:
             warnings.warn(

@@ -1011,6 +1011,39 @@ def test_petsc_options_on_a_scripts_command_line_reach_the_solvers(order, tmp_pa
     assert "KSP gmres jacobi" in out, out
 
 
+_UNREAD_SCRIPT = """
+import os, sys
+os.environ["PETSC_OPTIONS"] = "-pdcouple_ksp_monitr"  # read when PETSc starts, at the import below
+import pdcouple as pdc
+sys.path.insert(0, {tests!r})
+from test_solvers import small_model
+bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0)]
+p = pdc.LinearProblem(small_model(), bcs, petsc_options={{"ksp_type": "preonly"}})
+p.solve()
+p.destroy()
+"""
+
+
+@serial_only
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_command_line_options_that_no_solver_read_are_named_at_exit(ranks, tmp_path):
+    """A misspelt -pdcouple_snes_rtoll on the command line changed nothing, silently (fresh user):
+    at exit, rank 0 names the command line's and PETSC_OPTIONS' options under a solver's prefix
+    that nothing read; not those read (pc_type), replaced by the dict (ksp_type), under no
+    solver's prefix (the script's own --model), nor any when -options_left lists them itself."""
+    script = tmp_path / "run.py"
+    script.write_text(_UNREAD_SCRIPT.format(tests=str(ROOT / "tests")))
+    given = ["-pdcouple_ksp_rtoll", "1e-3", "-pdcouple_pc_type", "lu", "-pdcouple_ksp_type", "gmres"]
+    given += ["--model", "x"]
+    cmd = mpirun(ranks, script) if ranks > 1 else [sys.executable, str(script)]
+    err = run([*cmd, *given], cwd=tmp_path).stderr
+    named = "PETSC_OPTIONS that no solver read: -pdcouple_ksp_monitr, -pdcouple_ksp_rtoll (misspelt"
+    assert err.count(named) == 1, err
+    assert "-options_left" not in err and "model" not in err.split(named)[1].split("\n")[0]
+    err = run([*cmd, *given, "-options_left"], cwd=tmp_path).stderr
+    assert "no solver read" not in err, err
+
+
 @serial_only
 def test_importing_pdcouple_first_leaves_mpi_its_thread_level():
     """petsc4py.init before mpi4py made PETSc start MPI, at a lower thread level (review)."""
