@@ -404,7 +404,7 @@ def validation(summary: dict) -> dict:
     crack reached the PD-FEM interface, whose elements never break), and the crack path."""
     checks = {
         f"peak within {100 * PEAK_TOLERANCE:.0f} % of {EXPERIMENT_PEAK[1]:.0f} N": summary["peak_pass"],
-        "peak before the crack reached the PD-FEM interface": peak_stands(summary),
+        "peak before the PD zone's limits (interface damage, continuum past s0)": peak_stands(summary),
         "crack from the corner across the leg": summary["crack"]["pass"],
     }
     return {"pass": all(checks.values()), "checks": checks}

@@ -48,6 +48,7 @@ from .cracks import (
 from .errors import MaterialError, PdcoupleError, PdcoupleWarning, on_every_rank, raise_on_all
 from .fragments import FreeParts, mechanism
 from .laws import BondLaw, BondState, Elastic, breaks_error, check_law, first_evaluation
+from .limits import ContinuumWatch
 from .linear import (
     DEFAULT_PREFIX,
     FACTOR_KEYS,
@@ -71,7 +72,7 @@ _DEBUG = bool(os.environ.get("PDC_DEBUG"))  # PDC_DEBUG=1 traces the damage rela
 # crack, set off the warning and the summary's interface displacement: fresh user); PMB: broken
 INTERFACE_DAMAGE = 0.01
 # the warnings that solve() and commit() give (the others: at set-up)
-COMMIT_NOTES = {"interface", "free part", "null pivots"}
+COMMIT_NOTES = {"interface", "continuum", "free part", "null pivots"}
 # MUMPS's null pivot detection (ICNTL(24)), a pivot row below CNTL(3) = 1e-9 times the matrix's
 # norm counting as null: a singular Jacobian (a part free to slide) is then factorised with that
 # motion fixed, and counted. Without it MUMPS stopped on an exactly zero pivot ("numerically
@@ -150,6 +151,10 @@ class DamageProblem:
         # load factor of the first commit with a damaged PD -> FEM bond (the curve beyond it
         # overestimates the load: the elements there never break), None if none yet
         self.interface_load: float | None = getattr(self, "interface_load", None)
+        # ... and of the first with an element strained past s0 away from PD nodes and loads
+        # (pdcouple.limits: a crack that left the zone through a free edge damages no such bond)
+        self.continuum_load: float | None = getattr(self, "continuum_load", None)
+        self._continuum = None  # its ContinuumWatch, made at the first commit
         dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
         try:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
@@ -541,6 +546,7 @@ class DamageProblem:
         notes = {}
         if self._interface_at_commit:
             notes["interface"] = self._interface_note()
+            notes["continuum"] = self._continuum_note()
         n = self.count(new)
         if n == 0 and self.comm.allreduce(int(new.any()), op=MPI.MAX):
             n = 1  # one direction of a PD-PD pair, half a bond: it broke (rounded, "nothing broke")
@@ -606,6 +612,19 @@ class DamageProblem:
             self.interface_load = self.load if self.interface_load is None else self.interface_load
         return None if warned else note
 
+    def _continuum_note(self) -> str | None:
+        """The warning the first time an element away from PD nodes and loads is strained as far as
+        bonds fail (collective; :mod:`pdcouple.limits`)."""
+        warned = "continuum" in self._warned
+        if warned and self.continuum_load is not None:
+            return None
+        if self._continuum is None:
+            self._continuum = ContinuumWatch(self.model, self.constraints, self.f_ext, self.law)
+        note = self._continuum.note(self.u)
+        if note:  # as the interface's: the load again after a rejected try, once warned
+            self.continuum_load = self.load if self.continuum_load is None else self.continuum_load
+        return None if warned else note
+
     def _check_free_parts(self) -> str | None:
         """The free-part warning if the broken bonds changed since the last check (collective).
 
@@ -649,7 +668,7 @@ class DamageProblem:
         given (one a try gave by its commit, outside a stepper, is given again when it recurs)."""
         u, s = dfx.function_array(self.u).copy(), self.state.copy()
         scalars = self.load, self._converged_residual, self.interface_load, self._scale
-        return u, s, *scalars, set(self._warned)
+        return u, s, *scalars, set(self._warned), self.continuum_load
 
     def restore(self, snap: tuple) -> None:
         """Go back to a :meth:`snapshot`."""
@@ -661,6 +680,7 @@ class DamageProblem:
     def _restore_scalars(self, snap) -> None:
         """The snapshot's scalars; the rejected try's held warnings go."""
         self.load, self._converged_residual, self.interface_load, self._scale = snap[2:6]
+        self.continuum_load = snap[7]
         # the commits' warnings as they were (the set-up's stay: an adaptive zone kept its growth)
         self._warned = (self._warned - COMMIT_NOTES) | (set(snap[6]) & COMMIT_NOTES)
         self._cache = None
@@ -677,6 +697,7 @@ class DamageProblem:
             "secant_solves": self.secant_solves,
             "factorisations": self.factorisations,
             "interface_load": self.interface_load,
+            "continuum_load": self.continuum_load,
             "warned": sorted(self._warned),  # a resumed run does not warn of the same again (review)
         }
 
@@ -685,6 +706,7 @@ class DamageProblem:
         # a resumed run reports the counts of the whole run (checkpoints before stop 18 lack them)
         self.relaxations, self.secant_solves = d.get("relaxations", 0), d.get("secant_solves", 0)
         self.interface_load = d.get("interface_load", self.interface_load)
+        self.continuum_load = d.get("continuum_load", self.continuum_load)
         self._warned |= set(d.get("warned", ()))
         done = d.get("factorisations")  # a resumed run said 1 where the whole run made 2
         if done is not None and self._lowrank is not None:

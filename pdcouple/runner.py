@@ -70,11 +70,20 @@ class RunResult:
         return None if lam is None else float(self.stepper.displacement(lam))
 
     @property
+    def continuum_displacement(self) -> float | None:
+        """The displacement at which an element away from PD nodes and loads was first strained as
+        far as bonds fail (:mod:`pdcouple.limits`: a crack there cannot grow), or None."""
+        lam = getattr(self.stepper.problem, "continuum_load", None)
+        return None if lam is None else float(self.stepper.displacement(lam))
+
+    @property
     def peak_before_interface(self) -> tuple[float, float] | None:
-        """(peak reaction, displacement) of the steps before the crack reached the PD-FEM interface,
-        or None if it never did (then ``curve.peak()`` is the model's peak)."""
-        lam = getattr(self.stepper.problem, "interface_load", None)
-        return None if lam is None else self.curve.peak(before_load=lam)
+        """(peak reaction, displacement) of the steps before the crack reached the PD-FEM interface
+        or the continuum was strained as far as bonds fail (whichever came first), or None if
+        neither happened (then ``curve.peak()`` is the model's peak)."""
+        loads = [getattr(self.stepper.problem, k, None) for k in ("interface_load", "continuum_load")]
+        loads = [lam for lam in loads if lam is not None]
+        return self.curve.peak(before_load=min(loads)) if loads else None
 
 
 @dataclass(frozen=True)
@@ -403,10 +412,12 @@ def growth_rate(text: str) -> float:
 
 
 def interface_summary(run: RunResult) -> dict:
-    """summary.json's record of the crack reaching the PD-FEM interface (None, None if it did not):
-    where, and the peak (force, displacement) before it."""
+    """summary.json's record of the crack reaching the PD-FEM interface and of the continuum strained
+    as far as bonds fail (None where it did not happen): where, and the peak (force, displacement)
+    before the first of them."""
     return {
         "interface_damage_at_displacement": run.interface_displacement,
+        "continuum_past_critical_at_displacement": run.continuum_displacement,
         "peak_before_interface": run.peak_before_interface,
     }
 
@@ -424,29 +435,50 @@ def interface_marks(run: RunResult, scale: float = 1.0) -> list[tuple[float, str
     """plot_curves' mark where the crack reached the PD-FEM interface (displacement times
     `scale`), none if it did not: beyond it the curve overestimates the load (a fresh user
     wished to see it on the curve, not only in the summary)."""
-    at = run.interface_displacement
-    return [] if at is None else [(scale * at, "crack reached the PD-FEM interface")]
+    marks = [(run.interface_displacement, "crack reached the PD-FEM interface")]
+    marks.append((run.continuum_displacement, "continuum strained as far as bonds fail"))
+    return [(scale * at, label) for at, label in marks if at is not None]
+
+
+# what a demo's last line says of each limit: the peak came before it, or the run went past it
+LIMITS = {
+    "interface_damage_at_displacement": (
+        "the crack reached the PD-FEM interface after it, at {at}",
+        "past the PD-FEM interface, reached at {at}",
+    ),
+    "continuum_past_critical_at_displacement": (
+        "the continuum was strained as far as bonds fail after it, at {at}",
+        "past the continuum strained as far as bonds fail, at {at}",
+    ),
+}
+
+
+def _first_limit(summary: Mapping) -> tuple[float | None, str]:
+    """The displacement of the first limit of :data:`LIMITS` the run reached, and its key."""
+    events = [(summary.get(key), key) for key in LIMITS if summary.get(key) is not None]
+    return min(events, key=lambda e: abs(e[0])) if events else (None, "")
 
 
 def peak_stands(summary: Mapping) -> bool:
-    """Whether a run's peak is the model's own: the crack never reached the PD-FEM interface, or
-    reached it after the peak (from its summary, see :func:`interface_summary`)."""
-    at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
+    """Whether a run's peak is the model's own: the crack never reached the PD-FEM interface nor
+    strained the continuum as far as bonds fail, or did after the peak (from its summary, see
+    :func:`interface_summary`)."""
+    at, before = _first_limit(summary)[0], summary.get("peak_before_interface")
     return at is None or (before is not None and abs(before[0]) >= abs(summary.get("peak_force", 0.0)))
 
 
 def interface_note(summary: Mapping, scale: float = 1.0, unit: str = "m") -> str:
-    """What a demo's last line adds when the crack reached the PD-FEM interface (from its summary:
-    ``interface_damage_at_displacement``, ``peak_before_interface``), displacements times `scale`."""
-    at, before = summary.get("interface_damage_at_displacement"), summary.get("peak_before_interface")
+    """What a demo's last line adds when the crack reached the PD-FEM interface or strained the
+    continuum as far as bonds fail (from its summary: see :func:`interface_summary`),
+    displacements times `scale`."""
+    (at, key), before = _first_limit(summary), summary.get("peak_before_interface")
     if at is None or before is None:
         return ""
+    after, past = LIMITS[key]
+    where = f"{at * scale:.4g} {unit}"
     if peak_stands(summary):  # the peak came first
-        return f" (the crack reached the PD-FEM interface after it, at {at * scale:.4g} {unit})"
-    return (
-        f" (past the PD-FEM interface, reached at {at * scale:.4g} {unit}; "
-        f"before it: {before[0]:.6g} N at {before[1] * scale:.4g} {unit})"
-    )
+        return f" ({after.format(at=where)})"
+    return f" ({past.format(at=where)}; before it: {before[0]:.6g} N at {before[1] * scale:.4g} {unit})"
 
 
 def refuse_inverted_boxes(parser: argparse.ArgumentParser, args, names: list[str]) -> None:

@@ -168,9 +168,18 @@ def test_lpanel_validation_refuses_a_peak_past_the_interface():
     assert lpanel.validation(ok)["pass"]
     past = {**base, "interface_damage_at_displacement": 9e-5, "peak_before_interface": [4742.0, 8e-5]}
     check = lpanel.validation(past)
-    assert not check["pass"] and not check["checks"]["peak before the crack reached the PD-FEM interface"]
+    assert not check["pass"] and not check["checks"][LIMITS_CHECK]
     after = {**base, "interface_damage_at_displacement": 3e-4, "peak_before_interface": [8292.0, 2e-4]}
     assert lpanel.validation(after)["pass"]  # the crack reached it after the peak: the peak stands
+    # the continuum strained as far as bonds fail (pdcouple.limits) counts alike, the first of the two
+    strained = {**past, "interface_damage_at_displacement": None}
+    strained["continuum_past_critical_at_displacement"] = 9e-5
+    assert not lpanel.validation(strained)["checks"][LIMITS_CHECK]
+    both = {**after, "continuum_past_critical_at_displacement": 1e-4, "peak_before_interface": [7000.0, 9e-5]}
+    assert not lpanel.validation(both)["pass"]
+
+
+LIMITS_CHECK = "peak before the PD zone's limits (interface damage, continuum past s0)"
 
 
 def test_lpanel_pure_pd_no_fail_zones():

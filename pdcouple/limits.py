@@ -1,0 +1,99 @@
+"""Where a fixed PD zone stops being enough: the continuum strained past the critical stretch.
+
+Elements never break. A crack that leaves the PD zone through a free edge (it runs into a hole
+or a notch whose far side is FEM) reaches the continuum without damaging any PD-FEM bond, so
+the interface check never fires, and the elements beyond carry load that the crack would have
+cut (a fresh user's plate: the load fell from 323.9 to 190.6 N as the crack reached a hole at
+the zone's edge, then rose to 368.6 N on the elements beyond it, whose largest principal
+strain was 1.85 s0, with no warning). A bond's stretch is the strain along it, so an element
+strained past s0 in its largest principal direction is where bonds would be failing: a brittle
+law's would break; a softening law's would have lost strength, and the warning comes once they
+would have lost half of it (:data:`CONTINUUM_DAMAGE`: the demo's L-panel strains an element
+below its PD zone to 1.1 s0 before the peak, bonds there at damage 0.1, which moves the peak by
+less than the 1.7 % that separates the coupled model from pure PD).
+
+Elements within one horizon of a node whose displacement is imposed, or that carries an
+external force, are not examined: the idealised supports and point loads concentrate strain
+without a crack (the corner supports of a beam in three-point bending, a loading patch).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+from scipy.spatial import cKDTree
+
+from . import _dolfinx as dfx
+from .nodes import _fmt
+from .stress import cell_strain, largest_principal
+
+# softening laws: the damage (1 - force / elastic force) that bonds stretched as far as an element
+# would have, from which the element is taken to miss a crack (brittle laws: breaking, s >= s0)
+CONTINUUM_DAMAGE = 0.5
+
+
+class ContinuumWatch:
+    """The elements away from PD nodes and loads, and the warning when one is strained past s0.
+
+    Examines nothing for a law without a critical stretch ``s0``, or a softening one without
+    ``damage(smax)`` (laws of one's own, say).
+
+    Args:
+        model: the :class:`~pdcouple.model.CoupledModel`.
+        constraints: the problem's Dirichlet :class:`~pdcouple.bcs.Constraints`.
+        f_ext: the external force vector at unit load (owned dofs).
+        law: the bond law (its ``s0``, ``brittle`` and, softening, ``damage``).
+    """
+
+    def __init__(self, model, constraints, f_ext: PETSc.Vec, law):
+        self.model, self.law = model, law
+        s0 = getattr(law, "s0", None)
+        gauged = law.brittle or callable(getattr(law, "damage", None))
+        usable = isinstance(s0, float | int) and s0 > 0 and gauged
+        self.s0 = float(s0) if usable else 1.0
+        nodes, comm = model.nodes, model.comm
+        # cells with no PD vertex: the elements whose nodes no bond pulls on
+        cells = np.flatnonzero(~nodes.is_pd[nodes.cells].any(axis=1))
+        forced = np.flatnonzero(np.abs(f_ext.getArray(readonly=True).reshape(-1, 2)).max(axis=1) > 0)
+        loaded = np.union1d(constraints.dofs // 2, forced)
+        points = np.concatenate(comm.allgather(nodes.x[loaded]))
+        if len(points) and len(cells):
+            d, _ = cKDTree(points).query(nodes.x[nodes.cells[cells]].reshape(-1, 2))
+            cells = cells[(d.reshape(len(cells), -1) > model.horizon * (1 + 1e-9)).all(axis=1)]
+        self.cells = cells
+        pd = np.concatenate(comm.allgather(nodes.x[nodes.pd_owned]))
+        centres = nodes.x[nodes.cells[cells]].mean(axis=1)
+        self.distance = cKDTree(pd).query(centres)[0] if len(pd) and len(cells) else np.zeros(len(cells))
+        self.examined = comm.allreduce(len(cells)) if usable else 0  # the same on every rank
+
+    def note(self, u: dfx.Function) -> str | None:
+        """The warning (the same on every rank) if an examined element's largest principal strain
+        reaches s0 for displacement `u` (collective), else None."""
+        if not self.examined:
+            return None
+        ratio = largest_principal(cell_strain(self.model, u)[self.cells]) / self.s0
+        k = int(np.argmax(ratio)) if len(ratio) else -1
+        mine = (float(ratio[k]), k) if k >= 0 else (-np.inf, -1)
+        worst = max(self.model.comm.allgather(mine[:1] + (self.model.comm.rank,)))
+        if worst[0] <= 1.0:
+            return None
+        if self.law.brittle:
+            lost = "past the stretch at which bonds break"
+        else:
+            d = float(np.asarray(self.law.damage(np.array([worst[0] * self.s0])))[0])
+            if d < CONTINUUM_DAMAGE:
+                return None
+            lost = f"where bonds would have lost {100 * d:.0f} % of their strength"
+        where = None
+        if self.model.comm.rank == worst[1]:
+            nodes = self.model.nodes
+            where = (tuple(nodes.x[nodes.cells[self.cells[k]]].mean(axis=0)), float(self.distance[k]))
+        centre, distance = self.model.comm.bcast(where, root=worst[1])
+        return (
+            f"the continuum is strained past the critical stretch: the largest principal strain is "
+            f"{worst[0]:.3g} s0 in the element at {_fmt(centre)}, {distance:.3g} from the nearest PD "
+            f"node, {lost}. Elements never break, so a crack cannot grow there (one that left the PD zone "
+            "through a free edge, a hole or a notch, goes on in FEM uncracked) and the load from "
+            "here on is too high (run.peak_before_interface is the peak before it): enlarge the PD "
+            "zone to cover that element, or let it grow with the crack (pdcouple.adaptive)"
+        )

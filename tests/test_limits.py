@@ -1,0 +1,133 @@
+"""The continuum strained as far as bonds fail (pdcouple.limits): a fixed PD zone's other limit.
+
+A fresh user's crack left the PD zone through a hole at its edge: no PD-FEM bond was damaged, so
+no warning came, and the elements beyond the hole carried the load up to 368.6 N after it had
+fallen to 190.6 N (the peak before: 323.9 N). Uniform fields, which the coupling reproduces
+exactly, give the strain of every element in closed form (1-3 ranks).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from _support import shared_dir, small_plate
+from mpi4py import MPI
+
+import pdcouple as pdc
+from pdcouple.bcs import resolve_dirichlet
+from pdcouple.errors import PdcoupleWarning
+from pdcouple.laws import PMB, Bilinear
+from pdcouple.limits import CONTINUUM_DAMAGE, ContinuumWatch
+from pdcouple.nonlinear import DamageProblem
+from pdcouple.runner import interface_summary, run_steps
+from pdcouple.stepping import StepControl
+
+pytestmark = pytest.mark.mpi
+COMM = MPI.COMM_WORLD
+S0 = 1e-3
+LENGTH = 0.06
+
+
+def _pin(x):
+    return (np.abs(x[0]) < 1e-9) & (np.abs(x[1]) < 1e-9)
+
+
+def _bcs(strain: float = S0):
+    """Uniaxial tension to `strain` at load factor 1: rollers on the left, one pin, the right edge pulled."""
+    return [
+        pdc.Dirichlet("left", ux=0.0, name="left"),
+        pdc.Dirichlet(_pin, uy=0.0, name="pin"),
+        pdc.Dirichlet("right", ux=strain * LENGTH, name="right"),
+    ]
+
+
+def _watch(model, law):
+    problem = DamageProblem(model, law, _bcs())
+    try:
+        return ContinuumWatch(model, resolve_dirichlet(model, _bcs()), problem.f_ext, law)
+    finally:
+        problem.destroy()
+
+
+def _uniaxial(model, strain: float) -> np.ndarray:
+    return np.column_stack([strain * model.nodes.x[:, 0], -strain / 3 * model.nodes.x[:, 1]])
+
+
+def test_elements_next_to_loads_are_not_examined_and_the_rest_are():
+    """Elements with a vertex within one horizon of an imposed displacement are left out (the
+    idealised supports of a beam concentrate strain without a crack); every other element with
+    no PD vertex is examined."""
+    model = small_plate(COMM, "quad")
+    watch = _watch(model, PMB(S0))
+    nodes, h = model.nodes, model.horizon
+    x = nodes.x[nodes.cells]  # (cells, 4, 2)
+    no_pd = ~nodes.is_pd[nodes.cells].any(axis=1)
+    far = (np.abs(x[..., 0]) > h * (1 + 1e-9)) & (np.abs(x[..., 0] - LENGTH) > h * (1 + 1e-9))
+    far &= np.hypot(x[..., 0], x[..., 1]) > h * (1 + 1e-9)  # the pin
+    assert np.array_equal(watch.cells, np.flatnonzero(no_pd & far.all(axis=1)))
+    assert watch.examined == COMM.allreduce(len(watch.cells)) > 0
+
+
+@pytest.mark.parametrize("strain, warns", [(0.99 * S0, False), (1.02 * S0, True)])
+def test_a_brittle_law_warns_once_an_element_is_strained_past_s0(strain, warns):
+    model = small_plate(COMM, "quad")
+    note = _watch(model, PMB(S0)).note(_uniaxial(model, strain))
+    assert (note is not None) == warns
+    if warns:
+        assert "the largest principal strain is 1.02 s0 in the element at (" in note
+        assert "past the stretch at which bonds break" in note
+        assert note == COMM.bcast(note)
+
+
+@pytest.mark.parametrize("ratio", [1.4, 1.6])
+def test_a_softening_law_warns_once_bonds_would_have_lost_half_their_strength(ratio):
+    """Bilinear with k_r = 3: damage (r - 1) / r * 3 / 2, 0.43 at r = 1.4 and 0.56 at 1.6."""
+    model = small_plate(COMM, "quad")
+    law = Bilinear(S0, 3.0)
+    damage = float(law.damage(np.array([ratio * S0]))[0])
+    note = _watch(model, law).note(_uniaxial(model, ratio * S0))
+    assert (note is not None) == (damage >= CONTINUUM_DAMAGE)
+    if note:
+        assert f"{ratio:.3g} s0" in note and f"would have lost {100 * damage:.0f} % of their strength" in note
+
+
+def test_a_law_without_a_critical_stretch_is_not_watched():
+    class Own:  # a softening law of one's own without s0 or damage(): nothing to compare with
+        name, smooth, brittle = "own", False, False
+
+    model = small_plate(COMM, "quad")
+    assert _watch(model, PMB(S0)).examined > 0
+    problem = DamageProblem(model, PMB(S0), _bcs())
+    try:
+        assert ContinuumWatch(model, problem.constraints, problem.f_ext, Own()).examined == 0
+    finally:
+        problem.destroy()
+
+
+def test_a_run_records_where_the_continuum_passed_s0_and_the_peak_before_it(tmp_path):
+    """Through DamageProblem.commit and run_steps: the warning once, the load factor of the first
+    step past s0 (a rejected try's does not stay), the summary's displacement, and the peak of
+    the steps before it; the checkpoint keeps it."""
+    model = small_plate(COMM, "quad")
+    problem = DamageProblem(model, PMB(S0), _bcs(S0 / 1.05))  # 0.95 s0 at load factor 1, 1.05 at 1.1
+    out = shared_dir(COMM, tmp_path)
+    control = StepControl(steps=11, max_load=1.1, growth=1.0)  # past s0 at the last step
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run = run_steps(problem, control, out, reaction="right", component=0, quiet=True, fields_every=12)
+    texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
+    strained = [t for t in texts if t.startswith("the continuum is strained past the critical stretch")]
+    assert len(strained) == int(COMM.rank == 0), texts
+    assert problem.continuum_load == pytest.approx(1.1)
+    summary = interface_summary(run)
+    assert summary["continuum_past_critical_at_displacement"] == pytest.approx(1.1)
+    force, at = summary["peak_before_interface"]
+    assert at == pytest.approx(1.0) and force == pytest.approx(run.curve.records[10].reaction)
+    assert problem.state_dict()["continuum_load"] == pytest.approx(1.1)
+    snap = problem.snapshot()
+    problem.continuum_load = None
+    problem.restore(snap)
+    assert problem.continuum_load == pytest.approx(1.1)
+    problem.destroy()
