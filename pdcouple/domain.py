@@ -121,12 +121,25 @@ def from_gmsh_model(
 _LINEAR_CELLS = {2: "triangle", 3: "quadrilateral"}  # gmsh element types pdcouple can use
 
 
+def _initialised(gmsh) -> bool:
+    """gmsh 4.8 has no isInitialized(): an initialised gmsh lists a model, one never initialised
+    lists none, and a finalised one raises ("Could not get last error", fresh user)."""
+    try:
+        return bool(gmsh.model.list())
+    except Exception:  # noqa: BLE001 - gmsh raises a bare Exception
+        return False
+
+
 def check_model(gmsh) -> None:
     """Refuse a gmsh model that dolfinx would distribute wrongly or not at all.
 
     dolfinx keeps only the elements of physical groups, of a single cell type:
     anything else would be dropped silently (or crash), so it is an error here.
     """
+    if not _initialised(gmsh):
+        raise MeshError(
+            "gmsh is not initialised (or was finalised): call gmsh.initialize() before building the model"
+        )
     groups = gmsh.model.getPhysicalGroups(2)
     if gmsh.model.getPhysicalGroups(3) or any(
         len(gmsh.model.mesh.getElementTypes(3, v)) for _, v in gmsh.model.getEntities(3)
@@ -137,7 +150,7 @@ def check_model(gmsh) -> None:
     _check_one_group_each(gmsh, 2, "surface")
     _check_one_group_each(gmsh, 1, "curve")
     tagged = {int(e) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
-    types = set()
+    types = {}  # element type -> {surface: number of elements}
     for _, s in gmsh.model.getEntities(2):
         here = [int(t) for t in gmsh.model.mesh.getElementTypes(2, s)]
         if here and s not in tagged:
@@ -145,13 +158,22 @@ def check_model(gmsh) -> None:
                 f"gmsh surface {s} holds elements but belongs to no physical surface group "
                 "(dolfinx would drop them)"
             )
-        types.update(here)
+        for t in here:
+            types.setdefault(t, {})[s] = len(gmsh.model.mesh.getElementsByType(t, s)[0])
     if not types:
         raise MeshError("it holds no 2D elements")
     if len(types) > 1:
-        raise MeshError("it mixes triangles and quadrilaterals (or other 2D elements); use one cell type")
-    if not types <= _LINEAR_CELLS.keys():
-        name = gmsh.model.mesh.getElementProperties(types.pop())[0]
+        held = "; ".join(
+            f"{gmsh.model.mesh.getElementProperties(t)[0]}: "
+            + ", ".join(f"{n} in surface {s}" for s, n in sorted(where.items()))
+            for t, where in sorted(types.items())
+        )
+        raise MeshError(
+            f"it mixes 2D cell types ({held}); use one cell type (a recombination that left "
+            "triangles: see README, 'Authoring a geometry in gmsh')"
+        )
+    if not types.keys() <= _LINEAR_CELLS.keys():
+        name = gmsh.model.mesh.getElementProperties(next(iter(types)))[0]
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
     _check_plane(gmsh)
     _check_curve_groups(gmsh)

@@ -209,7 +209,8 @@ class CoupledModel:
 
     def _build_pd(self, pd_cells, E, domain) -> None:
         comm = self.comm
-        self.grid = find_grid(self.nodes, pd_cells, domain.cell_type, comm)
+        whole = comm.allreduce(int(len(pd_cells) < dfx.num_local(domain.mesh, 2))) == 0  # pd_zone="all"
+        self.grid = find_grid(self.nodes, pd_cells, domain.cell_type, comm, whole=whole)
         dx = self.grid.dx
         segments = _gather(comm, boundary_segments(domain.mesh, self.nodes.cells, self.nodes.x))[0]
         self.boundary = Boundary(segments, tol=1e-6 * dx)

@@ -153,8 +153,9 @@ def _cell_edges(cells: np.ndarray, cell_type: str) -> np.ndarray:
     return np.concatenate([cells[:, list(p)] for p in pairs])
 
 
-def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
-    """Detect dx and the origin of the PD grid, checking the PD zone is regular."""
+def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm, whole: bool = False) -> Grid:
+    """Detect dx and the origin of the PD grid, checking the PD zone is regular (`whole`: the zone
+    is every cell, ``pd_zone="all"``, and an irregular one is named so)."""
     edges = _cell_edges(nodes.cells[pd_cells], cell_type)
     d = np.abs(nodes.x[edges[:, 1]] - nodes.x[edges[:, 0]])
     lengths = np.linalg.norm(d, axis=1)
@@ -184,6 +185,11 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm) -> Grid:
             "builds one with its band, curved holes in it as staircases of cells "
             "(gmshtools.staircase_circle)"
         )
+        if whole:  # a coupled model's mesh, graded beyond its band, read for pure PD (fresh user)
+            message += (
+                '. With pd_zone="all" every cell is PD: the whole mesh must be that grid, built '
+                "without coarsening (grid_body(..., band=None), meshes/rectangle.py without --pd)"
+            )
     raise_on_all(comm, message, MeshError)
     pd = nodes.is_pd
     lo = nodes.x[pd].min(axis=0) if np.any(pd) else np.full(2, np.inf)

@@ -109,7 +109,8 @@ def test_file_that_is_not_a_mesh(shared_dir, name, data):
 @pytest.mark.parametrize(
     "kind, needle",
     [
-        ("mixed", "mixes triangles and quadrilaterals"),
+        # the surfaces named, with their counts (fresh user: which surface Blossom left triangles in)
+        ("mixed", "mixes 2D cell types (Triangle 3: 96 in surface 2; Quadrilateral 4: 48 in surface 1)"),
         ("no_groups", "no physical surface group"),
         ("untagged", "belongs to no physical surface group"),
         ("quadratic", "Triangle 6"),
@@ -126,6 +127,19 @@ def test_mesh_dolfinx_cannot_take(kind, needle):
     expect_error(
         errors.MeshError, lambda: pdc.mesh_from_script(BAD_MESHES, COMM, kind=kind), "bad_meshes.py", needle
     )
+
+
+def test_a_gmsh_model_without_gmsh_initialised():
+    """It said "it defines no physical surface group" (never initialised) or "Could not get last
+    error" (finalised) (fresh user)."""
+    import gmsh
+
+    from pdcouple.domain import from_gmsh_model
+
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.finalize()
+    expect_error(errors.MeshError, lambda: from_gmsh_model(gmsh, COMM), "gmsh is not initialised")
 
 
 def _written_rectangle(
@@ -925,3 +939,17 @@ def test_a_coarse_family_warning_raised_as_an_error_leaves_no_rank_waiting(domai
         except errors.PdcoupleWarning:
             outcome = "raised"
     assert COMM.allgather(outcome) == ["raised"] + ["built"] * (COMM.size - 1)
+
+
+def test_pure_pd_on_a_graded_mesh_says_the_whole_mesh_must_be_the_grid():
+    """A coupled model's mesh (coarse beyond its band) read for pure PD said only that the PD zone
+    is not a regular grid (fresh user)."""
+    from _support import small_plate
+
+    domain = small_plate(COMM).domain
+    expect_error(
+        errors.MeshError,
+        lambda: pdc.CoupledModel(domain, pdc.Material(1.0, 1 / 3), pd_zone="all"),
+        "the PD zone is not a regular grid",
+        'With pd_zone="all" every cell is PD: the whole mesh must be that grid',
+    )
