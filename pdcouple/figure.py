@@ -343,12 +343,20 @@ def point_size(px_per_dx: float, lo: float, hi: float) -> float:
 
 
 def polylines(cracks) -> list[np.ndarray]:
+    """The polylines to draw: (n, 2) arrays; a path of one point (``crack_path``'s result where no
+    crack grew from `start`) draws nothing (it raised a ValueError, fresh user)."""
+    from .errors import PdcoupleError
+
     out = []
     for k, pts in enumerate(cracks or ()):
-        a = np.asarray(pts, dtype=float)
-        if a.ndim != 2 or a.shape[1] != 2 or len(a) < 2:
-            raise ValueError(f"crack {k} must be an (n >= 2, 2) array of points; got shape {a.shape}")
-        out.append(a)
+        try:
+            a = np.asarray(pts, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise PdcoupleError(f"crack {k} is not a list of (x, y) points: {err}") from None
+        if a.ndim != 2 or a.shape[1] != 2:
+            raise PdcoupleError(f"crack {k} must be an (n, 2) array of points; got shape {a.shape}")
+        if len(a) >= 2:
+            out.append(a)
     return out
 
 

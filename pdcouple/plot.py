@@ -385,7 +385,12 @@ def _add_node_squares(p, pv, view, grid, mesh, x, v, style: dict, base: str) -> 
     (side dx) on top of it (the continuum in the colour of zero damage read as undamaged PD,
     a fresh user: it has no bonds)."""
     plain = ("lighting", "show_edges", "edge_color", "edge_opacity", "line_width")
-    p.add_mesh(grid, color=base, **{k: style[k] for k in plain})
+    # the base under the continuum's cells only: deformed, a PD cell across an opened crack filled
+    # the gap in the continuum's colour (fresh user); the squares cover the PD cells
+    keep = ~mesh.is_pd[mesh.cells].all(axis=1)
+    if keep.any():
+        base_grid = grid.extract_cells(np.flatnonzero(keep)) if not keep.all() else grid
+        p.add_mesh(base_grid, color=base, **{k: style[k] for k in plain})
     sq = node_squares(pv, mesh, x, v, np.flatnonzero(mesh.is_pd))
     lifted = sq.translate((0, 0, 1e-4 * (view[1] - view[0])), inplace=False)
     p.add_mesh(lifted, scalars="values", **{**style, "show_edges": False})

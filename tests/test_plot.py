@@ -269,3 +269,17 @@ def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_
             )
         )
     )
+
+
+def test_a_crack_path_of_one_point_draws_nothing_and_a_bad_one_is_named():
+    """crack_path's documented result where no crack grew (its start alone) raised a ValueError in
+    plot_damage, not a PdcoupleError (fresh user)."""
+    from pdcouple.errors import PdcoupleError
+    from pdcouple.figure import polylines
+
+    lines = polylines([[(0.0, 0.0)], [(0.0, 0.0), (1.0, 0.0)]])
+    assert len(lines) == 1 and lines[0].shape == (2, 2)
+    with pytest.raises(PdcoupleError, match=r"crack 0 must be an \(n, 2\) array of points; got shape \(3,\)"):
+        polylines([[0.0, 1.0, 2.0]])
+    with pytest.raises(PdcoupleError, match="crack 1 is not a list of"):
+        polylines([[(0.0, 0.0), (1.0, 0.0)], [(0.0, "a", 1)]])
