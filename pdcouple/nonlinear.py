@@ -574,6 +574,11 @@ class DamageProblem:
             held, self._held = self._held, {}
             self._warn(held)
 
+    def warn_once(self, kind: str, note: str | None) -> None:
+        """Warn (rank 0) of `note` unless a warning of this `kind` was given in the run (a resumed
+        one too); held as :meth:`commit`'s are (:meth:`notes_held`). Give it the same on every rank."""
+        self._post({kind: note})
+
     def _post(self, notes: dict) -> None:
         """Warn (rank 0) of each kind of note once a run, or hold it (:meth:`notes_held`)."""
         notes = {k: v for k, v in notes.items() if v and k not in self._warned}

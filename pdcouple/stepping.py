@@ -211,6 +211,7 @@ class LoadStepper:
         self.t0 = time.perf_counter()
         self.elapsed_before = 0.0
         self.work = 0.0  # external work up to the last accepted step
+        self._largest_elastic = 0.0  # the largest |elastic energy| of the accepted steps
         self._accepted = None  # (external forces, displacement) of that step, owned dofs
         self._last, self._work_try = None, 0.0  # the same of the try's last converged solve, its work
 
@@ -229,6 +230,10 @@ class LoadStepper:
         # dissipated (a review's problem solved at 0.3 first began at -4.2e-4 J dissipated)
         work = self.work + self._work_try if step else elastic
         self.work, self._accepted, self._work_try = work, (self._external_force(r), u), 0.0
+        self._largest_elastic = max(self._largest_elastic, abs(elastic))
+        note = negative_energy_note(step, elastic, self._largest_elastic)
+        if note:
+            p.warn_once("negative energy", note)
         rec = StepRecord(
             step,
             p.load,
@@ -250,6 +255,7 @@ class LoadStepper:
         return rec
 
     # --- energies: the external work, step by step ----------------------------------------
+    # (negative_energy_note, below the class, checks the stored energy of each accepted step)
     # Trapezoids between converged states. Exact for PMB: the bonds are linear during each solve
     # (the boundary data move linearly from the last state) and break between solves, at fixed
     # boundary values, where only the applied loads do work; second order in the step for softening.
@@ -449,3 +455,25 @@ class LoadStepper:
             self.on_step(self, rec)
         if self.progress is not None:
             self.progress(rec, self.problem.load / self.control.max_load)
+
+
+# relative to the largest stored energy of the run: below it, round-off of a nearly unloaded body
+NEGATIVE_ENERGY = 1e-6
+
+
+def negative_energy_note(step: int, elastic: float, largest: float) -> str | None:
+    """The warning when an accepted step's stored energy (half of u . f_int) is negative, else None.
+
+    A body of bonds and elements stores no negative energy. A fresh user's plate under force
+    control, past the step its crack reached the PD-FEM interface, went on to -0.30 J stored and
+    -0.98 J of work, shortened under tension, and was accepted for 50 more steps: the interface's
+    unbalanced forces had driven the solution where no state of the model is.
+    """
+    if not (elastic < -NEGATIVE_ENERGY * largest):
+        return None
+    return (
+        f"the stored (elastic) energy is negative at step {step} ({elastic:.4g}, half of u . f_int): no "
+        "state of the model has that, so the solution is no longer the model's. Damage at the PD-FEM "
+        "interface is the usual cause: its unbalanced forces can drive the body anywhere (under force "
+        "control most); read the results before it (run.peak_before_interface) and extend the PD zone"
+    )

@@ -168,3 +168,31 @@ def test_records_of_a_checkpoint_older_than_the_energies_read_as_nan():
     stepper._begin_try()
     assert np.isnan(stepper.work)
     problem.destroy()
+
+
+@pytest.mark.mpi
+def test_a_negative_stored_energy_is_warned_of_once():
+    """A fresh user's plate under force control, past the step its crack reached the PD-FEM
+    interface, stored -0.30 J and was accepted for 50 more steps without a word: the stepper
+    warns once the stored energy of an accepted step is negative beyond round-off of the run's
+    largest; a run's stored energy, here the cantilever's, never is."""
+    import warnings
+
+    from pdcouple.errors import PdcoupleWarning
+    from pdcouple.stepping import negative_energy_note
+
+    assert negative_energy_note(3, -1e-9, 1.0) is None  # round-off of an unloaded body
+    assert negative_energy_note(3, 0.5, 1.0) is None
+    note = negative_energy_note(106, -0.3024, 0.5)
+    assert note.startswith("the stored (elastic) energy is negative at step 106 (-0.3024, half of u . f_int)")
+    _, _, problem, _ = build("coupled")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        columns = run(problem, steps=30)
+        problem.warn_once("negative energy", note)
+        problem.warn_once("negative energy", note)  # once a run
+    assert columns["elastic_energy"].min() >= 0.0
+    texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
+    assert texts.count(note) == int(comm.rank == 0), texts
+    assert not [t for t in texts if "stored (elastic) energy is negative" in t and t != note]
+    problem.destroy()
