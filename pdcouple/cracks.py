@@ -331,7 +331,8 @@ def breakable_near_loads(model, constraints, no_fail: np.ndarray) -> str | None:
     labels = ", ".join(repr(constraints.labels[k]) for k in sorted(kinds))
     return (
         f"{sum(counts)} bonds that may break start within one horizon of nodes whose displacement "
-        f"is imposed ({labels}; the first from the node at {_fmt(first)}): they "
+        f"is imposed non-zero ({labels}; the first from the node at {_fmt(first)}; supports held at "
+        "zero are not counted, though their bonds can fail too): they "
         "fail there first. Keep them with a no-fail zone (no_fail=([selector], horizon)) or keep "
         "the PD zone a horizon away"
     )

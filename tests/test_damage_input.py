@@ -653,7 +653,8 @@ def test_breakable_bonds_next_to_an_imposed_displacement_are_named(law, no_fail,
         problem = DamageProblem(model, law, bcs, no_fail=no_fail)
     problem.destroy()
     texts = [str(w.message) for w in caught if issubclass(w.category, pdc.PdcoupleWarning)]
-    named = [t for t in texts if "start within one horizon of nodes whose displacement is imposed" in t]
+    near = "start within one horizon of nodes whose displacement is imposed non-zero"
+    named = [t for t in texts if near in t]
     assert bool(named) == (warned and COMM.rank == 0), texts
     if named:
         assert "('pull'; the first from the node at" in named[0] and "'left'" not in named[0]
