@@ -9,8 +9,9 @@ strain was 1.85 s0, with no warning). A bond's stretch is the strain along it, s
 strained past s0 in its largest principal direction is where bonds would be failing: a brittle
 law's would break; a softening law's would have lost strength, and the warning comes once they
 would have lost half of it (:data:`CONTINUUM_DAMAGE`: the demo's L-panel strains an element
-below its PD zone to 1.1 s0 before the peak, bonds there at damage 0.1, which moves the peak by
-less than the 1.7 % that separates the coupled model from pure PD).
+below its PD zone to 1.12 s0 before the peak, where bonds would be at damage 0.11, and its
+coupled peak is within 1.7 % of pure PD's; it reaches damage 0.5 at 0.64 mm, after the peak,
+above the loading patch).
 
 Elements within one horizon of a node whose displacement is imposed, or that carries an
 external force, are not examined: the idealised supports and point loads concentrate strain
