@@ -225,10 +225,13 @@ def test_plot_curves_marks_where_the_crack_reached_the_interface(shared_tmp):
             rgb = np.asarray(im.convert("RGB")).reshape(-1, 3)
         return COMM.bcast(int(np.all(np.abs(rgb.astype(int) - grey) <= 8, axis=1).sum()), root=0)
 
-    assert interface_marks(SimpleNamespace(interface_displacement=None)) == []
-    marks = interface_marks(SimpleNamespace(interface_displacement=1.5e-3), 1e3)
+    none = dict(interface_displacement=None, continuum_displacement=None)
+    assert interface_marks(SimpleNamespace(**none)) == []
+    marks = interface_marks(SimpleNamespace(**{**none, "interface_displacement": 1.5e-3}), 1e3)
     assert marks == [(1.5, "crack reached the PD-FEM interface")]
     assert greys(marks) > greys([]) + 200  # the dashed line, and its legend entry
+    both = interface_marks(SimpleNamespace(interface_displacement=1.5e-3, continuum_displacement=2e-3), 1e3)
+    assert both == [*marks, (2.0, "continuum strained as far as bonds fail")]
 
 
 def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_tmp):
