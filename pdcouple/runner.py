@@ -142,7 +142,9 @@ def run_steps(
         on_step: ``f(stepper, record)`` on every rank for the initial state (step 0) and after
             each accepted step, once its checkpoint and fields are written (``stepper.problem``,
             ``stepper.curve``; collective calls such as :func:`pdcouple.crackpath.crack_path`
-            are fine there); after a restart, for the steps run after it.
+            are fine there); after a restart, for the checkpoint's step again (the killed run may
+            have been stopped between its checkpoint and its hook: key what you record by
+            ``record.step``), then for the steps run after it.
         stress: also write the cell fields of :func:`pdcouple.stress.stress_fields` (strain,
             stress and the largest principal stress of every cell) with the node fields.
     """
@@ -181,6 +183,10 @@ def run_steps(
         lock.release(started=False)  # a killed run's mark (its lock) goes back
         raise
     # raising, it leaves the lock: the mark of a run that did not end
+    if resumed is not None and rec is not None and on_step is not None:
+        # the killed run wrote this step's checkpoint, then was stopped before its hook could
+        # finish (fresh user: a row of its own per step lost for good)
+        on_step(stepper, stepper.curve.records[-1])
     failure = None if rec is None else _busy_lines(problem, stepper, progress, driver, rec, checkpoint)
     checkpoint.sync(comm)  # the last checkpoint on the disk when the run returns (done: a finished run's)
     files = {"fields": str(xdmf), "curve": str(out / "curve.csv"), "checkpoint": str(checkpoint.path)}

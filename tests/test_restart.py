@@ -939,3 +939,27 @@ def test_an_interrupted_checkpoint_write_leaves_no_zipfile_behind(tmp_path, monk
         Checkpoint._savez(tmp, text="{}", extra=None, **arrays)
     gc.collect()
     assert not unraisable, [str(u.exc_value) for u in unraisable]
+
+
+def test_a_resumed_run_calls_its_hook_for_the_checkpoints_step_again(shared_tmp):
+    """A kill between a step's checkpoint and the end of its on_step hook lost the hook's record of
+    that step for good: the restart called it from the next step on (fresh user: step 14 missing
+    from a table of its own). The hook now runs again for the checkpoint's step."""
+    control = StepControl(steps=6)
+    seen = []
+
+    def interrupted(stepper, record):  # stopped inside the hook of step 3, after its checkpoint
+        if record.step == 3:
+            raise KeyboardInterrupt
+        seen.append(record.step)
+
+    problem = small_problem(0.02)
+    with pytest.raises(KeyboardInterrupt):
+        run_steps(problem, control, shared_tmp, on_step=interrupted, **KW)
+    problem.destroy()
+    assert seen == [0, 1, 2]
+    resumed = small_problem(0.02)
+    hook = lambda stepper, record: seen.append(record.step)  # noqa: E731
+    run = run_steps(resumed, control, shared_tmp, restart=True, on_step=hook, **KW)
+    resumed.destroy()
+    assert run.resumed_from == 3 and seen == [0, 1, 2, 3, 4, 5, 6]
