@@ -153,13 +153,14 @@ class Options:
         user = user or {}
         self._given, self._read = set(user), set()  # the user's keys, and those PETSc has read
         self._warned = False
+        # what is set (the command line's): read with getAll, which does not count as PETSc reading
+        # them (hasName and getString do: a misspelt dict key also on the command line went unnamed)
+        present = self.db.getAll()
         # defaults the command line has not set, then the user's values (which win over both)
-        self.values = {k: v for k, v in defaults.items() if not self.db.hasName(prefix + k) and k not in user}
+        self.values = {k: v for k, v in defaults.items() if prefix + k not in present and k not in user}
         self.values.update(user)
         # command-line values that the user's override while applied, put back by restore()
-        self._command_line = {
-            k: self.db.getString(prefix + k, "") for k in user if self.db.hasName(prefix + k)
-        }
+        self._command_line = {k: present[prefix + k] for k in user if prefix + k in present}
         self.apply()
 
     def apply(self) -> None:
@@ -185,6 +186,15 @@ class Options:
             return
         self._warned = True
         _command_line.watch(self.prefix, self._given, comm.rank == 0)
+        replaced = [(k, v) for k, v in sorted(self._command_line.items()) if str(self.values[k]) != str(v)]
+        if replaced and comm.rank == 0:  # a cluster job's command line could not tune them (fresh user)
+            listed = ", ".join(f"-{self.prefix}{k} {v} (kept: {self.values[k]})" for k, v in replaced)
+            warnings.warn(
+                f"PETSc options on the command line that the script's petsc_options replace: {listed}; "
+                "petsc_options win over the command line, which sets what they leave out",
+                PdcoupleWarning,
+                stacklevel=4,
+            )
         unused = ", ".join(self.prefix + k for k in self.unused())
         if unused and comm.rank == 0:
             warnings.warn(

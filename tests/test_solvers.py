@@ -985,6 +985,40 @@ def test_options_no_solver_reads_are_named_after_the_first_solve(kind):
         assert texts[0].startswith(f"PETSc options given but not read by the solver: {wrong} (")
 
 
+def test_command_line_options_the_dict_replaces_are_named_and_a_misspelt_one_in_both_too():
+    """A cluster job's -pdcouple_snes_max_it 7 was silently replaced by the script's 80, and a
+    misspelt snes_rtoll given in both places went unnamed: reading the command line's value (to
+    put it back after the solve) counted as PETSc reading it (fresh user)."""
+    import warnings
+
+    db = PETSc.Options()
+    db.setValue("pdcouple_snes_max_it", "7")  # as the command line sets them
+    db.setValue("pdcouple_snes_rtoll", "1e-4")
+    try:
+        model = small_model()
+        bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-6)]
+        options = {"snes_max_it": 80, "snes_rtoll": 1e-3}
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options)
+            assert problem.solve(1.0).converged
+            max_it = problem.snes.getTolerances()[3]
+            problem.destroy()
+        assert db.getString("pdcouple_snes_max_it") == "7"  # the command line's, back after the solve
+    finally:
+        db.delValue("pdcouple_snes_max_it")
+        db.delValue("pdcouple_snes_rtoll")
+    assert max_it == 80
+    texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
+    replaced = "PETSc options on the command line that the script's petsc_options replace: "
+    named = [t for t in texts if t.startswith(replaced)]
+    unread = [t for t in texts if t.startswith("PETSc options given but not read by the solver: ")]
+    assert len(named) == len(unread) == int(comm.rank == 0), texts
+    if named:
+        assert "-pdcouple_snes_max_it 7 (kept: 80), -pdcouple_snes_rtoll 1e-4 (kept: 0.001)" in named[0]
+        assert "pdcouple_snes_rtoll (" in unread[0]
+
+
 _COMMAND_LINE_SCRIPT = """
 import sys
 if sys.argv[1] == "dolfinx-first":
