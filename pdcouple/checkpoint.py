@@ -23,8 +23,10 @@ condition, load, material or parameter set is refused.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
+import sys
 import time
 import traceback
 import warnings
@@ -265,8 +267,16 @@ class Checkpoint:
             except BaseException as err:
                 # an interrupted savez leaves its ZipFile to the garbage collector, which closed it
                 # after f: "Exception ignored in ZipFile.__del__ ... seek of closed file" after a
-                # Ctrl-C (review). Freed with the traceback's frames, it closes now, into f.
-                traceback.clear_frames(err.__traceback__)
+                # Ctrl-C (review). Freed with the traceback's frames, it closes now, into f; on a
+                # full disk that close fails again, its error unraisable ("Exception ignored in ...
+                # No space left on device" before the run's own message, fresh user): hushed, as
+                # the error raised here names it
+                hook, sys.unraisablehook = sys.unraisablehook, _ignore
+                try:
+                    traceback.clear_frames(err.__traceback__)
+                    gc.collect()
+                finally:
+                    sys.unraisablehook = hook
                 raise
             f.flush()
             if sync:
@@ -412,3 +422,7 @@ def _find(stored: np.ndarray, keys: np.ndarray, what: str, path) -> tuple[np.nda
         f"checkpoint {path} holds no {what} with key {int(keys[missing[0]])} of this model "
         f"({len(missing)} missing on this rank): it was written for another mesh"
     )
+
+
+def _ignore(unraisable) -> None:
+    """An unraisable-exception hook that drops it (see ``Checkpoint._savez``)."""

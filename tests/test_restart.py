@@ -963,3 +963,33 @@ def test_a_resumed_run_calls_its_hook_for_the_checkpoints_step_again(shared_tmp)
     run = run_steps(resumed, control, shared_tmp, restart=True, on_step=hook, **KW)
     resumed.destroy()
     assert run.resumed_from == 3 and seen == [0, 1, 2, 3, 4, 5, 6]
+
+
+def test_a_checkpoint_write_on_a_full_disk_leaves_no_unraisable_error(tmp_path, monkeypatch):
+    """On a full disk the interrupted savez's ZipFile failed again when it closed, from its
+    __del__: "Exception ignored in: <function ZipFile.__del__ ...> OSError: [Errno 28]" before the
+    run's own message (fresh user). The write's error is raised; the second one is not printed,
+    and the hook is the caller's again afterwards."""
+    import errno
+    import gc
+    import io
+
+    from pdcouple import checkpoint
+
+    class Full(io.FileIO):  # room for 100 bytes: the first array fails, and the ZipFile's close
+        def write(self, b):
+            if self.tell() + len(b) > 100:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(b)
+
+    unraisable = []
+    hook = unraisable.append
+    monkeypatch.setattr(sys, "unraisablehook", hook)
+    monkeypatch.setattr(checkpoint, "open", lambda path, mode: Full(path, mode), raising=False)
+    n = np.arange(40)
+    arrays = dict(keys=(n, n), order=(n, n), nodes=(np.zeros((40, 2)),), bonds=(n * 0.0, n > 9, n * 0.0))
+    with pytest.raises(OSError, match="No space left on device"):
+        Checkpoint._savez(tmp_path / "c.tmp", text="{}", extra=None, **arrays)
+    gc.collect()
+    assert not unraisable, [str(u.exc_value) for u in unraisable]
+    assert sys.unraisablehook is hook
