@@ -184,8 +184,8 @@ def test_plot_curves_writes_png_and_csv(shared_tmp):
 @pytest.mark.mpi
 def test_bad_input_raises_on_every_rank(model, shared_tmp):
     phi, _ = fields(model)
-    with pytest.raises(ValueError, match="crack 0"):
-        plot.plot_damage(model, phi, shared_tmp / "x.png", cracks=[np.zeros((1, 2))])
+    with pytest.raises(PdcoupleError, match="crack 0 must be an"):  # a one-point path draws nothing
+        plot.plot_damage(model, phi, shared_tmp / "x.png", cracks=[np.zeros(3)])
     with pytest.raises(ValueError, match="style"):
         plot.plot_curves(shared_tmp / "c.png", [{"x": [0], "y": [0], "style": "zigzag"}], "x", "y", comm=COMM)
     with pytest.raises(ValueError, match="at least"):
