@@ -86,9 +86,21 @@ def unread() -> list[str]:
     return sorted(n for n in GIVEN if watched(n) and _petsc_used(n) is False)
 
 
+def _options_left() -> bool:
+    """Whether PETSc lists the unread options itself at its end (-options_left, not "0" or "no")."""
+    if "options_left" not in GIVEN:
+        return False
+    from petsc4py import PETSc
+
+    try:
+        return PETSc.Options().getBool("options_left", True)
+    except PETSc.Error:  # a value that is not a boolean: PETSc's own business
+        return True
+
+
 def report_unread() -> None:
     """At exit, on rank 0: name the command line's options that no solver read."""
-    if not _REPORT["root"] or "options_left" in GIVEN:  # -options_left: PETSc lists them itself
+    if not _REPORT["root"] or _options_left():  # -options_left: PETSc lists them itself
         return
     names = unread()
     if names:

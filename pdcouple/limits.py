@@ -10,31 +10,39 @@ strained past s0 in its largest principal direction is where bonds would be fail
 law's would break; a softening law's would have lost strength, and the warning comes once they
 would have lost half of it (:data:`CONTINUUM_DAMAGE`: the demo's L-panel strains an element
 below its PD zone to 1.12 s0 before the peak, where bonds would be at damage 0.11, and its
-coupled peak is within 1.7 % of pure PD's; it reaches damage 0.5 at 0.64 mm, after the peak,
-above the loading patch).
+coupled peak is within 1.7 % of pure PD's).
 
-Elements within one horizon of a node whose displacement is imposed, or that carries an
-external force, are not examined: the idealised supports and point loads concentrate strain
-without a crack (the corner supports of a beam in three-point bending, a loading patch).
+Elements within two horizons of a support or a load are not examined: the idealised supports
+and loads concentrate strain without a crack (the corner supports of a beam in three-point
+bending; the L-panel's rigid 20 mm loading patch strained an element 18.7 mm above it, a
+horizon and a quarter, to 1.92 s0 late in the run, review). Supports are the nodes of every
+Dirichlet condition but a roller line (one component held at zero at more than two nodes: a
+symmetry line, along which a crack may run), loads the nodes of tractions and nodal forces (a
+body force loads every node, and concentrates nothing).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
-from petsc4py import PETSc
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
+from .bcs import BodyForce, external_force
 from .nodes import _fmt
-from .stress import cell_strain, largest_principal
+from .stress import gradient_operator, largest_principal, strain_of
 
 # softening laws: the damage (1 - force / elastic force) that bonds stretched as far as an element
 # would have, from which the element is taken to miss a crack (brittle laws: breaking, s >= s0)
 CONTINUUM_DAMAGE = 0.5
+# elements within this many horizons of a support or a load are not examined
+REACH = 2.0
 
 
 class ContinuumWatch:
-    """The elements away from PD nodes and loads, and the warning when one is strained past s0.
+    """The elements away from PD nodes, supports and loads, and the warning when one is strained
+    as far as bonds fail.
 
     Examines nothing for a law without a critical stretch ``s0``, or a softening one without
     ``damage(smax)`` (laws of one's own, say).
@@ -42,11 +50,11 @@ class ContinuumWatch:
     Args:
         model: the :class:`~pdcouple.model.CoupledModel`.
         constraints: the problem's Dirichlet :class:`~pdcouple.bcs.Constraints`.
-        f_ext: the external force vector at unit load (owned dofs).
+        loads: the problem's loads (tractions, body and nodal forces).
         law: the bond law (its ``s0``, ``brittle`` and, softening, ``damage``).
     """
 
-    def __init__(self, model, constraints, f_ext: PETSc.Vec, law):
+    def __init__(self, model, constraints, loads: Sequence, law):
         self.model, self.law = model, law
         s0 = getattr(law, "s0", None)
         gauged = law.brittle or callable(getattr(law, "damage", None))
@@ -55,24 +63,24 @@ class ContinuumWatch:
         nodes, comm = model.nodes, model.comm
         # cells with no PD vertex: the elements whose nodes no bond pulls on
         cells = np.flatnonzero(~nodes.is_pd[nodes.cells].any(axis=1))
-        forced = np.flatnonzero(np.abs(f_ext.getArray(readonly=True).reshape(-1, 2)).max(axis=1) > 0)
-        loaded = np.union1d(constraints.dofs // 2, forced)
-        points = np.concatenate(comm.allgather(nodes.x[loaded]))
+        points = np.concatenate(comm.allgather(nodes.x[_concentrated(model, constraints, loads)]))
         if len(points) and len(cells):
             d, _ = cKDTree(points).query(nodes.x[nodes.cells[cells]].reshape(-1, 2))
-            cells = cells[(d.reshape(len(cells), -1) > model.horizon * (1 + 1e-9)).all(axis=1)]
+            cells = cells[(d.reshape(len(cells), -1) > REACH * model.horizon * (1 + 1e-9)).all(axis=1)]
         self.cells = cells
+        self._operator = gradient_operator(model, cells)  # once: a commit evaluates these cells only
         pd = np.concatenate(comm.allgather(nodes.x[nodes.pd_owned]))
         centres = nodes.x[nodes.cells[cells]].mean(axis=1)
         self.distance = cKDTree(pd).query(centres)[0] if len(pd) and len(cells) else np.zeros(len(cells))
         self.examined = comm.allreduce(len(cells)) if usable else 0  # the same on every rank
 
     def note(self, u: dfx.Function) -> str | None:
-        """The warning (the same on every rank) if an examined element's largest principal strain
-        reaches s0 for displacement `u` (collective), else None."""
+        """The warning (the same on every rank) if an examined element is strained as far as bonds
+        fail for displacement `u` (collective), else None."""
         if not self.examined:
             return None
-        ratio = largest_principal(cell_strain(self.model, u)[self.cells]) / self.s0
+        U = dfx.function_array(u).reshape(-1, 2) if isinstance(u, dfx.Function) else np.asarray(u)
+        ratio = largest_principal(strain_of(*self._operator, U.reshape(-1, 2))) / self.s0
         k = int(np.argmax(ratio)) if len(ratio) else -1
         mine = (float(ratio[k]), k) if k >= 0 else (-np.inf, -1)
         worst = max(self.model.comm.allgather(mine[:1] + (self.model.comm.rank,)))
@@ -98,3 +106,25 @@ class ContinuumWatch:
             "here on is too high (run.peak_before_interface is the peak before it): enlarge the PD "
             "zone to cover that element, or let it grow with the crack (pdcouple.adaptive)"
         )
+
+
+def _concentrated(model, constraints, loads: Sequence) -> np.ndarray:
+    """Owned nodes of the supports and loads that concentrate strain (see the module's docstring;
+    collective)."""
+    comm, kept = model.comm, np.zeros(len(constraints.dofs), bool)
+    for c in range(len(constraints.labels)):
+        mine = constraints.owner == c
+        held = set((constraints.dofs[mine] % 2).tolist())
+        parts = comm.allgather((held, bool(np.all(constraints.values[mine] == 0.0)), int(mine.sum())))
+        components = set().union(*(p[0] for p in parts))
+        roller = len(components) == 1 and all(p[1] for p in parts) and sum(p[2] for p in parts) > 2
+        kept |= mine & (not roller)
+    nodes = [constraints.dofs[kept] // 2]
+    concentrated = [load for load in loads if not isinstance(load, BodyForce)]
+    if comm.allreduce(len(concentrated)):  # the same list on every rank
+        f = external_force(model, concentrated)
+        try:
+            nodes.append(np.flatnonzero(np.abs(f.getArray(readonly=True).reshape(-1, 2)).max(axis=1) > 0))
+        finally:
+            f.destroy()
+    return np.unique(np.concatenate(nodes))

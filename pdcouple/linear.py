@@ -186,9 +186,11 @@ class Options:
             return
         self._warned = True
         _command_line.watch(self.prefix, self._given, comm.rank == 0)
-        replaced = [(k, v) for k, v in sorted(self._command_line.items()) if str(self.values[k]) != str(v)]
+        given = sorted(self._command_line.items())
+        replaced = [(k, v) for k, v in given if not _same_value(self.values[k], v)]
         if replaced and comm.rank == 0:  # a cluster job's command line could not tune them (fresh user)
-            listed = ", ".join(f"-{self.prefix}{k} {v} (kept: {self.values[k]})" for k, v in replaced)
+            shown = [(f"-{self.prefix}{k}" + ("" if v is None else f" {v}"), k) for k, v in replaced]
+            listed = ", ".join(f"{option} (kept: {self.values[k]})" for option, k in shown)
             warnings.warn(
                 f"PETSc options on the command line that the script's petsc_options replace: {listed}; "
                 "petsc_options win over the command line, which sets what they leave out",
@@ -220,6 +222,23 @@ def refused_options(prefix: str, given: dict, err: PETSc.Error) -> PdcoupleError
         f"PETSc refused the solver options ({listed}): {err}; PETSc's message above names the value "
         "(an unknown type, a number that does not parse)"
     )
+
+
+def _same_value(a, b) -> bool:
+    """Whether two option values mean the same: 1e-8 and 1e-08, a flag (None) and True or ""."""
+
+    def parsed(v):
+        text = "" if v is None else str(v).strip().lower()
+        if text in ("", "true", "yes", "on"):
+            return True
+        if text in ("false", "no", "off"):
+            return False
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+    return parsed(a) == parsed(b)
 
 
 @functools.lru_cache(maxsize=1)

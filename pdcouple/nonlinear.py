@@ -178,6 +178,7 @@ class DamageProblem:
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
             self.op.A.setNearNullSpace(self._near_null)
             self.f_ext = external_force(model, loads)
+            self._loads = tuple(loads)  # for the continuum watch's loaded nodes
             n = self.op.n_bonds
             self.state = BondState.intact(n)
             self.no_fail = no_fail  # (selectors, distance)
@@ -575,9 +576,11 @@ class DamageProblem:
             self._warn(held)
 
     def warn_once(self, kind: str, note: str | None) -> None:
-        """Warn (rank 0) of `note` unless a warning of this `kind` was given in the run (a resumed
-        one too); held as :meth:`commit`'s are (:meth:`notes_held`). Give it the same on every rank."""
-        self._post({kind: note})
+        """Warn (rank 0) of `note` now unless a warning of this `kind` was given in the run (a
+        resumed one too); for an accepted step's note, never held (held, a note of a run's last
+        step, or of one a rejected try followed, was lost: review). Give it the same on every rank."""
+        if note:
+            self._warn({kind: note})
 
     def _post(self, notes: dict) -> None:
         """Warn (rank 0) of each kind of note once a run, or hold it (:meth:`notes_held`)."""
@@ -624,7 +627,7 @@ class DamageProblem:
         if warned and self.continuum_load is not None:
             return None
         if self._continuum is None:
-            self._continuum = ContinuumWatch(self.model, self.constraints, self.f_ext, self.law)
+            self._continuum = ContinuumWatch(self.model, self.constraints, self._loads, self.law)
         note = self._continuum.note(self.u)
         if note:  # as the interface's: the load again after a rejected try, once warned
             self.continuum_load = self.load if self.continuum_load is None else self.continuum_load

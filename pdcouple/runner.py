@@ -443,7 +443,10 @@ def interface_marks(run: RunResult, scale: float = 1.0) -> list[tuple[float, str
     wished to see it on the curve, not only in the summary)."""
     marks = [(run.interface_displacement, "crack reached the PD-FEM interface")]
     marks.append((run.continuum_displacement, "continuum strained as far as bonds fail"))
-    return [(scale * at, label) for at, label in marks if at is not None]
+    marks = [(scale * at, label) for at, label in marks if at is not None]
+    if len(marks) == 2 and marks[0][0] == marks[1][0]:  # one step: one line (Griffith's overlapped)
+        return [(marks[0][0], f"{marks[0][1]}; {marks[1][1]}")]
+    return marks
 
 
 # what a demo's last line says of each limit: the peak came before it, or the run went past it

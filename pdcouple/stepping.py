@@ -211,7 +211,6 @@ class LoadStepper:
         self.t0 = time.perf_counter()
         self.elapsed_before = 0.0
         self.work = 0.0  # external work up to the last accepted step
-        self._largest_elastic = 0.0  # the largest |elastic energy| of the accepted steps
         self._accepted = None  # (external forces, displacement) of that step, owned dofs
         self._last, self._work_try = None, 0.0  # the same of the try's last converged solve, its work
 
@@ -230,8 +229,10 @@ class LoadStepper:
         # dissipated (a review's problem solved at 0.3 first began at -4.2e-4 J dissipated)
         work = self.work + self._work_try if step else elastic
         self.work, self._accepted, self._work_try = work, (self._external_force(r), u), 0.0
-        self._largest_elastic = max(self._largest_elastic, abs(elastic))
-        note = negative_energy_note(step, elastic, self._largest_elastic)
+        # the largest stored energy of the run so far, a resumed run's too (from its curve)
+        stored = (abs(r.elastic_energy) for r in self.curve.records if math.isfinite(r.elastic_energy))
+        largest = max(max(stored, default=0.0), abs(elastic))
+        note = negative_energy_note(step, elastic, largest)
         if note:
             p.warn_once("negative energy", note)
         rec = StepRecord(
@@ -475,5 +476,5 @@ def negative_energy_note(step: int, elastic: float, largest: float) -> str | Non
         f"the stored (elastic) energy is negative at step {step} ({elastic:.4g}, half of u . f_int): no "
         "state of the model has that, so the solution is no longer the model's. Damage at the PD-FEM "
         "interface is the usual cause: its unbalanced forces can drive the body anywhere (under force "
-        "control most); read the results before it (run.peak_before_interface) and extend the PD zone"
+        "control most); read the results of the steps before it and extend the PD zone"
     )

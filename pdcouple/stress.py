@@ -60,11 +60,23 @@ def cell_strain(model, u) -> np.ndarray:
     Returns:
         exy is the tensor component (half the engineering shear strain).
     """
+    return strain_of(*gradient_operator(model), _nodal(model, u))
+
+
+def gradient_operator(model, cells: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The cells' nodes (n, k) and the gradients (n, k, 2) of their shape functions at the centre,
+    for :func:`strain_of`; `cells`: local cell indices (default all)."""
     nodes = model.nodes
     dN = _GRAD_CENTRE[model.domain.cell_type]  # (k, 2)
-    xc, uc = nodes.x[nodes.cells], _nodal(model, u)[nodes.cells]  # (n, k, 2)
-    J = np.einsum("nai,ak->nik", xc, dN)
-    G = np.einsum("nai,ak,nkj->nij", uc, dN, np.linalg.inv(J))
+    conn = nodes.cells if cells is None else nodes.cells[cells]
+    J = np.einsum("nai,ak->nik", nodes.x[conn], dN)
+    return conn, np.einsum("ak,nkj->naj", dN, np.linalg.inv(J))
+
+
+def strain_of(conn: np.ndarray, grad: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Strain (exx, eyy, exy) of nodal displacements U (n_local, 2) in the cells of a
+    :func:`gradient_operator`."""
+    G = np.einsum("nai,naj->nij", U[conn], grad)
     return np.column_stack([G[:, 0, 0], G[:, 1, 1], 0.5 * (G[:, 0, 1] + G[:, 1, 0])])
 
 

@@ -171,28 +171,37 @@ def test_records_of_a_checkpoint_older_than_the_energies_read_as_nan():
 
 
 @pytest.mark.mpi
-def test_a_negative_stored_energy_is_warned_of_once():
+@pytest.mark.parametrize("at", [3, 30])
+def test_a_negative_stored_energy_is_warned_of_once(monkeypatch, at):
     """A fresh user's plate under force control, past the step its crack reached the PD-FEM
-    interface, stored -0.30 J and was accepted for 50 more steps without a word: the stepper
-    warns once the stored energy of an accepted step is negative beyond round-off of the run's
-    largest; a run's stored energy, here the cantilever's, never is."""
+    interface, stored -0.30 J and was accepted for 50 more steps without a word: the stepper warns,
+    once, of the first accepted step whose stored energy is negative beyond round-off of the run's
+    largest, at once (held with the next step's notes, the last step's was lost: review); the
+    cantilever's stored energy never is negative."""
     import warnings
 
+    from pdcouple import stepping
     from pdcouple.errors import PdcoupleWarning
-    from pdcouple.stepping import negative_energy_note
 
-    assert negative_energy_note(3, -1e-9, 1.0) is None  # round-off of an unloaded body
-    assert negative_energy_note(3, 0.5, 1.0) is None
-    note = negative_energy_note(106, -0.3024, 0.5)
+    real = stepping.negative_energy_note
+    assert real(3, -1e-9, 1.0) is None and real(3, 0.5, 1.0) is None  # round-off; positive
+    note = real(106, -0.3024, 0.5)
     assert note.startswith("the stored (elastic) energy is negative at step 106 (-0.3024, half of u . f_int)")
+    seen = []
+
+    def negative_from(step, elastic, largest):  # as if the energy were negative from step `at` on
+        seen.append(elastic)
+        return real(step, -abs(elastic) if step >= at else elastic, largest)
+
+    monkeypatch.setattr(stepping, "negative_energy_note", negative_from)
     _, _, problem, _ = build("coupled")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        columns = run(problem, steps=30)
-        problem.warn_once("negative energy", note)
-        problem.warn_once("negative energy", note)  # once a run
-    assert columns["elastic_energy"].min() >= 0.0
-    texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
-    assert texts.count(note) == int(comm.rank == 0), texts
-    assert not [t for t in texts if "stored (elastic) energy is negative" in t and t != note]
+        run(problem, steps=30)
     problem.destroy()
+    assert min(seen) >= 0.0 and len(seen) == 31
+    texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
+    negative = [t for t in texts if t.startswith("the stored (elastic) energy is negative")]
+    assert len(negative) == int(comm.rank == 0), texts
+    if negative:
+        assert negative[0].startswith(f"the stored (elastic) energy is negative at step {at} (")

@@ -43,31 +43,42 @@ def _bcs(strain: float = S0):
     ]
 
 
-def _watch(model, law):
-    problem = DamageProblem(model, law, _bcs())
-    try:
-        return ContinuumWatch(model, resolve_dirichlet(model, _bcs()), problem.f_ext, law)
-    finally:
-        problem.destroy()
+def _watch(model, law, loads=()):
+    return ContinuumWatch(model, resolve_dirichlet(model, _bcs()), loads, law)
 
 
 def _uniaxial(model, strain: float) -> np.ndarray:
     return np.column_stack([strain * model.nodes.x[:, 0], -strain / 3 * model.nodes.x[:, 1]])
 
 
-def test_elements_next_to_loads_are_not_examined_and_the_rest_are():
-    """Elements with a vertex within one horizon of an imposed displacement are left out (the
-    idealised supports of a beam concentrate strain without a crack); every other element with
-    no PD vertex is examined."""
+def test_elements_next_to_supports_and_loads_are_not_examined_and_the_rest_are():
+    """Elements with a vertex within two horizons of a support or a load are left out (the idealised
+    supports of a beam and the L-panel's loading patch concentrate strain without a crack): here
+    the pin and the pulled edge, not the roller line along x = 0 (a symmetry line, along which a
+    crack may run); a nodal force's nodes count, a body force's do not (any body force had left
+    no element examined: review). Every other element with no PD vertex is examined."""
     model = small_plate(COMM, "quad")
-    watch = _watch(model, PMB(S0))
-    nodes, h = model.nodes, model.horizon
+    nodes, reach = model.nodes, 2 * model.horizon * (1 + 1e-9)
     x = nodes.x[nodes.cells]  # (cells, 4, 2)
     no_pd = ~nodes.is_pd[nodes.cells].any(axis=1)
-    far = (np.abs(x[..., 0]) > h * (1 + 1e-9)) & (np.abs(x[..., 0] - LENGTH) > h * (1 + 1e-9))
-    far &= np.hypot(x[..., 0], x[..., 1]) > h * (1 + 1e-9)  # the pin
-    assert np.array_equal(watch.cells, np.flatnonzero(no_pd & far.all(axis=1)))
-    assert watch.examined == COMM.allreduce(len(watch.cells)) > 0
+
+    def away(held: np.ndarray) -> np.ndarray:  # every vertex farther than `reach` from those nodes
+        held = np.concatenate(COMM.allgather(held))
+        return (np.linalg.norm(x[:, :, None, :] - held[None, None], axis=3) > reach).all(axis=(1, 2))
+
+    edge = nodes.x[: nodes.n_owned][np.abs(nodes.x[: nodes.n_owned, 0] - LENGTH) < 1e-9]
+    pin = nodes.x[: nodes.n_owned][np.hypot(*nodes.x[: nodes.n_owned].T) < 1e-9]
+    far = away(np.concatenate([edge, pin]))
+    for loads in ([], [pdc.BodyForce((0.0, -1e-9))]):
+        watch = _watch(model, PMB(S0), loads)
+        assert np.array_equal(watch.cells, np.flatnonzero(no_pd & far))
+        assert watch.examined == COMM.allreduce(len(watch.cells)) > 0
+    top_left = (0.0, 0.04)
+    corner = lambda y: (np.abs(y[0] - top_left[0]) < 1e-9) & (np.abs(y[1] - top_left[1]) < 1e-9)  # noqa: E731
+    force = pdc.NodalForce(corner, (0.0, 1.0))
+    near_force = ~away(np.array([top_left]) if COMM.rank == 0 else np.zeros((0, 2)))
+    watch = _watch(model, PMB(S0), [force])
+    assert np.array_equal(watch.cells, np.flatnonzero(no_pd & far & ~near_force))
 
 
 @pytest.mark.parametrize("strain, warns", [(0.99 * S0, False), (1.02 * S0, True)])
@@ -99,11 +110,7 @@ def test_a_law_without_a_critical_stretch_is_not_watched():
 
     model = small_plate(COMM, "quad")
     assert _watch(model, PMB(S0)).examined > 0
-    problem = DamageProblem(model, PMB(S0), _bcs())
-    try:
-        assert ContinuumWatch(model, problem.constraints, problem.f_ext, Own()).examined == 0
-    finally:
-        problem.destroy()
+    assert _watch(model, Own()).examined == 0
 
 
 def test_a_run_records_where_the_continuum_passed_s0_and_the_peak_before_it(tmp_path):

@@ -232,6 +232,8 @@ def test_plot_curves_marks_where_the_crack_reached_the_interface(shared_tmp):
     assert greys(marks) > greys([]) + 200  # the dashed line, and its legend entry
     both = interface_marks(SimpleNamespace(interface_displacement=1.5e-3, continuum_displacement=2e-3), 1e3)
     assert both == [*marks, (2.0, "continuum strained as far as bonds fail")]
+    same = interface_marks(SimpleNamespace(interface_displacement=2e-3, continuum_displacement=2e-3), 1e3)
+    assert same == [(2.0, "crack reached the PD-FEM interface; continuum strained as far as bonds fail")]
 
 
 def test_cells_a_crack_opens_are_left_out_of_the_deformed_picture(model, shared_tmp):

@@ -994,10 +994,11 @@ def test_command_line_options_the_dict_replaces_are_named_and_a_misspelt_one_in_
     db = PETSc.Options()
     db.setValue("pdcouple_snes_max_it", "7")  # as the command line sets them
     db.setValue("pdcouple_snes_rtoll", "1e-4")
+    db.setValue("pdcouple_snes_rtol", "1e-8")  # the dict's value, written otherwise: not named (review)
     try:
         model = small_model()
         bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0), pdc.Dirichlet("right", ux=1e-6)]
-        options = {"snes_max_it": 80, "snes_rtoll": 1e-3}
+        options = {"snes_max_it": 80, "snes_rtoll": 1e-3, "snes_rtol": 1e-08}
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             problem = DamageProblem(model, PMB(1.0), bcs, petsc_options=options)
@@ -1006,8 +1007,8 @@ def test_command_line_options_the_dict_replaces_are_named_and_a_misspelt_one_in_
             problem.destroy()
         assert db.getString("pdcouple_snes_max_it") == "7"  # the command line's, back after the solve
     finally:
-        db.delValue("pdcouple_snes_max_it")
-        db.delValue("pdcouple_snes_rtoll")
+        for name in ("pdcouple_snes_max_it", "pdcouple_snes_rtoll", "pdcouple_snes_rtol"):
+            db.delValue(name)
     assert max_it == 80
     texts = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
     replaced = "PETSc options on the command line that the script's petsc_options replace: "
@@ -1015,7 +1016,8 @@ def test_command_line_options_the_dict_replaces_are_named_and_a_misspelt_one_in_
     unread = [t for t in texts if t.startswith("PETSc options given but not read by the solver: ")]
     assert len(named) == len(unread) == int(comm.rank == 0), texts
     if named:
-        assert "-pdcouple_snes_max_it 7 (kept: 80), -pdcouple_snes_rtoll 1e-4 (kept: 0.001)" in named[0]
+        listed = "-pdcouple_snes_max_it 7 (kept: 80), -pdcouple_snes_rtoll 1e-4 (kept: 0.001); "
+        assert "replace: " + listed in named[0]
         assert "pdcouple_snes_rtoll (" in unread[0]
 
 
@@ -1076,6 +1078,8 @@ def test_command_line_options_that_no_solver_read_are_named_at_exit(ranks, tmp_p
     assert "-options_left" not in err and "model" not in err.split(named)[1].split("\n")[0]
     err = run([*cmd, *given, "-options_left"], cwd=tmp_path).stderr
     assert "no solver read" not in err, err
+    err = run([*cmd, *given, "-options_left", "0"], cwd=tmp_path).stderr  # PETSc lists none: we do
+    assert err.count(named) == 1, err
 
 
 @serial_only
