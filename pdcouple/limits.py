@@ -16,9 +16,9 @@ Elements within two horizons of a support or a load are not examined: the ideali
 and loads concentrate strain without a crack (the corner supports of a beam in three-point
 bending; the L-panel's rigid 20 mm loading patch strained an element 18.7 mm above it, a
 horizon and a quarter, to 1.92 s0 late in the run, review). Supports are the nodes of every
-Dirichlet condition but a roller line (one component held at zero at more than two nodes: a
-symmetry line, along which a crack may run), loads the nodes of tractions and nodal forces (a
-body force loads every node, and concentrates nothing).
+Dirichlet condition but those of a roller line (one component held at zero along a line normal to
+it: a symmetry line, along which a crack may run; see :func:`_concentrated`), loads the nodes of
+tractions and nodal forces (a body force loads every node, and concentrates nothing).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _dolfinx as dfx
-from .bcs import BodyForce, external_force
+from .bcs import BodyForce, _roller_line, external_force
 from .nodes import _fmt
 from .stress import gradient_operator, largest_principal, strain_of
 
@@ -61,8 +61,9 @@ class ContinuumWatch:
         usable = isinstance(s0, float | int) and s0 > 0 and gauged
         self.s0 = float(s0) if usable else 1.0
         nodes, comm = model.nodes, model.comm
-        # cells with no PD vertex: the elements whose nodes no bond pulls on
-        cells = np.flatnonzero(~nodes.is_pd[nodes.cells].any(axis=1))
+        # owned cells with no PD vertex: the elements whose nodes no bond pulls on (each cell once)
+        owned = np.arange(len(nodes.cells)) < dfx.num_owned(model.domain.mesh, 2)
+        cells = np.flatnonzero(owned & ~nodes.is_pd[nodes.cells].any(axis=1))
         points = np.concatenate(comm.allgather(nodes.x[_concentrated(model, constraints, loads)]))
         if len(points) and len(cells):
             d, _ = cKDTree(points).query(nodes.x[nodes.cells[cells]].reshape(-1, 2))
@@ -110,21 +111,34 @@ class ContinuumWatch:
 
 def _concentrated(model, constraints, loads: Sequence) -> np.ndarray:
     """Owned nodes of the supports and loads that concentrate strain (see the module's docstring;
-    collective)."""
-    comm, kept = model.comm, np.zeros(len(constraints.dofs), bool)
-    for c in range(len(constraints.labels)):
-        mine = constraints.owner == c
-        held = set((constraints.dofs[mine] % 2).tolist())
-        parts = comm.allgather((held, bool(np.all(constraints.values[mine] == 0.0)), int(mine.sum())))
-        components = set().union(*(p[0] for p in parts))
-        roller = len(components) == 1 and all(p[1] for p in parts) and sum(p[2] for p in parts) > 2
-        kept |= mine & (not roller)
-    nodes = [constraints.dofs[kept] // 2]
+    collective).
+
+    Decided per node, whatever the conditions that hold it (a clamp written as ux = 0 and uy = 0
+    was taken for two rollers, review): a node is a support if an imposed value moves it, if both
+    its components are held, or if its one held component is not that of a roller line (collinear
+    nodes normal to the component, :func:`pdcouple.bcs.pd_against_rollers`' rule) with at least
+    three of the line's nodes within two horizons (three point supports on a line are not one).
+    """
+    comm, nodes, reach = model.comm, model.nodes, REACH * model.horizon
+    node, component = constraints.dofs // 2, constraints.dofs % 2
+    held = np.zeros((nodes.n_local, 2), bool)
+    held[node, component] = True
+    moved = np.zeros(nodes.n_local, bool)
+    moved[node[constraints.values != 0.0]] = True
+    on_roller = np.zeros(nodes.n_local, bool)
+    for k in range(len(constraints.labels)):
+        line = _roller_line(comm, constraints, nodes.x, k, 1e-6 * model.horizon)
+        if line is None:
+            continue
+        mine = node[constraints.owner == k]
+        counts = cKDTree(line[2]).query_ball_point(nodes.x[mine], reach, return_length=True)
+        on_roller[mine[np.asarray(counts, dtype=int) >= 3]] = True
+    support = held.any(axis=1) & (moved | held.all(axis=1) | ~on_roller)
     concentrated = [load for load in loads if not isinstance(load, BodyForce)]
     if comm.allreduce(len(concentrated)):  # the same list on every rank
         f = external_force(model, concentrated)
         try:
-            nodes.append(np.flatnonzero(np.abs(f.getArray(readonly=True).reshape(-1, 2)).max(axis=1) > 0))
+            support[: nodes.n_owned] |= np.abs(f.getArray(readonly=True).reshape(-1, 2)).max(axis=1) > 0
         finally:
             f.destroy()
-    return np.unique(np.concatenate(nodes))
+    return np.flatnonzero(support[: nodes.n_owned])

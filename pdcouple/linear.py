@@ -228,10 +228,10 @@ def _same_value(a, b) -> bool:
     """Whether two option values mean the same: 1e-8 and 1e-08, a flag (None) and True or ""."""
 
     def parsed(v):
-        text = "" if v is None else str(v).strip().lower()
-        if text in ("", "true", "yes", "on"):
+        text = "" if v is None else str(v).strip()
+        if text.lower() in ("", "true", "yes", "on"):  # only the booleans' case: a file name keeps its
             return True
-        if text in ("false", "no", "off"):
+        if text.lower() in ("false", "no", "off"):
             return False
         try:
             return float(text)

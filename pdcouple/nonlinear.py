@@ -177,8 +177,8 @@ class DamageProblem:
             self.op = CoupledOperator(model, self.constraints.dofs)
             self._near_null = rigid_body_modes(model, self.op.A)  # for pc_type gamg; LU ignores it
             self.op.A.setNearNullSpace(self._near_null)
-            self.f_ext = external_force(model, loads)
-            self._loads = tuple(loads)  # for the continuum watch's loaded nodes
+            self._loads = tuple(loads)  # first (an iterator is used up once), for the continuum watch
+            self.f_ext = external_force(model, self._loads)
             n = self.op.n_bonds
             self.state = BondState.intact(n)
             self.no_fail = no_fail  # (selectors, distance)

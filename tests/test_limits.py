@@ -16,6 +16,7 @@ from _support import shared_dir, small_plate
 from mpi4py import MPI
 
 import pdcouple as pdc
+from pdcouple import _dolfinx as dfx
 from pdcouple.bcs import resolve_dirichlet
 from pdcouple.errors import PdcoupleWarning
 from pdcouple.laws import PMB, Bilinear
@@ -43,8 +44,15 @@ def _bcs(strain: float = S0):
     ]
 
 
-def _watch(model, law, loads=()):
-    return ContinuumWatch(model, resolve_dirichlet(model, _bcs()), loads, law)
+def _watch(model, law, loads=(), bcs=None):
+    return ContinuumWatch(model, resolve_dirichlet(model, _bcs() if bcs is None else bcs), loads, law)
+
+
+def _at(*points):
+    """A node selector of the given points."""
+    return lambda x: np.any(
+        [(np.abs(x[0] - a) < 1e-9) & (np.abs(x[1] - b) < 1e-9) for a, b in points], axis=0
+    )
 
 
 def _uniaxial(model, strain: float) -> np.ndarray:
@@ -60,7 +68,8 @@ def test_elements_next_to_supports_and_loads_are_not_examined_and_the_rest_are()
     model = small_plate(COMM, "quad")
     nodes, reach = model.nodes, 2 * model.horizon * (1 + 1e-9)
     x = nodes.x[nodes.cells]  # (cells, 4, 2)
-    no_pd = ~nodes.is_pd[nodes.cells].any(axis=1)
+    owned = np.arange(len(x)) < dfx.num_owned(model.domain.mesh, 2)  # each cell once (review)
+    no_pd = owned & ~nodes.is_pd[nodes.cells].any(axis=1)
 
     def away(held: np.ndarray) -> np.ndarray:  # every vertex farther than `reach` from those nodes
         held = np.concatenate(COMM.allgather(held))
@@ -79,6 +88,21 @@ def test_elements_next_to_supports_and_loads_are_not_examined_and_the_rest_are()
     near_force = ~away(np.array([top_left]) if COMM.rank == 0 else np.zeros((0, 2)))
     watch = _watch(model, PMB(S0), [force])
     assert np.array_equal(watch.cells, np.flatnonzero(no_pd & far & ~near_force))
+    # per node, not per condition (review): a clamp written as ux = 0 and uy = 0 is a clamp, not two
+    # rollers; three point supports on a line are not a roller line
+    mine = nodes.x[: nodes.n_owned]
+    left = mine[np.abs(mine[:, 0]) < 1e-9]
+    pulled = [pdc.Dirichlet("right", ux=S0 * LENGTH)]
+    clamp = [pdc.Dirichlet("left", ux=0.0), pdc.Dirichlet("left", uy=0.0), *pulled]
+    assert np.array_equal(
+        _watch(model, PMB(S0), bcs=clamp).cells, np.flatnonzero(no_pd & away(np.concatenate([edge, left])))
+    )
+    points = [(0.0, 0.0), (0.03, 0.0), (0.06, 0.0)]
+    three = [pdc.Dirichlet(_at(*points), uy=0.0), pdc.Dirichlet(_at(points[0]), ux=0.0), *pulled]
+    held = mine[_at(*points)(mine.T)]
+    assert np.array_equal(
+        _watch(model, PMB(S0), bcs=three).cells, np.flatnonzero(no_pd & away(np.concatenate([edge, held])))
+    )
 
 
 @pytest.mark.parametrize("strain, warns", [(0.99 * S0, False), (1.02 * S0, True)])
