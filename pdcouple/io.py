@@ -443,19 +443,23 @@ class Progress:
         broken: int = 0,
         iterations: int = 0,
         imbalance: float | None = None,
+        cuts: int = 0,
     ) -> str:
         """Print (and return) the line of one converged load step.
 
         Args:
             imbalance: relative out-of-balance force (overall equilibrium), if known.
+            cuts: times the step was cut before this try was accepted (shown when any: a step
+                that took minutes said nothing of its rejected tries, fresh user).
         """
         self._recent.append((self.elapsed(), float(load)))
         left = self.time_left(float(load))
         unit = f" {self.load_unit}" if self.load_unit else ""
         balance = "" if imbalance is None else f"  imbalance {imbalance:.1e}"
+        cut = f"  cuts {int(cuts)}" if cuts else ""
         line = (
             f"step {step:4d}  {self.load_name} {float(load): .4e}{unit}  reaction {_reaction(reaction)} "
-            f"{self.reaction_unit}  broken {int(broken):7d}  newton {int(iterations):3d}{balance}  "
+            f"{self.reaction_unit}  broken {int(broken):7d}  newton {int(iterations):3d}{cut}{balance}  "
             f"elapsed {_duration(self.elapsed())}  left {'?' if left is None else '~' + _duration(left)}"
         )
         self.note(line)

@@ -681,7 +681,9 @@ class Recorder:
         if rec.step % self.fields_every == 0 or rec.load >= self.max_load * (1 - 1e-12):
             self.write_fields(rec)
         self.csv.write(self.columns(stepper), self.problem.comm)
-        self.progress.step(rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance)
+        self.progress.step(
+            rec.step, rec.displacement, rec.reaction, rec.broken, rec.newton, rec.imbalance, cuts=rec.cuts
+        )
 
     def write_last(self, stepper) -> None:
         """After a failure: the fields of the last accepted step (the state is back there)."""

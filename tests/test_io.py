@@ -373,8 +373,11 @@ def test_progress_lines_and_time_left(monkeypatch):
         "left ~ 30.0 s",
     ):
         assert part in line
+    assert "cuts" not in line
     printed = stream.getvalue()
     assert printed == (line + "\n" if COMM.rank == 0 else "")
+    cut = p.step(6, 0.35e-6, 1600.0, broken=40, iterations=9, cuts=2)  # its rejected tries (fresh user)
+    assert "newton   9  cuts 2  elapsed" in cut
     quiet = stdio.StringIO()
     Progress(COMM, 1.0, quiet=True, stream=quiet).step(1, 0.5, [1.0, 2.0])
     assert quiet.getvalue() == ""
