@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from . import _dolfinx as dfx
 from .bcs import BodyForce, _roller_line, external_force
 from .nodes import _fmt
-from .stress import gradient_operator, largest_principal, strain_of
+from .stress import _nodal, gradient_operator, largest_principal, strain_of
 
 # softening laws: the damage (1 - force / elastic force) that bonds stretched as far as an element
 # would have, from which the element is taken to miss a crack (brittle laws: breaking, s >= s0)
@@ -80,28 +80,26 @@ class ContinuumWatch:
         fail for displacement `u` (collective), else None."""
         if not self.examined:
             return None
-        U = dfx.function_array(u).reshape(-1, 2) if isinstance(u, dfx.Function) else np.asarray(u)
-        ratio = largest_principal(strain_of(*self._operator, U.reshape(-1, 2))) / self.s0
-        k = int(np.argmax(ratio)) if len(ratio) else -1
-        mine = (float(ratio[k]), k) if k >= 0 else (-np.inf, -1)
-        worst = max(self.model.comm.allgather(mine[:1] + (self.model.comm.rank,)))
-        if worst[0] <= 1.0:
+        comm = self.model.comm
+        ratio = largest_principal(strain_of(*self._operator, _nodal(self.model, u))) / self.s0
+        worst, root = max(comm.allgather((float(ratio.max(initial=-np.inf)), comm.rank)))
+        if worst <= 1.0:
             return None
         if self.law.brittle:
             lost = "past the stretch at which bonds break"
         else:
-            d = float(np.asarray(self.law.damage(np.array([worst[0] * self.s0])))[0])
+            d = float(np.asarray(self.law.damage(np.array([worst * self.s0])))[0])
             if d < CONTINUUM_DAMAGE:
                 return None
             lost = f"where bonds would have lost {100 * d:.0f} % of their strength"
         where = None
-        if self.model.comm.rank == worst[1]:
-            nodes = self.model.nodes
+        if comm.rank == root:
+            k, nodes = int(np.argmax(ratio)), self.model.nodes
             where = (tuple(nodes.x[nodes.cells[self.cells[k]]].mean(axis=0)), float(self.distance[k]))
-        centre, distance = self.model.comm.bcast(where, root=worst[1])
+        centre, distance = comm.bcast(where, root=root)
         return (
             f"the continuum is strained past the critical stretch: the largest principal strain is "
-            f"{worst[0]:.3g} s0 in the element at {_fmt(centre)}, {distance:.3g} from the nearest PD "
+            f"{worst:.3g} s0 in the element at {_fmt(centre)}, {distance:.3g} from the nearest PD "
             f"node, {lost}. Elements never break, so a crack cannot grow there (one that left the PD zone "
             "through a free edge, a hole or a notch, goes on in FEM uncracked) and the load from "
             "here on is too high (run.peak_before_interface is the peak before it): enlarge the PD "

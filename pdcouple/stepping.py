@@ -256,7 +256,6 @@ class LoadStepper:
         return rec
 
     # --- energies: the external work, step by step ----------------------------------------
-    # (negative_energy_note, below the class, checks the stored energy of each accepted step)
     # Trapezoids between converged states. Exact for PMB: the bonds are linear during each solve
     # (the boundary data move linearly from the last state) and break between solves, at fixed
     # boundary values, where only the applied loads do work; second order in the step for softening.
