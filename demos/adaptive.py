@@ -57,6 +57,7 @@ from pdcouple.laws import PMB, Bilinear
 from pdcouple.runner import (
     add_output_arguments,
     check_initial_box,
+    check_output,
     computed_arguments,
     interface_marks,
     interface_note,
@@ -177,7 +178,8 @@ def main(argv=None) -> int:
     refuse_inapplicable(p, args, [("k_r", args.law == "bilinear", "with --law bilinear")])
     args.k_r = cantilever.K_R if args.k_r is None else args.k_r  # None: given or not is known
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "adaptive", "args": computed_arguments(args, "reference")}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
     reference = fixed_run_summary(args.reference, comm) if args.reference else None
 
     g, boxes, model, problem, crack = build(args, comm)
@@ -200,7 +202,7 @@ def main(argv=None) -> int:
         out,
         reaction="top",
         displacement=lambda lam: lam * U,
-        fingerprint={"demo": "adaptive", "args": computed_arguments(args, "reference")},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     summary = {

@@ -62,6 +62,7 @@ from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
+    check_output,
     computed_arguments,
     interface_marks,
     interface_note,
@@ -172,7 +173,8 @@ def main(argv=None) -> int:
     )
     args.k_r = K_R if args.k_r is None else args.k_r  # None: given or not is known (refused with PMB)
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "cantilever", "args": computed_arguments(args)}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
 
     g, model, problem, crack = build(args, comm)
     front = crack_front(model, problem, g["crack_y"])  # before the run (also a resumed one's)
@@ -183,7 +185,7 @@ def main(argv=None) -> int:
         out,
         reaction="top",
         displacement=lambda lam: lam * U_MAX,
-        fingerprint={"demo": "cantilever", "args": computed_arguments(args)},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     peak, at = run.curve.peak()

@@ -130,6 +130,7 @@ from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
+    check_output,
     computed_arguments,
     interface_marks,
     interface_summary,
@@ -279,7 +280,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     check_geometry(p, args)
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "griffith", "args": computed_arguments(args, "check")}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
     g, model, problem = build(args, comm)
     run = run_steps(
         problem,
@@ -287,7 +289,7 @@ def main(argv=None) -> int:
         out,
         reaction="top",
         displacement=lambda lam: lam * g["u_max"],
-        fingerprint={"demo": "griffith", "args": computed_arguments(args, "check")},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     area = g["width"] * THICKNESS

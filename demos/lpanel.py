@@ -231,6 +231,7 @@ from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
+    check_output,
     computed_arguments,
     growth_rate,
     interface_marks,
@@ -444,7 +445,8 @@ def main(argv=None) -> int:
         p, args, [(d, coupled, "with --model coupled") for d in ("pd_box", "coarse", "growth")]
     )
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "lpanel", "args": computed_arguments(args, "check")}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
 
     model, problem, bcs, box = build(args, comm)
     d_exp, F_exp = read_experiment()
@@ -455,7 +457,7 @@ def main(argv=None) -> int:
         out,
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={"demo": "lpanel", "args": computed_arguments(args, "check")},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     peak, at = run.curve.peak()

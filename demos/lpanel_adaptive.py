@@ -58,6 +58,7 @@ from pdcouple.laws import Bilinear
 from pdcouple.runner import (
     add_output_arguments,
     check_initial_box,
+    check_output,
     computed_arguments,
     growth_rate,
     interface_marks,
@@ -171,7 +172,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     refuse_inverted_boxes(p, args, ["candidate"])
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "lpanel_adaptive", "args": computed_arguments(args, "reference")}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
     reference = fixed_run_summary(args.reference, comm) if args.reference else None
     args.reference = reference and str(reference)  # the summary.json (not in the fingerprint)
     box, region, model, problem = build(args, comm)
@@ -186,7 +188,7 @@ def main(argv=None) -> int:
         out,
         reaction="load",
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={"demo": "lpanel_adaptive", "args": computed_arguments(args, "reference")},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     phi = problem.node_damage()

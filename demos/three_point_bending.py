@@ -112,6 +112,7 @@ from pdcouple.nonlinear import DamageProblem
 from pdcouple.plot import plot_curves, plot_damage, plot_deformed, plot_model
 from pdcouple.runner import (
     add_output_arguments,
+    check_output,
     computed_arguments,
     interface_marks,
     interface_note,
@@ -284,7 +285,8 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     comm = MPI.COMM_WORLD
-    out = Path(args.out)
+    fingerprint = {"demo": "three_point_bending", "args": computed_arguments(args, "compare")}
+    out = check_output(args.out, comm, restart=args.restart, fingerprint=fingerprint)
 
     compare = compared_run(args.compare) if args.compare else None  # before the run, not after it
     g, model, problem = build(args, comm)
@@ -295,7 +297,7 @@ def main(argv=None) -> int:
         out,
         reaction=args.force,
         displacement=lambda lam: lam * args.u_max,
-        fingerprint={"demo": "three_point_bending", "args": computed_arguments(args, "compare")},
+        fingerprint=fingerprint,
         **output_options(args),
     )
     sign = -1.0 if args.force == "load" else 1.0  # the force positive (load downward, supports upward)

@@ -359,6 +359,24 @@ class Checkpoint:
         )
 
 
+def caller_mismatch(path: Path, given: dict) -> str | None:
+    """Why the checkpoint file `path` was written by another run than the caller's fingerprint
+    `given` describes (its entries only: the model's are checked once it exists); None if there is
+    no file or the entries agree (rank 0, not collective)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            stored = json.loads(str(z["meta"]))["fingerprint"]
+    except Exception as err:  # noqa: BLE001 - named as the run's own read names it
+        return (
+            f"cannot read checkpoint {path}: {type(err).__name__}: {err} (damaged, or not a pdcouple "
+            "checkpoint; remove it to start over)"
+        )
+    mine = Checkpoint(path.parent, given)
+    return mine._compare({k: stored.get(k, _MISSING) for k in mine.fingerprint})
+
+
 _MISSING = "(missing)"
 # what changed, where a digest of problem_fingerprint differs and the mesh counts do not
 _CAUSES = {

@@ -92,8 +92,18 @@ def take(out: Path, comm, restart: bool, checkpoint: Path) -> RunLock:
     return lock
 
 
-def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
-    """Why a run may not use the directory of `lock` (None: it may, the old lock taken over)."""
+def refusal(out: Path, restart: bool, checkpoint: Path) -> str | None:
+    """Why a run may not use `out` now, its lock left as it is (rank 0, not collective): the check
+    of :func:`take` made before the model is built (:func:`pdcouple.runner.check_output`)."""
+    try:
+        return _refusal(RunLock(out / LOCK), restart, checkpoint, take=False)
+    except OSError as err:
+        return f"cannot read the lock {out / LOCK}: {err}"
+
+
+def _refusal(lock: RunLock, restart: bool, checkpoint: Path, take: bool = True) -> str | None:
+    """Why a run may not use the directory of `lock` (None: it may, the old lock taken over if
+    `take`)."""
     path = lock.path
     try:
         text = path.read_text()
@@ -113,7 +123,7 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
             f"still writing its outputs there (summary, pictures); wait for it ({remove})"
         )
     if other.get("ended"):  # nothing to protect: the run ended
-        return _take_over(lock, text)
+        return _take_over(lock, text) if take else None
     if _alive(other):
         return (
             f"output directory {path.parent} is in use by another run ({who}): two runs there would "
@@ -134,6 +144,8 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path) -> str | None:
             f"output directory {path.parent} holds the checkpoint of a run that did not end ({who}): "
             f"--restart resumes it (restart=True); to start over, remove {checkpoint}"
         )
+    if not take:
+        return None
     if elsewhere:  # a requeued job, a new container: --restart says that run is gone
         warnings.warn(
             f"--restart takes over the lock of a run on another host ({who})", PdcoupleWarning, stacklevel=3

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -34,10 +35,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .checkpoint import FILE as CHECKPOINT_FILE
-from .checkpoint import Checkpoint, problem_fingerprint
+from .checkpoint import Checkpoint, caller_mismatch, problem_fingerprint
 from .errors import ConvergenceError, PdcoupleError, check_integer, on_every_rank, raise_on_all
 from .fields import FieldWriter, finish_fields
 from .io import CsvLog, Progress, run_on_root
+from .lock import refusal as lock_refusal
 from .lock import take as take_lock
 from .stepping import Curve, LoadStepper, StepControl, StepRecord
 from .stress import stress_fields
@@ -601,6 +603,52 @@ def _finish_killed_fields(out: Path, comm, progress, before: float | None) -> No
             progress.note(f"finished {path} (left open by the run that stopped)")
     except PdcoupleError as err:
         progress.note(f"{err}; the run goes on")
+
+
+def check_output(out: str | Path, comm, *, restart: bool = False, fingerprint: dict | None = None) -> Path:
+    """Refuse, before the model is built, an output directory that :func:`run_steps` would refuse
+    once it is (collective; a PdcoupleError on every rank). Nothing is created or taken.
+
+    Refused: `out` (or a directory on its path) is a file or not writable; another run is using
+    it; it holds the checkpoint of a run that did not end and `restart` is false; with `restart`,
+    its checkpoint was written with another `fingerprint` (the caller's entries: ``run_steps``
+    compares the model's once it exists). Call it as a script starts, with the arguments that it
+    will pass to :func:`run_steps`: a large model's mesh and families took minutes before a typo
+    in ``--out`` was named.
+    """
+    check_fingerprint(comm, fingerprint, FINGERPRINT_KEYS)
+    out = Path(out)
+
+    def why() -> str | None:
+        there = out
+        while not there.exists() and there != there.parent:
+            there = there.parent
+        if there == out and not out.is_dir():
+            return f"output directory {out} is a file"
+        if not there.is_dir():
+            return f"cannot create output directory {out}: {there} is a file"
+        if not os.access(there, os.W_OK | os.X_OK):
+            return (
+                f"output directory {out} is not writable"
+                if there == out
+                else (f"cannot create output directory {out}: {there} is not writable")
+            )
+        if there != out:
+            return None  # a new directory: nothing in it yet
+        checkpoint = out / CHECKPOINT_FILE
+        stale = lock_refusal(out, restart, checkpoint)
+        if stale or not (restart and fingerprint):
+            return stale
+        return caller_mismatch(checkpoint, fingerprint)
+
+    message = None
+    if comm.rank == 0:
+        try:
+            message = why()
+        except Exception as err:  # noqa: BLE001 - any failure on rank 0 must reach every rank
+            message = f"cannot check output directory {out}: {type(err).__name__}: {err}"
+    raise_on_all(comm, comm.bcast(message, root=0), PdcoupleError)
+    return out
 
 
 def start(out: str | Path, comm, fields_every: int = 1) -> tuple[Path, object, float]:

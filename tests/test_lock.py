@@ -18,13 +18,14 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from _support import COARSE_CASES, expect_error, load_demo
 from mpi4py import MPI
 
 from pdcouple.errors import PdcoupleError
 from pdcouple.lock import ENDED_GRACE, LOCK, _process_start, take
-from pdcouple.runner import Run, _step_to_end
+from pdcouple.runner import Run, _step_to_end, check_output
 
 pytestmark = pytest.mark.mpi
 
@@ -219,3 +220,61 @@ def test_a_killed_process_not_yet_reaped_is_not_a_run():
         assert not _alive({"host": socket.gethostname(), "pid": pid, "pid_start": _process_start(pid)})
     finally:
         os.waitpid(pid, 0)
+
+
+def test_check_output_names_an_unusable_directory_and_changes_nothing(out, live_pid):
+    """A demo's --out is checked as it starts: a typo was named only after the mesh, the families
+    and the problem were built (minutes for a large model)."""
+    f = out / "a file"
+    on_root(lambda: f.write_text("x"))
+    expect_error(PdcoupleError, lambda: check_output(f, COMM), f"output directory {f} is a file")
+    expect_error(PdcoupleError, lambda: check_output(f / "sub", COMM), f"{f} is a file")
+    assert check_output(out / "new" / "dir", COMM) == out / "new" / "dir"
+    assert not on_root((out / "new").exists)  # nothing created
+    write_lock(out, live_pid)
+    before = on_root(lambda: (out / LOCK).read_text())
+    expect_error(PdcoupleError, lambda: check_output(out, COMM), "in use by another run", str(live_pid))
+    write_lock(out, dead_pid())
+    checkpoint = out / "checkpoint.npz"
+    on_root(lambda: checkpoint.write_bytes(b"the killed run's"))
+    expect_error(PdcoupleError, lambda: check_output(out, COMM), "did not end", "--restart")
+    killed = on_root(lambda: (out / LOCK).read_text())
+    assert check_output(out, COMM, restart=True) == out
+    assert on_root(lambda: (out / LOCK).read_text()) == killed != before  # not taken over
+    expect_error(
+        PdcoupleError,
+        lambda: check_output(out, COMM, restart=True, fingerprint={"demo": "x"}),
+        f"cannot read checkpoint {checkpoint}",
+    )
+
+
+def test_check_output_compares_the_callers_fingerprint_with_the_checkpoints(out):
+    checkpoint = out / "checkpoint.npz"
+    stored = {"model": {"n_nodes": 10}, "demo": "plate", "args": {"steps": 6, "dx": 1e-3}}
+    on_root(lambda: np.savez(checkpoint, meta=np.array(json.dumps({"fingerprint": stored}))))
+    same = {"demo": "plate", "args": {"steps": 6, "dx": 1e-3}}
+    assert check_output(out, COMM, restart=True, fingerprint=same) == out
+    assert check_output(out, COMM, restart=True, fingerprint={**same, "args": {**same["args"], "new": None}})
+    other = {"demo": "plate", "args": {"steps": 8, "dx": 1e-3}}
+    expect_error(
+        PdcoupleError,
+        lambda: check_output(out, COMM, restart=True, fingerprint=other),
+        f"checkpoint {checkpoint} belongs to another model or parameter set",
+        "args.steps is 6 there but 8 here",
+    )
+    expect_error(
+        PdcoupleError, lambda: check_output(out, COMM, restart=True, fingerprint={"law": 1}), "pdcouple's own"
+    )
+
+
+def test_a_demo_checks_its_output_directory_before_it_builds(out, monkeypatch):
+    demo = load_demo("cantilever")
+
+    def build(*args):
+        raise AssertionError("the model was built")
+
+    monkeypatch.setattr(demo, "build", build)
+    f = out / "a file"
+    on_root(lambda: f.write_text("x"))
+    argv = [*COARSE_CASES["pd"], "--quiet", "--no-pictures", "--out", str(f)]
+    expect_error(PdcoupleError, lambda: demo.main(argv), "is a file")
