@@ -52,10 +52,10 @@ class Domain:
         return dfx.cell_name(self.mesh)
 
     def cell_tag(self, name: str | int) -> int:
-        return _lookup(name, self.cell_groups, "surface", self.source)
+        return _lookup(name, self.cell_groups, "surface", self.source, self.facet_groups)
 
     def facet_tag(self, name: str | int) -> int:
-        return _lookup(name, self.facet_groups, "curve", self.source)
+        return _lookup(name, self.facet_groups, "curve", self.source, self.cell_groups)
 
     def cells_of(self, names) -> np.ndarray:
         """Local cells (owned and ghost) in the physical surface group(s) `names`."""
@@ -69,13 +69,19 @@ class Domain:
         return idx[val == self.facet_tag(name)]
 
 
-def _lookup(name, groups: dict[str, int], kind: str, source: str) -> int:
+def _lookup(name, groups: dict[str, int], kind: str, source: str, others: dict[str, int]) -> int:
+    """The tag of group `name` among the `kind` groups; `others` are those of the other dimension
+    (a surface group given where a curve is asked for is named as one, fresh user's ``Dirichlet("PD")``)."""
     if isinstance(name, (int, np.integer)) and int(name) in groups.values():
         return int(name)
     if name in groups:
         return groups[name]
     have = ", ".join(f"'{k}' ({v})" for k, v in sorted(groups.items())) or "none"
-    raise MeshError(f"physical {kind} group {name!r} not found in {source or 'the mesh'}; groups: {have}")
+    other = "curve" if kind == "surface" else "surface"
+    hint = f" ({name!r} is a physical {other} group)" if isinstance(name, str) and name in others else ""
+    raise MeshError(
+        f"physical {kind} group {name!r} not found in {source or 'the mesh'}{hint}; {kind} groups: {have}"
+    )
 
 
 def _physical_names(gmsh, dim: int) -> dict[str, int]:
@@ -177,6 +183,7 @@ def check_model(gmsh) -> None:
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
     _check_plane(gmsh)
     _check_curve_groups(gmsh)
+    _check_stray_nodes(gmsh)
 
 
 UNION = {  # how to select two groups together without a third one overlapping them
@@ -267,10 +274,7 @@ def _check_plane(gmsh) -> None:
 def _check_curve_groups(gmsh) -> None:
     """Refuse physical-curve elements off the 2D elements: a .msh written without one of its
     physical surfaces keeps that surface's boundary curves, and dolfinx crashed on them (segfault)."""
-    parts = [
-        np.asarray(n) for _, s in gmsh.model.getEntities(2) for n in gmsh.model.mesh.getElements(2, s)[2]
-    ]
-    surface_nodes = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.uint64)
+    surface_nodes = _element_nodes(gmsh)
     for dim, tag in gmsh.model.getPhysicalGroups(1):
         for curve in gmsh.model.getEntitiesForPhysicalGroup(dim, tag):
             for nodes in gmsh.model.mesh.getElements(1, curve)[2]:
@@ -285,15 +289,102 @@ def _check_curve_groups(gmsh) -> None:
                     )
 
 
-def _on_root(comm, rank: int, work: Callable[[], None], what: str) -> None:
-    """Run gmsh work on `rank` and raise its failure on every rank."""
+def _element_nodes(gmsh) -> np.ndarray:
+    """The tags of the nodes of the 2D elements, sorted."""
+    parts = [
+        np.asarray(n) for _, s in gmsh.model.getEntities(2) for n in gmsh.model.mesh.getElements(2, s)[2]
+    ]
+    return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.uint64)
+
+
+def _stray_nodes(gmsh) -> np.ndarray:
+    """The tags of the nodes in no 2D element."""
+    tags = np.asarray(gmsh.model.mesh.getNodes()[0])
+    return np.sort(tags[~np.isin(tags, _element_nodes(gmsh))])
+
+
+def _clear_stray_points(gmsh) -> bool:
+    """Clear the mesh of the points and curves in no physical group whose nodes are all in no 2D
+    element (a geo-kernel circle arc's centre: gmsh meshes every point); whether any was cleared
+    (the node tags then have a gap). A point is kept while a curve kept ends there."""
+    stray = _stray_nodes(gmsh)
+    if len(stray) == 0:
+        return False
+    groups = gmsh.model.getPhysicalGroups()
+    grouped = {(d, int(e)) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
+
+    def loose(entity) -> bool:
+        nodes = np.asarray(gmsh.model.mesh.getNodes(*entity, includeBoundary=True)[0])
+        return entity not in grouped and len(nodes) > 0 and bool(np.isin(nodes, stray).all())
+
+    curves = {(1, int(c)) for _, c in gmsh.model.getEntities(1) if loose((1, c))}
+    points = [
+        (0, int(p))
+        for _, p in gmsh.model.getEntities(0)
+        if loose((0, p)) and all((1, int(c)) in curves for c in gmsh.model.getAdjacencies(0, p)[0])
+    ]
+    clear = sorted(curves) + points
+    if clear:
+        gmsh.model.mesh.clear(clear)
+    return bool(clear)
+
+
+def _check_stray_nodes(gmsh) -> None:
+    """Refuse nodes in no 2D element: dolfinx crashed on them (a segfault in model_to_mesh, no
+    message; a fresh user's Brazilian disc drawn with geo-kernel circle arcs, whose centre point
+    gmsh meshed as a node of its own). read_mesh and mesh_from_script clear such points first."""
+    stray = _stray_nodes(gmsh)
+    if len(stray) == 0:
+        return
+    x = gmsh.model.mesh.getNode(int(stray[0]))[0][:2]
+    raise MeshError(
+        f"{len(stray)} mesh node(s) belong to no 2D element, e.g. node {int(stray[0])} at "
+        f"({x[0]:.6g}, {x[1]:.6g}) (the centre of a circle arc: gmsh meshes every point; or a point or "
+        "curve in a physical group off the surfaces), and dolfinx cannot read them: clear their "
+        "mesh (gmsh.model.mesh.clear([(0, point)]), then gmsh.model.mesh.renumberNodes()), or build "
+        "the mesh with pdcouple.mesh_from_script or read it with pdcouple.read_mesh, which do"
+    )
+
+
+class _GmshSession:
+    """gmsh as pdcouple found it on the meshing rank: started here (finalised at the end), or the
+    caller's own session, left as it was. pdcouple builds in a model of its own and removes it, and
+    any model its script added, at the end; the caller's current model is current again. (It built
+    into the caller's current model, on top of its geometry, where gmsh aborted the process, and
+    finalised the caller's session: a fresh user's notebook.)"""
+
+    def __init__(self, gmsh):
+        self.started = not _initialised(gmsh)
+        if self.started:
+            gmsh.initialize()
+            gmsh.option.setNumber("General.Terminal", 0)
+            self.current, self.models = None, []
+        else:
+            self.current, self.models = gmsh.model.getCurrent(), list(gmsh.model.list())
+        gmsh.model.add("pdcouple")
+
+    def close(self, gmsh) -> None:
+        if self.started:
+            gmsh.finalize()
+            return
+        added = list(gmsh.model.list())
+        for name in self.models:
+            added.remove(name)
+        for name in added:
+            gmsh.model.setCurrent(name)
+            gmsh.model.remove()
+        gmsh.model.setCurrent(self.current)
+
+
+def _on_root(comm, rank: int, work: Callable[[], None], what: str, sessions: list) -> None:
+    """Run gmsh work on `rank` and raise its failure on every rank; the gmsh session it opened goes
+    to `sessions` (for :func:`_finalize`, also after a failure)."""
     message = None
     if comm.rank == rank:
         try:
             import gmsh
 
-            gmsh.initialize()
-            gmsh.option.setNumber("General.Terminal", 0)
+            sessions.append(_GmshSession(gmsh))
             work()
         except Exception as err:  # noqa: BLE001 - reported to every rank below
             message = f"{what}: {err}"
@@ -302,13 +393,13 @@ def _on_root(comm, rank: int, work: Callable[[], None], what: str) -> None:
         raise MeshError(message)
 
 
-def _finalize(comm, rank: int) -> None:
+def _finalize(comm, rank: int, sessions: list) -> None:
     import gmsh
 
-    if comm.rank == rank:
+    if comm.rank == rank and sessions:
         try:
-            gmsh.finalize()
-        except Exception:  # noqa: BLE001 - gmsh was never initialised
+            sessions.pop().close(gmsh)
+        except Exception:  # noqa: BLE001 - the caller's session changed meanwhile (its own script)
             pass
 
 
@@ -342,18 +433,19 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm, rank: int = 0) -> Domain:
         gmsh.merge(str(path))
         if path.suffix.lower() == ".geo":
             gmsh.model.mesh.generate(2)
+        _clear_stray_points(gmsh)  # the tags' gap: renumbered below, messages keep the file's tags
         check_model(gmsh)
         tags.append(_renumbered(gmsh))
         if path.suffix.lower() != ".geo":
             empty.extend(_empty_surfaces(gmsh))
 
-    tags, empty = [], []
+    tags, empty, sessions = [], [], []
     try:
-        _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh")
+        _on_root(comm, rank, load, f"cannot read {str(path)!r} as a mesh", sessions)
         file_tags = tags[0] if tags else None
         domain = from_gmsh_model(gmsh, comm, rank, source=str(path), _checked=True, _file_tags=file_tags)
     finally:
-        _finalize(comm, rank)
+        _finalize(comm, rank, sessions)
     if empty:  # on the reading rank, after the last collective call
         warnings.warn(
             f"{str(path)!r}: gmsh surface(s) {', '.join(map(str, empty))} hold no elements and belong to "
@@ -385,11 +477,14 @@ def mesh_from_script(script: str | os.PathLike, comm: MPI.Comm, rank: int = 0, *
 
     def build():
         runpy.run_path(str(script))["build"](gmsh, **params)
+        if _clear_stray_points(gmsh):
+            gmsh.model.mesh.renumberNodes()
         check_model(gmsh)
 
+    sessions = []
     try:
-        _on_root(comm, rank, build, f"gmsh script {script.name} failed")
+        _on_root(comm, rank, build, f"gmsh script {script.name} failed", sessions)
         source = f"{script.name} {params}" if params else script.name  # not "lpanel.py {}"
         return from_gmsh_model(gmsh, comm, rank, source=source, _checked=True)
     finally:
-        _finalize(comm, rank)
+        _finalize(comm, rank, sessions)

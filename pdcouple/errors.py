@@ -57,6 +57,11 @@ def _format_warning(message, category, filename, lineno, line=None, _default=war
 
 
 warnings.formatwarning = _format_warning
+# Each run's warnings, not only the first run's of a process: Python's default shows a warning once
+# per text and line of code, so the second case of a loop (a notebook cell run again) with the same
+# interface or option note said nothing (fresh user). pdcouple gives each note once per problem
+# itself; appended, the user's own filters (-W error, "ignore") come first.
+warnings.filterwarnings("always", category=PdcoupleWarning, append=True)
 
 
 class ConvergenceError(RuntimeError):

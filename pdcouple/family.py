@@ -233,7 +233,10 @@ def build_family(
     """
     tmpl = Template.make(horizon_factor, rule, correct)
     dx, n_own = grid.dx, nodes.n_owned
-    reach = tmpl.reach * dx * (1 + 1e-9)
+    # a margin of the grid's own tolerance (off_grid's 1e-6 dx): the nodes' coordinates are exact to
+    # their last bits only, 1.4e-9 dx at 100 m from the origin with dx = 1e-5 m, where 1e-9 of the
+    # reach left a family's farthest members out ("no mesh node at grid position", fresh user)
+    reach = (tmpl.reach + 1e-6) * dx
     pd_own = nodes.pd_owned
     (x_pd_all,) = _gather(comm, nodes.x[pd_own])
 

@@ -23,6 +23,7 @@ group conventions works as well.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -136,27 +137,32 @@ def grid_body(
     for k, hole in enumerate(holes):
         _check_outline(hole, region, dx, f"hole {k}")
         _check_hole(hole, k, outline, holes[:k])
-    vertices = [(f"outline vertex {k} at {_fmt(v)}", v) for k, v in enumerate(outline)]
+    # only the vertices of edges that meet the grid cut it into blocks (a polygonal disc's vertices
+    # beside the grid were refused as off its lines, fresh user)
+    near = _touching(outline, region, dx)
+    vertices = [(f"outline vertex {k} at {_fmt(outline[k])}", outline[k]) for k in near]
     _check_vertices_on_grid(vertices, region, origin, dx, OUTLINE_REMEDY)
     xh, yh = _hole_breaks(holes, region, dx, origin)
-    xb = _breaks(xs + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
-    yb = _breaks(ys + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
+    xo, yo = [outline[k][0] for k in near], [outline[k][1] for k in near]
+    xb = _breaks(xo + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
+    yb = _breaks(yo + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
     local = (
         _breaks(xh, region[0], region[2], origin[0], dx),
         _breaks(yh, region[1], region[3], origin[1], dx),
     )
-    blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes, local)
-    covered = band is None or (
-        all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)) and _is_rectangle(outline)
-    )
-    blocks, outer = _fragment(gmsh, outline, blocks, covered, holes)
-    _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
-    if outer:
-        _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine, growth)
-        if cell == "quad":
-            for t in outer:
-                gmsh.model.mesh.setRecombine(2, t)
-    _generate(gmsh, cell, outer)
+    with _occ_resolves(dx):
+        blocks, kinds = _grid_blocks(gmsh, outline, xb, yb, pd_boxes, candidate_boxes, holes, local)
+        covered = band is None or (
+            all(abs(a - b) < 1e-9 * dx for a, b in zip(region, body_box)) and _is_rectangle(outline)
+        )
+        blocks, outer = _fragment(gmsh, outline, blocks, covered, holes)
+        _constrain_blocks(gmsh, blocks, dx, cell, diagonal)
+        if outer:
+            _size_field(gmsh, blocks, dx, coarse or 10 * dx, refine, growth)
+            if cell == "quad":
+                for t in outer:
+                    gmsh.model.mesh.setRecombine(2, t)
+        _generate(gmsh, cell, outer)
     tags = [t for t, _ in blocks]
     groups = {
         "PD": [t for t, k in zip(tags, kinds) if k == "PD"],
@@ -170,6 +176,28 @@ def grid_body(
     _name_curves(gmsh, curves or {})
     if cell == "tri" and diagonal == "random":
         _randomise_diagonals(gmsh, tags, np.random.default_rng(seed))
+
+
+OCC_TOLERANCE = 1e-7  # OpenCASCADE's geometric tolerance, in the model's length unit whatever it is
+
+
+@contextmanager
+def _occ_resolves(dx: float):
+    """Name OpenCASCADE's absolute tolerance when gmsh fails on a grid of spacing near it (at dx =
+    3e-8 it raised "list index out of range" or "BRep_API: command not done", fresh user in SI)."""
+    try:
+        yield
+    except MeshError:
+        raise
+    except Exception as err:
+        if dx < 10 * OCC_TOLERANCE:
+            raise MeshError(
+                f"gmsh failed on the grid of dx = {dx:g} ({err}): OpenCASCADE's geometric tolerance is "
+                f"{OCC_TOLERANCE:g} in the model's length unit, whatever that is, and it does not resolve a "
+                "grid this fine; draw the geometry in a smaller unit (mm or um, with E, G0, the thickness "
+                "and the loads in consistent units: the results scale exactly)"
+            ) from err
+        raise
 
 
 def _check_boxes(boxes, name: str, dx: float, origin=(0.0, 0.0)) -> None:
@@ -308,19 +336,29 @@ HOLE_REMEDY = (
 )
 
 
+def _touching(polygon, region: Box, dx: float) -> list[int]:
+    """The vertices (indices, in order) of the edges of `polygon` that meet the structured region,
+    its boundary included."""
+    tol = 1e-9 * dx
+    grown = (region[0] - tol, region[1] - tol, region[2] + tol, region[3] + tol)
+    n, near = len(polygon), set()
+    for k, a in enumerate(polygon):
+        b = polygon[(k + 1) % n]
+        if _crosses_box(a, b, grown, 0.0) or _inside_any(a, [grown]) or _inside_any(b, [grown]):
+            near |= {k, (k + 1) % n}
+    return sorted(near)
+
+
 def _hole_breaks(holes, region: Box, dx: float, origin) -> tuple[list[float], list[float]]:
     """Grid breaks of the holes: the coordinates of their edges that meet the structured region."""
     xs, ys = [], []
-    tol = 1e-9 * dx
-    grown = (region[0] - tol, region[1] - tol, region[2] + tol, region[3] + tol)
     for h, hole in enumerate(holes):
-        for k, a in enumerate(hole):
-            b = hole[(k + 1) % len(hole)]
-            if _crosses_box(a, b, grown, 0.0) or _inside_any(a, [grown]):
-                vertices = [(f"hole {h}: vertex {_fmt(v)}", v) for v in (a, b)]
-                _check_vertices_on_grid(vertices, region, origin, dx, HOLE_REMEDY)
-                xs += [a[0], b[0]]
-                ys += [a[1], b[1]]
+        near = [hole[k] for k in _touching(hole, region, dx)]
+        _check_vertices_on_grid(
+            [(f"hole {h}: vertex {_fmt(v)}", v) for v in near], region, origin, dx, HOLE_REMEDY
+        )
+        xs += [v[0] for v in near]
+        ys += [v[1] for v in near]
     return xs, ys
 
 
@@ -550,12 +588,17 @@ def _is_rectangle(outline) -> bool:
 def _constrain_blocks(gmsh, blocks, dx, cell, diagonal):
     arrangement = {"right": "Right", "left": "Left", "alternate": "AlternateRight"}.get(diagonal, "Right")
     for tag, (x0, y0, x1, y1) in blocks:
+        # lengths and corners from the points themselves: OpenCASCADE grows a bounding box by its
+        # tolerance, 1e-7 in whatever unit the model is drawn (at dx = 1e-7 the edge counts came
+        # out wrong, a grid of 3,848 nodes for 3,220, fresh user), and an absolute 1e-9 box missed
+        # the corners of a model drawn in km
+        points = {abs(p) for _, p in gmsh.model.getBoundary([(2, tag)], oriented=False, recursive=True)}
+        at = {p: np.asarray(gmsh.model.getValue(0, p, []))[:2] for p in points}
         for _, c in gmsh.model.getBoundary([(2, tag)], oriented=False):
-            bb = gmsh.model.getBoundingBox(1, c)
-            length = max(bb[3] - bb[0], bb[4] - bb[1])
-            gmsh.model.mesh.setTransfiniteCurve(c, int(round(length / dx)) + 1)
+            a, b = (at[abs(p)] for _, p in gmsh.model.getBoundary([(1, c)], oriented=False))
+            gmsh.model.mesh.setTransfiniteCurve(c, int(round(float(np.abs(b - a).max()) / dx)) + 1)
         corners = [
-            gmsh.model.getEntitiesInBoundingBox(x - 1e-9, y - 1e-9, -1, x + 1e-9, y + 1e-9, 1, 0)[0][1]
+            min(at, key=lambda p, x=x, y=y: float(np.hypot(*(at[p] - (x, y)))))
             for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))
         ]
         gmsh.model.mesh.setTransfiniteSurface(tag, arrangement, corners)

@@ -159,7 +159,7 @@ def find_grid(nodes: Nodes, pd_cells: np.ndarray, cell_type: str, comm, whole: b
     edges = _cell_edges(nodes.cells[pd_cells], cell_type)
     d = np.abs(nodes.x[edges[:, 1]] - nodes.x[edges[:, 0]])
     lengths = np.linalg.norm(d, axis=1)
-    axis = np.min(d, axis=1) <= 1e-8 * lengths
+    axis = np.min(d, axis=1) <= 1e-6 * lengths  # the coordinates' last bits: 1e-8 dx at 1 km, dx = 1e-5
     dx = _common_length(lengths[axis], comm)
     if not np.isfinite(dx) and comm.allreduce(len(lengths)):
         raise MeshError(

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import re
+import runpy
+import sys
 import warnings
 from pathlib import Path
 
@@ -329,6 +331,16 @@ def test_boundary_group_not_found(model, where):
     msg = expect_error(errors.MeshError, make, "physical curve group 'rigth' not found")
     for name, tag in model.domain.facet_groups.items():
         assert f"'{name}' ({tag})" in msg
+
+
+def test_a_surface_group_given_for_a_curve_is_named_as_one(model):
+    """Dirichlet("PD", ...) said only "physical curve group 'PD' not found" (Brazilian disc user)."""
+    expect_error(
+        errors.MeshError,
+        lambda: pdc.LinearProblem(model, FIXED + [pdc.Dirichlet("PD", ux=0.0)]),
+        "physical curve group 'PD' not found in",
+        "('PD' is a physical surface group); curve groups: ",
+    )
 
 
 # --- Dirichlet conditions -------------------------------------------------------------------
@@ -953,3 +965,82 @@ def test_pure_pd_on_a_graded_mesh_says_the_whole_mesh_must_be_the_grid():
         "the PD zone is not a regular grid",
         'With pd_zone="all" every cell is PD: the whole mesh must be that grid',
     )
+
+
+def test_a_circle_arcs_centre_node_is_cleared_or_named():
+    """gmsh meshes every point, a geo-kernel circle arc's centre too: a node in no element, on which
+    dolfinx crashed in model_to_mesh (a segfault, no message: a fresh user's Brazilian disc).
+    mesh_from_script clears it (and a loose line's nodes); kept in a group, or in a model of one's
+    own, it is named."""
+    import gmsh
+
+    from pdcouple.domain import _element_nodes, from_gmsh_model
+
+    arc = HERE / "arc_plate.py"
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        runpy.run_path(str(arc))["build"](gmsh)
+    try:
+        in_cells = COMM.bcast(len(_element_nodes(gmsh)) if COMM.rank == 0 else None, root=0)
+        expect_error(
+            errors.MeshError,
+            lambda: from_gmsh_model(gmsh, COMM),
+            "1 mesh node(s) belong to no 2D element, e.g. node",
+            "at (0.5, 0.5)",
+            "renumberNodes()",
+        )
+    finally:
+        if COMM.rank == 0:
+            gmsh.finalize()
+    for kw in ({}, {"loose_curve": True}):
+        domain = pdc.mesh_from_script(arc, COMM, **kw)
+        assert domain.mesh.topology.index_map(0).size_global == in_cells
+    expect_error(
+        errors.MeshError,
+        lambda: pdc.mesh_from_script(arc, COMM, grouped_centre=True),
+        "arc_plate.py failed: 1 mesh node(s) belong to no 2D element, e.g. node 1 at (0.5, 0.5)",
+    )
+
+
+def test_a_callers_gmsh_session_is_left_as_it_was():
+    """A notebook's own gmsh session, open while mesh_from_script builds the next case: the script
+    drew into the caller's current model (gmsh aborted the process on the overlapping geometry), and
+    the session was finalised under the caller (its next call: "Could not get last error")."""
+    import gmsh
+
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("mine")
+        gmsh.model.occ.addRectangle(0.0, 0.0, 0.0, 3.0, 2.0)
+        gmsh.model.occ.synchronize()
+    try:
+        plain = pdc.mesh_from_script(BAD_MESHES, COMM, kind="interior_curve")
+        arc = pdc.mesh_from_script(HERE / "arc_plate.py", COMM)  # a script that adds a model of its own
+        assert plain.mesh.topology.index_map(2).size_global > 0 < arc.mesh.topology.index_map(2).size_global
+        if COMM.rank == 0:
+            assert gmsh.model.list() == ["", "mine"] and gmsh.model.getCurrent() == "mine"
+            assert gmsh.model.getEntities(2) == [(2, 1)] and gmsh.model.getBoundingBox(2, 1)[
+                3
+            ] == pytest.approx(3.0)
+    finally:
+        if COMM.rank == 0:
+            gmsh.finalize()
+
+
+@pytest.mark.skipif(COMM.size > 1, reason="starts a process of its own")
+def test_a_warning_is_shown_for_every_run_of_a_process():
+    """Python shows a warning once per text and line of code: the second case of a loop with the
+    same interface or option note said nothing (fresh user's parametric study). A user's filter
+    still wins."""
+    code = (
+        "import warnings, pdcouple\n"
+        "from pdcouple.errors import PdcoupleWarning\n"
+        "for _ in range(3):\n"
+        "    warnings.warn('the same note', PdcoupleWarning)\n"
+    )
+    shown = run([sys.executable, "-c", code])
+    assert shown.returncode == 0 and shown.stderr.count("PdcoupleWarning: the same note") == 3, shown.stderr
+    quiet = run([sys.executable, "-W", "ignore::UserWarning", "-c", code])
+    assert quiet.returncode == 0 and "the same note" not in quiet.stderr

@@ -121,6 +121,34 @@ def test_a_growth_without_a_band_is_refused():
         )
 
 
+DISC = """
+import math
+
+from pdcouple.gmshtools import grid_body
+
+def build(gmsh, n=64, box=(-0.004, -0.018, 0.004, 0.018)):
+    r = 0.025  # a polygonal disc, its vertices off the grid lines, the PD strip inside it
+    outline = [(r * math.cos(2 * math.pi * k / n), r * math.sin(2 * math.pi * k / n)) for k in range(n)]
+    grid_body(gmsh, outline, 1e-3, [box], 3e-3, "tri")
+"""
+
+
+@pytest.mark.mpi
+def test_a_polygonal_disc_with_the_grid_inside_meshes(tmp_path_factory):
+    """Only the vertices of edges that meet the grid must lie on its lines: a Brazilian disc's
+    64-gon, its PD strip 7 mm from the rim, was refused ("outline vertex 1 at (0.0248796,
+    0.00245043): its y lies within the structured grid", 18 mm from it; fresh user). An edge that
+    runs through the grid is still refused."""
+    d = Path(COMM.bcast(str(tmp_path_factory.mktemp("disc")) if COMM.rank == 0 else None, root=0))
+    if COMM.rank == 0:
+        (d / "disc.py").write_text(DISC)
+    COMM.barrier()
+    domain = pdc.mesh_from_script(d / "disc.py", COMM)
+    assert pdc.CoupledModel(domain, pdc.Material(30e9, 1 / 3)).n_pd == 9 * 37
+    with pytest.raises(pdc.MeshError, match="is not axis-aligned and passes through the structured grid"):
+        pdc.mesh_from_script(d / "disc.py", COMM, box=(-0.004, -0.018, 0.004, 0.024))
+
+
 def test_staircase_circle_is_the_grid_cells_whose_centres_lie_in_the_circle():
     """Its area is the count of those cells (counted independently), its vertices lie on the grid
     and none sits in the middle of a straight edge."""
@@ -378,3 +406,48 @@ def test_rectangle_takes_pd_boxes_and_holes_on_its_command_line(tmp_path):
     again = pdc.CoupledModel(pdc.read_mesh(path, COMM), pdc.Material(72e9, 1 / 3), pd_zone="PD")
     assert (again.n_pd, again.n_nodes, again.n_bonds) == (model.n_pd, model.n_nodes, model.n_bonds)
     assert "hole" in again.domain.facet_groups
+
+
+@pytest.mark.mpi
+def test_a_grid_near_the_occ_tolerance_is_meshed_right_or_named():
+    """OpenCASCADE's tolerance is 1e-7 in the model's unit, and its bounding boxes grow by it: at
+    dx = 1e-7 the grid's edge counts came out wrong (3,848 nodes for the cantilever's 3,220,
+    refused later as "not a regular grid"), at 3e-8 gmsh raised "list index out of range" (fresh
+    user in SI). The counts come from the points now; what gmsh cannot mesh is named."""
+    rectangle = Path(__file__).parent.parent / "meshes" / "rectangle.py"
+    for dx, nodes in ((1e-5, 3220), (1e-7, 3220), (1e3, 3220)):
+        domain = pdc.mesh_from_script(
+            rectangle, COMM, length=69 * dx, height=45 * dx, dx=dx,
+            pd_box=(0.0, 15 * dx, 65 * dx, 30 * dx),
+        )  # fmt: skip
+        assert domain.mesh.topology.index_map(0).size_global == nodes, dx
+    with pytest.raises(pdc.MeshError, match="OpenCASCADE.s geometric tolerance is 1e-07"):
+        dx = 3e-8
+        pdc.mesh_from_script(
+            rectangle, COMM, length=69 * dx, height=45 * dx, dx=dx,
+            pd_box=(0.0, 15 * dx, 65 * dx, 30 * dx),
+        )  # fmt: skip
+
+
+FAR = """
+from pdcouple.gmshtools import grid_body
+
+def build(gmsh, off=0.0, dx=1e-5):
+    outline = [(off, off), (off + 69 * dx, off), (off + 69 * dx, off + 45 * dx), (off, off + 45 * dx)]
+    box = (off, off + 15 * dx, off + 65 * dx, off + 30 * dx)
+    grid_body(gmsh, outline, dx, [box], None, origin=(off, off))
+"""
+
+
+@pytest.mark.mpi
+def test_a_model_far_from_the_origin_has_the_same_families(tmp_path_factory):
+    """At 100 m from the origin the coordinates of a dx = 1e-5 m grid are exact to 1.4e-9 dx, and a
+    reach of (1 + 1e-9) times the template's left the farthest members out ("no mesh node at grid
+    position", fresh user working in SI; the same plate in mm was fine)."""
+    d = Path(COMM.bcast(str(tmp_path_factory.mktemp("far")) if COMM.rank == 0 else None, root=0))
+    if COMM.rank == 0:
+        (d / "far.py").write_text(FAR)
+    COMM.barrier()
+    for off in (0.0, 100.0, 1000.0):
+        model = pdc.CoupledModel(pdc.mesh_from_script(d / "far.py", COMM, off=off), pdc.Material(1.0, 1 / 3))
+        assert model.summary()["n_bonds"] == 45888, off
