@@ -296,8 +296,9 @@ def pd_against_rollers(model, cons: Constraints) -> str | None:
         f"{count} PD nodes lie within one horizon of the roller{'s' * (len(rollers) > 1)} "
         f"{', '.join(rollers)} (the first at {_fmt(first)}): PD families stop "
         "there as at a free edge, so these nodes show PD's surface effect (not even a uniform field "
-        "is reproduced); PD does not model a symmetry plane. Model the body across it, or keep the "
-        "PD zone a horizon away from it"
+        "is reproduced). If it is a symmetry plane, PD does not model one: model the body across it, "
+        "or keep the PD zone a horizon away from it; a support on the body's own edge (a platen, say) "
+        "is a free edge to PD too, and its bonds may fail first there"
     )
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -331,6 +332,31 @@ def rigid_body_modes(model, A: PETSc.Mat) -> PETSc.NullSpace:
     return space
 
 
+def release_dropped(problem, name: str) -> None:
+    """What a problem dropped without ``destroy()`` does with its PETSc objects (its ``__del__``).
+
+    Its solver's Python contexts refer back to its PETSc objects, so none was ever freed (a fresh
+    user's loop of 16 cases grew from 212 to 911 MB). In serial they are destroyed here; under MPI a
+    destroy must come at the same point on every rank, which garbage collection does not give, so a
+    warning (rank 0) says that they stay allocated until the program ends.
+    """
+    if problem.__dict__.get("_destroyed", True) or sys.is_finalizing() or PETSc.Sys.isFinalized():
+        return
+    comm = problem.__dict__.get("comm") or problem.model.comm
+    try:
+        if comm.size == 1:
+            problem.destroy()
+        elif comm.rank == 0:
+            warnings.warn(
+                f"a {name} was dropped without destroy() under MPI: its PETSc objects stay allocated "
+                "until the program ends; use a with block, or call destroy()",
+                PdcoupleWarning,
+                stacklevel=2,
+            )
+    except Exception:  # noqa: BLE001, S110 - nothing may escape a finaliser
+        pass
+
+
 class LinearProblem:
     """K u = f for a coupled model with Dirichlet conditions and loads.
 
@@ -543,6 +569,9 @@ class LinearProblem:
         if getattr(self, "u", None) is not None:
             dfx.release(self.u)
         dfx.collect_garbage(self.model.comm)
+
+    def __del__(self) -> None:
+        release_dropped(self, "LinearProblem")
 
     def __enter__(self) -> LinearProblem:
         return self

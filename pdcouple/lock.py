@@ -117,10 +117,12 @@ def _refusal(lock: RunLock, restart: bool, checkpoint: Path, take: bool = True) 
         other = {}
     who = f"process {other.get('pid', '?')} on {other.get('host', '?')}, started {other.get('started', '?')}"
     remove = f"if no run uses it any more, remove {path}"
-    if isinstance(other.get("ended"), float) and time.time() - other["ended"] < ENDED_GRACE and _alive(other):
+    since = time.time() - other["ended"] if isinstance(other.get("ended"), float) else None
+    if since is not None and since < ENDED_GRACE and _alive(other):
         return (
             f"output directory {path.parent} is in use: its run ended, and its program ({who}) is "
-            f"still writing its outputs there (summary, pictures); wait for it ({remove})"
+            f"still writing its outputs there (summary, pictures); wait for it, at most "
+            f"{ENDED_GRACE - since:.0f} s more ({remove})"
         )
     if other.get("ended"):  # nothing to protect: the run ended
         return _take_over(lock, text) if take else None

@@ -57,6 +57,7 @@ from .linear import (
     check_prefix,
     ksp_defaults,
     refused_options,
+    release_dropped,
     rigid_body_modes,
     same_options,
     user_options,
@@ -800,6 +801,9 @@ class DamageProblem:
         if getattr(self, "u", None) is not None:
             dfx.release(self.u)
         dfx.collect_garbage(self.comm)
+
+    def __del__(self) -> None:
+        release_dropped(self, "DamageProblem")
 
     def __enter__(self) -> DamageProblem:
         return self

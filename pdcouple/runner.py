@@ -150,6 +150,17 @@ def run_steps(
         stress: also write the cell fields of :func:`pdcouple.stress.stress_fields` (strain,
             stress and the largest principal stress of every cell) with the node fields.
     """
+    if getattr(problem, "_destroyed", False):  # its PETSc objects are gone: the digests segfaulted
+        raise PdcoupleError(
+            "run_steps: the problem was destroyed (destroy() was called, or its with block ended): "
+            "make a new one to run again"
+        )
+    if not restart and problem.load >= control.max_load * (1 - 1e-12):  # one record, no word
+        raise PdcoupleError(
+            f"run_steps: the problem is at load factor {problem.load:g} already, the control's max_load "
+            f"{control.max_load:g}: nothing to run (a notebook cell run again?); make a new problem, "
+            "or give a larger max_load to go on from here"
+        )
     check_fingerprint(problem.comm, fingerprint, FINGERPRINT_KEYS)
     out, comm, t0 = start(out, problem.comm, fields_every)
     lock = take_lock(out, comm, restart, out / CHECKPOINT_FILE)

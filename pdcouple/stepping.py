@@ -35,6 +35,10 @@ if TYPE_CHECKING:
 SEQUENTIAL_TIE = 1e-9
 
 
+# what a convergence failure adds when a damage relaxation past the limit point was tried too
+RELAX_FAILED = "; a damage relaxation past the limit point, tried then, did not converge either"
+
+
 @dataclass
 class StepControl:
     """Parameters of the load stepping.
@@ -202,6 +206,9 @@ class LoadStepper:
         self.reaction, self.component = reaction, component
         self.displacement = displacement or (lambda lam: lam)
         self._displaced = displacement is not None  # else the "displacement" is the load factor
+        if self._displaced:
+            note = displacement_note(problem, reaction, component, self.displacement, self.control.max_load)
+            problem.warn_once("displacement", note)
         self.on_step, self.progress, self.checkpoint = on_step, progress, checkpoint
         self.curve = Curve()
         self.increment = self.control.max_load / self.control.steps
@@ -375,13 +382,14 @@ class LoadStepper:
                     break
                 p.restore(snap)
                 cuts += 1
+                relaxed = False
                 if self.increment * 0.5 < self._min_step * (1 - 1e-12) and not p.law.smooth:
                     # Smallest step and still no convergence: the branch turns back here and
                     # the state jumps. Relax a little past the limit point: right at it the
                     # relaxation crawls (the lost equilibrium is a bottleneck).
                     target = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
                     self._begin_try()
-                    res = self._relax(target)
+                    res, relaxed = self._relax(target), True
                     self.newton_total += res.iterations
                     ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
                     if ok:
@@ -395,7 +403,8 @@ class LoadStepper:
                     raise ConvergenceError(
                         f"step {step + 1}: no convergence at {self._where(target)} after {cuts} "
                         f"cut(s) of this step, to an increment of {2 * self.increment:.6g} of the load "
-                        f"factor (the smallest allowed: {self._min_step:.6g}); last residual norm "
+                        f"factor (halved again it would be below the smallest allowed, "
+                        f"{self._min_step:.6g}{RELAX_FAILED if relaxed else ''}); last residual norm "
                         f"{residual:.3e}{self._force_control_hint()}"
                     )
             step += 1
@@ -459,6 +468,46 @@ class LoadStepper:
 
 # relative to the largest stored energy of the run: below it, round-off of a nearly unloaded body
 NEGATIVE_ENERGY = 1e-6
+
+
+def displacement_note(problem, reaction: str, component: int, displacement, max_load: float) -> str | None:
+    """The warning (the same on every rank) when the curve's displacement at the last load factor is
+    neither the one the reaction's own condition imposes there nor its motion relative to another
+    condition's (two grips pulled apart), else None (collective).
+
+    Checked where that condition imposes one non-zero value on all its nodes in the reaction's
+    component (a grip, a platen); signs are the caller's convention. A fresh user's curve came out
+    four times too soft: ``displacement=lambda lam: lam * 4e-5`` with ``uy = 1e-5`` imposed.
+    """
+    cons = problem.constraints
+    values = [_uniform_value(problem.comm, cons, k, component) for k in range(len(cons.labels))]
+    own = values[cons.labels.index(reaction)]
+    if own is None or own == 0.0:
+        return None  # nothing imposed there, or not one value (a rotation, a support)
+    given = float(displacement(max_load))
+    accepted = {abs(max_load * (own - other)) for other in values if other is not None} | {
+        abs(max_load * own)
+    }
+    if any(abs(abs(given) - a) <= 1e-6 * a for a in accepted):
+        return None
+    imposed = max_load * own
+    return (
+        f"the curve's displacement at load factor {max_load:g} is {given:.6g}, but condition {reaction!r}, "
+        f"whose reaction is the curve's force, imposes u{'xy'[component]} = {imposed:.6g} there: the "
+        f"curve's displacement axis is {abs(given / imposed):.4g} times the imposed one (its stiffness "
+        f"the inverse); give displacement=lambda lam: lam * {abs(own):.6g} (or its negative, or the "
+        "motion relative to another condition's)"
+    )
+
+
+def _uniform_value(comm, cons, k: int, component: int) -> float | None:
+    """The value condition `k` imposes on all its nodes in `component` at load factor 1, or None if
+    it imposes none there or not one value (collective)."""
+    mine = (cons.owner == k) & (cons.dofs % 2 == component)
+    v = cons.values[mine]
+    lo = comm.allreduce(float(v.min()) if len(v) else math.inf, op=MPI.MIN)
+    hi = comm.allreduce(float(v.max()) if len(v) else -math.inf, op=MPI.MAX)
+    return lo if math.isfinite(lo) and lo == hi else None
 
 
 def negative_energy_note(step: int, elastic: float, largest: float) -> str | None:

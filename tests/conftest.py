@@ -1,6 +1,9 @@
 """Fixtures shared by the test files."""
 
+import getpass
+import hashlib
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -20,6 +23,19 @@ def _import_pdcouple_without_pytests_command_line() -> None:
 
 
 _import_pdcouple_without_pytests_command_line()
+
+
+def pytest_configure(config) -> None:
+    """Under mpirun, a temporary directory root of each rank's own: the ranks' pytest processes
+    shared /tmp/pytest-of-<user> and each cleaned the others' old directories as they wrote in
+    them ("OSError: Directory not empty: .../garbage-...", exit status 1 after every test had
+    passed on 3 ranks). Named after the checkout, so that runs of two clones do not meet either;
+    pytest empties it as it starts."""
+    comm = MPI.COMM_WORLD
+    if comm.size > 1 and not config.option.basetemp:
+        root = Path(tempfile.gettempdir()) / f"pytest-of-{getpass.getuser()}"
+        tag = hashlib.sha1(str(config.rootpath).encode()).hexdigest()[:8]
+        config.option.basetemp = str(root / f"mpi-{tag}-rank{comm.rank}-of-{comm.size}")
 
 
 @pytest.fixture

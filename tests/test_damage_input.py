@@ -390,9 +390,11 @@ def test_snes_failure_stops_the_run(model, out_dir):
     assert numbers_after(msg, "(displacement") == pytest.approx(2e-5 * lam, rel=1e-5)
     halvings = round(math.log2(1 / control.min_fraction))  # down to the smallest step, and one more
     assert f"after {halvings + 1} cut(s) of this step, to an increment of " in msg
-    assert numbers_after(msg, "the smallest allowed:") == pytest.approx(
+    # the last try's increment, above the smallest (Brazilian disc user: it read as a stop too early)
+    assert numbers_after(msg, "halved again it would be below the smallest allowed,") == pytest.approx(
         control.min_fraction / control.steps, rel=1e-5
     )
+    assert "relaxation" not in msg  # PMB: none tried
     assert numbers_after(msg, "last residual norm") > 0
     assert "force control" not in msg  # the right end is pulled by a displacement
     curve, saved = read_curve(out / "curve.csv"), read_checkpoint(out / "checkpoint.npz")
@@ -855,7 +857,7 @@ def test_fresh_user_messages(out_dir):
         )
     COMM.barrier()
     domain = pdc.mesh_from_script(script, COMM)
-    expect_error(pdc.PdcoupleError, lambda: domain.cell_tag("Pd"), "not found in plate.py; groups")
+    expect_error(pdc.PdcoupleError, lambda: domain.cell_tag("Pd"), "not found in plate.py; surface groups")
 
 
 def _strip_model():

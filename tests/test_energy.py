@@ -205,3 +205,34 @@ def test_a_negative_stored_energy_is_warned_of_once(monkeypatch, at):
     assert len(negative) == int(comm.rank == 0), texts
     if negative:
         assert negative[0].startswith(f"the stored (elastic) energy is negative at step {at} (")
+
+
+@pytest.mark.mpi
+def test_a_curve_displacement_that_is_not_the_imposed_one_is_warned_of():
+    """``displacement=lambda lam: lam * 4e-5`` with uy = 1e-5 imposed on the reaction's grip gave a
+    curve four times too soft, silently (Brazilian disc user). The imposed value, its negative and
+    the grips' opening (top +U, bottom -U: 2 U) are what a curve may show."""
+    import warnings
+
+    from pdcouple.errors import PdcoupleWarning
+    from pdcouple.stepping import LoadStepper
+
+    _, _, problem, _ = build("coupled")
+    U = cantilever.U_MAX
+    seen = {}
+    for factor in (4.0, 1.0, -1.0, 2.0):
+        problem._warned.discard("displacement")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            LoadStepper(
+                problem, StepControl(steps=5), reaction="top", displacement=lambda lam, f=factor: lam * f * U
+            )
+        seen[factor] = [str(w.message) for w in caught if issubclass(w.category, PdcoupleWarning)]
+    problem.destroy()
+    if comm.rank != 0:
+        assert not any(seen.values())
+        return
+    assert len(seen[4.0]) == 1, seen
+    assert "the curve's displacement at load factor 1 is 4.8e-06, but condition 'top'" in seen[4.0][0]
+    assert "imposes uy = 1.2e-06 there" in seen[4.0][0] and "4 times the imposed one" in seen[4.0][0]
+    assert not seen[1.0] and not seen[-1.0] and not seen[2.0]

@@ -58,11 +58,66 @@ def test_an_options_prefix_petsc_cannot_take_is_refused(model, make, prefix):
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts a process of its own")
 def test_no_petsc_object_is_left_behind():
-    """PETSc's log counts the objects made and destroyed: a solved problem in a `with` block, and
-    constructors that refuse their input (after they made their matrix), leave none alive."""
+    """PETSc's log counts the objects made and destroyed: a solved problem in a `with` block, one
+    dropped without destroy(), and constructors that refuse their input (after they made their
+    matrix), leave none alive."""
     proc = run([sys.executable, str(HERE / "petsc_objects.py")], timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert len(cases) == 9
+    assert len(cases) == 11
     for case in cases:
         assert case["after"] == case["before"], case
+
+
+def test_a_dropped_problem_is_freed_in_serial_and_named_under_mpi(model):
+    """A loop's problems dropped without destroy() kept every PETSc object (16 cases: 212 -> 911
+    MB, fresh user). In serial they are freed (test_no_petsc_object_is_left_behind counts them);
+    under MPI a destroy must come at the same point on every rank, so rank 0 says they stay."""
+    import gc
+    import warnings
+
+    for make in (lambda: pdc.LinearProblem(model, BCS), lambda: DamageProblem(model, None, BCS)):
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            problem = make()
+            problem.solve(1.0) if isinstance(problem, DamageProblem) else problem.solve()
+            del problem
+            gc.collect()
+        said = [str(w.message) for w in seen if issubclass(w.category, pdc.PdcoupleWarning)]
+        assert len(said) == int(COMM.size > 1 and COMM.rank == 0), said
+        assert all("was dropped without destroy() under MPI: its PETSc objects stay" in m for m in said)
+
+
+def test_run_steps_on_a_destroyed_problem_raises(model, tmp_path):
+    """It crashed the process (a segfault in the checkpoint's digests, no message: fresh user)."""
+    from pdcouple.runner import run_steps
+    from pdcouple.stepping import StepControl
+
+    with DamageProblem(model, PMB(model.critical_stretch(G0=1.0)), BCS) as problem:
+        pass
+    out = Path(COMM.bcast(str(tmp_path), root=0))
+    expect_error(
+        pdc.PdcoupleError,
+        lambda: run_steps(problem, StepControl(steps=2), out, reaction="pull", component=0, quiet=True),
+        "run_steps: the problem was destroyed",
+    )
+
+
+def test_run_steps_on_a_finished_problem_says_there_is_nothing_to_run(model, tmp_path):
+    """Run again on a problem at its max_load (a notebook cell run twice), it gave one record and
+    the state's reaction as the curve's peak (402.86 N for a run's 641.97 N), without a word."""
+    from pdcouple.runner import run_steps
+    from pdcouple.stepping import StepControl
+
+    out = Path(COMM.bcast(str(tmp_path), root=0))
+    with DamageProblem(model, PMB(1.0), BCS) as problem:
+        problem.solve(1.0)
+        expect_error(
+            pdc.PdcoupleError,
+            lambda: run_steps(problem, StepControl(steps=2), out, reaction="pull", component=0, quiet=True),
+            "the problem is at load factor 1 already, the control's max_load 1: nothing to run",
+        )
+        run = run_steps(
+            problem, StepControl(steps=2, max_load=2.0), out, reaction="pull", component=0, quiet=True
+        )
+        assert run.ok and run.curve.records[-1].load == 2.0

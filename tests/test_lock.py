@@ -168,7 +168,8 @@ def test_an_ended_run_keeps_its_directory_while_its_program_writes_there(out, li
     """A demo writes its summary.json and pictures after the run: a run started meanwhile was
     accepted (and its clean-up undone). Another process's ended lock is refused for ENDED_GRACE s."""
     write_lock(out, live_pid, ended=on_root(lambda: time.time() - 1.0))
-    expect_error(PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "still writing")
+    msg = expect_error(PdcoupleError, lambda: take(out, COMM, False, out / "checkpoint.npz"), "still writing")
+    assert 55 <= float(msg.split("at most ")[1].split(" s more")[0]) <= ENDED_GRACE  # how long (fresh user)
     write_lock(out, live_pid, ended=on_root(lambda: time.time() - 2 * ENDED_GRACE))
     take(out, COMM, False, out / "checkpoint.npz").release()
 

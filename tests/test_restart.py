@@ -69,15 +69,17 @@ def completed_steps(out: Path) -> int:
 
 def kill_after(cmd: list[str], out: Path, step: int, timeout: float = 180) -> None:
     """Start `cmd`, SIGKILL it (mpirun and every rank) once `out`/curve.csv holds `step`."""
-    with open(out.parent / f"{out.name}.stderr", "w") as err:
+    log = out.parent / f"{out.name}.log"
+    with open(log, "w") as err:
         proc = subprocess.Popen(
-            cmd, stdout=subprocess.DEVNULL, stderr=err, env=MPI_ENV, start_new_session=True
+            cmd, stdout=err, stderr=subprocess.STDOUT, env=MPI_ENV, start_new_session=True
         )
         t0 = time.monotonic()
         try:
             while completed_steps(out) < step:
                 if proc.poll() is not None:
-                    pytest.fail(f"run ended (status {proc.returncode}) before step {step}")
+                    tail = log.read_text()[-2000:]  # a convergence failure is told on stdout
+                    pytest.fail(f"run ended (status {proc.returncode}) before step {step}: {tail}")
                 if time.monotonic() - t0 > timeout:
                     pytest.fail(f"step {step} not reached after {timeout} s")
                 time.sleep(0.005)
