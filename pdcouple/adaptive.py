@@ -493,7 +493,7 @@ def run_adaptive(
     out: str | Path,
     *,
     fingerprint: dict | None = None,
-    load_unit: str = "m",
+    load_unit: str | None = None,
     **options,
 ) -> RunResult:
     """Run the load history of an adaptive problem, writing results under `out`.
@@ -509,7 +509,11 @@ def run_adaptive(
     """
 
     def configure(stepper: AdaptiveStepper, rec, progress) -> None:
-        rec.columns, rec.header = _columns, _HEADER.format(unit=load_unit)
+        unit, length = (
+            problem.model.length_unit if load_unit is None else load_unit,
+            problem.model.length_unit,
+        )
+        rec.columns, rec.header = _columns, _HEADER.format(unit=unit, length=length)
         stepper.notify = progress.note
         stepper.on_grow = lambda *_: rec.writer.relabel(problem.model)
 
@@ -528,7 +532,7 @@ _HEADER = (
     "load history of an adaptive pdcouple run; displacement in {unit}, reaction in N,\n"
     "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,\n"
     "imbalance = |sum of internal forces| / load scale, n_pd = PD nodes after the step,\n"
-    "work, elastic_energy, dissipated (N m): as in a fixed-zone run's curve.csv; a growth changes\n"
+    "work, elastic_energy, dissipated (N {length}): as in a fixed-zone run's curve.csv; a growth changes\n"
     "the elastic energy at a fixed displacement, and the dissipated energy by as much"
 )
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from .errors import PdcoupleError
 from .figure import check_size
+from .geometry import LENGTH_UNITS
 from .nodes import _fmt
 from .runner import refuse_inapplicable
 
@@ -52,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="exact",
         choices=["exact", "linear", "none"],
         help="partial-volume rule (default exact)",
+    )
+    p.add_argument(
+        "--length-unit",
+        default="m",
+        choices=list(LENGTH_UNITS),
+        help="the unit of the mesh's coordinates, for the labels (default m)",
     )
     p.add_argument("--picture", metavar="PNG", help="also draw the model (elements, PD nodes, one family)")
     p.add_argument(
@@ -124,6 +131,7 @@ def inspect(args, comm) -> int:
         horizon_factor=args.horizon_factor,
         partial_volume=args.partial_volume,
         check_poisson=False,
+        length_unit=args.length_unit,
     )
     report = model_report(model)
     s = report["summary"]
@@ -136,10 +144,10 @@ def inspect(args, comm) -> int:
     )
     if model.grid is not None:
         g = model.grid
-        out.row("PD grid", f"dx = {g.dx:.6g} m from origin {_fmt(g.origin)}")
+        out.row("PD grid", f"dx = {g.dx:.6g} {model.length_unit} from origin {_fmt(g.origin)}")
         out.row(
             "horizon",
-            f"delta = {model.horizon:.6g} m = {model.horizon_factor:g} dx, "
+            f"delta = {model.horizon:.6g} {model.length_unit} = {model.horizon_factor:g} dx, "
             f"{len(model.family.template.beta)} bonds in a full family, "
             f"partial volume {model.partial_volume}",
         )

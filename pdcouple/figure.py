@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import LENGTH_UNITS
 from .io import PD_CELL, MeshData, atomic_write, run_on_root
 
 Size = tuple[int, int]
@@ -157,13 +158,11 @@ def _wrap(text: str, width_px: float, font_px: float) -> str:
     return "\n".join(textwrap.fill(line, chars) for line in text.splitlines())
 
 
-def _unit(extent: float) -> tuple[float, str]:
-    """Length unit that puts the extent between 1 and 1000."""
-    if extent >= 1.0:
-        return 1.0, "m"
-    if extent >= 1e-3:
-        return 1e-3, "mm"
-    return 1e-6, "\u00b5m"
+def _unit(extent: float, base: str = "m") -> tuple[float, str]:
+    """Length unit that puts the extent between 1 and 1000: (its size in `base` units, its name)."""
+    metres = extent * LENGTH_UNITS[base]
+    shown = next((u for u in (("m", 1.0), ("mm", 1e-3)) if metres >= u[1]), ("\u00b5m", 1e-6))
+    return shown[1] / LENGTH_UNITS[base], shown[0]
 
 
 def _add_legend(fig, size: Size, handles: Sequence, font: float) -> float:
@@ -196,6 +195,7 @@ def _compose(
     *,
     colorbar: dict | None = None,
     legend: Sequence = (),
+    length_unit: str = "m",
 ) -> None:
     """Render the panels and lay them out with matplotlib; save the PNG atomically."""
     import matplotlib
@@ -213,7 +213,7 @@ def _compose(
             panel.title = _wrap(panel.title, box[2], _pt(font, 1.1) * DPI / 72)
         boxes = _layout(size, panels, colorbar is not None, legend_px, font)
         extent = max(max(p.bounds[1] - p.bounds[0], p.bounds[3] - p.bounds[2]) for p in panels)
-        unit = _unit(extent)
+        unit = _unit(extent, length_unit)
         for panel, box in zip(panels, boxes, strict=True):
             panel.box = box
             panel.view = _fit_view(panel.bounds, box[2], box[3], panel.margin)
@@ -281,14 +281,15 @@ def handles(entries: Sequence[tuple[str, str, str]]) -> list:
     return out
 
 
-def draw_on_root(comm, path, size: Size, build: Callable) -> Path:
-    """Run `build()` -> (panels, options) on rank 0 and compose the PNG there."""
+def draw_on_root(comm, path, size: Size, build: Callable, length_unit: str = "m") -> Path:
+    """Run `build()` -> (panels, options) on rank 0 and compose the PNG there (axes in units
+    chosen from `length_unit`, the coordinates' own)."""
     path = Path(path)
 
     def work():
         with vtk_loading():
             panels, options = build()
-            _compose(path, size, panels, **options)
+            _compose(path, size, panels, length_unit=length_unit, **options)
 
     run_on_root(comm, work, f"cannot draw {path}")
     return path

@@ -50,6 +50,10 @@ def _param(p, d, x):
     return np.einsum("...i,...i->...", x - p, d) / np.einsum("...i,...i->...", d, d)
 
 
+# the length units labels can name, in metres (CoupledModel(length_unit=...): labels only)
+LENGTH_UNITS = {"km": 1e3, "m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "nm": 1e-9}
+
+
 class Boundary:
     """Outline of the body as a set of segments, identical on every rank.
 

@@ -30,7 +30,7 @@ from .errors import (
     same_on_every_rank,
 )
 from .family import MOMENT_TOLERANCE, RULES, Family, _gather, build_family, elastic_moment_error
-from .geometry import Boundary
+from .geometry import LENGTH_UNITS, Boundary
 from .material import (
     PLANES,
     Material,
@@ -103,6 +103,9 @@ class CoupledModel:
             exactly the continuum elastic response (see
             :func:`pdcouple.family.moment_correction`); off by default, as in
             the thesis.
+        length_unit: the unit of the mesh's coordinates, for the labels of pictures and
+            messages only (``"m"``, ``"mm"``, ...: :data:`pdcouple.geometry.LENGTH_UNITS`);
+            the solver takes any consistent units.
     """
 
     def __init__(
@@ -118,6 +121,7 @@ class CoupledModel:
         band_poisson: bool = False,
         check_poisson: bool = True,
         moment_correction: bool = False,
+        length_unit: str = "m",
         _warn: bool = True,
     ):
         self.domain = domain
@@ -138,6 +142,7 @@ class CoupledModel:
             band_poisson=band_poisson,
             check_poisson=check_poisson,
             moment_correction=moment_correction,
+            length_unit=length_unit,
         )
         same_on_every_rank(self.comm, "the model's parameters", repr(given), MaterialError)
         _refuse_ranks_without_cells(domain)
@@ -150,6 +155,9 @@ class CoupledModel:
         self.horizon_factor = float(horizon_factor)
         self.partial_volume = choose("partial_volume", partial_volume, RULES)
         self.moment_correction = bool(moment_correction)
+        # what the coordinates are in, for labels only (pictures, inspect, messages): the solver
+        # takes any consistent units, the pictures had taken every model for one in metres
+        self.length_unit = choose("length_unit", length_unit, tuple(LENGTH_UNITS))
         mesh = domain.mesh
         self.V = dfx.vector_space(mesh)
         pd_cells = self._pd_cells(pd_zone)

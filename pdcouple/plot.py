@@ -116,7 +116,9 @@ def plot_model(
 
     def build():
         has_pd = bool(mesh.is_pd.any())
-        overview = Panel(title or _model_title(summary), box_of(mesh.x), _overview_drawer(mesh))
+        overview = Panel(
+            title or _model_title(summary, model.length_unit), box_of(mesh.x), _overview_drawer(mesh)
+        )
         entries = [("patch", FEM_COLOUR, "FEM element")] if (mesh.kind == FEM).any() else []
         if (mesh.kind == HYBRID).any():
             entries.append(("patch", HYBRID_COLOUR, "hybrid element (FEM touching PD nodes)"))
@@ -130,7 +132,7 @@ def plot_model(
         own = shown.i == n
         hybrid = int((~mesh.is_pd[shown.j[own]]).sum())
         family = Panel(
-            f"family of the PD node at ({mesh.x[n, 0]:.4g}, {mesh.x[n, 1]:.4g}) m: "
+            f"family of the PD node at ({mesh.x[n, 0]:.4g}, {mesh.x[n, 1]:.4g}) {model.length_unit}: "
             f"{int(own.sum())} bonds, {hybrid} hybrid" + (f", {cut} broken (not drawn)" if cut else ""),
             zoom,
             _family_drawer(mesh, shown, n),
@@ -143,15 +145,15 @@ def plot_model(
         entries.append(("line", HORIZON_COLOUR, "horizon"))
         return [overview, family], {"legend": handles(entries)}
 
-    return draw_on_root(model.comm, path, size, build)
+    return draw_on_root(model.comm, path, size, build, model.length_unit)
 
 
-def _model_title(s: Mapping) -> str:
+def _model_title(s: Mapping, unit: str = "m") -> str:
     text = (
         f"{s['n_nodes']} nodes ({s['n_pd_nodes']} PD), {s['n_cells']} {s['cell_type']}s, {s['n_bonds']} bonds"
     )
     if s["dx"]:
-        text += f"\ndx = {s['dx']:.3g} m, horizon $\\delta$ = {s['horizon'] / s['dx']:.3g} dx"
+        text += f"\ndx = {s['dx']:.3g} {unit}, horizon $\\delta$ = {s['horizon'] / s['dx']:.3g} dx"
     return text
 
 
@@ -349,7 +351,7 @@ def _field_map(
         }
         return [panel], options
 
-    return draw_on_root(model.comm, path, size, build)
+    return draw_on_root(model.comm, path, size, build, model.length_unit)
 
 
 def _window(window) -> tuple[float, float, float, float]:
@@ -519,7 +521,7 @@ def plot_deformed(
         path,
         np.linalg.norm(U, axis=1),
         title=title or f"deformed configuration (displacements \u00d7 {scale:.3g})",
-        label="|u| (m)",
+        label=f"|u| ({model.length_unit})",
         cmap=cmap,
         clim=None,
         size=size,

@@ -119,7 +119,7 @@ def run_steps(
     quiet: bool = False,
     fields_every: int = 1,
     load_name: str = "U",
-    load_unit: str = "m",
+    load_unit: str | None = None,
     driver: Run = Run(),
     on_step: Callable[[LoadStepper, StepRecord], None] | None = None,
     stress: bool = False,
@@ -139,7 +139,8 @@ def run_steps(
         restart: resume from ``out/checkpoint.npz`` if present.
         quiet: no progress lines.
         fields_every: write XDMF fields every n steps (and at the last one).
-        load_name, load_unit: label and unit of the load in the progress lines.
+        load_name, load_unit: label and unit of the load in the progress lines (the unit: the
+            model's ``length_unit`` if None).
         driver: the kind of run (:class:`Run`; :func:`pdcouple.adaptive.run_adaptive` passes its own).
         on_step: ``f(stepper, record)`` on every rank for the initial state (step 0) and after
             each accepted step, once its checkpoint and fields are written (``stepper.problem``,
@@ -162,6 +163,7 @@ def run_steps(
             "or give a larger max_load to go on from here"
         )
     check_fingerprint(problem.comm, fingerprint, FINGERPRINT_KEYS)
+    load_unit = problem.model.length_unit if load_unit is None else load_unit
     out, comm, t0 = start(out, problem.comm, fields_every)
     lock = take_lock(out, comm, restart, out / CHECKPOINT_FILE)
     try:  # until the run starts: a refusal (another run's checkpoint, say) leaves no lock
@@ -286,7 +288,7 @@ def _recording(
         return xdmf, None
     checkpoint.fields = [*(checkpoint.fields_before or []), str(xdmf)]
     rec = Recorder(problem, xdmf, out / "curve.csv", progress, control.max_load, every, displacement, stress)
-    rec.header = _header(unit)
+    rec.header = _header(unit, problem.model.length_unit)
     if driver.configure is not None:
         driver.configure(stepper, rec, progress)
     if resumed is not None:  # the step resumed after: the new file's first (the old ones stop before)
@@ -714,7 +716,7 @@ class Recorder:
             progress.note("fields: time = load factor (the displacement does not increase with it)")
         self.writer = FieldWriter(problem.model, xdmf)
         self.columns = lambda stepper: curve_columns(stepper.curve)
-        self.header = _header("m")
+        self.header = _header(problem.model.length_unit, problem.model.length_unit)
         self.written = -1
 
     @property
@@ -762,7 +764,8 @@ def increasing(displacement, max_load: float, samples: int = 201) -> bool:
     return bool(np.all(np.diff(d) > 0))
 
 
-def _header(unit: str) -> list[str]:
+def _header(unit: str, length: str = "m") -> list[str]:
+    """curve.csv's comment lines: the displacement in `unit`, energies in N times `length`."""
     return [
         f"load history of a pdcouple run; displacement in {unit}, reaction in N,",
         "broken = physical bonds broken so far (PD-PD pairs once), newton = Newton iterations of the step,",
@@ -771,7 +774,8 @@ def _header(unit: str) -> list[str]:
         "of the step (PMB: one per round of breaking bonds; each Newton iteration solves a linear system),",
         "residual = last residual norm (N), cuts = halvings of the step, elapsed = s since the run started,",
         "work = work of the loads and reactions so far, elastic_energy = u . f_int / 2 (what unloading",
-        "gives back), dissipated = work - elastic_energy (broken and softened bonds), all three in N m",
+        "gives back), dissipated = work - elastic_energy (broken and softened bonds), all three in "
+        f"N {length}",
     ]
 
 

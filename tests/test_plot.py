@@ -288,3 +288,29 @@ def test_a_crack_path_of_one_point_draws_nothing_and_a_bad_one_is_named():
         polylines([[0.0, 1.0, 2.0]])
     with pytest.raises(PdcoupleError, match="crack 1 is not a list of"):
         polylines([[(0.0, 0.0), (1.0, 0.0)], [(0.0, "a", 1)]])
+
+
+@pytest.mark.mpi
+def test_pictures_and_the_curve_label_lengths_in_the_models_unit(tmp_path):
+    """A 0.69 mm plate drawn in mm had axes "x (mm)" running to 690, its colour bar "|u| (m)" and
+    dx "0.01 m" (fresh user working in mm-N-MPa): labels take the model's length_unit."""
+    import pdcouple as pdc
+    from pdcouple.figure import _unit
+    from pdcouple.nonlinear import DamageProblem
+    from pdcouple.runner import run_steps
+    from pdcouple.stepping import StepControl
+
+    assert _unit(0.69, "m") == (1e-3, "mm") and _unit(690.0, "mm") == (1.0, "mm")
+    factor, name = _unit(0.69, "mm")
+    assert name == "\u00b5m" and factor == pytest.approx(1e-3)
+    assert _unit(2.0, "km") == (1e-3, "m") and _unit(5.0, "m") == (1.0, "m")  # 1 m = 1e-3 km
+    plate = small_plate(COMM, "quad", coarse=4e-3)  # in m: read as mm below, the labels alone change
+    mm = pdc.CoupledModel(plate.domain, pdc.Material(2e11, 1 / 3), length_unit="mm")
+    with pytest.raises(pdc.MaterialError, match="length_unit = 'inch' is not one of 'km', 'm'"):
+        pdc.CoupledModel(plate.domain, pdc.Material(2e11, 1 / 3), length_unit="inch")
+    bcs = [pdc.Dirichlet("left", ux=0.0, uy=0.0, name="clamp"), pdc.Dirichlet("right", ux=1e-6, name="pull")]
+    out = Path(COMM.bcast(str(tmp_path), root=0))
+    with DamageProblem(mm, pdc.PMB(1.0), bcs) as problem:
+        run_steps(problem, StepControl(steps=1), out, reaction="pull", component=0, quiet=True)
+    head = COMM.bcast((out / "curve.csv").read_text()[:1200] if COMM.rank == 0 else None, root=0)
+    assert "displacement in mm, reaction in N" in head and "all three in N mm" in head
