@@ -64,6 +64,7 @@ from pdcouple.runner import (
     output_options,
     positive,
     positive_int,
+    ranks_note,
     refuse_inapplicable,
     wall_note,
 )
@@ -228,7 +229,7 @@ def main(argv=None) -> int:
             extra = (
                 f"; fixed zone: peak {ref['peak_force']:.6g} N at {ref['displacement_at_peak']:.6g} m "
                 f"({100 * ref['peak_difference']:+.2f} %), {ref['n_pd_nodes']} PD nodes, "
-                f"wall {ref['wall_time_s']:.1f} s"
+                f"wall {ref['wall_time_s']:.1f} s{ranks_note(ref.get('ranks'), comm.size)}"
             )
         print(
             f"peak {peak:.6g} N at {at:.6g} m{interface_note(summary)}; {summary['n_pd_nodes']} PD nodes "

@@ -66,6 +66,7 @@ from pdcouple.runner import (
     output_options,
     positive,
     positive_int,
+    ranks_note,
     refuse_inverted_boxes,
     wall_note,
 )
@@ -220,6 +221,7 @@ def main(argv=None) -> int:
             extra = (
                 f"; fixed zone: peak {ref['peak_force']:.6g} N ({100 * ref['peak_difference']:+.2f} %), "
                 f"{ref['n_pd_nodes']} PD nodes, wall {ref['wall_time_s']:.1f} s"
+                + ranks_note(ref.get("ranks"), comm.size)
             )
         print(
             f"peak {peak:.6g} N at {at * 1e3:.4g} mm{interface_note(summary, 1e3, 'mm')}; "

@@ -443,6 +443,15 @@ def interface_summary(run: RunResult) -> dict:
     }
 
 
+def ranks_note(theirs: int | None, mine: int) -> str:
+    """' on N ranks (this run on M)' where a compared run's rank count differs from this one's: a
+    fixed zone's 2-rank wall time beside a serial adaptive run's read as a 2.4 times speed-up (fresh
+    user on a shared 2-core machine)."""
+    if theirs is None or int(theirs) == int(mine):
+        return ""
+    return f" on {int(theirs)} rank{'s' * (int(theirs) > 1)} (this run on {int(mine)})"
+
+
 def wall_note(run: RunResult, digits: int = 1) -> str:
     """A demo's last line's wall time: this process's part, and the whole run's when it resumed a
     checkpoint (the line said the resumed part alone, the progress lines the whole)."""

@@ -869,3 +869,12 @@ def test_progress_lines_go_on_after_the_zone_grows(shared_tmp, monkeypatch, caps
     busy_steps = {int(line.split()[1]) for line in printed.splitlines() if "still solving" in line}
     assert summary["growths"] >= 1
     assert max(newton_steps) in busy_steps
+
+
+def test_a_comparison_with_a_run_on_other_ranks_says_so():
+    """A fixed zone's 2-rank wall time beside a serial adaptive run read as a 2.4 times speed-up."""
+    from pdcouple.runner import ranks_note
+
+    assert ranks_note(2, 1) == " on 2 ranks (this run on 1)"
+    assert ranks_note(1, 2) == " on 1 rank (this run on 2)"
+    assert ranks_note(2, 2) == "" and ranks_note(None, 1) == ""
