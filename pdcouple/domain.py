@@ -6,6 +6,7 @@ import numbers
 import os
 import runpy
 import warnings
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -314,8 +315,11 @@ def _clear_stray_points(gmsh) -> bool:
     grouped = {(d, int(e)) for d, t in groups for e in gmsh.model.getEntitiesForPhysicalGroup(d, t)}
 
     def loose(entity) -> bool:
-        nodes = np.asarray(gmsh.model.mesh.getNodes(*entity, includeBoundary=True)[0])
-        return entity not in grouped and len(nodes) > 0 and bool(np.isin(nodes, stray).all())
+        # its own nodes all stray, and one at least of them or of its ends (a line from the body's
+        # corner outwards goes, its end on the body stays: review)
+        own = np.asarray(gmsh.model.mesh.getNodes(*entity, includeBoundary=False)[0])
+        ends = np.asarray(gmsh.model.mesh.getNodes(*entity, includeBoundary=True)[0])
+        return entity not in grouped and bool(np.isin(own, stray).all()) and bool(np.isin(ends, stray).any())
 
     curves = {(1, int(c)) for _, c in gmsh.model.getEntities(1) if loose((1, c))}
     points = [
@@ -330,20 +334,44 @@ def _clear_stray_points(gmsh) -> bool:
 
 
 def _check_stray_nodes(gmsh) -> None:
-    """Refuse nodes in no 2D element: dolfinx crashed on them (a segfault in model_to_mesh, no
-    message; a fresh user's Brazilian disc drawn with geo-kernel circle arcs, whose centre point
-    gmsh meshed as a node of its own). read_mesh and mesh_from_script clear such points first."""
+    """Refuse the nodes in no 2D element that dolfinx crashes on (a segfault in model_to_mesh, no
+    message: a fresh user's Brazilian disc drawn with geo-kernel circle arcs, whose centre point gmsh
+    meshes as a node of its own): those of a physical point group, and any that are numbered before
+    an element's node. Numbered after them all, as gmsh's own renumbering leaves them, dolfinx drops
+    them (review). read_mesh and mesh_from_script clear the ungrouped ones first."""
     stray = _stray_nodes(gmsh)
     if len(stray) == 0:
+        return
+    for dim, tag in gmsh.model.getPhysicalGroups(0):
+        for point in gmsh.model.getEntitiesForPhysicalGroup(dim, tag):
+            held = np.intersect1d(np.asarray(gmsh.model.mesh.getNodes(0, point)[0]), stray)
+            if len(held):
+                name = gmsh.model.getPhysicalName(dim, tag) or str(tag)
+                x = gmsh.model.mesh.getNode(int(held[0]))[0][:2]
+                raise MeshError(
+                    f"physical point group '{name}' holds node {int(held[0])} at ({x[0]:.6g}, {x[1]:.6g}), "
+                    "which belongs to no 2D element, and dolfinx crashes on it: remove the point from "
+                    "the group (pdcouple reads no point groups), or put it on the surfaces' mesh"
+                )
+    if stray.min() > _element_nodes(gmsh).max():
         return
     x = gmsh.model.mesh.getNode(int(stray[0]))[0][:2]
     raise MeshError(
         f"{len(stray)} mesh node(s) belong to no 2D element, e.g. node {int(stray[0])} at "
-        f"({x[0]:.6g}, {x[1]:.6g}) (the centre of a circle arc: gmsh meshes every point; or a point or "
-        "curve in a physical group off the surfaces), and dolfinx cannot read them: clear their "
-        "mesh (gmsh.model.mesh.clear([(0, point)]), then gmsh.model.mesh.renumberNodes()), or build "
-        "the mesh with pdcouple.mesh_from_script or read it with pdcouple.read_mesh, which do"
+        f"({x[0]:.6g}, {x[1]:.6g}) (the centre of a circle arc: gmsh meshes every point), numbered "
+        "before the elements' nodes, and dolfinx crashes on them: clear their mesh "
+        "(gmsh.model.mesh.clear([(0, point)]), then gmsh.model.mesh.renumberNodes()), or build the "
+        "mesh with pdcouple.mesh_from_script or read it with pdcouple.read_mesh, which clear them"
     )
+
+
+SESSION_OPTIONS = (  # the global options pdcouple.gmshtools sets: a caller's session gets its own back
+    "Mesh.Algorithm",
+    "Mesh.RecombinationAlgorithm",
+    "Mesh.MeshSizeExtendFromBoundary",
+    "Mesh.MeshSizeFromPoints",
+    "Mesh.MeshSizeFromCurvature",
+)
 
 
 class _GmshSession:
@@ -361,19 +389,22 @@ class _GmshSession:
             self.current, self.models = None, []
         else:
             self.current, self.models = gmsh.model.getCurrent(), list(gmsh.model.list())
+            self.options = {k: gmsh.option.getNumber(k) for k in SESSION_OPTIONS}
         gmsh.model.add("pdcouple")
 
     def close(self, gmsh) -> None:
         if self.started:
             gmsh.finalize()
             return
-        added = list(gmsh.model.list())
-        for name in self.models:
-            added.remove(name)
-        for name in added:
+        for name in (Counter(gmsh.model.list()) - Counter(self.models)).elements():
             gmsh.model.setCurrent(name)
             gmsh.model.remove()
         gmsh.model.setCurrent(self.current)
+        for k, v in self.options.items():  # Mesh.MeshSizeFromPoints = 0 had taken a caller's sizes
+            gmsh.option.setNumber(k, v)
+        # gmsh keeps the last synchronised model's bounding box, which bounds the element sizes: a
+        # caller's unit square meshed with 2,449 nodes for 513 after pdcouple's 20 mm plate (review)
+        gmsh.model.occ.synchronize()
 
 
 def _on_root(comm, rank: int, work: Callable[[], None], what: str, sessions: list) -> None:

@@ -334,7 +334,8 @@ class Bilinear:
         horizon, plane = self.fitted_to
         if plane != model.plane or not math.isclose(horizon, model.horizon, rel_tol=1e-9):
             raise MaterialError(
-                f"the bilinear law's k_r = {self.k_r:.6g} comes from G_F for horizon {horizon:g}, plane "
+                f"the bilinear law's k_r = {self.k_r:.6g} comes from G_F for horizon {horizon:g} "
+                f"{model.length_unit}, plane "
                 f"{plane!r}, but the model has horizon {model.horizon:g} {model.length_unit}, plane "
                 f"{model.plane!r}: pass "
                 "model.horizon and model.plane to Bilinear.from_fracture_energy"

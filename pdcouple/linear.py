@@ -333,23 +333,22 @@ def rigid_body_modes(model, A: PETSc.Mat) -> PETSc.NullSpace:
 
 
 def release_dropped(problem, name: str) -> None:
-    """What a problem dropped without ``destroy()`` does with its PETSc objects (its ``__del__``).
+    """What a problem dropped without ``destroy()`` says (its ``__del__``; rank 0).
 
-    Its solver's Python contexts refer back to its PETSc objects, so none was ever freed (a fresh
-    user's loop of 16 cases grew from 212 to 911 MB). In serial they are destroyed here; under MPI a
-    destroy must come at the same point on every rank, which garbage collection does not give, so a
-    warning (rank 0) says that they stay allocated until the program ends.
+    Its solver's Python contexts refer back to its PETSc objects, so they are never freed (a fresh
+    user's loop of 16 cases grew from 212 to 911 MB, silently). They are not destroyed here: what a
+    caller took from the problem (``system()``'s A, ``u.vector``, a copy's solver) would go with
+    them, and its next use crashed the process (review); under MPI a destroy must also come at the
+    same point on every rank, which garbage collection does not give. So a warning names the leak.
     """
     if problem.__dict__.get("_destroyed", True) or sys.is_finalizing() or PETSc.Sys.isFinalized():
         return
     comm = problem.__dict__.get("comm") or problem.model.comm
     try:
-        if comm.size == 1:
-            problem.destroy()
-        elif comm.rank == 0:
+        if comm.rank == 0:
             warnings.warn(
-                f"a {name} was dropped without destroy() under MPI: its PETSc objects stay allocated "
-                "until the program ends; use a with block, or call destroy()",
+                f"a {name} was dropped without destroy(): its PETSc objects (matrix, solver, vectors) "
+                "stay allocated until the program ends; use a with block, or call destroy()",
                 PdcoupleWarning,
                 stacklevel=2,
             )

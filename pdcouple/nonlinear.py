@@ -171,6 +171,13 @@ class DamageProblem:
             # each warning once: an adaptive problem sets itself up again at every growth (the same
             # on every rank)
             self._warned = getattr(self, "_warned", set())
+            # the set-up's own notes, once a problem too (not checkpointed: a resumed run in a new
+            # process gives them again); Python's once-a-line default had hidden their repeats
+            self._noted = getattr(self, "_noted", set())
+            if "crack nodes" in self._noted:
+                notes = []
+            elif notes[0]:
+                self._noted.add("crack nodes")
             self._held = getattr(self, "_held", None)  # see notes_held (kept across a zone's growth)
             if "rollers" not in self._warned:
                 notes.append(pd_against_rollers(model, self.constraints))
@@ -420,7 +427,9 @@ class DamageProblem:
         """SNES from x; where Newton fails on a softening law, the secant iteration from `start`."""
         with self._options:
             self.snes.solve(None, x)
-        self._options.warn_unused(self.comm)  # the first solve has read every option it will
+        if "options" not in self._noted:  # once a problem: a zone's growth makes new Options
+            self._options.warn_unused(self.comm)  # the first solve has read every option it will
+            self._noted.add("options")
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         self._check_null_pivots()

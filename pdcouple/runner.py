@@ -643,8 +643,11 @@ def check_output(out: str | Path, comm, *, restart: bool = False, fingerprint: d
 
     def why() -> str | None:
         there = out
-        while not there.exists() and there != there.parent:
+        while not os.path.lexists(there) and there != there.parent:  # a dangling symlink is there
             there = there.parent
+        if there.is_symlink() and not there.exists():  # start()'s mkdir(exist_ok=True) raised on it
+            target = os.readlink(there)
+            return f"cannot create output directory {out}: {there} is a symlink to {target}, which is missing"
         if there == out and not out.is_dir():
             return f"output directory {out} is a file"
         if not there.is_dir():

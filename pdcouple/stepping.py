@@ -36,7 +36,9 @@ SEQUENTIAL_TIE = 1e-9
 
 
 # what a convergence failure adds when a damage relaxation past the limit point was tried too
-RELAX_FAILED = "; a damage relaxation past the limit point, tried then, did not converge either"
+RELAX_FAILED = (
+    "; a damage relaxation past the limit point, to {where}, did not converge either (the residual is its)"
+)
 
 
 @dataclass
@@ -382,14 +384,14 @@ class LoadStepper:
                     break
                 p.restore(snap)
                 cuts += 1
-                relaxed = False
+                relaxed = None  # the load factor a damage relaxation was tried to, if one was
                 if self.increment * 0.5 < self._min_step * (1 - 1e-12) and not p.law.smooth:
                     # Smallest step and still no convergence: the branch turns back here and
                     # the state jumps. Relax a little past the limit point: right at it the
                     # relaxation crawls (the lost equilibrium is a bottleneck).
-                    target = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
+                    relaxed = min(p.load + c.relax_overshoot * self._min_step, c.max_load)
                     self._begin_try()
-                    res, relaxed = self._relax(target), True
+                    res = self._relax(relaxed)
                     self.newton_total += res.iterations
                     ok, new, newton, solves, residual = res.converged, 0, res.iterations, 1, res.residual
                     if ok:
@@ -404,7 +406,7 @@ class LoadStepper:
                         f"step {step + 1}: no convergence at {self._where(target)} after {cuts} "
                         f"cut(s) of this step, to an increment of {2 * self.increment:.6g} of the load "
                         f"factor (halved again it would be below the smallest allowed, "
-                        f"{self._min_step:.6g}{RELAX_FAILED if relaxed else ''}); last residual norm "
+                        f"{self._min_step:.6g}{self._relax_failed(relaxed)}); last residual norm "
                         f"{residual:.3e}{self._force_control_hint()}"
                     )
             step += 1
@@ -414,6 +416,10 @@ class LoadStepper:
                 self.increment = min(self.increment * c.growth, self.nominal)
             self._after(rec)
         return self.curve
+
+    def _relax_failed(self, relaxed: float | None) -> str:
+        """The failure message's note of a damage relaxation tried at the smallest step, if one was."""
+        return "" if relaxed is None else RELAX_FAILED.format(where=self._where(relaxed))
 
     def _force_control_hint(self) -> str:
         """Why a run under loads alone can stop at its peak (collective: every rank raises together).
@@ -496,7 +502,8 @@ def displacement_note(problem, reaction: str, component: int, displacement, max_
         f"whose reaction is the curve's force, imposes u{'xy'[component]} = {imposed:.6g} there: the "
         f"curve's displacement axis is {abs(given / imposed):.4g} times the imposed one (its stiffness "
         f"the inverse); give displacement=lambda lam: lam * {abs(own):.6g} (or its negative, or the "
-        "motion relative to another condition's)"
+        "motion relative to another condition's), unless the curve shows another quantity on purpose "
+        "(another unit, a strain, a gauge's reading)"
     )
 
 

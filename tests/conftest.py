@@ -34,6 +34,7 @@ def pytest_configure(config) -> None:
     comm = MPI.COMM_WORLD
     if comm.size > 1 and not config.option.basetemp:
         root = Path(tempfile.gettempdir()) / f"pytest-of-{getpass.getuser()}"
+        root.mkdir(mode=0o700, exist_ok=True)  # pytest makes the basetemp without its parents
         tag = hashlib.sha1(str(config.rootpath).encode()).hexdigest()[:8]
         config.option.basetemp = str(root / f"mpi-{tag}-rank{comm.rank}-of-{comm.size}")
 

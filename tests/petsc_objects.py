@@ -8,7 +8,6 @@ not reach the rest of the suite.
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import re
@@ -81,15 +80,6 @@ def damage(m):
             p.commit()
 
 
-def dropped(make):
-    """A solved problem dropped without destroy(): freed all the same, in serial (its solver's
-    Python contexts referred back to its objects, and none was ever freed: a fresh user's loop)."""
-    p = make()
-    p.solve(1.0) if isinstance(p, DamageProblem) else p.solve()
-    del p
-    gc.collect()
-
-
 def refused(make):
     try:
         make()
@@ -127,8 +117,6 @@ CASES = {
         lambda: DamageProblem(m, None, BCS, petsc_options={"pc_type": "cholesky"})
     ),
     "inexact preonly": lambda m: not_exact(m),
-    "dropped linear": lambda m: dropped(lambda: pdc.LinearProblem(m, BCS)),
-    "dropped damage": lambda m: dropped(lambda: DamageProblem(m, PMB(m.critical_stretch(G0=5.0)), BCS)),
     "refused nodal force": lambda m: refused(
         lambda: pdc.LinearProblem(m, BCS, loads=[pdc.NodalForce(lambda x: x[0] > 1.0, (1.0, 0.0))])
     ),

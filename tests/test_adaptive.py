@@ -878,3 +878,52 @@ def test_a_comparison_with_a_run_on_other_ranks_says_so():
     assert ranks_note(2, 1) == " on 2 ranks (this run on 1)"
     assert ranks_note(1, 2) == " on 1 rank (this run on 2)"
     assert ranks_note(2, 2) == "" and ranks_note(None, 1) == ""
+
+
+@pytest.mark.mpi
+def test_a_growing_zone_gives_its_set_up_notes_once():
+    """Every growth sets the problem up again: with warnings shown for every run (not once a line),
+    the unread option and the crack through nodes were named at each of the 6 growths (review)."""
+    model = plate(COMM, pd=CRACK_ZONE, candidate=(CRACK_REGION,))
+    growth = Growth(strain_fraction=0.7, damage_distance=model.horizon, margin=0.5 * model.horizon)
+    bcs = [pdc.Dirichlet("bottom", ux=0.0, uy=0.0), pdc.Dirichlet("top", uy=2e-5, name="top")]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        problem = AdaptiveProblem(
+            model, PMB(1e-3), bcs, growth=growth, cracks=[[(0.0, 0.010), (0.012, 0.010)]],
+            petsc_options={"snes_bogus_option": 1},
+        )  # fmt: skip
+        stepper = AdaptiveStepper(problem, StepControl(steps=8), reaction="top", notify=lambda *a, **k: None)
+        stepper.run()
+        growths = len(problem.events)
+        problem.destroy()
+    said = [str(w.message) for w in seen if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert growths >= 2
+    if COMM.rank == 0:
+        assert sum("snes_bogus_option" in m for m in said) == 1, said
+        assert sum("passes through" in m and "nodes" in m for m in said) == 1, said
+
+
+def test_a_failed_relaxation_is_told_apart_from_the_steps_last_try(monkeypatch):
+    """The failure message named the relaxation's target as where the step failed ("at load
+    factor 0.5 ... to an increment of 0.0625") and did not say that a relaxation was tried
+    (review, and a Brazilian disc user's bilinear run). Both are stubbed to fail here."""
+    from pdcouple.errors import ConvergenceError
+    from pdcouple.laws import Bilinear
+    from pdcouple.nonlinear import SolveResult
+
+    problem = problem_for(plate(), law=Bilinear(1e-3, 3.0))
+    stepper = AdaptiveStepper(
+        problem, StepControl(steps=4, min_fraction=0.25), reaction=problem.constraints.labels[0]
+    )
+    monkeypatch.setattr(stepper, "_hold", lambda target: (False, 0, 1, 1, 1.0))
+    monkeypatch.setattr(problem, "relax", lambda target: SolveResult(False, 3, 2.5, -5))
+    with pytest.raises(ConvergenceError) as err:
+        stepper.run()
+    msg = str(err.value)
+    assert (
+        "no convergence at load factor 0.0625 after 3 cut(s) of this step, to an increment of 0.0625" in msg
+    )
+    relax = stepper.control.relax_overshoot * 0.0625  # from the last accepted load, 0
+    assert f"a damage relaxation past the limit point, to load factor {relax:g}, did not converge" in msg
+    problem.destroy()

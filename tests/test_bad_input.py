@@ -968,38 +968,47 @@ def test_pure_pd_on_a_graded_mesh_says_the_whole_mesh_must_be_the_grid():
 
 
 def test_a_circle_arcs_centre_node_is_cleared_or_named():
-    """gmsh meshes every point, a geo-kernel circle arc's centre too: a node in no element, on which
-    dolfinx crashed in model_to_mesh (a segfault, no message: a fresh user's Brazilian disc).
-    mesh_from_script clears it (and a loose line's nodes); kept in a group, or in a model of one's
-    own, it is named."""
+    """gmsh meshes every point, a geo-kernel circle arc's centre too: a node in no element. Numbered
+    before the elements' nodes (gmsh's renumbering off, or in a point group), dolfinx crashed on it
+    in model_to_mesh (a segfault, no message: a fresh user's Brazilian disc); numbered after them,
+    dolfinx drops it. mesh_from_script clears such points (and loose lines, one from the plate's
+    corner too); a model of one's own is refused where dolfinx would crash, naming the node."""
     import gmsh
 
     from pdcouple.domain import _element_nodes, from_gmsh_model
 
     arc = HERE / "arc_plate.py"
-    if COMM.rank == 0:
-        gmsh.initialize()
-        gmsh.option.setNumber("General.Terminal", 0)
-        runpy.run_path(str(arc))["build"](gmsh)
-    try:
-        in_cells = COMM.bcast(len(_element_nodes(gmsh)) if COMM.rank == 0 else None, root=0)
-        expect_error(
-            errors.MeshError,
-            lambda: from_gmsh_model(gmsh, COMM),
-            "1 mesh node(s) belong to no 2D element, e.g. node",
-            "at (0.5, 0.5)",
-            "renumberNodes()",
-        )
-    finally:
+
+    def own(**kw):
         if COMM.rank == 0:
-            gmsh.finalize()
-    for kw in ({}, {"loose_curve": True}):
+            gmsh.initialize()
+            gmsh.option.setNumber("General.Terminal", 0)
+            runpy.run_path(str(arc))["build"](gmsh, **kw)
+        try:
+            n = COMM.bcast(len(_element_nodes(gmsh)) if COMM.rank == 0 else None, root=0)
+            return n, from_gmsh_model(gmsh, COMM)
+        finally:
+            if COMM.rank == 0:
+                gmsh.finalize()
+
+    in_cells, trailing = own()  # the centre numbered last: read, and dropped
+    assert trailing.mesh.topology.index_map(0).size_global == in_cells
+    expect_error(
+        errors.MeshError,
+        lambda: own(renumber=False),
+        "1 mesh node(s) belong to no 2D element, e.g. node 1 at (0.5, 0.5)",
+        "numbered before the elements' nodes",
+        "renumberNodes()",
+    )
+    for kw in ({}, {"renumber": False}, {"loose_curve": True}, {"tail": True}):
         domain = pdc.mesh_from_script(arc, COMM, **kw)
-        assert domain.mesh.topology.index_map(0).size_global == in_cells
+        assert domain.mesh.topology.index_map(0).size_global == in_cells, kw
     expect_error(
         errors.MeshError,
         lambda: pdc.mesh_from_script(arc, COMM, grouped_centre=True),
-        "arc_plate.py failed: 1 mesh node(s) belong to no 2D element, e.g. node 1 at (0.5, 0.5)",
+        "arc_plate.py failed: physical point group '",
+        "' holds node ",
+        "at (0.5, 0.5), which belongs to no 2D element",
     )
 
 

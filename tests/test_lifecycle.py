@@ -58,34 +58,37 @@ def test_an_options_prefix_petsc_cannot_take_is_refused(model, make, prefix):
 
 @pytest.mark.skipif(COMM.size > 1, reason="starts a process of its own")
 def test_no_petsc_object_is_left_behind():
-    """PETSc's log counts the objects made and destroyed: a solved problem in a `with` block, one
-    dropped without destroy(), and constructors that refuse their input (after they made their
-    matrix), leave none alive."""
+    """PETSc's log counts the objects made and destroyed: a solved problem in a `with` block, and
+    constructors that refuse their input (after they made their matrix), leave none alive."""
     proc = run([sys.executable, str(HERE / "petsc_objects.py")], timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert len(cases) == 11
+    assert len(cases) == 9
     for case in cases:
         assert case["after"] == case["before"], case
 
 
-def test_a_dropped_problem_is_freed_in_serial_and_named_under_mpi(model):
-    """A loop's problems dropped without destroy() kept every PETSc object (16 cases: 212 -> 911
-    MB, fresh user). In serial they are freed (test_no_petsc_object_is_left_behind counts them);
-    under MPI a destroy must come at the same point on every rank, so rank 0 says they stay."""
+def test_a_dropped_problem_is_named_and_what_was_taken_from_it_stays_usable(model):
+    """A loop's problems dropped without destroy() kept every PETSc object, silently (16 cases:
+    212 -> 911 MB, fresh user): rank 0 names the leak. Destroyed when collected, they took the
+    objects a caller had taken with them (review: ``A, b = LinearProblem(...).system()``, then A's
+    next use crashed the process): they are not."""
     import gc
     import warnings
 
-    for make in (lambda: pdc.LinearProblem(model, BCS), lambda: DamageProblem(model, None, BCS)):
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            problem = make()
-            problem.solve(1.0) if isinstance(problem, DamageProblem) else problem.solve()
-            del problem
-            gc.collect()
-        said = [str(w.message) for w in seen if issubclass(w.category, pdc.PdcoupleWarning)]
-        assert len(said) == int(COMM.size > 1 and COMM.rank == 0), said
-        assert all("was dropped without destroy() under MPI: its PETSc objects stay" in m for m in said)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        A, b = pdc.LinearProblem(model, BCS).system()
+        gc.collect()
+        assert A.getSize()[0] == b.getSize() and A.norm() > 0  # not destroyed under the caller
+        problem = DamageProblem(model, None, BCS)
+        problem.solve(1.0)
+        del problem
+        gc.collect()
+    said = [str(w.message) for w in seen if issubclass(w.category, pdc.PdcoupleWarning)]
+    assert len(said) == 2 * int(COMM.rank == 0), said
+    assert all("was dropped without destroy(): its PETSc objects" in m for m in said)
+    b.destroy()
 
 
 def test_run_steps_on_a_destroyed_problem_raises(model, tmp_path):
