@@ -394,7 +394,7 @@ class LinearProblem:
             raise PdcoupleError(f"parameter solver = {solver!r} is not one of 'auto', 'lu', 'iterative'")
         self._destroyed = False
         self.model = model
-        dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
+        dfx.collect_garbage(model.comm)  # what petsc4py queued of objects Python dropped (collective)
         try:
             self._build(bcs, loads, petsc_options, prefix, solver)
             note = pd_against_rollers(model, self.constraints)

@@ -156,7 +156,7 @@ class DamageProblem:
         # (pdcouple.limits: a crack that left the zone through a free edge damages no such bond)
         self.continuum_load: float | None = getattr(self, "continuum_load", None)
         self._continuum = None  # its ContinuumWatch, made at the first commit
-        dfx.collect_garbage(model.comm)  # what dropped problems left queued (README "Using the library")
+        dfx.collect_garbage(model.comm)  # what petsc4py queued of objects Python dropped (collective)
         try:
             self._lowrank_options = lowrank_options(prefix, petsc_options, model.comm)
             same_options(model.comm, prefix, petsc_options)  # before any set-up that they choose

@@ -281,6 +281,18 @@ def test_an_outline_vertex_off_the_grid_lines_is_named():
     )
 
 
+def _own_rectangle(gmsh, name: str, width: float, height: float, mesh: bool = False) -> None:
+    """A gmsh session of the caller's own on rank 0, its model `name` a rectangle without groups."""
+    if COMM.rank == 0:
+        gmsh.initialize()
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add(name)
+        gmsh.model.occ.addRectangle(0.0, 0.0, 0.0, width, height)
+        gmsh.model.occ.synchronize()
+        if mesh:
+            gmsh.model.mesh.generate(2)
+
+
 def test_a_gmsh_model_of_ones_own_is_checked_on_every_rank():
     """``from_gmsh_model`` (a script's own gmsh model): a model dolfinx cannot take is refused on
     every rank (the other ranks waited in a broadcast for a failure on the gmsh rank)."""
@@ -288,13 +300,7 @@ def test_a_gmsh_model_of_ones_own_is_checked_on_every_rank():
 
     from pdcouple.domain import from_gmsh_model
 
-    if COMM.rank == 0:
-        gmsh.initialize()
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("no groups")
-        gmsh.model.occ.addRectangle(0.0, 0.0, 0.0, 1.0, 1.0)
-        gmsh.model.occ.synchronize()
-        gmsh.model.mesh.generate(2)
+    _own_rectangle(gmsh, "no groups", 1.0, 1.0, mesh=True)
     try:
         expect_error(errors.MeshError, lambda: from_gmsh_model(gmsh, COMM), "no physical surface group")
     finally:
@@ -1018,12 +1024,7 @@ def test_a_callers_gmsh_session_is_left_as_it_was():
     the session was finalised under the caller (its next call: "Could not get last error")."""
     import gmsh
 
-    if COMM.rank == 0:
-        gmsh.initialize()
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("mine")
-        gmsh.model.occ.addRectangle(0.0, 0.0, 0.0, 3.0, 2.0)
-        gmsh.model.occ.synchronize()
+    _own_rectangle(gmsh, "mine", 3.0, 2.0)
     try:
         plain = pdc.mesh_from_script(BAD_MESHES, COMM, kind="interior_curve")
         arc = pdc.mesh_from_script(HERE / "arc_plate.py", COMM)  # a script that adds a model of its own
