@@ -183,8 +183,9 @@ def check_model(gmsh) -> None:
         name = gmsh.model.mesh.getElementProperties(next(iter(types)))[0]
         raise MeshError(f"its 2D elements are {name}; pdcouple needs linear triangles or quadrilaterals")
     _check_plane(gmsh)
-    _check_curve_groups(gmsh)
-    _check_stray_nodes(gmsh)
+    used = _element_nodes(gmsh)  # once: a million-node mesh's np.unique is not free
+    _check_curve_groups(gmsh, used)
+    _check_stray_nodes(gmsh, used)
 
 
 UNION = {  # how to select two groups together without a third one overlapping them
@@ -272,10 +273,9 @@ def _check_plane(gmsh) -> None:
         )
 
 
-def _check_curve_groups(gmsh) -> None:
+def _check_curve_groups(gmsh, surface_nodes: np.ndarray) -> None:
     """Refuse physical-curve elements off the 2D elements: a .msh written without one of its
     physical surfaces keeps that surface's boundary curves, and dolfinx crashed on them (segfault)."""
-    surface_nodes = _element_nodes(gmsh)
     for dim, tag in gmsh.model.getPhysicalGroups(1):
         for curve in gmsh.model.getEntitiesForPhysicalGroup(dim, tag):
             for nodes in gmsh.model.mesh.getElements(1, curve)[2]:
@@ -298,10 +298,10 @@ def _element_nodes(gmsh) -> np.ndarray:
     return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.uint64)
 
 
-def _stray_nodes(gmsh) -> np.ndarray:
-    """The tags of the nodes in no 2D element."""
+def _stray_nodes(gmsh, used: np.ndarray | None = None) -> np.ndarray:
+    """The tags of the nodes in no 2D element (`used`: those in one, if at hand)."""
     tags = np.asarray(gmsh.model.mesh.getNodes()[0])
-    return np.sort(tags[~np.isin(tags, _element_nodes(gmsh))])
+    return np.sort(tags[~np.isin(tags, _element_nodes(gmsh) if used is None else used)])
 
 
 def _clear_stray_points(gmsh) -> bool:
@@ -333,13 +333,13 @@ def _clear_stray_points(gmsh) -> bool:
     return bool(clear)
 
 
-def _check_stray_nodes(gmsh) -> None:
+def _check_stray_nodes(gmsh, used: np.ndarray) -> None:
     """Refuse the nodes in no 2D element that dolfinx crashes on (a segfault in model_to_mesh, no
     message: a fresh user's Brazilian disc drawn with geo-kernel circle arcs, whose centre point gmsh
     meshes as a node of its own): those of a physical point group, and any that are numbered before
     an element's node. Numbered after them all, as gmsh's own renumbering leaves them, dolfinx drops
     them (review). read_mesh and mesh_from_script clear the ungrouped ones first."""
-    stray = _stray_nodes(gmsh)
+    stray = _stray_nodes(gmsh, used)
     if len(stray) == 0:
         return
     for dim, tag in gmsh.model.getPhysicalGroups(0):
@@ -353,7 +353,7 @@ def _check_stray_nodes(gmsh) -> None:
                     "which belongs to no 2D element, and dolfinx crashes on it: remove the point from "
                     "the group (pdcouple reads no point groups), or put it on the surfaces' mesh"
                 )
-    if stray.min() > _element_nodes(gmsh).max():
+    if stray.min() > used.max():
         return
     x = gmsh.model.mesh.getNode(int(stray[0]))[0][:2]
     raise MeshError(

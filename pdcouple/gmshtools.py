@@ -143,10 +143,10 @@ def grid_body(
     vertices = [(f"outline vertex {k} at {_fmt(outline[k])}", outline[k]) for k in near]
     _check_vertices_on_grid(vertices, region, origin, dx, OUTLINE_REMEDY)
     xh, yh = _hole_breaks(holes, region, dx, origin)
-    # the other vertices still cut it where they lie on a grid line, as before: meshes stay node for
-    # node what they were (review)
-    xo = [v[0] for k, v in enumerate(outline) if k in near or not _off_grid(v[0], origin[0], dx)]
-    yo = [v[1] for k, v in enumerate(outline) if k in near or not _off_grid(v[1], origin[1], dx)]
+    # every vertex cuts it where it lies on a grid line, as before (meshes stay node for node what
+    # they were, review); those refused above are the off-grid ones the grid meets
+    xo = [v[0] for v in outline if not _off_grid(v[0], origin[0], dx)]
+    yo = [v[1] for v in outline if not _off_grid(v[1], origin[1], dx)]
     xb = _breaks(xo + [v for b in structured for v in (b[0], b[2])], region[0], region[2], origin[0], dx)
     yb = _breaks(yo + [v for b in structured for v in (b[1], b[3])], region[1], region[3], origin[1], dx)
     local = (
